@@ -1,0 +1,1 @@
+"""Command-line entry points of sdprior (``sdprior``) and, later, pmapnet (``pmapnet``)."""

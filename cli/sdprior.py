@@ -1,0 +1,58 @@
+"""The ``sdprior`` command: discovers sub-commands in :mod:`cli.commands` and runs one.
+
+User errors (:class:`sdprior.errors.SdpriorError`, missing files, interrupted jobs) end with a one-line
+``sdprior: error: ...`` message and exit status 2 (130 when interrupted), never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+from typing import Sequence
+
+from sdprior import __version__
+from sdprior.errors import SdpriorError
+
+from . import commands
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sdprior",
+        description="Turn OpenStreetMap into SD-map priors for online HD-map generation.",
+    )
+    parser.add_argument("--version", action="version", version=f"sdprior {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{commands.__name__}.{info.name}")
+        module.register(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except SdpriorError as exc:
+        print(f"sdprior: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("sdprior: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+    except (FileNotFoundError, PermissionError, IsADirectoryError) as exc:
+        print(f"sdprior: error: {exc.strerror or exc}: {exc.filename}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""OpenStreetMap extraction: category presets, readers (pyosmium, vector files), the extract job."""
