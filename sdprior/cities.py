@@ -141,7 +141,7 @@ class CityRegistry:
         city = table.get(name.strip().lower())
         if city is not None:
             return city
-        close = difflib.get_close_matches(name.strip().lower(), list(table), n=3, cutoff=0.5)
+        close = difflib.get_close_matches(name.strip().lower(), list(table), n=3, cutoff=0.6)
         hint = f"; did you mean {', '.join(sorted({table[c].name for c in close}))}?" if close else ""
         raise CityError(f"unknown city {name!r}{hint} (run 'sdprior cities' to list them)")
 

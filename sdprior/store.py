@@ -161,3 +161,26 @@ def load_sdmap(path: str | Path) -> SDMap:
     if "highway" not in gdf.columns:
         gdf["highway"] = None
     return SDMap(gdf, metadata, path, file_sha256(path))
+
+
+def store_summary(sdmap: SDMap) -> dict[str, Any]:
+    """Way count and kilometres per highway value and per category, bounds and metadata of a store."""
+    gdf = sdmap.gdf
+    length = gdf["length_m"] if "length_m" in gdf.columns else shapely.length(np.asarray(gdf.geometry.values))
+    frame = gdf.assign(_km=np.asarray(length, dtype=float) / 1000.0)
+
+    def per(column: str) -> dict[str, dict[str, float]]:
+        keys = frame[column].astype(object).where(frame[column].notna(), "(none)")
+        grouped = frame.groupby(keys)["_km"].agg(["count", "sum"])
+        return {str(k): {"ways": int(r["count"]), "km": round(float(r["sum"]), 4)} for k, r in grouped.iterrows()}
+
+    return {
+        "path": str(sdmap.path) if sdmap.path else None,
+        "ways": int(len(gdf)),
+        "km": round(float(frame["_km"].sum()), 4),
+        "bounds": [round(v, 3) for v in sdmap.bounds] if len(gdf) else None,
+        "crs": gdf.crs.to_string() if gdf.crs is not None else None,
+        "by_highway": per("highway"),
+        "by_category": per("category"),
+        "metadata": sdmap.metadata,
+    }

@@ -1,0 +1,36 @@
+"""``sdprior info``: summarise an SD-map store (ways and km per highway value and category, metadata)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("info", help="summarise an SD-map store",
+                                   description="Way count and km per highway value and category, bounds and metadata.")
+    parser.add_argument("store", metavar="STORE", help="GeoParquet store written by 'sdprior extract'")
+    parser.add_argument("--json", action="store_true", help="print a JSON object")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sdprior.store import load_sdmap, store_summary
+
+    summary = store_summary(load_sdmap(args.store))
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+        return 0
+    meta = summary["metadata"]
+    print(f"{summary['path']}: {summary['ways']} ways, {summary['km']:.2f} km")
+    if meta:
+        print(f"  city {meta.get('city')} ({meta.get('dataset')}), frame {meta.get('frame')}: {meta.get('crs')}")
+        print(f"  source {meta.get('source')} sha256 {meta.get('source_sha256', '')[:16]}..., preset {meta.get('preset')}, "
+              f"margin {meta.get('margin_m')} m, {meta.get('tool')}, created {meta.get('created')}")
+    if summary["bounds"]:
+        print("  bounds (m): " + ", ".join(f"{v:.1f}" for v in summary["bounds"]))
+    for title, key in (("category", "by_category"), ("highway", "by_highway")):
+        print(f"  {title:16} {'ways':>6} {'km':>9}")
+        for name, row in sorted(summary[key].items(), key=lambda kv: -kv[1]["km"]):
+            print(f"    {name:14} {row['ways']:6d} {row['km']:9.3f}")
+    return 0

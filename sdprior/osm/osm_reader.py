@@ -1,0 +1,123 @@
+"""Read highway ways from OSM files (.osm.pbf, .osm, .osm.bz2, .osm.gz) with pyosmium.
+
+Streaming: pyosmium reads the file block by block, resolves node locations through an index, and a
+C++-side tag filter hands only the selected highway ways to Python. Geometries come out as WKB and are
+decoded by shapely in one vectorised call.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+import osmium
+import shapely
+from tqdm import tqdm
+
+from ..errors import FrameError, InputFileError
+
+OSM_SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.bz2", ".osm.gz", ".osm.xml")
+
+#: tags copied from each way (others are dropped)
+WAY_TAGS = ("highway", "name", "oneway", "lanes", "layer", "bridge", "tunnel", "area")
+
+#: files up to this size use libosmium's in-memory ``flex_mem`` node index; larger ones a disk-backed
+#: ``dense_file_array`` in a temporary file, so country or planet extracts do not need all RAM.
+IN_MEMORY_INDEX_MAX_BYTES = 1 << 30
+
+
+@dataclass
+class RawWays:
+    """Ways read from a source: WGS84 geometries (lon/lat degrees) and their tag columns."""
+
+    osm_id: list[int | None] = field(default_factory=list)
+    tags: dict[str, list[str | None]] = field(default_factory=lambda: {k: [] for k in WAY_TAGS})
+    geometry: np.ndarray = field(default_factory=lambda: np.empty(0, dtype=object))
+    skipped_missing_nodes: int = 0
+    has_tags: bool = True
+
+    def __len__(self) -> int:
+        return len(self.geometry)
+
+
+def is_osm_file(path: Path) -> bool:
+    """True for the OSM formats pyosmium reads."""
+    name = path.name.lower()
+    return any(name.endswith(s) for s in OSM_SUFFIXES)
+
+
+def _index_spec(path: Path) -> tuple[str, Path | None]:
+    if path.stat().st_size <= IN_MEMORY_INDEX_MAX_BYTES:
+        return "flex_mem", None
+    fd, name = tempfile.mkstemp(prefix="sdprior-nodes-", suffix=".idx")
+    os.close(fd)
+    return f"dense_file_array,{name}", Path(name)
+
+
+def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
+    """Highway ways of an OSM file with node locations, as WGS84 LineStrings.
+
+    ``highways``: highway values to keep (``None``: every way with a ``highway`` tag). Ways whose
+    nodes are missing from the file are skipped and counted; nodes with out-of-range coordinates raise
+    :class:`FrameError`; unreadable files raise :class:`InputFileError`.
+    """
+    path = Path(path)
+    index_spec, index_file = _index_spec(path)
+    if highways is None:
+        tag_filter = osmium.filter.KeyFilter("highway")
+    else:
+        tag_filter = osmium.filter.TagFilter(*[("highway", h) for h in sorted(set(highways))])
+    factory = osmium.geom.WKBFactory()
+    out = RawWays()
+    wkbs: list[bytes] = []
+    show_progress = sys.stderr.isatty() and path.stat().st_size > 50 * (1 << 20)
+    try:
+        processor = (
+            osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY)
+            .with_locations(osmium.index.create_map(index_spec))
+            .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
+            .with_filter(tag_filter)
+        )
+        with tqdm(desc=f"reading {path.name}", unit=" ways", disable=not show_progress) as bar:
+            for way in processor:
+                bar.update()
+                try:
+                    wkbs.append(factory.create_linestring(way))
+                except osmium.InvalidLocationError:
+                    _raise_if_out_of_range(way, path)
+                    out.skipped_missing_nodes += 1
+                    continue
+                except RuntimeError:  # fewer than two distinct locations: not a line
+                    out.skipped_missing_nodes += 1
+                    continue
+                tags = way.tags
+                out.osm_id.append(way.id)
+                for key in WAY_TAGS:
+                    out.tags[key].append(tags.get(key))
+    except RuntimeError as exc:
+        raise InputFileError(f"cannot read {path.name}: {_first_line(exc)} (truncated or not an OSM file?)") from None
+    finally:
+        if index_file is not None:
+            index_file.unlink(missing_ok=True)
+    out.geometry = shapely.from_wkb(wkbs, on_invalid="ignore") if wkbs else np.empty(0, dtype=object)
+    return out
+
+
+def _raise_if_out_of_range(way: "osmium.osm.Way", path: Path) -> None:
+    for node in way.nodes:
+        loc = node.location
+        if loc.is_defined() and not loc.valid():
+            raise FrameError(
+                f"{path.name}: way {way.id} has node {node.ref} with coordinates out of range "
+                f"(longitude must be in [-180, 180], latitude in [-90, 90])"
+            )
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
