@@ -30,6 +30,9 @@ WAY_TAGS = ("highway", "name", "oneway", "lanes", "layer", "bridge", "tunnel", "
 #: ``dense_file_array`` in a temporary file, so country or planet extracts do not need all RAM.
 IN_MEMORY_INDEX_MAX_BYTES = 1 << 30
 
+#: libosmium's fixed-point value of an undefined location (no node found in the index)
+_UNDEFINED_COORDINATE = 2**31 - 1
+
 
 @dataclass
 class RawWays:
@@ -111,7 +114,8 @@ def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
 def _raise_if_out_of_range(way: "osmium.osm.Way", path: Path) -> None:
     for node in way.nodes:
         loc = node.location
-        if loc.is_defined() and not loc.valid():
+        undefined = loc.x == _UNDEFINED_COORDINATE and loc.y == _UNDEFINED_COORDINATE
+        if not undefined and not loc.valid():
             raise FrameError(
                 f"{path.name}: way {way.id} has node {node.ref} with coordinates out of range "
                 f"(longitude must be in [-180, 180], latitude in [-90, 90])"

@@ -1,0 +1,187 @@
+"""sdprior.extract on the embedded Boston data and the AV2 GeoJSONs: counts, coordinates, store format."""
+
+from __future__ import annotations
+
+import geopandas as gpd
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import shapely
+
+import sdprior
+from sdprior.cities import get_city
+from sdprior.osm.extract import embedded_osm_path
+from sdprior.store import load_sdmap, read_store_metadata, store_summary
+
+from conftest import AV2_SD, BOSTON_PBF, BOSTON_SHP
+from test_cities import enu_reference
+
+
+def test_default_preset_on_boston(boston_store):
+    sdmap = load_sdmap(boston_store)
+    assert len(sdmap) == 372
+    assert sdmap.gdf["length_m"].sum() / 1000 == pytest.approx(34.47, rel=1e-3)
+    assert set(sdmap.gdf["category"]) == {"road", "link"}
+    assert "motorway" not in set(sdmap.gdf["highway"])
+
+
+def test_include_service_on_boston(tmp_path):
+    gdf = sdprior.extract(city="boston-seaport", include_service=True, out=tmp_path / "s.parquet")
+    assert len(gdf) == 766
+    assert gdf["length_m"].sum() / 1000 == pytest.approx(69.81, rel=1e-3)
+    assert (gdf["category"] == "service").sum() == 394
+
+
+def test_reproduces_pmapnet_topocentric_coordinates_to_a_centimetre(boston_sdmap):
+    """The shapefile P-MapNet projects, ENU at the origin: our store lands within 1 cm of it."""
+    city = get_city("boston-seaport")
+    shp = gpd.read_file(BOSTON_SHP).set_index("osm_id")
+    worst = 0.0
+    for osm_id, geom in zip(boston_sdmap.gdf["osm_id"], boston_sdmap.gdf.geometry):
+        lonlat = shapely.get_coordinates(shp.loc[osm_id, "geometry"])
+        east, north = enu_reference(lonlat[:, 1], lonlat[:, 0], city.origin_lat, city.origin_lon)
+        ours = shapely.get_coordinates(geom)
+        assert ours.shape == lonlat.shape
+        worst = max(worst, float(np.abs(ours - np.column_stack([east, north])).max()))
+    assert worst < 0.01
+
+
+def test_shapefile_and_pbf_give_the_same_store(tmp_path, boston_sdmap):
+    gdf = sdprior.extract(city="boston-seaport", osm=BOSTON_SHP, out=tmp_path / "shp.parquet")
+    assert len(gdf) == 372
+    assert gdf["length_m"].sum() == pytest.approx(boston_sdmap.gdf["length_m"].sum(), rel=1e-6)
+    assert sorted(gdf["osm_id"]) == sorted(boston_sdmap.gdf["osm_id"])
+
+
+def test_pit_geojson_lands_on_av2_city_coordinates(tmp_path):
+    """Undo the WGS84 export the way the AV2 devkit defines city coordinates: UTM 17N minus the origin."""
+    import pyproj
+
+    gdf = sdprior.extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=tmp_path / "pit.parquet")
+    source = gpd.read_file(AV2_SD / "PIT.geojson")
+    assert len(gdf) == len(source) and gdf["osm_id"].isna().all() and set(gdf["category"]) == {"road"}
+    utm = pyproj.Proj(proj="utm", zone=17, ellps="WGS84", datum="WGS84", units="m")
+    e0, n0 = utm(get_city("PIT").origin_lon, get_city("PIT").origin_lat)
+    lonlat = shapely.get_coordinates(source.geometry.values)
+    e, n = utm(lonlat[:, 0], lonlat[:, 1])
+    ours = shapely.get_coordinates(gdf.geometry.values)
+    assert np.abs(ours - np.column_stack([e - e0, n - n0])).max() < 0.01
+    assert read_store_metadata(tmp_path / "pit.parquet")["clip_bounds"] is None  # AV2: no known extent
+
+
+def test_store_columns_crs_and_metadata(boston_store):
+    schema = pq.read_schema(boston_store)
+    for column in ("osm_id", "highway", "category", "name", "oneway", "lanes", "layer", "bridge", "tunnel", "length_m", "geometry"):
+        assert column in schema.names
+    assert schema.field("osm_id").type == "int64"
+    assert b"geo" in schema.metadata  # GeoParquet
+    gdf = gpd.read_parquet(boston_store)
+    assert gdf.crs.equals(get_city("boston-seaport").crs())
+    meta = read_store_metadata(boston_store)
+    assert meta["city"] == "boston-seaport" and meta["dataset"] == "nuscenes" and meta["frame"] == "topocentric"
+    assert meta["source"] == "boston-seaport.osm.pbf" and len(meta["source_sha256"]) == 64
+    assert meta["preset"] == "pmapnet" and "tertiary_link" in meta["categories"] and "living_street" in meta["categories"]
+    assert meta["margin_m"] == 250 and meta["tool"].startswith("sdprior ") and meta["created"]
+
+
+def test_clipped_to_extent_plus_margin(tmp_path):
+    gdf = sdprior.extract(city="boston-seaport", margin_m=0, out=tmp_path / "m0.parquet")
+    xmin, ymin, xmax, ymax = gdf.total_bounds
+    city = get_city("boston-seaport")
+    assert xmin >= -1e-6 and ymin >= -1e-6 and xmax <= city.extent[0] + 1e-6 and ymax <= city.extent[1] + 1e-6
+
+
+def test_clipping_cuts_geometry_at_the_box(tmp_path):
+    cities = tmp_path / "c.toml"
+    cities.write_text('[[city]]\nname = "seaport-core"\norigin = [42.3468, -71.0440]\nextent = [600, 400]\n')
+    gdf = sdprior.extract(city="seaport-core", cities_file=cities, osm=BOSTON_PBF, margin_m=0, out=tmp_path / "c.parquet")
+    assert 0 < len(gdf) < 372
+    xmin, ymin, xmax, ymax = gdf.total_bounds
+    assert xmin == pytest.approx(0, abs=1e-6) or xmin > 0
+    assert xmax <= 600 + 1e-6 and ymax <= 400 + 1e-6
+    assert gdf["length_m"].sum() < 34470
+
+
+def test_presets_and_adjustments(tmp_path):
+    roads = sdprior.extract(city="boston-seaport", preset="osm-roads", out=tmp_path / "a.parquet")
+    assert {"motorway", "motorway_link", "busway", "pedestrian"} <= set(roads["highway"])
+    assert set(roads["category"]) == {"road", "link", "special"}
+    no_link = sdprior.extract(city="boston-seaport", exclude=["link"], out=tmp_path / "b.parquet")
+    assert len(no_link) == 372 - 7
+    plus = sdprior.extract(city="boston-seaport", include=["motorway"], out=tmp_path / "c.parquet")
+    assert len(plus) == 372 + 13
+
+
+def test_area_and_underground_ways_are_dropped(tmp_path):
+    osm = tmp_path / "t.osm"
+    nodes = "".join(f'<node id="{i}" version="1" lat="42.34{i}" lon="-71.04{i}"/>' for i in range(1, 9))
+    ways = (
+        '<way id="10" version="1"><nd ref="1"/><nd ref="2"/><tag k="highway" v="primary"/></way>'
+        '<way id="11" version="1"><nd ref="2"/><nd ref="3"/><tag k="highway" v="primary"/><tag k="tunnel" v="yes"/></way>'
+        '<way id="12" version="1"><nd ref="3"/><nd ref="4"/><tag k="highway" v="primary"/><tag k="layer" v="-1"/></way>'
+        '<way id="13" version="1"><nd ref="4"/><nd ref="5"/><nd ref="6"/><nd ref="4"/><tag k="highway" v="pedestrian"/><tag k="area" v="yes"/></way>'
+        '<way id="14" version="1"><nd ref="6"/><nd ref="7"/><tag k="highway" v="residential"/><tag k="tunnel" v="building_passage"/>'
+        '<tag k="lanes" v="2"/><tag k="name" v="Passage"/></way>'
+    )
+    osm.write_text(f'<?xml version="1.0"?><osm version="0.6" generator="test">{nodes}{ways}</osm>')
+    gdf = sdprior.extract(city="boston-seaport", osm=osm, preset="osm-roads", out=tmp_path / "t.parquet")
+    assert list(gdf["osm_id"]) == [10]
+    meta = gdf.attrs["sdprior"]
+    assert meta["dropped"]["underground"] == 3 and meta["dropped"]["area"] == 1
+    kept = sdprior.extract(city="boston-seaport", osm=osm, keep_tunnels=True, preset="osm-roads", out=tmp_path / "k.parquet")
+    assert sorted(kept["osm_id"]) == [10, 11, 12, 14]
+    assert kept.set_index("osm_id").loc[14, "lanes"] == 2
+
+
+def test_compressed_xml_input(tmp_path):
+    import bz2
+    import gzip
+
+    import pyproj
+
+    xml = ('<?xml version="1.0"?><osm version="0.6"><node id="1" version="1" lat="42.345" lon="-71.045"/>'
+           '<node id="2" version="1" lat="42.346" lon="-71.046"/><way id="5" version="1"><nd ref="1"/><nd ref="2"/>'
+           '<tag k="highway" v="tertiary"/></way></osm>').encode()
+    for suffix, data in ((".osm.gz", gzip.compress(xml)), (".osm.bz2", bz2.compress(xml))):
+        path = tmp_path / f"x{suffix}"
+        path.write_bytes(data)
+        gdf = sdprior.extract(city="boston-seaport", osm=path, out=tmp_path / f"x{suffix}.parquet")
+        geodesic = pyproj.Geod(ellps="WGS84").inv(-71.045, 42.345, -71.046, 42.346)[2]
+        assert list(gdf["osm_id"]) == [5] and gdf["length_m"].iloc[0] == pytest.approx(geodesic, abs=0.01)
+
+
+def test_frame_option_changes_coordinates(tmp_path, boston_sdmap):
+    gdf = sdprior.extract(city="boston-seaport", frame="devkit-spherical", out=tmp_path / "d.parquet")
+    a = shapely.get_coordinates(gdf.geometry.values)
+    b = shapely.get_coordinates(boston_sdmap.gdf.geometry.values)
+    shift = np.abs(a - b).max()
+    assert 0.1 < shift < 10
+    assert gdf.attrs["sdprior"]["frame"] == "devkit-spherical"
+
+
+def test_default_output_goes_to_the_data_dir():
+    from sdprior.settings import default_store_path
+
+    gdf = sdprior.extract(city="boston-seaport")
+    assert gdf.attrs["path"] == str(default_store_path("boston-seaport"))
+    other = sdprior.extract(city="boston-seaport", include_service=True)
+    assert other.attrs["path"] != gdf.attrs["path"]
+
+
+def test_info_summary(boston_sdmap):
+    summary = store_summary(boston_sdmap)
+    assert summary["ways"] == 372 and summary["km"] == pytest.approx(34.47, rel=1e-3)
+    assert summary["by_highway"]["secondary"]["ways"] == 182
+    assert summary["by_category"]["link"]["ways"] == 7
+    assert summary["metadata"]["city"] == "boston-seaport"
+
+
+def test_load_sdmap_lines(boston_sdmap):
+    assert len(boston_sdmap.lines) >= 372
+    assert all(line.shape[1] == 2 and len(line) >= 2 for line in boston_sdmap.lines)
+    assert len(boston_sdmap.line_category) == len(boston_sdmap.lines)
+
+
+def test_embedded_data_is_found():
+    assert embedded_osm_path("boston-seaport").is_file()
+    assert embedded_osm_path("singapore-onenorth") is None
