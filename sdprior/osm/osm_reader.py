@@ -90,7 +90,8 @@ def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
             for way in processor:
                 bar.update()
                 try:
-                    wkbs.append(factory.create_linestring(way))
+                    # WKBFactory returns hex text; shapely decodes raw bytes about 4x faster than hex
+                    wkbs.append(bytes.fromhex(factory.create_linestring(way)))
                 except osmium.InvalidLocationError:
                     _raise_if_out_of_range(way, path)
                     out.skipped_missing_nodes += 1
