@@ -216,11 +216,19 @@ def _to_city(geoms: np.ndarray, city: City, frame: str) -> np.ndarray:
     return shapely.transform(geoms, project)
 
 
-def default_output_for(city: str, cities_file: str | Path | None = None) -> Path:
-    """Default store path of a city's default extraction."""
-    return default_store_path(get_city(city, cities_file).name)
+def default_store(city: str | City, cities_file: str | Path | None = None) -> Path:
+    """Path of ``city``'s default store, extracting it from the embedded data on first use.
 
-
-def describe(gdf: gpd.GeoDataFrame) -> dict[str, Any]:
-    """Short summary of an extraction result (ways, km)."""
-    return {"ways": int(len(gdf)), "km": float(gdf["length_m"].sum() / 1000.0)}
+    Raises :class:`InputFileError` when there is no default store and no embedded data for the city.
+    """
+    city_obj = get_city(city, cities_file) if isinstance(city, str) else city
+    path = default_store_path(city_obj.name)
+    if path.is_file():
+        return path
+    if embedded_osm_path(city_obj.name) is not None:
+        extract(city=city_obj, out=path)
+        return path
+    raise InputFileError(
+        f"no SD-map store for {city_obj.name!r} (looked for {path}); build it with "
+        f"'sdprior extract --city {city_obj.name} --osm FILE' or pass --sdmap STORE"
+    )

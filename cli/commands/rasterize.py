@@ -1,0 +1,61 @@
+"""``sdprior rasterize``: SD-prior rasters of ego poses (an .npy array and/or a PNG a person can read)."""
+
+from __future__ import annotations
+
+import argparse
+
+from .. import pose_args, raster_args
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "rasterize",
+        help="rasterise the SD prior around ego poses",
+        description=(
+            "Rasterise SD-map centre lines into ego patches (N, C, H, W): H = width/res rows (row grows to "
+            "the ego's left), W = length/res columns (column grows forward), as HDMapNet/P-MapNet lay them out."
+        ),
+    )
+    raster_args.add_sdmap_arguments(parser)
+    pose_args.add_pose_arguments(parser)
+    raster_args.add_patch_arguments(parser)
+    raster_args.add_sd_raster_arguments(parser)
+    out = parser.add_argument_group("output")
+    out.add_argument("--out", metavar="FILE.npy", help="write the (N, C, H, W) array here")
+    out.add_argument("--png", metavar="FILE.png", help="write a picture of the rasters (first 8 samples)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from sdprior.atomicio import check_writable, save_npy_atomic
+    from sdprior.raster.png import save_raster_png
+    from sdprior.raster.sd import rasterize
+    from sdprior.store import load_sdmap
+
+    for target in (args.out, args.png):
+        if target:
+            check_writable(target)
+    poses = pose_args.poses_from_args(args)
+    stores = raster_args.stores_from_args(args, poses.unique_cities())
+    city, store = next(iter(stores.items()))
+    sdmap = load_sdmap(store)
+    rasters = rasterize(
+        sdmap, poses.poses, range_m=args.range_m, resolution=args.resolution, thickness_px=args.thickness_px,
+        thickness_m=args.thickness_m, channels=args.channels, noise_xy_m=args.noise_xy_m,
+        noise_yaw_deg=args.noise_yaw_deg, seed=args.seed,
+    )
+    if args.out:
+        save_npy_atomic(args.out, rasters)
+    if args.png:
+        names = poses.sample_ids[:8]
+        save_raster_png(args.png, rasters, poses.poses, args.range_m, args.resolution,
+                        title=f"SD prior, {city or sdmap.city}: " + ", ".join(n[:12] for n in names))
+    lit = float(np.mean(rasters > 0)) if rasters.dtype == np.uint8 else float(np.mean(rasters == 0))
+    print(
+        f"{len(poses)} sample(s), {city or sdmap.city}: array {tuple(rasters.shape)} {rasters.dtype} "
+        f"({args.channels}), {100 * lit:.2f}% of pixels on a road"
+        + (f" -> {args.out}" if args.out else "") + (f", {args.png}" if args.png else "")
+    )
+    return 0
