@@ -1,0 +1,147 @@
+"""Training caches: contents, resume after a kill, shards, configuration checks, verify, CacheDataset."""
+
+from __future__ import annotations
+
+import pickle
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from sdprior.cache import CacheConfig, CacheDataset, build_cache, verify_cache
+from sdprior.errors import CacheError
+from sdprior.poses.nuscenes import NuScenesPoses
+from sdprior.raster.sd import rasterize
+
+from conftest import NUSCENES_ROOT, REPO
+
+from cli.sdprior import main
+
+
+@pytest.fixture(scope="module")
+def samples():
+    return NuScenesPoses(NUSCENES_ROOT).pose_set()
+
+
+def stores(boston_store):
+    return {"boston-seaport": boston_store}
+
+
+def test_cache_holds_the_rasters_of_every_sample(tmp_path, samples, boston_store, boston_sdmap):
+    config = CacheConfig(chunk_size=16, noise_xy_m=0.5, noise_yaw_deg=1.0, seed=3)
+    summary = build_cache(tmp_path / "c", samples, stores(boston_store), config, progress=False)
+    assert summary["chunks"] == -(-len(samples) // 16) and summary["built"] == summary["chunks"]
+    ds = CacheDataset(tmp_path / "c")
+    assert len(ds) == len(samples)
+    direct = rasterize(boston_sdmap, samples.poses, noise_xy_m=0.5, noise_yaw_deg=1.0, seed=3)
+    stacked = np.stack([ds[i]["sd"] for i in range(len(ds))])
+    assert np.array_equal(stacked, direct)
+    item = ds[7]
+    assert item["sample_id"] == samples.sample_ids[7] and item["city"] == "boston-seaport"
+    assert np.allclose(item["pose"], samples.poses[7])
+    assert stacked.any()
+
+
+def test_rebuild_with_same_config_reuses_everything(tmp_path, samples, boston_store):
+    build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32), progress=False)
+    again = build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32), progress=False)
+    assert again["built"] == 0 and again["skipped"] == again["chunks"]
+
+
+def test_another_configuration_is_never_silently_reused(tmp_path, samples, boston_store):
+    build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32), progress=False)
+    with pytest.raises(CacheError, match="another configuration.*config"):
+        build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32, resolution=0.15), progress=False)
+
+
+def test_shards_build_one_cache_together(tmp_path, samples, boston_store):
+    for i in range(3):
+        build_cache(tmp_path / "sharded", samples, stores(boston_store), CacheConfig(chunk_size=8), shard=(i, 3), progress=False)
+        if i == 0:
+            with pytest.raises(CacheError, match="incomplete"):
+                CacheDataset(tmp_path / "sharded")
+    build_cache(tmp_path / "whole", samples, stores(boston_store), CacheConfig(chunk_size=8), progress=False)
+    a, b = CacheDataset(tmp_path / "sharded"), CacheDataset(tmp_path / "whole")
+    assert all(np.array_equal(a[i]["sd"], b[i]["sd"]) for i in range(len(a)))
+    assert verify_cache(tmp_path / "sharded")["ok"] == verify_cache(tmp_path / "sharded")["chunks"]
+
+
+def test_two_workers_give_the_same_cache(tmp_path, samples, boston_store):
+    build_cache(tmp_path / "w2", samples, stores(boston_store), CacheConfig(chunk_size=8), workers=2, progress=False)
+    build_cache(tmp_path / "w1", samples, stores(boston_store), CacheConfig(chunk_size=8), progress=False)
+    a, b = CacheDataset(tmp_path / "w2"), CacheDataset(tmp_path / "w1")
+    assert all(np.array_equal(a[i]["sd"], b[i]["sd"]) for i in range(len(a)))
+
+
+def test_resume_after_a_killed_build(tmp_path, boston_store):
+    """Kill the CLI mid-build, rerun the same command: it finishes, and the cache equals a clean one."""
+    out = tmp_path / "killed"
+    command = [sys.executable, "-m", "cli.sdprior", "cache", "--sdmap", str(boston_store), "--dataroot", str(NUSCENES_ROOT),
+               "--out", str(out), "--chunk-size", "1", "--res", "0.15", "--range", "120x60"]
+    proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(list((out / "chunks").glob("*.json"))) < 3:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = len(list((out / "chunks").glob("*.json")))
+    report = verify_cache(out, progress=False)
+    assert report["missing"] and not report["corrupt"]  # interrupted, but no chunk looks complete when it is not
+    with pytest.raises(CacheError, match="incomplete"):
+        CacheDataset(out)
+    finished = subprocess.run(command, cwd=REPO, capture_output=True, text=True)
+    assert finished.returncode == 0, finished.stderr
+    assert f"already done {done_before}" in finished.stdout
+    assert not list((out / "chunks").glob(".*"))  # no temporary left behind
+    clean = tmp_path / "clean"
+    assert main(command[3:-6] + ["--out", str(clean), "--chunk-size", "1", "--res", "0.15", "--range", "120x60"]) == 0
+    a, b = CacheDataset(out), CacheDataset(clean)
+    assert all(np.array_equal(a[i]["sd"], b[i]["sd"]) for i in range(len(a)))
+
+
+def test_verify_finds_corrupt_and_missing_chunks(tmp_path, samples, boston_store, capsys):
+    out = tmp_path / "c"
+    build_cache(out, samples, stores(boston_store), CacheConfig(chunk_size=16), progress=False)
+    assert main(["cache", "verify", str(out)]) == 0
+    chunk = out / "chunks" / "sd-00001.npy"
+    data = bytearray(chunk.read_bytes())
+    data[-10] ^= 0xFF
+    chunk.write_bytes(bytes(data))
+    (out / "chunks" / "00002.json").unlink()
+    report = verify_cache(out, progress=False)
+    assert report["missing"] == [2] and [c["chunk"] for c in report["corrupt"]] == [1]
+    assert main(["cache", "verify", str(out)]) == 1
+    assert "1 missing, 1 corrupt" in capsys.readouterr().out
+
+
+def test_store_of_another_city_is_refused(tmp_path, samples, capsys):
+    from sdprior.osm.extract import extract
+
+    from conftest import AV2_SD
+
+    pit = tmp_path / "pit.parquet"
+    extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
+    status = main(["cache", "--sdmap", str(pit), "--dataroot", str(NUSCENES_ROOT), "--out", str(tmp_path / "c")])
+    err = capsys.readouterr().err
+    assert status == 2 and "boston-seaport" in err and "PIT" in err and not (tmp_path / "c").exists()
+
+
+def test_cache_dataset_pickles_for_dataloader_workers(tmp_path, samples, boston_store):
+    build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=16), progress=False)
+    ds = CacheDataset(tmp_path / "c")
+    _ = ds[0]
+    clone = pickle.loads(pickle.dumps(ds))
+    assert np.array_equal(clone[3]["sd"], ds[3]["sd"])
+    with pytest.raises(IndexError):
+        ds[len(ds)]
+
+
+def test_not_a_cache(tmp_path, capsys):
+    with pytest.raises(CacheError, match="not an sdprior cache"):
+        CacheDataset(tmp_path)
+    (tmp_path / "stuff.txt").write_text("x")
+    assert main(["cache", "--city", "boston-seaport", "--dataroot", str(NUSCENES_ROOT), "--out", str(tmp_path)]) == 2
+    assert "not an sdprior cache" in capsys.readouterr().err
