@@ -7,6 +7,7 @@ import io
 import json
 import multiprocessing
 import os
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -282,7 +283,10 @@ def build_cache(
                 _build_one(job, chunk)
                 bar.update()
         else:
-            context = multiprocessing.get_context("spawn")
+            # fork (Linux) starts workers in milliseconds and shares the stores already loaded here;
+            # elsewhere spawn, where each worker loads them once in its initializer
+            method = "fork" if sys.platform.startswith("linux") else "spawn"
+            context = multiprocessing.get_context(method)
             with context.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(job,)) as pool:
                 for _ in pool.imap_unordered(_worker_build, todo):
                     bar.update()

@@ -1,0 +1,77 @@
+"""Training-cache throughput: build rate with 1 and 2 workers, random-access read rate.
+
+Builds caches of --samples seeded poses along the Boston Seaport roads (SD prior, 120 x 60 m at 0.3 m,
+skeleton) with 1 and 2 worker processes, then reads random samples through `CacheDataset`.
+Target: random-access read rate >= 20,000 samples/s. Prints medians of --repeat runs.
+Usage: .venv/bin/python benchmarks/cache.py [--samples 4000] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+from sdprior.cache import CacheConfig, CacheDataset, build_cache  # noqa: E402
+from sdprior.osm.extract import extract  # noqa: E402
+from sdprior.poses.poseset import PoseSet  # noqa: E402
+from sdprior.raster.poses import poses_along_lines  # noqa: E402
+from sdprior.store import load_sdmap  # noqa: E402
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=4000)
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--reads", type=int, default=200_000)
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        store = tmp / "boston.parquet"
+        extract(city="boston-seaport", out=store)
+        poses = poses_along_lines(load_sdmap(store).lines, args.samples, seed=0)
+        samples = PoseSet(poses, ["boston-seaport"] * len(poses))
+        rates: dict[int, list[float]] = {1: [], 2: []}
+        for run in range(args.repeat):
+            for workers in rates:
+                out = tmp / f"cache-{workers}-{run}"
+                start = time.perf_counter()
+                build_cache(out, samples, {"boston-seaport": store}, CacheConfig(), workers=workers, progress=False)
+                rates[workers].append(args.samples / (time.perf_counter() - start))
+        size_mb = sum(p.stat().st_size for p in (tmp / "cache-1-0" / "chunks").iterdir()) / 1e6
+        print(f"cache of {args.samples} samples, 120x60 m @ 0.3 m skeleton: {size_mb:.0f} MB")
+        for workers, values in rates.items():
+            print(f"build, {workers} worker(s): {statistics.median(values):8.0f} samples/s (median of {args.repeat})")
+        ds = CacheDataset(tmp / "cache-1-0")
+        order = np.random.default_rng(0).integers(0, len(ds), args.reads)
+        read_rates = []
+        for _ in range(args.repeat):
+            start = time.perf_counter()
+            for i in order:
+                item = ds[int(i)]
+                item["sd"][0, 0, 0]  # touch the mapped page
+            read_rates.append(args.reads / (time.perf_counter() - start))
+        copy_rates = []
+        for _ in range(args.repeat):
+            start = time.perf_counter()
+            for i in order[: args.reads // 10]:
+                np.array(ds[int(i)]["sd"])  # full copy of the sample, as a collate would do
+            copy_rates.append(args.reads / 10 / (time.perf_counter() - start))
+        read = statistics.median(read_rates)
+        print(f"random access read: {read:10.0f} samples/s (view), {statistics.median(copy_rates):10.0f} samples/s (with copy)")
+        print(f"target read >= 20,000 samples/s -> {'PASS' if read >= 20000 else 'FAIL'}")
+
+
+if __name__ == "__main__":
+    main()
