@@ -1,0 +1,77 @@
+"""A set of ego poses with the city and sample id of each row, as every pose reader returns it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..errors import PoseError
+
+
+def default_sample_ids(n: int, prefix: str = "pose") -> list[str]:
+    """Sample ids for poses that come without any: ``pose0``, ``pose1``, ..."""
+    return [f"{prefix}{i}" for i in range(n)]
+
+
+@dataclass
+class PoseSet:
+    """Ego poses, city frame: ``poses`` (N, 3) float64 = x east (m), y north (m), yaw (degrees CCW from east).
+
+    ``cities[i]`` is the city / map name of row i where the source tells it (a nuScenes location such
+    as ``boston-seaport``, an AV2 city code such as ``PIT``), else ``None``. ``sample_ids[i]`` names row
+    i (nuScenes sample token, ``<log_id>_<timestamp_ns>`` for AV2, ``pose<i>`` when the source has none).
+    """
+
+    poses: np.ndarray
+    cities: list[str | None] = field(default_factory=list)
+    sample_ids: list[str] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        poses = np.asarray(self.poses, dtype=np.float64)
+        if poses.ndim != 2 or poses.shape[1] != 3:
+            raise PoseError(f"poses must have shape (N, 3) (x, y in metres, yaw in degrees); got shape {poses.shape}")
+        bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
+        if bad.size:
+            raise PoseError(f"pose row {bad[0]} is not finite: {poses[bad[0]].tolist()}")
+        n = len(poses)
+        self.poses = poses
+        self.cities = list(self.cities) if len(self.cities) else [None] * n
+        self.sample_ids = [str(s) for s in self.sample_ids] if len(self.sample_ids) else default_sample_ids(n)
+        if len(self.cities) != n or len(self.sample_ids) != n:
+            raise PoseError(
+                f"{n} poses but {len(self.cities)} cities and {len(self.sample_ids)} sample ids: need one of each per pose"
+            )
+
+    def __len__(self) -> int:
+        return len(self.poses)
+
+    def unique_cities(self) -> list[str]:
+        """The distinct known cities of the rows, sorted (rows without a city are left out)."""
+        return sorted({c for c in self.cities if c is not None})
+
+    @classmethod
+    def concatenate(cls, parts: Sequence["PoseSet"]) -> "PoseSet":
+        """Rows of several pose sets, in order."""
+        if not parts:
+            return cls(np.zeros((0, 3)))
+        return cls(
+            np.concatenate([p.poses for p in parts]),
+            [c for p in parts for c in p.cities],
+            [s for p in parts for s in p.sample_ids],
+        )
+
+    def __repr__(self) -> str:
+        cities = ", ".join(self.unique_cities()) or "unknown city"
+        return f"PoseSet({len(self)} poses, {cities})"
+
+
+def as_pose_set(poses: Any, cities: Sequence[str | None] | None = None, sample_ids: Sequence[str] | None = None) -> PoseSet:
+    """A :class:`PoseSet` from an (N, 3) or (3,) array-like (CPU torch tensors work via ``np.asarray``)."""
+    if isinstance(poses, PoseSet):
+        return poses
+    array = np.asarray(poses, dtype=np.float64)
+    if array.shape == (3,):
+        array = array[None, :]
+    return PoseSet(array, list(cities or []), list(sample_ids or []))
