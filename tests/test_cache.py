@@ -145,3 +145,44 @@ def test_not_a_cache(tmp_path, capsys):
     (tmp_path / "stuff.txt").write_text("x")
     assert main(["cache", "--city", "boston-seaport", "--dataroot", str(NUSCENES_ROOT), "--out", str(tmp_path)]) == 2
     assert "not an sdprior cache" in capsys.readouterr().err
+
+
+def test_av2_root_uses_lidar_sweeps_and_each_logs_own_map(tmp_path, capsys):
+    """A split root with one log that has sensors/lidar/: one sample per sweep, GT from the log's map."""
+    import shutil
+
+    from sdprior.osm.extract import extract
+    from sdprior.poses.av2 import AV2Log
+
+    from conftest import AV2_LOG, AV2_SD
+
+    root = tmp_path / "av2" / "val"
+    log_dir = root / AV2_LOG.name
+    shutil.copytree(AV2_LOG, log_dir)
+    stamps = AV2Log(log_dir).timestamps[::100][:12]
+    (log_dir / "sensors" / "lidar").mkdir(parents=True)
+    for ts in stamps:
+        (log_dir / "sensors" / "lidar" / f"{ts}.feather").write_bytes(b"")
+    pit = tmp_path / "pit.parquet"
+    extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
+    out = tmp_path / "cache"
+    assert main(["cache", "--sdmap", str(pit), "--av2-root", str(tmp_path / "av2"), "--hdmap", "auto", "--out", str(out)]) == 0
+    ds = CacheDataset(out)
+    assert len(ds) == len(stamps) and ds[0]["gt"].shape == (3, 200, 400) and ds[0]["gt"].any()
+    assert ds[3]["sample_id"] == f"{AV2_LOG.name}_{stamps[3]}" and ds[3]["city"] == "PIT"
+
+
+def test_nuscenes_cache_with_ground_truth(tmp_path, samples, boston_store):
+    from sdprior.hdmap import load_hdmap
+    from sdprior.raster.hd import rasterize_hdmap
+
+    out = tmp_path / "c"
+    assert main(["cache", "--sdmap", str(boston_store), "--dataroot", str(NUSCENES_ROOT), "--hdmap", "auto",
+                 "--out", str(out), "--chunk-size", "32"]) == 0
+    ds = CacheDataset(out)
+    assert set(ds.arrays) == {"sd", "gt"}
+    expected = rasterize_hdmap(load_hdmap(NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"), samples.poses)
+    assert np.array_equal(np.stack([ds[i]["gt"] for i in range(len(ds))]), expected)
+    assert CacheDataset(out, arrays=["gt"])[0].keys() >= {"gt", "pose"}
+    with pytest.raises(CacheError, match="no array"):
+        CacheDataset(out, arrays=["depth"])

@@ -42,7 +42,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     raster_args.add_sdmap_arguments(parser, multiple=True)
     source = parser.add_argument_group("samples").add_mutually_exclusive_group()
     source.add_argument("--dataroot", metavar="DIR", help="nuScenes dataroot: every sample of --version")
-    source.add_argument("--av2-root", metavar="DIR", help="Argoverse 2 split or dataset root: every pose of every log")
+    source.add_argument("--av2-root", metavar="DIR",
+                        help="Argoverse 2 split or dataset root: every lidar sweep of every log "
+                             "(every pose where a log has no sensors/lidar/)")
     source.add_argument("--poses", metavar="FILE", help="pose file (.csv x,y,yaw_deg[,city][,sample_id] or .npy)")
     parser.add_argument("--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)")
     parser.add_argument("--stride", type=int, default=1, metavar="K", help="with --av2-root: keep every K-th pose (default 1)")
@@ -99,7 +101,7 @@ def _samples(args: argparse.Namespace):
             raise CacheOptionError("--stride must be at least 1")
         parts, log_dirs = [], []
         for log in iter_av2_logs(args.av2_root):
-            part = log.pose_set(log.timestamps[:: args.stride])
+            part = log.pose_set(_av2_sample_timestamps(log)[:: args.stride], tolerance_ns=AV2_POSE_TOLERANCE_NS)
             parts.append(part)
             log_dirs += [str(log.log_dir)] * len(part)
         samples = PoseSet.concatenate(parts)
@@ -114,6 +116,18 @@ def _samples(args: argparse.Namespace):
     else:
         raise CacheOptionError("give the samples: --dataroot, --av2-root or --poses")
     return samples, ([hd] * len(samples) if hd else None)
+
+
+#: lidar sweeps are matched to the nearest ego pose within this tolerance (poses come at > 100 Hz)
+AV2_POSE_TOLERANCE_NS = 50_000_000
+
+
+def _av2_sample_timestamps(log):
+    """The log's lidar sweep times (``sensors/lidar/<ns>.feather``, 10 Hz) when present, else every pose."""
+    import numpy as np
+
+    sweeps = sorted(int(p.stem) for p in (log.log_dir / "sensors" / "lidar").glob("*.feather") if p.stem.isdigit())
+    return np.asarray(sweeps, dtype=np.int64) if sweeps else log.timestamps
 
 
 def _verify(args: argparse.Namespace) -> int:
