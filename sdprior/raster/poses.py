@@ -1,0 +1,156 @@
+"""Ego poses for rasterisation: validation, seeded misalignment noise, city -> ego transform.
+
+A pose is (x, y, yaw_deg): city-frame position in metres (x east, y north) and heading in degrees
+counter-clockwise from east. Poses are (N, 3) float64 arrays.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+
+from ..errors import PoseError
+
+
+class FarPoseWarning(UserWarning):
+    """Some poses lie outside the area an SD/HD map covers; their rasters are empty."""
+
+
+def as_poses(poses: Any) -> np.ndarray:
+    """``poses`` as a (N, 3) float64 array; a single (3,) pose becomes (1, 3).
+
+    Accepts anything ``np.asarray`` understands (lists, arrays, CPU torch tensors). Raises
+    :class:`PoseError` for a wrong shape or for NaN/inf values (naming the first offending row).
+    """
+    try:
+        array = np.asarray(poses, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PoseError("poses must be numbers: an (N, 3) array of city x, y (metres) and yaw (degrees)") from None
+    if array.ndim == 1 and array.shape[0] == 3:
+        array = array[None, :]
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise PoseError(
+            f"poses must have shape (N, 3) (city x, y in metres, yaw in degrees) or (3,); got shape {array.shape}"
+        )
+    bad = ~np.isfinite(array).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        more = f" (and {len(rows) - 1} more)" if len(rows) > 1 else ""
+        raise PoseError(f"pose row {rows[0]} is not finite: {array[rows[0]].tolist()}{more}")
+    return array
+
+
+def as_sample_indices(sample_indices: Any, n: int) -> np.ndarray:
+    """Global sample index of each pose row: ``arange(n)`` by default, else a (n,) array of ints >= 0."""
+    if sample_indices is None:
+        return np.arange(n, dtype=np.int64)
+    indices = np.asarray(sample_indices)
+    if indices.shape != (n,):
+        raise PoseError(f"sample_indices must have shape ({n},), one per pose; got shape {indices.shape}")
+    if n and (not np.issubdtype(indices.dtype, np.integer) or indices.min() < 0):
+        raise PoseError("sample_indices must be non-negative integers")
+    return indices.astype(np.int64)
+
+
+def pose_noise(
+    n: int, noise_xy_m: float, noise_yaw_deg: float, seed: int, sample_indices: np.ndarray
+) -> np.ndarray:
+    """Seeded misalignment noise, (n, 3): ego-frame offset dx, dy (metres) and yaw offset (degrees).
+
+    Sample ``i`` draws three standard normals from ``np.random.default_rng([seed, i])`` (so its noise
+    depends only on the seed and its global index, never on the batch it is in) and scales them by
+    ``noise_xy_m`` (dx, dy: an isotropic 2-D Gaussian) and ``noise_yaw_deg``.
+    """
+    for name, value in (("noise_xy_m", noise_xy_m), ("noise_yaw_deg", noise_yaw_deg)):
+        try:
+            ok = bool(np.isfinite(value) and value >= 0)
+        except TypeError:
+            ok = False
+        if not ok:
+            raise PoseError(f"{name} must be a non-negative standard deviation; got {value!r}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise PoseError(f"seed must be a non-negative integer; got {seed!r}")
+    noise = np.zeros((n, 3))
+    if noise_xy_m == 0 and noise_yaw_deg == 0:
+        return noise
+    for row, index in enumerate(sample_indices.tolist()):
+        noise[row] = np.random.default_rng([int(seed), index]).standard_normal(3)
+    return noise * np.array([noise_xy_m, noise_xy_m, noise_yaw_deg])
+
+
+def apply_noise(poses: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """Poses moved by ego-frame offsets ``noise[:, :2]`` (metres) and turned by ``noise[:, 2]`` degrees.
+
+    The offset is applied in each pose's own ego frame (forward, left), so the perturbation is the same
+    whatever the city frame's orientation; its distribution is isotropic either way.
+    """
+    yaw = np.radians(poses[:, 2])
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    out = poses.copy()
+    out[:, 0] += cos * noise[:, 0] - sin * noise[:, 1]
+    out[:, 1] += sin * noise[:, 0] + cos * noise[:, 1]
+    out[:, 2] += noise[:, 2]
+    return out
+
+
+def city_to_ego(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """City-frame points (..., P, 2) -> ego frame of the matching poses (P, 3): x forward, y left, metres.
+
+    ``points[..., k, :]`` is transformed with ``poses[k]``: translate by -(x, y), rotate by -yaw.
+    """
+    yaw = np.radians(poses[:, 2])
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    dx = points[..., 0] - poses[:, 0]
+    dy = points[..., 1] - poses[:, 1]
+    return np.stack((cos * dx + sin * dy, -sin * dx + cos * dy), axis=-1)
+
+
+def far_pose_mask(poses: np.ndarray, box: tuple[float, float, float, float] | None) -> np.ndarray:
+    """(N,) bool: poses whose position lies outside ``box`` (xmin, ymin, xmax, ymax); none if no box."""
+    if box is None:
+        return np.zeros(len(poses), dtype=bool)
+    xmin, ymin, xmax, ymax = box
+    x, y = poses[:, 0], poses[:, 1]
+    return (x < xmin) | (x > xmax) | (y < ymin) | (y > ymax)
+
+
+def warn_far(far: np.ndarray, what: str, box: tuple[float, float, float, float]) -> None:
+    """One warning for all far poses of a call (``what`` names the map)."""
+    rows = np.flatnonzero(far)
+    if len(rows) == 0:
+        return
+    shown = ", ".join(str(r) for r in rows[:5]) + (", ..." if len(rows) > 5 else "")
+    warnings.warn(
+        f"{len(rows)} of {len(far)} poses lie outside {what} "
+        f"(x {box[0]:.0f}..{box[2]:.0f}, y {box[1]:.0f}..{box[3]:.0f} m); their rasters are empty (rows {shown})",
+        FarPoseWarning,
+        stacklevel=3,
+    )
+
+
+def poses_along_lines(
+    lines: list[np.ndarray], n: int, seed: int = 0, yaw_noise_deg: float = 5.0, both_directions: bool = True
+) -> np.ndarray:
+    """``n`` seeded poses (N, 3) on ``lines`` (city-frame (K, 2) arrays), e.g. to preview or benchmark.
+
+    Positions are uniform along the total line length; yaw is the local line heading (degrees CCW from
+    east), turned by 180° for a random half when ``both_directions``, plus Gaussian noise of standard
+    deviation ``yaw_noise_deg``.
+    """
+    starts = np.concatenate([line[:-1] for line in lines if len(line) >= 2])
+    ends = np.concatenate([line[1:] for line in lines if len(line) >= 2])
+    length = np.hypot(*(ends - starts).T)
+    if len(length) == 0 or length.sum() == 0:
+        raise PoseError("cannot place poses on lines of zero total length")
+    rng = np.random.default_rng(seed)
+    segment = rng.choice(len(length), size=n, p=length / length.sum())
+    t = rng.random(n)[:, None]
+    position = starts[segment] + t * (ends[segment] - starts[segment])
+    delta = ends[segment] - starts[segment]
+    yaw = np.degrees(np.arctan2(delta[:, 1], delta[:, 0]))
+    if both_directions:
+        yaw += 180.0 * rng.integers(0, 2, n)
+    yaw = (yaw + rng.normal(0.0, yaw_noise_deg, n) + 180.0) % 360.0 - 180.0
+    return np.column_stack((position, yaw))

@@ -1,0 +1,131 @@
+"""HD ground-truth rasteriser on hand-made maps: channel order, instances, directions, alignment with SD."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+
+from sdprior.errors import HDMapError, PoseError
+from sdprior.raster.hd import HD_CLASSES, HDRaster, rasterize_hdmap
+from sdprior.raster.poses import FarPoseWarning
+from sdprior.raster.sd import rasterize
+from sdprior.store import SDMap
+
+H, W = 200, 400  # 120 x 60 m at 0.3 m
+
+
+@dataclass
+class TinyHDMap:
+    """Minimal HD map: the interface rasterize_hdmap reads."""
+
+    class_lines: dict[str, list[np.ndarray]] = field(default_factory=dict)
+    bounds: tuple[float, float, float, float] | None = None
+    city: str = "test"
+
+
+def hline(y: float, x0: float = -200, x1: float = 200) -> np.ndarray:
+    return np.array([[x0, y], [x1, y]], float)
+
+
+def square(cx: float, cy: float, half: float) -> np.ndarray:
+    return np.array([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half], [cx - half, cy - half]])
+
+
+def lit_rows(plane):
+    return np.flatnonzero(plane.any(axis=1))
+
+
+def sample_map() -> TinyHDMap:
+    return TinyHDMap({
+        "divider": [hline(10.0), hline(-20.0, x1=-210.0 + 5), hline(-5.0)],  # the second is out of view
+        "ped_crossing": [square(30.0, 0.0, 3.0)],
+        "boundary": [hline(-12.0)],
+    })
+
+
+def test_channels_in_order_divider_ped_crossing_boundary():
+    assert HD_CLASSES == ("divider", "ped_crossing", "boundary")
+    raster = rasterize_hdmap(sample_map(), [0, 0, 0])
+    assert raster.shape == (1, 3, H, W) and raster.dtype == np.uint8 and set(np.unique(raster)) == {0, 1}
+    divider, crossing, boundary = raster[0]
+    assert set(lit_rows(divider)) <= set(range(79, 88)) | set(range(129, 138))  # y = -5 and +10 m
+    assert divider[133].all() and divider[83].all()
+    crossing_cols = np.flatnonzero(crossing.any(axis=0))
+    assert crossing_cols.min() >= 287 and crossing_cols.max() <= 313  # x = 27..33 m -> columns 290..310
+    assert crossing[90:110, 290].all()  # the outline's left edge (closed polygon, first point repeated)
+    assert not crossing[95:105, 296:304].any()  # an outline, not filled
+    assert set(lit_rows(boundary)) <= set(range(55, 65)) and boundary[60].all()
+
+
+def test_instance_ids_are_distinct_per_polyline_within_the_patch():
+    result = rasterize_hdmap(sample_map(), [0, 0, 0], instances=True)
+    assert isinstance(result, HDRaster) and result.directions is None
+    ids = result.instances
+    assert ids.shape == (1, 3, H, W) and ids.dtype == np.int32
+    # two dividers reach the patch (the out-of-view one gets no id): ids 1 and 2 in map order
+    assert set(np.unique(ids[0, 0])) == {0, 1, 2}
+    assert np.all(ids[0, 0, 133] == 1) and np.all(ids[0, 0, 83] == 2)
+    assert set(np.unique(ids[0, 1])) == {0, 1} and set(np.unique(ids[0, 2])) == {0, 1}
+    assert np.array_equal(ids > 0, result.semantic > 0)
+
+
+@pytest.mark.parametrize(("heading", "yaw", "expected"), [(0.0, 0.0, {1, 19}), (90.0, 0.0, {10, 28}), (90.0, 60.0, {4, 22})])
+def test_direction_masks_on_known_headings(heading, yaw, expected):
+    theta = np.radians(heading)
+    line = np.array([[-150 * np.cos(theta), -150 * np.sin(theta)], [150 * np.cos(theta), 150 * np.sin(theta)]])
+    result = rasterize_hdmap(TinyHDMap({"divider": [line]}), [0, 0, yaw], directions=True)
+    directions = result.directions
+    assert directions.shape == (1, 37, H, W) and directions.dtype == np.uint8
+    lit = {int(k) for k in np.flatnonzero(directions[0, 1:].reshape(36, -1).any(axis=1)) + 1}
+    assert lit == expected
+    line_pixels = result.semantic[0].max(axis=0) > 0
+    assert np.array_equal(directions[0, 0] == 1, ~line_pixels)  # channel 0 is background
+    for k in expected:
+        assert np.array_equal(directions[0, k] > 0, line_pixels)
+
+
+def test_hd_and_sd_share_the_engine_pixel_for_pixel():
+    lines = [hline(3.0), np.array([[-40.0, -30.0], [10.0, 5.0], [50.0, 40.0]])]
+    poses = np.array([[0, 0, 0], [5, -3, 33.0]])
+    hd = rasterize_hdmap(TinyHDMap({"boundary": lines}), poses)
+    sd = rasterize(SDMap.from_lines(lines), poses)
+    assert np.array_equal(hd[:, 2], sd[:, 0]) and not hd[:, :2].any()
+
+
+def test_hd_ranges_and_thickness():
+    hd = rasterize_hdmap(sample_map(), [0, 0, 0], range_m=(60, 30), resolution=0.15, thickness_px=2)
+    assert hd.shape == (1, 3, 200, 400)
+    rows = lit_rows(hd[0, 2])  # boundary at y = -12 m -> row (15 - 12) / 0.15 = 20
+    assert rows.min() >= 17 and rows.max() <= 22
+
+
+def test_index_is_cached_per_map_object():
+    from sdprior.raster.hd import hd_lineset
+
+    hdmap = sample_map()
+    assert hd_lineset(hdmap) is hd_lineset(hdmap)
+    hdmap.class_lines["divider"].append(hline(20.0))  # a changed map is re-indexed
+    assert rasterize_hdmap(hdmap, [0, 0, 0])[0, 0, 166].all()
+
+
+def test_far_poses_warn_and_are_empty():
+    hdmap = sample_map()
+    hdmap.bounds = (-200.0, -50.0, 200.0, 50.0)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = rasterize_hdmap(hdmap, [[0, 0, 0], [5000, 0, 0]], instances=True, directions=True)
+    assert sum(issubclass(w.category, FarPoseWarning) for w in caught) == 1
+    assert result.semantic[0].any() and not result.semantic[1].any() and not result.instances[1].any()
+    assert np.all(result.directions[1, 0] == 1) and not result.directions[1, 1:].any()
+
+
+def test_errors():
+    with pytest.raises(HDMapError, match="class_lines"):
+        rasterize_hdmap(object(), [0, 0, 0])
+    with pytest.raises(HDMapError, match=r"\(K, 2\)"):
+        rasterize_hdmap(TinyHDMap({"divider": [np.zeros(4)]}), [0, 0, 0])
+    with pytest.raises(PoseError, match="row 1"):
+        rasterize_hdmap(sample_map(), [[0, 0, 0], [np.nan, 0, 0]])
