@@ -11,8 +11,8 @@ cheap and each command loads only what it uses::
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from ._lazy import lazy_exports
+
 
 __version__ = "0.1.0"
 
@@ -28,20 +28,13 @@ _EXPORTS = {
     "rasterize_hdmap": "sdprior.raster.hd",
     "load_hdmap": "sdprior.hdmap",
     "CacheDataset": "sdprior.cache.dataset",
+    "IoUAccumulator": "sdprior.metrics.iou",
+    "APAccumulator": "sdprior.metrics.ap",
+    "average_precision": "sdprior.metrics.ap",
     "SdpriorError": "sdprior.errors",
 }
 
 __all__ = sorted(_EXPORTS) + ["__version__"]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'sdprior' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
