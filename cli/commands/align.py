@@ -1,0 +1,133 @@
+"""``sdprior align``: measure how far an SD-map store's centre lines lie from an HD map, optionally fit
+and apply a correction.
+
+Output (text, or with ``--json`` one JSON object) — keys of the JSON report:
+
+``fit``, ``reference``
+    the fit kind (none/translation/rigid/similarity) and what it pulled the SD points onto
+    (``lanes``: HD lane centre lines; ``road_centre``: carriageway centres estimated from them).
+``transform``
+    ``tx_m``, ``ty_m`` (shift at the pivot, metres), ``rotation_deg`` (counter-clockwise), ``scale``,
+    ``pivot`` ([x, y], the centre of the sampled SD points) and ``matrix`` (3×3, about the city origin):
+    ``x' = scale · R(rotation) · (x − pivot) + pivot + t``.
+``icp``
+    ``iterations``, ``converged``, ``inliers`` (pairs used in the last iteration), ``last_step_m``
+    (how far the last iteration moved the region's corners).
+``stats``
+    ``before`` and, with a fit, ``after``: each with ``lanes``, ``road_centre`` (SD point -> nearest HD
+    line) and ``hd_to_sd`` (HD lane centre point -> nearest SD line), each ``count``, ``median_m``,
+    ``p90_m``, ``mean_m``, ``within_1m``, ``within_2m`` (shares).
+``histogram``
+    ``edges_m`` (bin edges, ``null`` = open end) and ``before`` / ``after`` counts of the SD ->
+    reference distances.
+``grid``
+    3×3 cells over the HD bounds: ``row``, ``col``, ``box``, ``count``, ``before_median_m``,
+    ``before_p90_m`` (and ``after_*``).
+``settings``, ``hdmap`` (its summary), ``sdmap`` (source, city, lines, sha256), ``seconds``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from sdprior.atomicio import check_writable
+from sdprior.errors import CityError, SdpriorError
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "align",
+        help="measure (and optionally correct) the offset between an SD-map store and an HD map",
+        description=(
+            "Sample the SD store's centre lines every --spacing metres on the HD map's roads and report their "
+            "distances to the HD lane centre lines and to the carriageway centres estimated from them (median, "
+            "p90, histogram, per region). With --fit, a robust ICP fits a translation, rigid or similarity "
+            "transform onto --reference and reports its parameters and the residuals after it."
+        ),
+    )
+    parser.add_argument("--sdmap", required=True, type=Path, metavar="STORE", help="SD-map store (GeoParquet)")
+    parser.add_argument(
+        "--hdmap",
+        required=True,
+        type=Path,
+        metavar="SRC",
+        help="nuScenes map expansion .json, Argoverse 2 log directory or its log_map_archive_*.json",
+    )
+    parser.add_argument("--fit", choices=("none", "translation", "rigid", "similarity"), default="none",
+                        help="transform to fit (default: none, measure only)")
+    parser.add_argument("--reference", choices=("lanes", "road_centre"), default="lanes",
+                        help="what the fit pulls SD points onto: HD lane centre lines (default) or the "
+                        "carriageway centres estimated from them")
+    parser.add_argument("--robust", choices=("trimmed", "huber"), default="trimmed",
+                        help="robust ICP loss (default: trimmed)")
+    parser.add_argument("--trim", type=float, default=0.8, help="share of closest pairs kept by trimmed ICP (default 0.8)")
+    parser.add_argument("--huber", type=float, default=1.0, metavar="M", help="Huber threshold in metres (default 1.0)")
+    parser.add_argument("--spacing", type=float, default=1.0, metavar="M", help="SD sampling step in metres (default 1.0)")
+    parser.add_argument("--margin", type=float, default=3.0, metavar="M",
+                        help="grow the HD drivable area by this many metres to form the region (default 3)")
+    parser.add_argument("--reach", type=float, default=10.0, metavar="M",
+                        help="keep SD points within this many metres of an HD lane (default 10)")
+    parser.add_argument("--max-distance", type=float, default=8.0, metavar="M",
+                        help="ICP ignores pairs farther apart than this (default 8)")
+    parser.add_argument("--apply", type=Path, metavar="OUT", help="write the corrected SD store here (needs --fit)")
+    parser.add_argument("--png", type=Path, metavar="FILE", help="draw SD over HD before/after the fit into this PNG")
+    parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sdprior.align import align, render_alignment_png, write_aligned_store
+    from sdprior.hdmap import load_hdmap
+    from sdprior.store import load_sdmap
+
+    if args.apply is not None and args.fit == "none":
+        raise SdpriorError("--apply needs a fit: add --fit translation, rigid or similarity")
+    for out in (args.apply, args.png):
+        if out is not None:
+            check_writable(out)
+    sdmap = load_sdmap(args.sdmap)
+    hdmap = load_hdmap(args.hdmap)
+    _check_same_city(sdmap.city, hdmap.city)
+    report = align(
+        sdmap,
+        hdmap,
+        fit=args.fit,
+        reference=args.reference,
+        robust=args.robust,
+        trim=args.trim,
+        huber_m=args.huber,
+        spacing_m=args.spacing,
+        margin_m=args.margin,
+        reach_m=args.reach,
+        max_distance_m=args.max_distance,
+    )
+    if args.apply is not None:
+        write_aligned_store(sdmap, report, args.apply)
+    if args.png is not None:
+        render_alignment_png(report, hdmap, args.png)
+    if args.json:
+        json.dump(report.to_dict(), sys.stdout, indent=2)
+        sys.stdout.write("\n")
+    else:
+        print(report.format_text())
+        for label, out in (("corrected store", args.apply), ("image", args.png)):
+            if out is not None:
+                print(f"wrote {label}: {out}")
+    return 0
+
+
+def _check_same_city(sd_city: str | None, hd_city: str | None) -> None:
+    """Refuse an SD store and an HD map of different cities (when both are known)."""
+    if not sd_city or not hd_city:
+        return
+    from sdprior.cities import get_city
+
+    try:
+        sd_name, hd_name = get_city(sd_city).name, get_city(hd_city).name
+    except CityError:
+        return
+    if sd_name != hd_name:
+        raise SdpriorError(f"the SD store is for city {sd_name!r} but the HD map is of {hd_name!r}")

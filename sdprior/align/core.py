@@ -1,0 +1,225 @@
+"""Measure (and optionally correct) how far an SD map's centre lines lie from an HD map, city frame.
+
+SD lines are sampled every ``spacing_m`` inside the HD map's region (:func:`~sdprior.align.geometry.hd_region`:
+near the HD lanes and on the drivable area). For each sample the report gives the distance to
+
+* ``lanes`` — the nearest HD lane centre line (carriageway lanes; bike lanes left out). An OSM way
+  follows the road's middle, so on a correctly placed two-way road this is about half a lane
+  width (≈ 1.7 m), not zero;
+* ``road_centre`` — the nearest carriageway centre estimated from the HD lanes
+  (:func:`~sdprior.align.geometry.road_centre_lines`), the line an OSM way should follow;
+
+and, in the other direction, ``hd_to_sd`` — from HD lane centre points (every metre) to the nearest
+SD line. A fit (translation, rigid or similarity; robust ICP, :mod:`sdprior.align.icp`) moves the SD
+points onto the ``reference`` lines (``lanes`` or ``road_centre``) and the same statistics are given
+after it.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import shapely
+
+from ..errors import EmptyResultError, SdpriorError
+from ..hdmap.model import HDMap
+from ..store import SDMap
+from .geometry import LineIndex, carriageway_lanes, hd_region, road_centre_lines, sample_polylines
+from .icp import ROBUST_KINDS, fit_icp
+from .stats import HISTOGRAM_EDGES_M, distance_stats, grid_stats, histogram, histogram_lines
+from .transform import FIT_KINDS, Similarity2D
+
+REFERENCES = ("lanes", "road_centre")
+
+
+@dataclass
+class AlignmentReport:
+    """Result of :func:`align`: parameters, statistics before/after and the geometry to draw them."""
+
+    fit: str
+    reference: str
+    transform: Similarity2D
+    settings: dict[str, Any]
+    stats: dict[str, dict[str, Any]]
+    grid: list[dict[str, Any]]
+    histogram: dict[str, list[int]]
+    icp: dict[str, Any]
+    hdmap: dict[str, Any]
+    sdmap: dict[str, Any]
+    seconds: float = 0.0
+    sd_lines: list[np.ndarray] = field(default_factory=list, repr=False)
+    sd_points: np.ndarray = field(default_factory=lambda: np.empty((0, 2)), repr=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly report (see ``sdprior align --json``)."""
+        return {
+            "fit": self.fit,
+            "reference": self.reference,
+            "transform": self.transform.as_dict(),
+            "icp": self.icp,
+            "stats": self.stats,
+            "histogram": {"edges_m": [e if np.isfinite(e) else None for e in HISTOGRAM_EDGES_M], **self.histogram},
+            "grid": self.grid,
+            "settings": self.settings,
+            "hdmap": self.hdmap,
+            "sdmap": self.sdmap,
+            "seconds": round(self.seconds, 3),
+        }
+
+    def format_text(self) -> str:
+        """Human-readable report."""
+        s = self.settings
+        lines = [
+            f"SD map : {self.sdmap.get('source') or 'in-memory'} (city {self.sdmap.get('city')}, {self.sdmap['lines']} lines)",
+            f"HD map : {self.hdmap.get('source')} ({self.hdmap.get('dataset')}, city {self.hdmap.get('city')}, "
+            f"{self.hdmap['lane_centerlines']['count']} lane centre lines)",
+            f"region : {self.stats['before']['lanes']['count']} SD points every {s['spacing_m']} m within {s['reach_m']} m "
+            f"of an HD lane and {s['margin_m']} m of the drivable area",
+            "",
+            f"{'distance (m)':<28}{'median':>8}{'p90':>8}{'mean':>8}{'<=1 m':>8}{'<=2 m':>8}",
+        ]
+        labels = {"lanes": "SD -> HD lane centres", "road_centre": "SD -> HD road centres", "hd_to_sd": "HD lane centres -> SD"}
+        for phase in [p for p in ("before", "after") if p in self.stats]:
+            title = "before" if phase == "before" else f"after {self.fit} fit"
+            lines.append(f"  {title}")
+            for key, label in labels.items():
+                st = self.stats[phase][key]
+                if not st["count"]:
+                    lines.append(f"    {label:<24}{'-':>8}")
+                    continue
+                lines.append(
+                    f"    {label:<24}{st['median_m']:8.2f}{st['p90_m']:8.2f}{st['mean_m']:8.2f}"
+                    f"{100 * st['within_1m']:7.0f}%{100 * st['within_2m']:7.0f}%"
+                )
+        if self.fit != "none":
+            t = self.transform
+            lines += [
+                "",
+                f"fit    : {self.fit}, reference {self.reference}, robust {s['robust']}"
+                + (f" (keep {100 * s['trim']:.0f} %)" if s["robust"] == "trimmed" else f" (huber {s['huber_m']} m)")
+                + f", {self.icp['iterations']} iterations, {'converged' if self.icp['converged'] else 'NOT converged'}, "
+                f"{self.icp['inliers']} inliers",
+                f"         tx {t.tx:+.3f} m, ty {t.ty:+.3f} m, rotation {t.rotation_deg:+.4f} deg, scale {t.scale:.6f} "
+                f"(about x {t.pivot[0]:.1f}, y {t.pivot[1]:.1f})",
+            ]
+        lines += ["", f"histogram of SD -> HD {self.reference.replace('_', ' ')} distances ({' | '.join(self.histogram)})"]
+        lines += histogram_lines({k: v for k, v in self.histogram.items()})
+        lines += ["", f"per region (3 x 3 over the HD bounds), SD -> HD {self.reference.replace('_', ' ')}: median / p90 m"]
+        for cell in self.grid:
+            txt = f"    row {cell['row']} col {cell['col']}  n {cell['count']:5d}  before {cell['before_median_m']:5.2f} / {cell['before_p90_m']:5.2f}"
+            if "after_median_m" in cell:
+                txt += f"   after {cell['after_median_m']:5.2f} / {cell['after_p90_m']:5.2f}"
+            lines.append(txt)
+        lines.append(f"\ntime   : {self.seconds:.2f} s")
+        return "\n".join(lines)
+
+
+def align(
+    sdmap: SDMap,
+    hdmap: HDMap,
+    fit: str = "none",
+    reference: str = "lanes",
+    robust: str = "trimmed",
+    trim: float = 0.8,
+    huber_m: float = 1.0,
+    spacing_m: float = 1.0,
+    margin_m: float = 3.0,
+    reach_m: float = 10.0,
+    max_distance_m: float = 8.0,
+    grid_cells: int = 3,
+) -> AlignmentReport:
+    """Distances between ``sdmap``'s centre lines and ``hdmap`` before (and after) a ``fit``.
+
+    Both maps must be in the same city frame (metres). ``fit`` is one of ``none``, ``translation``,
+    ``rigid``, ``similarity``; ``reference`` (``lanes`` or ``road_centre``) is what the fit pulls
+    the SD points onto. See the module docstring for the statistics.
+    """
+    started = time.perf_counter()
+    if fit not in FIT_KINDS:
+        raise SdpriorError(f"unknown fit {fit!r}; use one of: {', '.join(FIT_KINDS)}")
+    if reference not in REFERENCES:
+        raise SdpriorError(f"unknown reference {reference!r}; use one of: {', '.join(REFERENCES)}")
+    if robust not in ROBUST_KINDS:
+        raise SdpriorError(f"unknown robust loss {robust!r}; use one of: {', '.join(ROBUST_KINDS)}")
+    if not spacing_m > 0:
+        raise SdpriorError(f"spacing must be a positive number of metres, got {spacing_m}")
+    if not 0 < trim <= 1:
+        raise SdpriorError(f"trim must be in (0, 1], got {trim}")
+    for name, value in (("margin", margin_m), ("reach", reach_m), ("max distance", max_distance_m), ("huber", huber_m)):
+        if not value >= 0:
+            raise SdpriorError(f"{name} must be a non-negative number of metres, got {value}")
+    lanes = carriageway_lanes(hdmap)
+    if not lanes:
+        raise EmptyResultError(f"the HD map {hdmap.source} has no lane centre lines to align with")
+    region = hd_region(hdmap, margin_m, reach_m)
+    sd_lines = list(sdmap.lines)
+    pts, _ = sample_polylines(sd_lines, spacing_m)
+    inside = shapely.contains_xy(region, pts[:, 0], pts[:, 1]) if len(pts) else np.zeros(0, dtype=bool)
+    pts = pts[inside]
+    if len(pts) < 3:
+        raise EmptyResultError(
+            f"no SD line lies on the HD map's roads (bounds {', '.join(f'{v:.0f}' for v in hdmap.bounds)}); "
+            "are both maps of the same city and frame?"
+        )
+    lane_index = LineIndex(lanes)
+    centre_index = LineIndex(road_centre_lines(hdmap))
+    target = lane_index if reference == "lanes" else centre_index
+    lane_pts, _ = sample_polylines(lanes, 1.0)
+    pivot = (float(pts[:, 0].mean()), float(pts[:, 1].mean()))
+
+    def measure(transform: Similarity2D) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        moved = transform.apply(pts)
+        d = {"lanes": lane_index.distance(moved), "road_centre": centre_index.distance(moved)}
+        sd_index = LineIndex([transform.apply(line) for line in sd_lines])
+        d["hd_to_sd"] = sd_index.distance(lane_pts)
+        return {k: distance_stats(v) for k, v in d.items()}, d
+
+    identity = Similarity2D(pivot=pivot)
+    stats_before, d_before = measure(identity)
+    stats = {"before": stats_before}
+    columns = {"before": d_before[reference]}
+    transform, icp_info = identity, {"iterations": 0, "converged": True, "inliers": 0, "last_step_m": 0.0}
+    if fit != "none":
+        result = fit_icp(
+            pts, target, fit, robust=robust, trim=trim, huber_m=huber_m, max_distance_m=max_distance_m, pivot=pivot
+        )
+        transform = result.transform
+        icp_info = {
+            "iterations": result.iterations,
+            "converged": result.converged,
+            "inliers": result.inliers,
+            "last_step_m": result.last_step_m,
+        }
+        stats["after"], d_after = measure(transform)
+        columns["after"] = d_after[reference]
+    return AlignmentReport(
+        fit=fit,
+        reference=reference,
+        transform=transform,
+        settings={
+            "spacing_m": spacing_m,
+            "margin_m": margin_m,
+            "reach_m": reach_m,
+            "max_distance_m": max_distance_m,
+            "robust": robust,
+            "trim": trim,
+            "huber_m": huber_m,
+        },
+        stats=stats,
+        grid=grid_stats(pts, columns, hdmap.bounds, grid_cells),
+        histogram={k: histogram(v) for k, v in columns.items()},
+        icp=icp_info,
+        hdmap=hdmap.summary(),
+        sdmap={
+            "source": str(sdmap.path) if sdmap.path else None,
+            "city": sdmap.city,
+            "lines": len(sd_lines),
+            "sha256": sdmap.sha256,
+        },
+        seconds=time.perf_counter() - started,
+        sd_lines=sd_lines,
+        sd_points=pts,
+    )

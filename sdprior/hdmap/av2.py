@@ -1,0 +1,203 @@
+"""Argoverse 2 log map reader (``<log>/map/log_map_archive_<log>____<CITY>_city_<n>.json``).
+
+The archive is a JSON object with ``lane_segments`` (id -> {left_lane_boundary, right_lane_boundary:
+lists of {x, y, z}, left/right_lane_mark_type, lane_type, is_intersection, ...}),
+``pedestrian_crossings`` (id -> {edge1, edge2}) and ``drivable_areas`` (id -> {area_boundary}).
+Coordinates are already in the AV2 city frame (metres, x east, y north); z is dropped. The city code
+(e.g. ``PIT``) comes from the file name.
+
+Classes, following the AV2 ground truth of the MapTR family (MapTR, StreamMapNet), on which
+P-MapNet's AV2 experiments build:
+
+``divider``
+    lane boundaries with a painted mark (``*_lane_mark_type != "NONE"``; ``include_unmarked=True``
+    keeps the virtual, unpainted ones too), de-duplicated and without those lying on the drivable-area
+    outline. Neighbouring lanes share a boundary, often with identical points, sometimes split
+    differently or reversed: a boundary counts as a duplicate when at least 90 % of its points
+    (sampled every metre) lie within ``dedupe_tol_m`` of boundaries already kept (longest first).
+    MapTR/StreamMapNet instead test whether 0.3 m buffers overlap by more than 0.2 x the shorter
+    length; the point test is the same idea, vectorised and independent of the buffer's area.
+    A boundary lies on the outline when at least half its sampled points are within
+    ``boundary_tol_m`` of it (the road edge is drawn as ``boundary`` only).
+``ped_crossing``
+    ``"outline"``: the crossing polygon edge1 + reversed edge2 (the devkit's polygon), closed and
+    turned counter-clockwise where needed (as HDMapNet orients crossings);
+    ``"edges"``: edge1 and edge2 themselves (the crossing's two long edges, like P-MapNet's nuScenes
+    ground truth).
+``boundary``
+    exterior and interior rings of the union of the drivable areas (``make_valid`` first; closed;
+    exteriors clockwise, holes counter-clockwise, as HDMapNet orients boundaries).
+
+Lane centre lines: the midpoint of the left and right boundaries after resampling both to the same
+number of points (the larger point count, at least one point per metre), in driving direction.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+import shapely.errors
+
+from ..errors import HDMapError
+from .geometry import Box, ccw_ring, clip_lines, clip_typed, outline_rings, resample_polyline, to_linestrings, union_polygons
+from .jsonio import load_json_object
+from .model import HDMap, geometry_bounds
+
+REQUIRED_LAYERS = ("lane_segments", "pedestrian_crossings", "drivable_areas")
+ARCHIVE_GLOB = "log_map_archive_*.json"
+_CITY_RE = re.compile(r"____([A-Za-z]+)_city_")
+
+#: spacing (metres) of the points sampled along lines for the duplicate and on-outline tests
+SAMPLE_SPACING_M = 1.0
+
+
+def find_archive(src: str | Path) -> Path:
+    """The map archive JSON of an AV2 log directory (or of its ``map/`` directory, or the file itself)."""
+    src = Path(src)
+    if src.is_file():
+        return src
+    if not src.is_dir():
+        raise HDMapError(f"HD map not found: {src}")
+    for folder in (src / "map", src):
+        found = sorted(folder.glob(ARCHIVE_GLOB))
+        if len(found) == 1:
+            return found[0]
+        if len(found) > 1:
+            raise HDMapError(f"{folder}: {len(found)} map archives ({ARCHIVE_GLOB}); pass the one to use")
+    raise HDMapError(f"{src}: no Argoverse 2 map archive (map/{ARCHIVE_GLOB}) in this log directory")
+
+
+def city_of_archive(path: str | Path) -> str | None:
+    """City code in an archive file name (``..._PIT_city_57819.json`` -> ``PIT``), ``None`` if absent."""
+    match = _CITY_RE.search(Path(path).name)
+    return match.group(1).upper() if match else None
+
+
+def read_av2_map(
+    src: str | Path,
+    box: Box | None = None,
+    ped_crossing_mode: str = "outline",
+    include_unmarked: bool = False,
+    dedupe_tol_m: float = 0.3,
+    boundary_tol_m: float = 0.3,
+) -> HDMap:
+    """Read an Argoverse 2 log map (log directory or archive JSON) into an :class:`HDMap` (city frame)."""
+    if ped_crossing_mode not in ("outline", "edges"):
+        raise HDMapError(f"unknown ped_crossing_mode {ped_crossing_mode!r}; use one of: outline, edges")
+    path = find_archive(src)
+    data = load_json_object(path)
+    missing = [name for name in REQUIRED_LAYERS if not isinstance(data.get(name), (dict, list))]
+    if missing:
+        raise HDMapError(f"{path.name}: missing map layer(s) {', '.join(missing)} (not an Argoverse 2 map archive?)")
+    lanes = _records(data["lane_segments"])
+    crossings = _records(data["pedestrian_crossings"])
+    areas = _records(data["drivable_areas"])
+
+    try:
+        area_polys = [shapely.Polygon(pts) for pts in (_xy(a["area_boundary"]) for a in areas) if len(pts) >= 3]
+        drivable = union_polygons(area_polys)
+
+        bounds_lines, bound_marks, centerlines, lane_types = [], [], [], []
+        for lane in lanes:
+            left, right = _xy(lane["left_lane_boundary"]), _xy(lane["right_lane_boundary"])
+            for line, mark in ((left, lane.get("left_lane_mark_type")), (right, lane.get("right_lane_mark_type"))):
+                if len(line) >= 2 and (include_unmarked or mark != "NONE"):
+                    bounds_lines.append(line)
+                    bound_marks.append(mark)
+            if len(left) >= 2 and len(right) >= 2:
+                centerlines.append(lane_centerline(left, right))
+                lane_types.append(lane.get("lane_type"))
+
+        if ped_crossing_mode == "outline":
+            ped = [ccw_ring(np.concatenate([_xy(c["edge1"]), _xy(c["edge2"])[::-1]])) for c in crossings]
+        else:
+            ped = [edge for c in crossings for edge in (_xy(c["edge1"]), _xy(c["edge2"]))]
+    except (KeyError, TypeError, AttributeError, ValueError, shapely.errors.ShapelyError) as exc:
+        raise HDMapError(f"{path.name}: malformed map record ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+
+    rings = outline_rings(drivable)
+    keep = _unique_lines(bounds_lines, dedupe_tol_m)
+    keep &= ~_on_lines(bounds_lines, rings, boundary_tol_m)
+    divider = [line for line, k in zip(bounds_lines, keep) if k]
+    divider_types = [m for m, k in zip(bound_marks, keep) if k]
+
+    if box is not None:
+        divider, divider_types = clip_typed(divider, divider_types, box)
+        centerlines, lane_types = clip_typed(centerlines, lane_types, box)
+        ped = clip_lines([p for p in ped if len(p) >= 2], box)
+        rings = clip_lines(rings, box)
+    class_lines = {"divider": divider, "ped_crossing": [p for p in ped if len(p) >= 2], "boundary": rings}
+    bounds = tuple(float(v) for v in box) if box is not None else geometry_bounds(*class_lines.values(), centerlines)
+    return HDMap(
+        class_lines=class_lines,
+        lane_centerlines=centerlines,
+        bounds=bounds,
+        city=city_of_archive(path),
+        source=path,
+        dataset="av2",
+        lane_types=lane_types,
+        divider_types=divider_types,
+        drivable_area=drivable,
+    )
+
+
+def lane_centerline(left: np.ndarray, right: np.ndarray, spacing_m: float = SAMPLE_SPACING_M) -> np.ndarray:
+    """Midpoints of ``left`` and ``right`` resampled to one common point count (>= one per ``spacing_m``)."""
+    length = max(_length(left), _length(right))
+    count = max(len(left), len(right), int(math.ceil(length / spacing_m)) + 1, 2)
+    return 0.5 * (resample_polyline(left, count) + resample_polyline(right, count))
+
+
+def _records(layer: Any) -> list[dict[str, Any]]:
+    values = list(layer.values()) if isinstance(layer, dict) else list(layer)
+    return [v for v in values if isinstance(v, dict)]
+
+
+def _xy(points: list[dict[str, Any]]) -> np.ndarray:
+    return np.array([(float(p["x"]), float(p["y"])) for p in points], dtype=np.float64).reshape(-1, 2)
+
+
+def _length(line: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+
+
+def _samples(line: np.ndarray) -> np.ndarray:
+    """Points every :data:`SAMPLE_SPACING_M` along ``line`` (ends included), as shapely Points."""
+    geom = shapely.linestrings(line)
+    count = max(int(math.ceil(geom.length / SAMPLE_SPACING_M)) + 1, 2)
+    return shapely.line_interpolate_point(geom, np.linspace(0.0, geom.length, count))
+
+
+def _unique_lines(lines: list[np.ndarray], tol_m: float, covered: float = 0.9) -> np.ndarray:
+    """Mask of lines to keep: a line mostly (``covered`` of its samples) within ``tol_m`` of kept ones is dropped."""
+    keep = np.zeros(len(lines), dtype=bool)
+    if not lines:
+        return keep
+    geoms = to_linestrings(lines)
+    tree = shapely.STRtree(geoms)
+    for i in np.argsort(-shapely.length(geoms), kind="stable"):
+        near = tree.query(geoms[i], predicate="dwithin", distance=tol_m)
+        near = near[keep[near]]
+        if near.size:
+            d = shapely.distance(_samples(lines[i])[:, None], geoms[near][None, :]).min(axis=1)
+            if np.mean(d <= tol_m) >= covered:
+                continue
+        keep[i] = True
+    return keep
+
+
+def _on_lines(lines: list[np.ndarray], reference: list[np.ndarray], tol_m: float, share: float = 0.5) -> np.ndarray:
+    """Mask of lines with at least ``share`` of their samples within ``tol_m`` of ``reference`` lines."""
+    out = np.zeros(len(lines), dtype=bool)
+    if not lines or not reference:
+        return out
+    ref = shapely.multilinestrings(to_linestrings(reference))
+    shapely.prepare(ref)
+    for i, line in enumerate(lines):
+        out[i] = np.mean(shapely.dwithin(_samples(line), ref, tol_m)) >= share
+    return out

@@ -1,0 +1,218 @@
+"""SD↔HD alignment: transforms, robust ICP, the road-centre estimate, reports, corrected stores, PNGs."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from sdprior.align import Similarity2D, align, fit_similarity, render_alignment_png, write_aligned_store
+from sdprior.align.geometry import LineIndex, carriageway_lanes, road_centre_lines
+from sdprior.align.stats import HISTOGRAM_EDGES_M, distance_stats, grid_stats, histogram
+from sdprior.errors import EmptyResultError, SdpriorError
+from sdprior.hdmap import HDMap, load_hdmap
+from sdprior.store import SDMap, load_sdmap
+
+from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
+
+
+@pytest.fixture(scope="module")
+def av2_hd() -> HDMap:
+    return load_hdmap(AV2_LOG)
+
+
+@pytest.fixture(scope="module")
+def pit_sdmap(tmp_path_factory) -> SDMap:
+    from sdprior.osm.extract import extract
+
+    out = tmp_path_factory.mktemp("pit") / "PIT.parquet"
+    extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=out)
+    return load_sdmap(out)
+
+
+def _truth(kind: str, pivot) -> Similarity2D:
+    return {
+        "translation": Similarity2D(0.9, -0.6, 0.0, 1.0, pivot),
+        "rigid": Similarity2D(0.7, -0.5, 0.25, 1.0, pivot),
+        "similarity": Similarity2D(0.6, 0.4, -0.2, 1.003, pivot),
+    }[kind]
+
+
+transforms = st.builds(
+    Similarity2D,
+    st.floats(-50, 50),
+    st.floats(-50, 50),
+    st.floats(-180, 180),
+    st.floats(0.5, 2.0),
+    st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3)),
+)
+point_sets = st.integers(0, 2**31).map(lambda seed: np.random.default_rng(seed).uniform(-500, 500, size=(30, 2)))
+
+
+@settings(max_examples=50, deadline=None)
+@given(t=transforms, pts=point_sets, pivot=st.tuples(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3)))
+def test_transform_inverse_pivot_and_matrix(t, pts, pivot):
+    moved = t.apply(pts)
+    assert np.allclose(t.inverse().apply(moved), pts, atol=1e-6)
+    assert np.allclose(t.with_pivot(pivot).apply(pts), moved, atol=1e-6)
+    homog = np.column_stack([pts, np.ones(len(pts))]) @ t.matrix.T
+    assert np.allclose(homog[:, :2], moved, atol=1e-6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(t=transforms, pts=point_sets, kind=st.sampled_from(["translation", "rigid", "similarity"]))
+def test_closed_form_fit_is_exact(t, pts, kind):
+    truth = {
+        "translation": Similarity2D(t.tx, t.ty, 0.0, 1.0, t.pivot),
+        "rigid": Similarity2D(t.tx, t.ty, t.rotation_deg, 1.0, t.pivot),
+        "similarity": t,
+    }[kind]
+    got = fit_similarity(pts, truth.apply(pts), kind, pivot=t.pivot)
+    assert np.allclose(got.apply(pts), truth.apply(pts), atol=1e-6)
+    assert got.scale > 0
+
+
+def test_fit_never_reflects():
+    pts = np.random.default_rng(0).normal(size=(50, 2))
+    mirrored = pts * np.array([-1.0, 1.0])
+    got = fit_similarity(pts, mirrored, "rigid")
+    assert np.linalg.det(got.linear) > 0
+    with pytest.raises(SdpriorError, match="unknown fit"):
+        fit_similarity(pts, pts, "affine")
+
+
+@pytest.mark.parametrize("kind", ["translation", "rigid", "similarity"])
+def test_recovers_a_known_transform(av2_hd, kind):
+    lanes = carriageway_lanes(av2_hd)
+    pivot = tuple(np.concatenate(lanes).mean(axis=0))
+    truth = _truth(kind, pivot)
+    sdmap = SDMap.from_lines([truth.apply(line) for line in lanes], city="PIT")
+    report = align(sdmap, av2_hd, fit=kind)
+    got = report.transform.with_pivot(pivot)
+    want = truth.inverse()
+    assert abs(got.tx - want.tx) < 0.01 and abs(got.ty - want.ty) < 0.01
+    assert abs(got.rotation_deg - want.rotation_deg) < 0.01
+    assert abs(got.scale - want.scale) < 1e-4
+    assert report.icp["converged"]
+    assert report.stats["before"]["lanes"]["median_m"] > 0.3
+    assert report.stats["after"]["lanes"]["median_m"] < 0.01
+
+
+def test_trimmed_fit_ignores_outliers(av2_hd):
+    lanes = carriageway_lanes(av2_hd)
+    pivot = tuple(np.concatenate(lanes).mean(axis=0))
+    truth = _truth("rigid", pivot)
+    rng = np.random.default_rng(0)
+    outliers = []  # 60 stray 15 m segments 3-7 m off the lanes: about 20 % of the SD length
+    for _ in range(60):
+        line = lanes[rng.integers(len(lanes))]
+        start = line[rng.integers(len(line) - 1)]
+        d = rng.normal(size=2)
+        start = start + d / np.linalg.norm(d) * rng.uniform(3, 7)
+        angle = rng.uniform(0, np.pi)
+        outliers.append(np.array([start, start + 15 * np.array([math.cos(angle), math.sin(angle)])]))
+    sdmap = SDMap.from_lines([truth.apply(line) for line in lanes] + outliers)
+    want = truth.inverse()
+
+    def error(report):
+        got = report.transform.with_pivot(pivot)
+        return math.hypot(got.tx - want.tx, got.ty - want.ty), abs(got.rotation_deg - want.rotation_deg)
+
+    shift, turn = error(align(sdmap, av2_hd, fit="rigid", robust="trimmed", trim=0.8))
+    assert shift < 0.01 and turn < 0.01
+    plain_shift, _ = error(align(sdmap, av2_hd, fit="rigid", robust="trimmed", trim=1.0))
+    assert plain_shift > 10 * max(shift, 1e-3)  # without trimming the outliers pull the fit away
+
+
+def test_road_centres_follow_the_osm_ways_of_the_synthetic_map(boston_sdmap):
+    # the synthetic nuScenes map puts lanes either side of the OSM ways: its road centres are the ways
+    hd = load_hdmap(NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json")
+    report = align(boston_sdmap, hd)
+    before = report.stats["before"]
+    assert before["road_centre"]["median_m"] < 0.1
+    half_lane = 3.5 / 2
+    assert abs(before["lanes"]["median_m"] - half_lane) < 0.1
+
+
+def test_road_centre_of_a_two_lane_road():
+    # lanes at y = -1.75 (eastbound) and +1.75 (westbound); a one-way road of two lanes at y = 50 / 53.5
+    lanes = [
+        np.array([[0.0, -1.75], [100.0, -1.75]]),
+        np.array([[100.0, 1.75], [0.0, 1.75]]),
+        np.array([[0.0, 50.0], [100.0, 50.0]]),
+        np.array([[0.0, 53.5], [100.0, 53.5]]),
+    ]
+    hd = HDMap({}, lanes, (0.0, -5.0, 100.0, 60.0))
+    centres = road_centre_lines(hd)
+    pts = np.concatenate(centres)
+    on_two_way = pts[pts[:, 1] < 20]
+    on_one_way = pts[pts[:, 1] > 20]
+    assert np.allclose(on_two_way[:, 1], 0.0) and np.allclose(on_one_way[:, 1], 51.75)
+
+
+def test_line_index_nearest():
+    index = LineIndex([np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[0.0, 5.0], [0.0, 15.0]])])
+    foot, dist = index.nearest(np.array([[3.0, 2.0], [-1.0, 9.0], [12.0, 0.0]]))
+    assert np.allclose(foot, [[3.0, 0.0], [0.0, 9.0], [10.0, 0.0]]) and np.allclose(dist, [2.0, 1.0, 2.0])
+
+
+def test_statistics_helpers():
+    d = np.array([0.1, 0.4, 1.2, 2.6, 12.0, np.inf])
+    st_ = distance_stats(d)
+    assert st_["count"] == 5 and st_["median_m"] == 1.2 and st_["within_1m"] == 0.4
+    counts = histogram(d)
+    assert sum(counts) == 5 and len(counts) == len(HISTOGRAM_EDGES_M) - 1 and counts[-1] == 1
+    xy = np.random.default_rng(1).uniform(0, 30, size=(200, 2))
+    cells = grid_stats(xy, {"before": np.ones(200)}, (0.0, 0.0, 30.0, 30.0))
+    assert sum(c["count"] for c in cells) == 200 and len(cells) == 9
+    assert distance_stats(np.array([]))["median_m"] is None
+
+
+def test_errors(av2_hd):
+    far = SDMap.from_lines([np.array([[1e5, 1e5], [1e5 + 100, 1e5]])])
+    with pytest.raises(EmptyResultError, match="no SD line lies on the HD map"):
+        align(far, av2_hd)
+    with pytest.raises(SdpriorError, match="unknown fit"):
+        align(far, av2_hd, fit="affine")
+    with pytest.raises(SdpriorError, match="unknown reference"):
+        align(far, av2_hd, reference="kerb")
+    no_lanes = HDMap(av2_hd.class_lines, [], av2_hd.bounds)
+    with pytest.raises(EmptyResultError, match="no lane centre lines"):
+        align(far, no_lanes)
+
+
+def test_pit_report_and_corrected_store(av2_hd, pit_sdmap, tmp_path):
+    report = align(pit_sdmap, av2_hd, fit="rigid", reference="road_centre")
+    data = report.to_dict()
+    assert set(data) >= {"fit", "reference", "transform", "icp", "stats", "histogram", "grid", "settings", "hdmap", "sdmap"}
+    assert set(data["stats"]) == {"before", "after"}
+    assert sum(data["histogram"]["before"]) == data["stats"]["before"]["road_centre"]["count"]
+    assert "median" in report.format_text()
+
+    out = tmp_path / "PIT-aligned.parquet"
+    write_aligned_store(pit_sdmap, report, out)
+    moved = load_sdmap(out)
+    meta = moved.metadata["alignment"]
+    assert meta["fit"] == "rigid" and meta["residuals_after"] == report.stats["after"]
+    assert moved.city == "PIT" and len(moved.gdf) == len(pit_sdmap.gdf)
+    for a, b in zip(pit_sdmap.lines[:20], moved.lines[:20]):
+        assert np.allclose(report.transform.apply(a), b)
+    assert np.allclose(moved.gdf["length_m"], shapely.length(np.asarray(moved.gdf.geometry.values)))
+
+
+def test_png(av2_hd, pit_sdmap, tmp_path):
+    report = align(pit_sdmap, av2_hd, fit="translation")
+    out = tmp_path / "align.png"
+    render_alignment_png(report, av2_hd, out)
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[1] > 1.8 * img.shape[0] * 0.8  # two panels side by side
+    assert (img < 250).any(axis=2).mean() > 0.01  # something is drawn
+    assert [p.name for p in tmp_path.iterdir()] == ["align.png"]  # no temporary file left behind
+    single = align(pit_sdmap, av2_hd)
+    render_alignment_png(single, av2_hd, tmp_path / "one.png")
+    assert cv2.imread(str(tmp_path / "one.png")).shape[1] < img.shape[1]
