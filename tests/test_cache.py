@@ -186,3 +186,22 @@ def test_nuscenes_cache_with_ground_truth(tmp_path, samples, boston_store):
     assert CacheDataset(out, arrays=["gt"])[0].keys() >= {"gt", "pose"}
     with pytest.raises(CacheError, match="no array"):
         CacheDataset(out, arrays=["depth"])
+
+
+def test_lane_poses_turn_one_av2_log_into_many_patches(tmp_path, capsys):
+    from sdprior.hdmap import load_hdmap, sample_lane_poses
+    from sdprior.osm.extract import extract
+
+    from conftest import AV2_LOG, AV2_SD
+
+    pit = tmp_path / "pit.parquet"
+    extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
+    out = tmp_path / "lanes"
+    assert main(["cache", "--sdmap", str(pit), "--lane-poses", "10", "--hdmap", str(AV2_LOG), "--out", str(out),
+                 "--range", "60x30", "--res", "0.15"]) == 0
+    expected = sample_lane_poses(load_hdmap(AV2_LOG), spacing_m=10, seed=0)
+    ds = CacheDataset(out)
+    assert len(ds) == len(expected) > 300 and np.allclose(ds.poses, expected)
+    assert ds[0]["gt"].shape == (3, 200, 400) and np.mean([ds[i]["gt"].any() for i in range(0, len(ds), 25)]) == 1.0
+    assert main(["cache", "--sdmap", str(pit), "--lane-poses", "10", "--out", str(tmp_path / "x")]) == 2
+    assert "--lane-poses needs --hdmap" in capsys.readouterr().err

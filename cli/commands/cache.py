@@ -1,7 +1,7 @@
 """``sdprior cache``: rasterise every sample of a dataset into a training cache; ``sdprior cache verify``.
 
 Build:  sdprior cache (--sdmap STORE... | --city NAME...) (--dataroot D [--version V] | --av2-root DIR |
-        --poses FILE) --out CACHE_DIR [--hdmap SRC|auto] [--range ...] [--res ...] [--channels ...]
+        --poses FILE | --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto] [--range ...] [--res ...] [--channels ...]
         [--workers N] [--shard i/n]
 Verify: sdprior cache verify CACHE_DIR
 """
@@ -46,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="Argoverse 2 split or dataset root: every lidar sweep of every log "
                              "(every pose where a log has no sensors/lidar/)")
     source.add_argument("--poses", metavar="FILE", help="pose file (.csv x,y,yaw_deg[,city][,sample_id] or .npy)")
+    source.add_argument("--lane-poses", type=float, metavar="M",
+                        help="poses sampled along the lanes of --hdmap SRC every M metres (lane heading; seeded by "
+                             "--seed): turns one HD map into thousands of patches")
     parser.add_argument("--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)")
     parser.add_argument("--stride", type=int, default=1, metavar="K", help="with --av2-root: keep every K-th pose (default 1)")
     parser.add_argument("--hdmap", metavar="SRC",
@@ -107,6 +110,17 @@ def _samples(args: argparse.Namespace):
         samples = PoseSet.concatenate(parts)
         if hd == "auto":
             return samples, log_dirs
+    elif args.lane_poses is not None:
+        from sdprior.hdmap import load_hdmap, sample_lane_poses
+
+        if not hd or hd == "auto":
+            raise CacheOptionError("--lane-poses needs --hdmap SRC (the HD map whose lanes to sample)")
+        if not args.lane_poses > 0:
+            raise CacheOptionError("--lane-poses needs a positive spacing in metres")
+        hdmap = load_hdmap(hd)
+        poses = sample_lane_poses(hdmap, spacing_m=args.lane_poses, seed=args.seed)
+        ids = [f"lane{i:06d}" for i in range(len(poses))]
+        samples = PoseSet(poses, [hdmap.city] * len(poses), ids)
     elif args.poses:
         from sdprior.poses.generic import read_pose_file
 
@@ -114,7 +128,7 @@ def _samples(args: argparse.Namespace):
         if hd == "auto":
             raise CacheOptionError("--hdmap auto needs --dataroot or --av2-root; give the HD map of the poses")
     else:
-        raise CacheOptionError("give the samples: --dataroot, --av2-root or --poses")
+        raise CacheOptionError("give the samples: --dataroot, --av2-root, --poses or --lane-poses")
     return samples, ([hd] * len(samples) if hd else None)
 
 
