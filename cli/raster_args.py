@@ -98,3 +98,15 @@ def stores_from_args(args: argparse.Namespace, sample_cities: list[str]) -> dict
                 f"give the store of {canonical!r} (e.g. --city {canonical})"
             )
     return stores
+
+
+def rows_by_store(stores: dict[str | None, Path], cities: list[str | None]) -> dict[Path, "np.ndarray"]:
+    """Row indices of the samples each store serves: the store of the sample's city, else the single
+    store given (samples without a city). :func:`stores_from_args` has checked the cities match."""
+    import numpy as np
+
+    groups: dict[Path, list[int]] = {}
+    fallback = stores.get(None) or next(iter(stores.values()))
+    for row, city in enumerate(cities):
+        groups.setdefault(stores.get(city, fallback), []).append(row)
+    return {store: np.asarray(rows, dtype=np.int64) for store, rows in groups.items()}

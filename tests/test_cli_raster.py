@@ -111,3 +111,19 @@ def test_bad_range(capsys, bad):
         main(["rasterize", "--city", "boston-seaport", "--pose", "1,2,3", "--range", bad])
     err = capsys.readouterr().err
     assert exc.value.code == 2 and "argument --range" in err and "Traceback" not in err
+
+
+def test_rasterize_samples_of_several_cities_with_their_default_stores(tmp_path, boston_sdmap):
+    """A pose file naming two cities: each row is rasterised with its own city's default store."""
+    from sdprior.osm.extract import extract
+    from sdprior.store import load_sdmap
+
+    pit = load_sdmap(extract(city="PIT", osm=AV2_SD / "PIT.geojson").attrs["path"])  # default store of PIT
+    csv = tmp_path / "poses.csv"
+    csv.write_text("x,y,yaw_deg,city,sample_id\n1232.8,969.1,49.2,boston-seaport,a\n"
+                   "1470,211.5,19.2,PIT,b\n1300,1000,-90,boston-seaport,c\n")
+    out = tmp_path / "r.npy"
+    assert main(["rasterize", "--poses", str(csv), "--out", str(out)]) == 0
+    array = np.load(out)
+    assert np.array_equal(array[[0, 2]], rasterize(boston_sdmap, [[1232.8, 969.1, 49.2], [1300, 1000, -90]]))
+    assert np.array_equal(array[1], rasterize(pit, [1470, 211.5, 19.2])[0]) and array[1].any()

@@ -45,6 +45,9 @@ def _hd_source(args: argparse.Namespace, cities: list[str]) -> Path:
         return Path(args.av2_log)
     if args.dataroot and len(cities) == 1:
         return Path(args.dataroot) / "maps" / "expansion" / f"{cities[0]}.json"
+    if args.dataroot and len(cities) > 1:
+        raise GTOptionError(f"the samples span several maps ({', '.join(cities)}); give the tokens of one "
+                            "location at a time, or --hdmap SRC")
     raise GTOptionError("give --hdmap SRC (a nuScenes map-expansion JSON or an Argoverse 2 log directory)")
 
 
