@@ -25,7 +25,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{summary['path']}: {summary['ways']} ways, {summary['km']:.2f} km")
     if meta:
         print(f"  city {meta.get('city')} ({meta.get('dataset')}), frame {meta.get('frame')}: {meta.get('crs')}")
-        print(f"  source {meta.get('source')} sha256 {meta.get('source_sha256', '')[:16]}..., preset {meta.get('preset')}, "
+        preset = meta.get("preset") if meta.get("source_has_tags", True) else "none (untagged source: every line is a road)"
+        print(f"  source {meta.get('source')} sha256 {meta.get('source_sha256', '')[:16]}..., preset {preset}, "
               f"margin {meta.get('margin_m')} m, {meta.get('tool')}, created {meta.get('created')}")
     if summary["bounds"]:
         print("  bounds (m): " + ", ".join(f"{v:.1f}" for v in summary["bounds"]))

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
 import ijson
+from tqdm import tqdm
 import numpy as np
 
 from ..errors import DatasetError, OutputError
@@ -37,6 +38,10 @@ DEFAULT_CHANNEL = "LIDAR_TOP"
 
 _INDEX_FORMAT = 1
 _OK, _NO_KEY_FRAME, _NO_EGO_POSE = 0, 1, 2
+
+
+#: tables larger than this show a progress bar while streamed (v1.0-trainval's sample_data, ego_pose)
+_PROGRESS_MIN_BYTES = 50 * (1 << 20)
 
 
 @dataclass
@@ -197,7 +202,11 @@ def _rows(table_dir: Path, name: str, fields: Sequence[str]) -> Iterator[tuple]:
     """Stream the rows of ``<name>.json`` (a JSON list of objects) as tuples of ``fields``."""
     path = table_dir / f"{name}.json"
     try:
-        with open(path, "rb") as fh:
+        size = path.stat().st_size
+        with open(path, "rb") as raw, tqdm.wrapattr(
+            raw, "read", total=size, desc=f"indexing {name}.json", unit="B", unit_scale=True,
+            disable=None if size > _PROGRESS_MIN_BYTES else True,
+        ) as fh:
             for i, row in enumerate(ijson.items(fh, "item", use_float=True)):
                 try:
                     yield tuple(row[f] for f in fields)
