@@ -116,11 +116,11 @@ class SDMap:
     def _parts(self) -> tuple[list[np.ndarray], np.ndarray]:
         geoms = np.asarray(self.gdf.geometry.values, dtype=object)
         parts, index = shapely.get_parts(geoms, return_index=True)
-        keep = shapely.get_type_id(parts) == 1  # LineString parts only
+        keep = (shapely.get_type_id(parts) == 1) & (shapely.get_num_coordinates(parts) >= 2)  # real lines
         parts, index = parts[keep], index[keep]
-        coords, owner = shapely.get_coordinates(parts, return_index=True)
-        splits = np.flatnonzero(np.diff(owner)) + 1
-        return [c for c in np.split(coords, splits) if len(c) >= 2] if len(coords) else [], index
+        coords = shapely.get_coordinates(parts)
+        bounds = np.cumsum(shapely.get_num_coordinates(parts))[:-1]
+        return (np.split(coords, bounds) if len(parts) else []), index
 
     @property
     def lines(self) -> list[np.ndarray]:
