@@ -235,8 +235,6 @@ def build_cache(
     ``shard=(i, n)``: build only chunks ``c`` with ``c % n == i`` (a cluster job array builds one cache
     together). Returns a summary (chunks built, skipped, total).
     """
-    from ..store import load_sdmap
-
     out = Path(out)
     if len(samples) == 0:
         raise CacheError("no samples to cache")
@@ -245,7 +243,7 @@ def build_cache(
         raise CacheError(f"--shard must be i/n with 0 <= i < n (got {i_shard}/{n_shard})")
     if config.chunk_size < 1:
         raise CacheError("chunk size must be at least 1")
-    store_paths = _resolve_stores(samples, stores, load_sdmap)
+    store_paths = _resolve_stores(samples, stores)
     with_gt = hd_sources is not None
     hd_list = [str(s) if s is not None else None for s in hd_sources] if with_gt else [None] * len(samples)
     if len(hd_list) != len(samples):
@@ -263,7 +261,7 @@ def build_cache(
         "format_version": FORMAT_VERSION,
         "tool": f"sdprior {__version__}",
         "config": {**asdict(config), "range_m": list(config.range_m)},
-        "stores": {city: {"path": str(Path(p).resolve()), "sha256": load_sdmap(p).sha256} for city, p in store_paths.items()},
+        "stores": {city: {"path": str(Path(p).resolve()), "sha256": _load("sd", p).sha256} for city, p in store_paths.items()},
         "hd_sources": hd_digests,
         "samples": len(samples),
         "samples_sha256": samples_digest(samples, hd_list),
@@ -295,13 +293,17 @@ def build_cache(
     return {"chunks": n_chunks, "built": len(todo), "skipped": len(mine) - len(todo), "shard": f"{i_shard}/{n_shard}", "samples": len(samples)}
 
 
-def _resolve_stores(samples: PoseSet, stores: Mapping[str | None, str | Path], load_sdmap: Any) -> dict[str, str]:
+def _resolve_stores(samples: PoseSet, stores: Mapping[str | None, str | Path]) -> dict[str, str]:
     """City -> store path, checking every sample's city has a store of that city."""
+    from ..store import read_store_metadata
+
     if not stores:
         raise CacheError("no SD-map store given")
     resolved: dict[str, str] = {}
     for key, path in stores.items():
-        store_city = load_sdmap(path).city
+        if not Path(path).is_file():
+            raise InputFileError(f"SD-map store not found: {path}")
+        store_city = read_store_metadata(path).get("city")
         if key is not None and store_city is not None and key != store_city:
             raise CacheError(f"store {path} is for city {store_city!r}, not {key!r}")
         resolved[store_city or key or "unknown"] = str(path)
