@@ -53,7 +53,7 @@ def main() -> None:
         print(f"cache of {args.samples} samples, 120x60 m @ 0.3 m skeleton: {size_mb:.0f} MB")
         for workers, values in rates.items():
             print(f"build, {workers} worker(s): {statistics.median(values):8.0f} samples/s (median of {args.repeat})")
-        ds = CacheDataset(tmp / "cache-1-0")
+        ds = CacheDataset(tmp / "cache-1-0", copy=False)
         order = np.random.default_rng(0).integers(0, len(ds), args.reads)
         read_rates = []
         for _ in range(args.repeat):
@@ -62,14 +62,15 @@ def main() -> None:
                 item = ds[int(i)]
                 item["sd"][0, 0, 0]  # touch the mapped page
             read_rates.append(args.reads / (time.perf_counter() - start))
+        copying = CacheDataset(tmp / "cache-1-0")
         copy_rates = []
         for _ in range(args.repeat):
             start = time.perf_counter()
             for i in order[: args.reads // 10]:
-                np.array(ds[int(i)]["sd"])  # full copy of the sample, as a collate would do
+                copying[int(i)]["sd"]  # the default: a writable copy of the sample
             copy_rates.append(args.reads / 10 / (time.perf_counter() - start))
-        read = statistics.median(read_rates)
-        print(f"random access read: {read:10.0f} samples/s (view), {statistics.median(copy_rates):10.0f} samples/s (with copy)")
+        read = min(statistics.median(read_rates), statistics.median(copy_rates))
+        print(f"random access read: {read:10.0f} samples/s (copy=False views), {statistics.median(copy_rates):10.0f} samples/s (default, copies)")
         print(f"target read >= 20,000 samples/s -> {'PASS' if read >= 20000 else 'FAIL'}")
 
 

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sdprior.errors import SdpriorError
+from sdprior.settings import CHANNEL_MODES
+
+if TYPE_CHECKING:
+    from sdprior.poses.poseset import PoseSet
 from sdprior.settings import DEFAULT_RANGE_M, DEFAULT_RESOLUTION_M, DEFAULT_THICKNESS_PX
-
-CHANNEL_MODES = ("skeleton", "category", "direction", "distance")
-
 
 class RasterOptionError(SdpriorError):
     """Malformed --range/--res/--thickness option."""
@@ -22,8 +24,8 @@ def parse_range(text: str) -> tuple[float, float]:
         length, width = (float(p) for p in parts)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected LENGTHxWIDTH in metres, e.g. 120x60 (got {text!r})") from None
-    if not (length > 0 and width > 0):
-        raise argparse.ArgumentTypeError(f"range must be positive (got {text!r})")
+    if not (0 < length < float("inf") and 0 < width < float("inf")):
+        raise argparse.ArgumentTypeError(f"range must be positive and finite (got {text!r})")
     return length, width
 
 
@@ -63,6 +65,32 @@ def add_sdmap_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
     source.add_argument("--city", action="append" if multiple else "store", metavar="NAME",
                         help="use the city's default store (boston-seaport: built from the embedded data on first use)")
     group.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
+
+
+def check_outputs(npy: list[str | None] = (), png: list[str | None] = ()) -> None:
+    """Before any work: each output can be written and has the extension of what will be in it."""
+    from sdprior.atomicio import check_writable
+
+    for paths, suffix in ((npy, ".npy"), (png, ".png")):
+        for path in paths:
+            if not path:
+                continue
+            if Path(path).suffix.lower() != suffix:
+                raise RasterOptionError(f"{path}: this output is a {suffix} file; name it *{suffix}")
+            check_writable(path)
+
+
+def canonical_cities(poses: "PoseSet", cities_file: str | None = None) -> "PoseSet":
+    """Replace each row's city by its registry name (aliases such as ``boston`` or ``pit`` resolved,
+    empty cells -> ``None``), so that every later lookup compares like with like."""
+    from sdprior.cities import load_registry
+
+    registry = load_registry(cities_file)
+    names: dict[str, str] = {}
+    for city in set(poses.cities) - {None, ""}:
+        names[city] = registry.get(city).name
+    poses.cities = [names.get(c) if c else None for c in poses.cities]
+    return poses
 
 
 def stores_from_args(args: argparse.Namespace, sample_cities: list[str]) -> dict[str | None, Path]:
@@ -106,7 +134,11 @@ def rows_by_store(stores: dict[str | None, Path], cities: list[str | None]) -> d
     import numpy as np
 
     groups: dict[Path, list[int]] = {}
-    fallback = stores.get(None) or next(iter(stores.values()))
+    single = next(iter(stores.values())) if len(stores) == 1 else stores.get(None)
     for row, city in enumerate(cities):
-        groups.setdefault(stores.get(city, fallback), []).append(row)
+        store = stores.get(city, single) if city is not None else single
+        if store is None:
+            where = f"is in {city!r}, which has no store" if city else "has no city"
+            raise RasterOptionError(f"sample row {row} {where} and several SD maps are in use; give its city")
+        groups.setdefault(store, []).append(row)
     return {store: np.asarray(rows, dtype=np.int64) for store, rows in groups.items()}

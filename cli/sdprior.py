@@ -56,6 +56,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 130
     except BrokenPipeError:
         return 0
+    except MemoryError:
+        print("sdprior: error: not enough memory for this job; use fewer poses per call, a smaller --range "
+              "or a coarser --res (or build a cache, which works in chunks)", file=sys.stderr)
+        return 2
     except (FileNotFoundError, PermissionError, IsADirectoryError) as exc:
         print(f"sdprior: error: {exc.strerror or exc}: {exc.filename}", file=sys.stderr)
         return 2

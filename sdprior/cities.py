@@ -8,8 +8,8 @@ User-defined cities come from a TOML or JSON file (``--cities FILE``)::
     name = "zurich-oerlikon"
     dataset = "custom"          # optional
     aliases = ["ZRH"]           # optional
-    origin = [47.4106, 8.5446]  # lat, lon in degrees
-    extent = [2000, 1500]       # optional, metres east x north from the origin
+    origin = [47.4030, 8.5300]  # lat, lon in degrees of the SOUTH-WEST corner (as nuScenes map origins)
+    extent = [2000, 1500]       # optional, metres east x north from that corner (no extent: no clipping)
     frame = "topocentric"       # optional: topocentric | devkit-spherical | mercator-scaled | utm-offset
     utm_zone = 32               # required with frame = "utm-offset"
 """
@@ -19,13 +19,18 @@ from __future__ import annotations
 import difflib
 import json
 import math
-import tomllib
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
 import pyproj
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 
 from .errors import CityError, FrameError
 from .frames import FRAMES, frame_crs, frame_proj_string, transformer_to_city

@@ -36,3 +36,6 @@ def data_dir() -> Path:
 def default_store_path(city: str) -> Path:
     """Default SD-map store of a city: ``<data_dir>/sdmaps/<city>.parquet``."""
     return data_dir() / "sdmaps" / f"{city}.parquet"
+
+#: SD-prior channel modes of ``sdprior.rasterize`` (see its docstring)
+CHANNEL_MODES = ("skeleton", "category", "direction", "distance")

@@ -75,7 +75,6 @@ class SDMap:
     gdf: gpd.GeoDataFrame
     metadata: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
-    sha256: str | None = None
 
     @classmethod
     def from_lines(
@@ -95,6 +94,11 @@ class SDMap:
             crs=crs,
         )
         return cls(gdf, {"city": city, "clip_bounds": list(clip_bounds) if clip_bounds else None})
+
+    @cached_property
+    def sha256(self) -> str | None:
+        """sha256 of the store file (computed on first use; ``None`` for in-memory maps)."""
+        return file_sha256(self.path) if self.path is not None else None
 
     @property
     def city(self) -> str | None:
@@ -160,7 +164,7 @@ def load_sdmap(path: str | Path) -> SDMap:
         gdf["category"] = "road"
     if "highway" not in gdf.columns:
         gdf["highway"] = None
-    return SDMap(gdf, metadata, path, file_sha256(path))
+    return SDMap(gdf, metadata, path)
 
 
 def store_summary(sdmap: SDMap) -> dict[str, Any]:

@@ -5,6 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from hypothesis import settings
+
+# deterministic property tests: the same examples on every run and machine
+settings.register_profile("sdprior", derandomize=True, deadline=None, print_blob=True)
+settings.load_profile("sdprior")
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = REPO / "fixtures"

@@ -205,3 +205,42 @@ def test_lane_poses_turn_one_av2_log_into_many_patches(tmp_path, capsys):
     assert ds[0]["gt"].shape == (3, 200, 400) and np.mean([ds[i]["gt"].any() for i in range(0, len(ds), 25)]) == 1.0
     assert main(["cache", "--sdmap", str(pit), "--lane-poses", "10", "--out", str(tmp_path / "x")]) == 2
     assert "--lane-poses needs --hdmap" in capsys.readouterr().err
+
+
+def test_cache_items_collate_without_a_city_and_are_writable(tmp_path, boston_store):
+    from sdprior.poses.poseset import PoseSet
+
+    samples = PoseSet(np.array([[1232.8, 969.1, 49.2], [1300.0, 1000.0, -90.0]]))  # no city
+    build_cache(tmp_path / "c", samples, {None: boston_store}, CacheConfig(chunk_size=1), progress=False)
+    item = CacheDataset(tmp_path / "c")[0]
+    assert item["city"] == "" and item["sd"].flags.writeable
+    view = CacheDataset(tmp_path / "c", copy=False)[0]
+    assert not view["sd"].flags.writeable and np.array_equal(view["sd"], item["sd"])
+
+
+def test_malformed_records_and_manifests_are_reported_not_crashed(tmp_path, samples, boston_store):
+    out = tmp_path / "c"
+    build_cache(out, samples, stores(boston_store), CacheConfig(chunk_size=32), progress=False)
+    (out / "chunks" / "00001.json").write_text("[1, 2]")
+    report = verify_cache(out, progress=False)
+    assert [c["chunk"] for c in report["corrupt"]] == [1] and "malformed" in report["corrupt"][0]["problem"]
+    with pytest.raises(CacheError, match="incomplete"):
+        CacheDataset(out)
+    again = build_cache(out, samples, stores(boston_store), CacheConfig(chunk_size=32), progress=False)
+    assert again["built"] == 1 and verify_cache(out, progress=False)["ok"] == again["chunks"]
+    manifest = out / "manifest.json"
+    manifest.write_text('{"format": "sdprior-cache", "format_version": 1}')
+    with pytest.raises(CacheError, match="lacks n_chunks"):
+        verify_cache(out, progress=False)
+
+
+def test_out_is_a_file_or_a_directory_another_shard_just_started(tmp_path, samples, boston_store):
+    afile = tmp_path / "cache.npy"
+    afile.write_bytes(b"x")
+    with pytest.raises(CacheError, match="is a file"):
+        build_cache(afile, samples, stores(boston_store), progress=False)
+    starting = tmp_path / "starting"
+    (starting / "chunks").mkdir(parents=True)  # what a shard that started a moment earlier has made so far
+    (starting / ".index.parquet.tmp").write_bytes(b"")
+    build_cache(starting, samples, stores(boston_store), CacheConfig(chunk_size=32), shard=(1, 2), progress=False)
+    assert (starting / "manifest.json").is_file()

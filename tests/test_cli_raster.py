@@ -127,3 +127,52 @@ def test_rasterize_samples_of_several_cities_with_their_default_stores(tmp_path,
     array = np.load(out)
     assert np.array_equal(array[[0, 2]], rasterize(boston_sdmap, [[1232.8, 969.1, 49.2], [1300, 1000, -90]]))
     assert np.array_equal(array[1], rasterize(pit, [1470, 211.5, 19.2])[0]) and array[1].any()
+
+
+def test_city_aliases_and_missing_cities_in_a_pose_file(tmp_path, capsys, boston_sdmap):
+    """`boston` is boston-seaport's alias: the row uses Boston's store, not another city's."""
+    from sdprior.osm.extract import extract
+
+    extract(city="PIT", osm=AV2_SD / "PIT.geojson")  # a second default store, so routing matters
+    csv = tmp_path / "poses.csv"
+    csv.write_text("x,y,yaw_deg,city\n1232.8,969.1,49.2,boston\n1470,211.5,19.2,pit\n")
+    out = tmp_path / "r.npy"
+    assert main(["rasterize", "--poses", str(csv), "--out", str(out)]) == 0
+    assert np.array_equal(np.load(out)[0], rasterize(boston_sdmap, [1232.8, 969.1, 49.2])[0])
+    csv.write_text("x,y,yaw_deg,city\n1232.8,969.1,49.2,boston\n1470,211.5,19.2,PIT\n1470,211.5,19.2,\n")
+    one_line_error(capsys, main(["rasterize", "--poses", str(csv), "--out", str(tmp_path / "s.npy")]), "row 2")
+
+
+def test_gt_thickness_in_metres(tmp_path):
+    ts = str(int(AV2Log(AV2_LOG).timestamps[1000]))
+    thin, thick = tmp_path / "a.npy", tmp_path / "b.npy"
+    assert main(["gt", "--av2-log", str(AV2_LOG), "--timestamp", ts, "--out", str(thin), "--thickness-m", "0.3"]) == 0
+    assert main(["gt", "--av2-log", str(AV2_LOG), "--timestamp", ts, "--out", str(thick), "--thickness", "5"]) == 0
+    assert np.load(thin).sum() < 0.6 * np.load(thick).sum()
+
+
+def test_gt_writes_nothing_when_the_overlay_fails(tmp_path, capsys):
+    ts = str(int(AV2Log(AV2_LOG).timestamps[10]))
+    out = tmp_path / "gt.npy"
+    status = main(["gt", "--av2-log", str(AV2_LOG), "--timestamp", ts, "--out", str(out),
+                   "--png", str(tmp_path / "gt.png"), "--city", "boston-seaport"])
+    one_line_error(capsys, status, "PIT", "boston-seaport")
+    assert not out.exists() and not (tmp_path / "gt.png").exists()
+
+
+@pytest.mark.parametrize(
+    "extra,fragment",
+    [
+        (["--thickness", "100000"], "thickness"),
+        (["--thickness-m", "1e9"], "thickness"),
+        (["--range", "100000x100000", "--res", "0.01"], "pixels"),
+        (["--range", "100x60", "--res", "0.7"], "whole number"),
+        (["--out", "r.txt"], ".npy"),
+        (["--png", "r.jpg"], ".png"),
+    ],
+)
+def test_bad_raster_options_are_one_line_errors(capsys, extra, fragment, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    status = main(["rasterize", "--city", "boston-seaport", "--pose", "1232.8,969.1,49.2", *extra])
+    one_line_error(capsys, status, fragment)
+    assert not list(tmp_path.iterdir())

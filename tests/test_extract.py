@@ -185,3 +185,22 @@ def test_load_sdmap_lines(boston_sdmap):
 def test_embedded_data_is_found():
     assert embedded_osm_path("boston-seaport").is_file()
     assert embedded_osm_path("singapore-onenorth") is None
+
+
+def test_big_layer_values_and_the_reason_when_nothing_is_left(tmp_path):
+    from sdprior.errors import EmptyResultError
+
+    osm = tmp_path / "t.osm"
+    osm.write_text(
+        '<?xml version="1.0"?><osm version="0.6"><node id="1" version="1" lat="42.345" lon="-71.045"/>'
+        '<node id="2" version="1" lat="42.346" lon="-71.046"/><node id="3" version="1" lat="42.347" lon="-71.047"/>'
+        '<way id="5" version="1"><nd ref="1"/><nd ref="2"/><tag k="highway" v="primary"/><tag k="layer" v="500"/></way>'
+        '<way id="6" version="1"><nd ref="2"/><nd ref="3"/><tag k="highway" v="primary"/><tag k="tunnel" v="yes"/></way>'
+        "</osm>"
+    )
+    gdf = sdprior.extract(city="boston-seaport", osm=osm, out=tmp_path / "a.parquet")
+    assert list(gdf["layer"]) == [500]
+    only_tunnel = tmp_path / "u.osm"
+    only_tunnel.write_text(osm.read_text().replace('<tag k="layer" v="500"/>', '<tag k="layer" v="-2"/>'))
+    with pytest.raises(EmptyResultError, match="dropped: .*2 underground"):
+        sdprior.extract(city="boston-seaport", osm=only_tunnel, out=tmp_path / "b.parquet")

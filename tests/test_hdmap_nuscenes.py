@@ -230,3 +230,18 @@ def test_malformed_records_and_dataroot(tmp_path, raw):
         load_hdmap(_write(tmp_path, data))
     with pytest.raises(HDMapError, match="is a nuScenes dataroot: pass one map file .*boston-seaport.json"):
         load_hdmap(NUSCENES_ROOT)
+
+
+def test_an_av2_archive_under_another_name_is_recognised(tmp_path):
+    import shutil
+
+    from sdprior.errors import HDMapError
+    from sdprior.hdmap import load_hdmap
+
+    from conftest import AV2_LOG
+
+    archive = next((AV2_LOG / "map").glob("log_map_archive_*.json"))
+    renamed = tmp_path / "x.json"
+    shutil.copy(archive, renamed)
+    with pytest.raises(HDMapError, match="Argoverse 2 map archive"):
+        load_hdmap(renamed)

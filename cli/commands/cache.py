@@ -72,7 +72,10 @@ def run(args: argparse.Namespace) -> int:
 
     if not args.out:
         raise CacheOptionError("give --out CACHE_DIR")
+    if args.workers < 1:
+        raise CacheOptionError("--workers must be at least 1")
     samples, hd_sources = _samples(args)
+    raster_args.canonical_cities(samples, args.cities)
     stores = raster_args.stores_from_args(args, samples.unique_cities())
     config = CacheConfig(
         range_m=tuple(args.range_m), resolution=args.resolution, thickness_px=args.thickness_px,

@@ -26,15 +26,7 @@ from sdprior.metrics.inputs import MetricConfigError, check_pair
 from sdprior.metrics.iou import DEFAULT_BANDS_M
 from sdprior.settings import DEFAULT_RANGE_M
 
-
-def _range(text: str) -> tuple[float, float]:
-    try:
-        x, y = (float(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected FORWARDxLATERAL metres, e.g. 120x60; got {text!r}") from None
-    if not (x > 0 and y > 0 and math.isfinite(x) and math.isfinite(y)):
-        raise argparse.ArgumentTypeError(f"range must be positive; got {text!r}")
-    return x, y
+from ..raster_args import parse_range
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -58,7 +50,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("pred", metavar="PRED",
                         help=".npy (N, 3, H, W) masks/scores or (N, 4, H, W) scores with background first")
     parser.add_argument("gt", metavar="GT", help=".npy (N, 3, H, W) ground-truth masks (or a cache directory)")
-    parser.add_argument("--range", dest="range_m", type=_range, default=DEFAULT_RANGE_M, metavar="XxY",
+    parser.add_argument("--range", dest="range_m", type=parse_range, default=DEFAULT_RANGE_M, metavar="XxY",
                         help="patch size, forward x lateral metres (default 120x60)")
     parser.add_argument("--res", type=float, default=None, metavar="M",
                         help="metres per pixel (default: range / raster width; checked against the raster)")

@@ -54,45 +54,42 @@ def _hd_source(args: argparse.Namespace, cities: list[str]) -> Path:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sdprior.atomicio import check_writable, save_npy_atomic
+    from sdprior.atomicio import save_npy_atomic
     from sdprior.hdmap import load_hdmap
     from sdprior.raster.hd import rasterize_hdmap
     from sdprior.raster.png import save_raster_png
 
-    for target in (args.out, args.instances, args.directions, args.png):
-        if target:
-            check_writable(target)
-    poses = pose_args.poses_from_args(args)
+    raster_args.check_outputs(npy=[args.out, args.instances, args.directions], png=[args.png])
+    poses = raster_args.canonical_cities(pose_args.poses_from_args(args), args.cities)
     hdmap = load_hdmap(_hd_source(args, poses.unique_cities()))
-    known = {c for c in poses.unique_cities()}
+    known = set(poses.unique_cities())
     if hdmap.city and known and known != {hdmap.city}:
         raise GTOptionError(f"the samples are in {', '.join(sorted(known))} but the HD map is of {hdmap.city!r}")
+    patch = {"range_m": args.range_m, "resolution": args.resolution, "thickness_px": args.thickness_px,
+             "thickness_m": args.thickness_m}
     extras = bool(args.instances or args.directions)
-    result = rasterize_hdmap(hdmap, poses.poses, range_m=args.range_m, resolution=args.resolution,
-                             thickness_px=args.thickness_px, instances=bool(args.instances), directions=bool(args.directions))
+    result = rasterize_hdmap(hdmap, poses.poses, instances=bool(args.instances), directions=bool(args.directions), **patch)
     gt = result.semantic if extras else result
-    if args.out:
-        save_npy_atomic(args.out, gt)
-    if args.instances:
-        save_npy_atomic(args.instances, result.instances)
-    if args.directions:
-        save_npy_atomic(args.directions, result.directions)
-    if args.png:
-        sd = None
-        if args.sdmap or args.city:
-            from sdprior.raster.sd import rasterize
-            from sdprior.store import load_sdmap
+    sd = None
+    if args.png and (args.sdmap or args.city):  # everything is computed before any output is written
+        from sdprior.raster.sd import rasterize
+        from sdprior.store import load_sdmap
 
-            store = next(iter(raster_args.stores_from_args(args, poses.unique_cities()).values()))
-            sd = rasterize(load_sdmap(store), poses.poses, range_m=args.range_m, resolution=args.resolution,
-                           thickness_px=args.thickness_px)
+        stores = raster_args.stores_from_args(args, poses.unique_cities() or ([hdmap.city] if hdmap.city else []))
+        sd = rasterize(load_sdmap(next(iter(stores.values()))), poses.poses, **patch)
+    for target, array in ((args.out, gt), (args.instances, getattr(result, "instances", None)),
+                          (args.directions, getattr(result, "directions", None))):
+        if target:
+            save_npy_atomic(target, array)
+    if args.png:
         title = f"HD ground truth{' over SD prior' if sd is not None else ''}, {hdmap.city or ''}"
         if sd is not None:
             save_raster_png(args.png, sd, poses.poses, args.range_m, args.resolution, overlay=gt,
                             overlay_names=["divider", "ped_crossing", "boundary"], title=title)
         else:
             save_raster_png(args.png, gt, poses.poses, args.range_m, args.resolution, title=title)
-    per_class = ", ".join(f"{name} {100 * float(np.mean(gt[:, c])):.2f}%" for c, name in enumerate(("divider", "ped_crossing", "boundary")))
+    classes = ("divider", "ped_crossing", "boundary")
+    per_class = ", ".join(f"{name} {100 * float(np.mean(gt[:, c])):.2f}%" for c, name in enumerate(classes))
     print(f"{len(poses)} sample(s): ground truth {tuple(gt.shape)} uint8 ({per_class} of pixels)"
           + (f" -> {args.out}" if args.out else "") + (f", {args.png}" if args.png else ""))
     return 0

@@ -29,15 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sdprior.atomicio import check_writable, save_npy_atomic
+    from sdprior.atomicio import save_npy_atomic
     from sdprior.raster.png import save_raster_png
     from sdprior.raster.sd import rasterize
     from sdprior.store import load_sdmap
 
-    for target in (args.out, args.png):
-        if target:
-            check_writable(target)
-    poses = pose_args.poses_from_args(args)
+    raster_args.check_outputs(npy=[args.out], png=[args.png])
+    poses = raster_args.canonical_cities(pose_args.poses_from_args(args), args.cities)
     stores = raster_args.stores_from_args(args, poses.unique_cities())
     rows_by_store = raster_args.rows_by_store(stores, poses.cities)
     parts = {}

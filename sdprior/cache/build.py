@@ -7,7 +7,6 @@ import io
 import json
 import multiprocessing
 import os
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -50,17 +49,17 @@ class CacheConfig:
         }
 
     def gt_kwargs(self) -> dict[str, Any]:
-        return {"range_m": tuple(self.range_m), "resolution": self.resolution, "thickness_px": self.thickness_px}
+        return {"range_m": tuple(self.range_m), "resolution": self.resolution, "thickness_px": self.thickness_px,
+                "thickness_m": self.thickness_m}
 
 
 def hd_source_digest(source: str | Path) -> str:
     """sha256 identifying an HD map source: the JSON file, or an AV2 log's map archive."""
+    from ..hdmap.av2 import find_archive
+
     path = Path(source)
     if path.is_dir():
-        archives = sorted((path / "map").glob("log_map_archive_*.json")) or sorted(path.glob("log_map_archive_*.json"))
-        if not archives:
-            raise InputFileError(f"{path}: no Argoverse 2 map archive (map/log_map_archive_*.json)")
-        path = archives[0]
+        path = find_archive(path)
     if not path.is_file():
         raise InputFileError(f"HD map not found: {source}")
     return file_sha256(path)
@@ -117,8 +116,7 @@ def _render_chunk(job: _Job, chunk: int) -> dict[str, np.ndarray]:
         if job.with_gt:
             from ..raster.hd import rasterize_hdmap
 
-            gt = rasterize_hdmap(_load("hd", hd_source), job.poses[rows_arr], **cfg.gt_kwargs())
-            parts["gt"] = gt[0] if isinstance(gt, tuple) else gt
+            parts["gt"] = rasterize_hdmap(_load("hd", hd_source), job.poses[rows_arr], **cfg.gt_kwargs())
         for name, part in parts.items():
             if name not in arrays:
                 arrays[name] = np.zeros((hi - lo, *part.shape[1:]), dtype=part.dtype)
@@ -159,7 +157,11 @@ def _init_worker(job: _Job) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
-    cv2.setNumThreads(1)
+    cv2.setNumThreads(1)  # parallelism comes from the worker processes
+    for path in set(job.stores.values()):
+        _load("sd", path)
+    for source in set(job.hd_sources) - {None}:
+        _load("hd", source)
     _WORKER_JOB = job
 
 
@@ -176,17 +178,30 @@ def _bar_disabled(progress: bool | None) -> bool | None:
     return None if progress is None else not progress
 
 
-def _chunk_done(out: Path, chunk: int) -> bool:
-    record_path = out / "chunks" / f"{chunk:05d}.json"
+def _read_record(out: Path, chunk: int) -> dict[str, Any] | None:
+    """A chunk's completion record, or ``None`` when it is missing or malformed."""
     try:
-        record = json.loads(record_path.read_text())
+        record = json.loads((out / "chunks" / f"{chunk:05d}.json").read_text())
     except (OSError, ValueError):
+        return None
+    arrays = record.get("arrays") if isinstance(record, dict) else None
+    if not isinstance(arrays, dict) or not arrays:
+        return None
+    if not all(isinstance(i, dict) and isinstance(i.get("bytes"), int) and isinstance(i.get("sha256"), str) for i in arrays.values()):
+        return None
+    return record
+
+
+def _chunk_done(out: Path, chunk: int) -> bool:
+    """Cheap completeness check (record present and well-formed, array files of the recorded size)."""
+    record = _read_record(out, chunk)
+    if record is None:
         return False
-    for name, info in record.get("arrays", {}).items():
+    for name, info in record["arrays"].items():
         array_path = out / "chunks" / f"{name}-{chunk:05d}.npy"
         if not array_path.is_file() or array_path.stat().st_size != info["bytes"]:
             return False
-    return bool(record.get("arrays"))
+    return True
 
 
 def _remove_stale_temporaries(out: Path, chunks: Iterable[int]) -> None:
@@ -236,6 +251,8 @@ def build_cache(
     together). Returns a summary (chunks built, skipped, total).
     """
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise CacheError(f"{out} is a file; the cache is a directory (give a new or empty --out)")
     if len(samples) == 0:
         raise CacheError("no samples to cache")
     i_shard, n_shard = shard
@@ -281,10 +298,9 @@ def build_cache(
                 _build_one(job, chunk)
                 bar.update()
         else:
-            # fork (Linux) starts workers in milliseconds and shares the stores already loaded here;
-            # elsewhere spawn, where each worker loads them once in its initializer
-            method = "fork" if sys.platform.startswith("linux") else "spawn"
-            context = multiprocessing.get_context(method)
+            # spawn, not fork: OpenCV's thread pool deadlocks in a forked child once the parent has used
+            # it. Each worker loads its stores / HD maps once, in its initializer.
+            context = multiprocessing.get_context("spawn")
             with context.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(job,)) as pool:
                 for _ in pool.imap_unordered(_worker_build, todo):
                     bar.update()
@@ -337,7 +353,7 @@ def _check_or_write_manifest(
             )
         if (out / "index.parquet").is_file():
             return
-    elif out.exists() and any(out.iterdir()):
+    elif out.exists() and not all(_cache_entry(p) for p in out.iterdir()):
         raise CacheError(f"{out} exists and is not an sdprior cache; choose an empty or new directory")
     (out / "chunks").mkdir(parents=True, exist_ok=True)
     n = len(samples)
@@ -359,6 +375,11 @@ def _check_or_write_manifest(
     write_json_atomic(path, manifest)
 
 
+def _cache_entry(path: Path) -> bool:
+    """True for what a cache directory may hold before its manifest exists (another shard starting)."""
+    return path.name in ("chunks", "index.parquet") or path.name.startswith(".")
+
+
 def read_manifest(path: str | Path) -> dict[str, Any]:
     """The manifest of a cache directory (:class:`CacheError` if it is not a cache)."""
     manifest_path = Path(path) / "manifest.json"
@@ -368,10 +389,13 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
         raise CacheError(f"{path} is not an sdprior cache (no manifest.json)") from None
     except (OSError, ValueError) as exc:
         raise CacheError(f"{manifest_path}: unreadable manifest ({exc})") from None
-    if manifest.get("format") != FORMAT:
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise CacheError(f"{path} is not an sdprior cache")
     if manifest.get("format_version") != FORMAT_VERSION:
         raise CacheError(f"{path}: cache format version {manifest.get('format_version')} is not supported (expected {FORMAT_VERSION})")
+    missing = [k for k in ("n_chunks", "chunk_size", "samples", "arrays", "config") if k not in manifest]
+    if missing:
+        raise CacheError(f"{manifest_path}: manifest lacks {', '.join(missing)}; the cache is damaged")
     return manifest
 
 
@@ -386,14 +410,12 @@ def verify_cache(path: str | Path, progress: bool | None = None) -> dict[str, An
     corrupt: list[dict[str, Any]] = []
     n_chunks, chunk_size, total = manifest["n_chunks"], manifest["chunk_size"], manifest["samples"]
     for chunk in tqdm(range(n_chunks), desc=f"verifying {out.name}", unit=" chunks", disable=_bar_disabled(progress)):
-        record_path = out / "chunks" / f"{chunk:05d}.json"
-        if not record_path.is_file():
+        if not (out / "chunks" / f"{chunk:05d}.json").is_file():
             missing.append(chunk)
             continue
-        try:
-            record = json.loads(record_path.read_text())
-        except ValueError:
-            corrupt.append({"chunk": chunk, "array": None, "problem": "unreadable completion record"})
+        record = _read_record(out, chunk)
+        if record is None:
+            corrupt.append({"chunk": chunk, "array": None, "problem": "malformed completion record"})
             continue
         expected_count = min(chunk_size, total - chunk * chunk_size)
         for name, spec in manifest["arrays"].items():

@@ -17,13 +17,17 @@ class CacheDataset:
     ((3,) float64 city x, y metres, yaw degrees), ``index``, ``sample_id`` and ``city``.
 
     Implements ``__len__``/``__getitem__``, so it can be handed to ``torch.utils.data.DataLoader``
-    directly (the default collate turns the arrays into tensors). Chunks are opened by memory map on
-    first use in each process, so reading sample i is O(1) and worker processes share the page cache.
-    Arrays returned are read-only views into the memory map; copy them before writing.
+    directly (the default collate turns the arrays into tensors; ``city`` is ``""`` where unknown, so
+    it collates). Chunks are opened by memory map on first use in each process, so reading sample i is
+    O(1) and worker processes share the page cache. Arrays are writable copies by default;
+    ``copy=False`` returns read-only views into the memory map instead (no copy at all).
     """
 
-    def __init__(self, path: str | Path, arrays: Sequence[str] | None = None, check_complete: bool = True) -> None:
+    def __init__(
+        self, path: str | Path, arrays: Sequence[str] | None = None, check_complete: bool = True, copy: bool = True
+    ) -> None:
         self.path = Path(path)
+        self.copy = copy
         self.manifest = read_manifest(self.path)
         available = list(self.manifest["arrays"])
         self.arrays = list(arrays) if arrays is not None else available
@@ -35,7 +39,7 @@ class CacheDataset:
         self._offset = index.column("offset").to_numpy()
         self.poses = np.column_stack([index.column(c).to_numpy() for c in ("x", "y", "yaw_deg")])
         self.sample_ids = index.column("sample_id").to_pylist()
-        self.cities = index.column("city").to_pylist()
+        self.cities = [c or "" for c in index.column("city").to_pylist()]
         if check_complete:
             missing = [c for c in range(self.manifest["n_chunks"]) if not _chunk_done(self.path, c)]
             if missing:
@@ -67,7 +71,9 @@ class CacheDataset:
         i = int(i) % n
         chunk, offset = int(self._chunk[i]), int(self._offset[i])
         item: dict[str, Any] = {name: self._array(name, chunk)[offset] for name in self.arrays}
-        item.update(pose=self.poses[i], index=i, sample_id=self.sample_ids[i], city=self.cities[i])
+        if self.copy:
+            item = {name: array.copy() for name, array in item.items()}
+        item.update(pose=self.poses[i].copy(), index=i, sample_id=self.sample_ids[i], city=self.cities[i])
         return item
 
     def __getstate__(self) -> dict[str, Any]:  # memory maps are reopened in each worker process

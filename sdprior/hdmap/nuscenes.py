@@ -137,6 +137,11 @@ def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode:
 
 
 def _check_version(data: dict[str, Any], path: Path) -> None:
+    if "lane_segments" in data and "node" not in data:
+        raise HDMapError(
+            f"{path.name} looks like an Argoverse 2 map archive, not a nuScenes map expansion; name it "
+            "log_map_archive_*.json or pass its log directory"
+        )
     raw = data.get("version", "1.0")  # the devkit treats a file without a version as 1.0
     try:
         version = tuple(int(part) for part in str(raw).split("."))

@@ -114,7 +114,11 @@ def extract(
     raw = read_osm_ways(source, categories) if is_osm_file(source) else read_vector_ways(source)
     table, dropped = _select(raw, categories, keep_tunnels)
     if len(table) == 0:
-        raise EmptyResultError(f"{source.name}: no highway way of the selected categories ({preset}) in the file")
+        reasons = ", ".join(f"{n} {why.replace('_', ' ')}" for why, n in (dropped | {"missing_nodes": raw.skipped_missing_nodes}).items() if n)
+        raise EmptyResultError(
+            f"{source.name}: no highway way of the selected categories ({preset}) is left"
+            + (f" (dropped: {reasons})" if reasons else " in the file")
+        )
     geoms = _to_city(table.pop("_geometry").to_numpy(), city_obj, frame)
     clip = city_obj.bounds(margin_m)
     if clip is not None:
@@ -168,7 +172,7 @@ def _select(raw: RawWays, categories: Iterable[str], keep_tunnels: bool) -> tupl
             "name": pd.array(t["name"], dtype="string"),
             "oneway": pd.array(t["oneway"], dtype="string"),
             "lanes": pd.array([_leading_int(v) for v in t["lanes"]], dtype="Int16"),
-            "layer": pd.array([_leading_int(v) for v in t["layer"]], dtype="Int8"),
+            "layer": pd.array([_leading_int(v) for v in t["layer"]], dtype="Int16"),
             "bridge": pd.array(t["bridge"], dtype="string"),
             "tunnel": pd.array(t["tunnel"], dtype="string"),
             "_area": pd.array(t["area"], dtype="string"),
@@ -204,7 +208,7 @@ def _leading_int(value: str | None) -> int | None:
         number = int(float(text))
     except ValueError:
         return None
-    return number if -128 <= number <= 32767 else None
+    return number if -32768 <= number <= 32767 else None
 
 
 def _to_city(geoms: np.ndarray, city: City, frame: str) -> np.ndarray:

@@ -22,6 +22,9 @@ class RasterConfigError(SdpriorError, ValueError):
 #: fixed-point fraction bits given to OpenCV's drawing functions (``shift``): 1/256 pixel
 SHIFT = 8
 
+#: largest patch accepted (pixels per plane): 16,384 x 16,384
+MAX_PATCH_PIXELS = 1 << 28
+
 
 @dataclass(frozen=True)
 class PatchGrid:
@@ -46,6 +49,11 @@ class PatchGrid:
                 f"range_m and resolution must be positive and finite; got range_m={range_m!r}, resolution={resolution!r}"
             )
         grid = cls(range_x, range_y, resolution)
+        if (range_x / resolution) * (range_y / resolution) > MAX_PATCH_PIXELS:
+            raise RasterConfigError(
+                f"a {range_x:g} x {range_y:g} m patch at {resolution:g} m is {range_x / resolution:.0f} x "
+                f"{range_y / resolution:.0f} pixels, more than {MAX_PATCH_PIXELS:,}; use a coarser --res or a smaller --range"
+            )
         for name, value in (("forward", range_x), ("lateral", range_y)):
             pixels = value / resolution
             if abs(pixels - round(pixels)) > 1e-6:
@@ -78,11 +86,17 @@ class PatchGrid:
     def thickness(self, thickness_px: int | None, thickness_m: float | None) -> int:
         """Line thickness in whole pixels from ``thickness_px`` or (taking precedence) ``thickness_m``.
 
-        ``thickness_m`` metres become ``max(1, round(thickness_m / resolution))`` pixels.
+        ``thickness_m`` metres become ``max(1, round(thickness_m / resolution))`` pixels. A line may not be
+        thicker than the patch is wide (OpenCV's own limit is 32,767 px).
         """
         if thickness_m is not None:
-            return max(1, int(round(positive_float("thickness_m (metres)", thickness_m) / self.resolution)))
-        return positive_int("thickness_px", thickness_px)
+            pixels = max(1, round(positive_float("thickness_m (metres)", thickness_m) / self.resolution))
+        else:
+            pixels = positive_int("thickness_px", thickness_px)
+        limit = max(self.width, self.height)
+        if pixels > limit:
+            raise RasterConfigError(f"line thickness {pixels} px exceeds the patch ({self.height} x {self.width} px)")
+        return int(pixels)
 
 
 def positive_int(name: str, value: object) -> int:

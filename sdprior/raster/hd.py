@@ -65,6 +65,7 @@ def rasterize_hdmap(
     range_m: Sequence[float] = (120, 60),
     resolution: float = 0.3,
     thickness_px: int = 5,
+    thickness_m: float | None = None,
     instances: bool = False,
     directions: bool = False,
     n_direction_classes: int = 36,
@@ -74,7 +75,8 @@ def rasterize_hdmap(
     ``hdmap``: any object with ``class_lines`` = {"divider", "ped_crossing", "boundary": list of (K, 2)
     city-frame polylines in metres; closed outlines repeat their first point} (a missing class counts as
     empty) and optionally ``bounds`` (xmin, ymin, xmax, ymax). ``poses``, ``range_m``, ``resolution``,
-    ``thickness_px`` and the (N, C, H, W) layout are those of :func:`sdprior.raster.sd.rasterize`.
+    ``thickness_px`` / ``thickness_m`` and the (N, C, H, W) layout are those of
+    :func:`sdprior.raster.sd.rasterize`.
 
     Returns the (N, 3, H, W) uint8 0/1 semantic raster (channels :data:`HD_CLASSES`) alone, or, when
     ``instances`` or ``directions`` is set, an :class:`HDRaster` with:
@@ -90,7 +92,7 @@ def rasterize_hdmap(
     :class:`~sdprior.raster.poses.FarPoseWarning`; their rasters are empty.
     """
     grid = PatchGrid.make(range_m, resolution)
-    thickness = grid.thickness(thickness_px, None)
+    thickness = grid.thickness(thickness_px, thickness_m)
     if directions:
         n_direction_classes = positive_int("n_direction_classes", n_direction_classes)
     poses = as_poses(poses)

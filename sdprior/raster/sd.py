@@ -12,9 +12,8 @@ from ..osm.categories import CATEGORIES
 from . import engine
 from .grid import PatchGrid, RasterConfigError, positive_float, positive_int
 from .lineset import LineSet, cached_lineset
+from ..settings import CHANNEL_MODES  # re-exported as sdprior.raster.CHANNEL_MODES
 from .poses import apply_noise, as_poses, as_sample_indices, far_pose_mask, pose_noise, warn_far
-
-CHANNEL_MODES = ("skeleton", "category", "direction", "distance")
 
 
 def sd_lineset(sdmap: Any) -> LineSet:
