@@ -3,7 +3,7 @@
 Builds caches of --samples seeded poses along the Boston Seaport roads (SD prior, 120 x 60 m at 0.3 m,
 skeleton) with 1 and 2 worker processes, then reads random samples through `CacheDataset`.
 Target: random-access read rate >= 20,000 samples/s. Prints medians of --repeat runs.
-Usage: .venv/bin/python benchmarks/cache.py [--samples 4000] [--repeat 3]
+Usage: .venv/bin/python benchmarks/cache.py [--samples 20000] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from sdprior.store import load_sdmap  # noqa: E402
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--samples", type=int, default=4000)
+    parser.add_argument("--samples", type=int, default=20000)
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--reads", type=int, default=200_000)
     args = parser.parse_args()
@@ -69,8 +69,9 @@ def main() -> None:
             for i in order[: args.reads // 10]:
                 copying[int(i)]["sd"]  # the default: a writable copy of the sample
             copy_rates.append(args.reads / 10 / (time.perf_counter() - start))
-        read = min(statistics.median(read_rates), statistics.median(copy_rates))
-        print(f"random access read: {read:10.0f} samples/s (copy=False views), {statistics.median(copy_rates):10.0f} samples/s (default, copies)")
+        views, copies = statistics.median(read_rates), statistics.median(copy_rates)
+        read = min(views, copies)
+        print(f"random access read: {views:10.0f} samples/s (copy=False views), {copies:10.0f} samples/s (default, copies)")
         print(f"target read >= 20,000 samples/s -> {'PASS' if read >= 20000 else 'FAIL'}")
 
 
