@@ -75,6 +75,7 @@ class SDMap:
     gdf: gpd.GeoDataFrame
     metadata: dict[str, Any] = field(default_factory=dict)
     path: Path | None = None
+    sha256: str | None = None  # of the store file, taken when it was opened (None for in-memory maps)
 
     @classmethod
     def from_lines(
@@ -94,11 +95,6 @@ class SDMap:
             crs=crs,
         )
         return cls(gdf, {"city": city, "clip_bounds": list(clip_bounds) if clip_bounds else None})
-
-    @cached_property
-    def sha256(self) -> str | None:
-        """sha256 of the store file (computed on first use; ``None`` for in-memory maps)."""
-        return file_sha256(self.path) if self.path is not None else None
 
     @property
     def city(self) -> str | None:
@@ -164,7 +160,7 @@ def load_sdmap(path: str | Path) -> SDMap:
         gdf["category"] = "road"
     if "highway" not in gdf.columns:
         gdf["highway"] = None
-    return SDMap(gdf, metadata, path)
+    return SDMap(gdf, metadata, path, file_sha256(path))
 
 
 def store_summary(sdmap: SDMap) -> dict[str, Any]:
