@@ -54,3 +54,11 @@ class CacheError(SdpriorError):
 
 class ShapeMismatchError(SdpriorError):
     """Arrays that must agree in shape do not (e.g. prediction vs ground truth)."""
+
+
+class RasterConfigError(SdpriorError, ValueError):
+    """Invalid raster configuration (range, resolution, thickness, channel mode...)."""
+
+
+class MetricConfigError(SdpriorError, ValueError):
+    """Invalid metric configuration (range, resolution, bands, thresholds, step...)."""

@@ -26,14 +26,10 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..errors import ShapeMismatchError, SdpriorError
+from ..errors import MetricConfigError, ShapeMismatchError  # noqa: F401  (MetricConfigError re-exported)
 
 #: HDMapNet/P-MapNet map classes, in channel order.
 CLASSES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
-
-
-class MetricConfigError(SdpriorError, ValueError):
-    """Invalid metric configuration (range, resolution, bands, thresholds, step...)."""
 
 
 def to_numpy(x: Any) -> np.ndarray:

@@ -12,11 +12,7 @@ import math
 from dataclasses import dataclass
 from typing import Sequence
 
-from ..errors import SdpriorError
-
-
-class RasterConfigError(SdpriorError, ValueError):
-    """Invalid raster configuration (range, resolution, thickness, channel mode...)."""
+from ..errors import RasterConfigError  # noqa: F401  (re-exported: sdprior.raster.RasterConfigError)
 
 
 #: fixed-point fraction bits given to OpenCV's drawing functions (``shift``): 1/256 pixel
