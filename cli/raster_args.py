@@ -95,7 +95,8 @@ def canonical_cities(poses: "PoseSet", cities_file: str | None = None) -> "PoseS
 
 def stores_from_args(args: argparse.Namespace, sample_cities: list[str]) -> dict[str | None, Path]:
     """City -> store path for the options given; with neither --sdmap nor --city, the default stores
-    of the samples' own cities. Checks that each store's city is known to match the samples'."""
+    of the samples' own cities (registry names: see :func:`canonical_cities`). Checks that each
+    sample's city has a store of that city."""
     from sdprior.cities import get_city
     from sdprior.osm.extract import default_store
     from sdprior.store import read_store_metadata
@@ -119,11 +120,10 @@ def stores_from_args(args: argparse.Namespace, sample_cities: list[str]) -> dict
         raise RasterOptionError("no SD map: give --sdmap STORE or --city NAME (the poses do not say their city)")
     known = {c for c in stores if c is not None}
     for city in sample_cities:
-        canonical = get_city(city, args.cities).name if city else None
-        if canonical and known and canonical not in known and None not in stores:
+        if city and known and city not in known and None not in stores:
             raise RasterOptionError(
-                f"the samples are in {canonical!r} but the SD map is for {', '.join(sorted(known))}; "
-                f"give the store of {canonical!r} (e.g. --city {canonical})"
+                f"the samples are in {city!r} but the SD map is for {', '.join(sorted(known))}; "
+                f"give the store of {city!r} (e.g. --city {city})"
             )
     return stores
 
