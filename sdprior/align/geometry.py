@@ -9,26 +9,11 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from ..hdmap.geometry import to_linestrings
+from ..hdmap.geometry import sample_polylines, to_linestrings  # noqa: F401  (sample_polylines re-exported)
 from ..hdmap.model import HDMap
 
 #: lane types left out of the alignment references (bike lanes lie outside the carriageway)
 NON_CARRIAGEWAY_TYPES = frozenset({"BIKE", "PEDESTRIAN"})
-
-
-def sample_polylines(lines: Sequence[np.ndarray], spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points every ``spacing_m`` metres along each polyline (ends included) and the index of their line."""
-    pts, owner = [], []
-    for i, geom in enumerate(to_linestrings(lines)):
-        length = geom.length
-        if length <= 0:
-            continue
-        count = max(int(math.ceil(length / spacing_m)) + 1, 2)
-        pts.append(shapely.get_coordinates(shapely.line_interpolate_point(geom, np.linspace(0.0, length, count))))
-        owner.append(np.full(count, i))
-    if not pts:
-        return np.empty((0, 2)), np.empty(0, dtype=int)
-    return np.concatenate(pts), np.concatenate(owner)
 
 
 class LineIndex:

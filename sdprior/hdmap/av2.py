@@ -44,7 +44,7 @@ import shapely
 import shapely.errors
 
 from ..errors import HDMapError
-from .geometry import Box, ccw_ring, clip_lines, clip_typed, outline_rings, resample_polyline, to_linestrings, union_polygons
+from .geometry import Box, ccw_ring, clip_lines, clip_typed, outline_rings, resample_polyline, sample_polylines, to_linestrings, union_polygons
 from .jsonio import load_json_object
 from .model import HDMap, geometry_bounds
 
@@ -168,9 +168,8 @@ def _length(line: np.ndarray) -> float:
 
 def _samples(line: np.ndarray) -> np.ndarray:
     """Points every :data:`SAMPLE_SPACING_M` along ``line`` (ends included), as shapely Points."""
-    geom = shapely.linestrings(line)
-    count = max(int(math.ceil(geom.length / SAMPLE_SPACING_M)) + 1, 2)
-    return shapely.line_interpolate_point(geom, np.linspace(0.0, geom.length, count))
+    points = sample_polylines([line], SAMPLE_SPACING_M)[0]
+    return shapely.points(points if len(points) else np.asarray(line, dtype=float)[:1, :2])  # zero length: its point
 
 
 def _unique_lines(lines: list[np.ndarray], tol_m: float, covered: float = 0.9) -> np.ndarray:

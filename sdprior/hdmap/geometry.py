@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -133,3 +135,18 @@ def resample_polyline(line: np.ndarray, count: int) -> np.ndarray:
         return np.repeat(line[:1], count, axis=0)
     target = np.linspace(0.0, s[-1], count)
     return np.column_stack([np.interp(target, s, line[:, 0]), np.interp(target, s, line[:, 1])])
+
+
+def sample_polylines(lines: Sequence[np.ndarray], spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points every ``spacing_m`` metres along each polyline (ends included) and the index of their line."""
+    pts, owner = [], []
+    for i, geom in enumerate(to_linestrings(lines)):
+        length = geom.length
+        if length <= 0:
+            continue
+        count = max(int(math.ceil(length / spacing_m)) + 1, 2)
+        pts.append(shapely.get_coordinates(shapely.line_interpolate_point(geom, np.linspace(0.0, length, count))))
+        owner.append(np.full(count, i))
+    if not pts:
+        return np.empty((0, 2)), np.empty(0, dtype=int)
+    return np.concatenate(pts), np.concatenate(owner)
