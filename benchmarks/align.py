@@ -55,13 +55,23 @@ def main() -> None:
                 report = align(sdmap, hdmap, fit=fit, reference=reference)
                 times.append(report.seconds)
             phase = report.stats.get("after", report.stats["before"])
-            cols = [f"{phase[k]['median_m']:5.2f} /{phase[k]['p90_m']:5.2f}" for k in ("lanes", "road_centre", "hd_to_sd")]
+            cols = [
+                f"{phase[k]['median_m']:5.2f} /{phase[k]['p90_m']:5.2f}" for k in ("lanes", "road_centre", "hd_to_sd")
+            ]
             t = report.transform
-            params = "" if fit == "none" else (
-                f"tx {t.tx:+.2f} ty {t.ty:+.2f} m, rot {t.rotation_deg:+.3f} deg, scale {t.scale:.4f}, "
-                f"{report.icp['iterations']} it"
+            params = (
+                ""
+                if fit == "none"
+                else (
+                    f"tx {t.tx:+.2f} ty {t.ty:+.2f} m, rot {t.rotation_deg:+.3f} deg, scale {t.scale:.4f}, "
+                    f"{report.icp['iterations']} it"
+                )
             )
-            print(f"{fit:<12}{reference:<13}" + "".join(f"{c:>13}" for c in cols) + f"   {params}  [{statistics.median(times):.2f} s]")
+            print(
+                f"{fit:<12}{reference:<13}"
+                + "".join(f"{c:>13}" for c in cols)
+                + f"   {params}  [{statistics.median(times):.2f} s]"
+            )
             if f"{fit}:{reference}" == args.show:
                 shown = report
     if shown is not None:

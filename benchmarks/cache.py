@@ -71,7 +71,9 @@ def main() -> None:
             copy_rates.append(args.reads / 10 / (time.perf_counter() - start))
         views, copies = statistics.median(read_rates), statistics.median(copy_rates)
         read = min(views, copies)
-        print(f"random access read: {views:10.0f} samples/s (copy=False views), {copies:10.0f} samples/s (default, copies)")
+        print(
+            f"random access read: {views:10.0f} samples/s (copy=False views), {copies:10.0f} samples/s (default, copies)"
+        )
         print(f"target read >= 20,000 samples/s -> {'PASS' if read >= 20000 else 'FAIL'}")
 
 

@@ -49,10 +49,18 @@ def build_tiled_pbf(out: Path, copies: int) -> tuple[int, int]:
         for k in range(copies):  # all nodes first, then all ways (sorted file, as OSM files are)
             row, col = divmod(k, side)
             for nid, lon, lat in nodes:
-                writer.add_node(osmium.osm.mutable.Node(id=k * node_step + nid, location=(lon + col * dlon, lat + row * dlat), version=1))
+                writer.add_node(
+                    osmium.osm.mutable.Node(
+                        id=k * node_step + nid, location=(lon + col * dlon, lat + row * dlat), version=1
+                    )
+                )
         for k in range(copies):
             for wid, refs, tags in ways:
-                writer.add_way(osmium.osm.mutable.Way(id=k * way_step + wid, nodes=[k * node_step + r for r in refs], tags=tags, version=1))
+                writer.add_way(
+                    osmium.osm.mutable.Way(
+                        id=k * way_step + wid, nodes=[k * node_step + r for r in refs], tags=tags, version=1
+                    )
+                )
     finally:
         writer.close()
     return len(nodes) * copies, len(ways) * copies
@@ -106,15 +114,22 @@ def main() -> None:
         results: dict[str, list[dict]] = {"bare": [], "extract boston-seaport": [], "extract tiled-boston": []}
         for _ in range(args.repeat):
             results["bare"].append(run(BARE, str(pbf)))
-            results["extract boston-seaport"].append(run(EXTRACT, str(pbf), "boston-seaport", str(tmp / "a.parquet"), str(REPO), ""))
-            results["extract tiled-boston"].append(run(EXTRACT, str(pbf), "tiled-boston", str(tmp / "b.parquet"), str(REPO), str(cities)))
+            results["extract boston-seaport"].append(
+                run(EXTRACT, str(pbf), "boston-seaport", str(tmp / "a.parquet"), str(REPO), "")
+            )
+            results["extract tiled-boston"].append(
+                run(EXTRACT, str(pbf), "tiled-boston", str(tmp / "b.parquet"), str(REPO), str(cities))
+            )
         bare = statistics.median(r["seconds"] for r in results["bare"])
         print(f"\n{'pass':26} {'median s':>9} {'ratio':>6} {'peak RSS MB':>12} {'ways':>8}")
         for name, runs in results.items():
             median = statistics.median(r["seconds"] for r in runs)
             rss = max(r["rss_mb"] for r in runs)
             print(f"{name:26} {median:9.3f} {median / bare:6.2f} {rss:12.1f} {runs[0]['ways']:8d}")
-        worst = max(statistics.median(r["seconds"] for r in runs) for name, runs in results.items() if name != "bare") / bare
+        worst = (
+            max(statistics.median(r["seconds"] for r in runs) for name, runs in results.items() if name != "bare")
+            / bare
+        )
         print(f"\ntarget extract/bare <= 2.0: worst ratio {worst:.2f} -> {'PASS' if worst <= 2.0 else 'FAIL'}")
 
 

@@ -52,8 +52,10 @@ def main() -> None:
     read_s = time.perf_counter() - start
     logged = AV2Log(LOG).poses
     lanes = sample_lane_poses(hdmap, spacing_m=2.0, seed=0)
-    print(f"AV2 log {LOG.name} ({hdmap.city}): map read in {read_s * 1000:.0f} ms; "
-          f"{sum(len(v) for v in hdmap.class_lines.values())} GT polylines")
+    print(
+        f"AV2 log {LOG.name} ({hdmap.city}): map read in {read_s * 1000:.0f} ms; "
+        f"{sum(len(v) for v in hdmap.class_lines.values())} GT polylines"
+    )
     print(f"{'poses':24} {'n':>6} {'semantic ms/sample':>19} {'+instances+directions':>22}")
     for name, poses in (("logged ego poses", logged), ("lane samples every 2 m", lanes)):
         plain = per_sample_ms(hdmap, poses, args.batch, args.repeat)

@@ -58,7 +58,9 @@ def make_batch(rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray
         pred[i] = np.roll(gt[i], (dy, dx), axis=(1, 2))
         for c in range(3):
             for _ in range(rng.integers(0, 4)):  # false-positive blobs
-                cv2.circle(pred[i, c], tuple(int(v) for v in rng.integers([0, 0], [W, H])), int(rng.integers(2, 6)), 1, -1)
+                cv2.circle(
+                    pred[i, c], tuple(int(v) for v in rng.integers([0, 0], [W, H])), int(rng.integers(2, 6)), 1, -1
+                )
             if rng.random() < 0.3:  # a missed stretch (splits the lines it crosses)
                 x0, y0 = int(rng.integers(0, W - 40)), int(rng.integers(0, H - 40))
                 pred[i, c, y0 : y0 + 40, x0 : x0 + int(rng.integers(10, 40))] = 0
@@ -106,7 +108,9 @@ def main() -> None:
         "ap": "vectorised AP, 3 thresholds (uint8 masks, confidence 1)",
         "ap_scores": "vectorised AP, 3 thresholds (float scores, mean-probability confidence)",
     }
-    print(f"{total} synthetic samples, 3 x {H} x {W} px (120 x 60 m at 0.3 m), batches of {args.batch}, seed {args.seed}")
+    print(
+        f"{total} synthetic samples, 3 x {H} x {W} px (120 x 60 m at 0.3 m), batches of {args.batch}, seed {args.seed}"
+    )
     rates = {}
     for name, label in labels.items():
         rates[name] = total / sum(times[name])
@@ -114,8 +118,10 @@ def main() -> None:
         print(f"  {label:72} {rates[name]:9.1f} samples/s overall, {median:9.1f} median per batch")
     print(f"  ratio IoU / AP (masks): {rates['iou'] / rates['ap']:.0f}x")
     r_iou, r_ap = iou.compute(), ap.compute()
-    print(f"  sanity: mIoU {100 * r_iou.miou:.2f}, mAP {100 * r_ap.map:.2f} (masks), {100 * ap_scores.compute().map:.2f} (scores); "
-          f"GT instances per sample {r_ap.n_gt.sum() / total:.1f}, predicted {r_ap.n_pred.sum() / total:.1f}")
+    print(
+        f"  sanity: mIoU {100 * r_iou.miou:.2f}, mAP {100 * r_ap.map:.2f} (masks), {100 * ap_scores.compute().map:.2f} (scores); "
+        f"GT instances per sample {r_ap.n_gt.sum() / total:.1f}, predicted {r_ap.n_pred.sum() / total:.1f}"
+    )
 
 
 if __name__ == "__main__":

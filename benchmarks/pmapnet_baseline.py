@@ -15,7 +15,7 @@ which makes a speed comparison against it conservative). Both give the same rast
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import cv2
 import numpy as np
@@ -69,7 +69,9 @@ def pmapnet_rasterize(
     resample: str = "loop",
 ) -> np.ndarray:
     """(N, 1, H, W) uint8 0/1 rasters of ``poses`` (N, 3), one :func:`pmapnet_patch_raster` per pose."""
-    rasters = [pmapnet_patch_raster(lines, pose, range_m, resolution, thickness, resample) for pose in np.atleast_2d(poses)]
+    rasters = [
+        pmapnet_patch_raster(lines, pose, range_m, resolution, thickness, resample) for pose in np.atleast_2d(poses)
+    ]
     return np.stack(rasters)[:, None]
 
 

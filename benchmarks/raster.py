@@ -104,17 +104,21 @@ def main(argv: list[str] | None = None) -> int:
     start = time.process_time()
     sd_lineset(boston)
     build_ms = 1e3 * (time.process_time() - start)
-    print(f"Boston Seaport: {len(boston.lines)} lines, {len(sd_lineset(boston))} indexed pieces "
-          f"(index built once in {build_ms:.1f} ms); {len(poses)} poses on the roads, seed {args.seed}; "
-          f"single thread (cv2 threads = {cv2.getNumThreads()})")
+    print(
+        f"Boston Seaport: {len(boston.lines)} lines, {len(sd_lineset(boston))} indexed pieces "
+        f"(index built once in {build_ms:.1f} ms); {len(poses)} poses on the roads, seed {args.seed}; "
+        f"single thread (cv2 threads = {cv2.getNumThreads()})"
+    )
     print()
     print("P-MapNet path: 'as published' resamples with a per-point Python loop (line.interpolate), 'vectorised'")
     print("uses shapely 2's line_interpolate_point (same raster, faster). Times: median ms per sample, CPU time")
     print("of this process (time.process_time), so other load on the machine does not inflate them.")
     print(f"Reference: P-MapNet's own code took {REFERENCE_MS} ms/sample for Boston 120x60 m @0.3 (REFERENCE.md §6).")
     print()
-    header = (f"{'patch':<16}{'published':>11}{'vectorised':>12}{'sdprior':>10}{'speed-up':>10}{'vs vect.':>10}"
-              f"{'ours->base':>12}{'base->ours':>12}")
+    header = (
+        f"{'patch':<16}{'published':>11}{'vectorised':>12}{'sdprior':>10}{'speed-up':>10}{'vs vect.':>10}"
+        f"{'ours->base':>12}{'base->ours':>12}"
+    )
     print(header)
     print("-" * len(header))
     failures = []
@@ -127,8 +131,10 @@ def main(argv: list[str] | None = None) -> int:
         fwd, back = agreement_within_1px(ours, base_rasters)
         ratio = base_ms / ours_ms
         label = f"{range_m[0]}x{range_m[1]} m @{resolution}"
-        print(f"{label:<16}{base_ms:>11.3f}{vect_ms:>12.3f}{ours_ms:>10.4f}{ratio:>9.1f}x{vect_ms / ours_ms:>9.1f}x"
-              f"{fwd:>12.4f}{back:>12.4f}")
+        print(
+            f"{label:<16}{base_ms:>11.3f}{vect_ms:>12.3f}{ours_ms:>10.4f}{ratio:>9.1f}x{vect_ms / ours_ms:>9.1f}x"
+            f"{fwd:>12.4f}{back:>12.4f}"
+        )
         if (range_m, resolution) == MAIN_CONFIG:
             main_ratio, main_ours_ms = ratio, ours_ms
             if ratio < TARGET_RATIO:
@@ -148,11 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     scale = big_ms / boston_ms
     few = poses[:20]
     base_boston_ms, _ = time_baseline(geoms, few, range_m, resolution, "vectorised")
-    base_big_ms, _ = time_baseline(list(shapely.linestrings(line) for line in big.lines), few, range_m, resolution, "vectorised")
+    base_big_ms, _ = time_baseline(
+        list(shapely.linestrings(line) for line in big.lines), few, range_m, resolution, "vectorised"
+    )
     print(f"Scale, 120x60 m @0.3: 5x5 tiled Boston ({len(big.lines)} lines, index built in {big_build_ms:.0f} ms)")
     print(f"  sdprior                {boston_ms:.4f} ms/sample on Boston, {big_ms:.4f} on the 25x city: {scale:.2f}x")
-    print(f"  P-MapNet (vectorised)  {base_boston_ms:.2f} ms/sample on Boston, {base_big_ms:.2f} on the 25x city: "
-          f"{base_big_ms / base_boston_ms:.1f}x  (first {len(few)} poses)")
+    print(
+        f"  P-MapNet (vectorised)  {base_boston_ms:.2f} ms/sample on Boston, {base_big_ms:.2f} on the 25x city: "
+        f"{base_big_ms / base_boston_ms:.1f}x  (first {len(few)} poses)"
+    )
     if scale > TARGET_SCALE:
         failures.append(f"25x city costs {scale:.2f}x > {TARGET_SCALE}x")
     print()
@@ -162,9 +172,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {channels:<10}{time_ours(boston, poses, range_m, resolution, args.repeats, channels):.4f}")
     print()
 
-    print(f"{verdict(main_ratio >= TARGET_RATIO)}: speed-up over the published path >= {TARGET_RATIO:g}x at 120x60 m @0.3"
-          f" ({main_ratio:.0f}x)")
-    print(f"{verdict(not any('agreement' in f for f in failures))}: agreement within 1 px >= {TARGET_AGREEMENT} both ways, all patches")
+    print(
+        f"{verdict(main_ratio >= TARGET_RATIO)}: speed-up over the published path >= {TARGET_RATIO:g}x at 120x60 m @0.3"
+        f" ({main_ratio:.0f}x)"
+    )
+    print(
+        f"{verdict(not any('agreement' in f for f in failures))}: agreement within 1 px >= {TARGET_AGREEMENT} both ways, all patches"
+    )
     print(f"{verdict(scale <= TARGET_SCALE)}: 25x city per-sample time <= {TARGET_SCALE}x Boston's ({scale:.2f}x)")
     for failure in failures:
         print(f"  missed: {failure}")

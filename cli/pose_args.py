@@ -31,19 +31,31 @@ def add_pose_arguments(parser: argparse.ArgumentParser, required: bool = True) -
     )
     source = group.add_mutually_exclusive_group(required=required)
     source.add_argument(
-        "--pose", action="append", metavar="X,Y,YAW",
+        "--pose",
+        action="append",
+        metavar="X,Y,YAW",
         help="one pose (repeatable); write --pose=-5,3,90 when X is negative",
     )
-    source.add_argument("--poses", metavar="FILE", help="pose file: .csv (x,y,yaw_deg[,city][,sample_id]) or .npy (N x 3)")
-    source.add_argument("--dataroot", metavar="DIR", help="nuScenes dataroot (LIDAR_TOP key-frame ego pose of each sample)")
+    source.add_argument(
+        "--poses", metavar="FILE", help="pose file: .csv (x,y,yaw_deg[,city][,sample_id]) or .npy (N x 3)"
+    )
+    source.add_argument(
+        "--dataroot", metavar="DIR", help="nuScenes dataroot (LIDAR_TOP key-frame ego pose of each sample)"
+    )
     source.add_argument("--av2-log", metavar="DIR", help="Argoverse 2 log directory (city_SE3_egovehicle.feather)")
     group.add_argument(
-        "--version", dest="nuscenes_version", metavar="V",
+        "--version",
+        dest="nuscenes_version",
+        metavar="V",
         help="nuScenes version under --dataroot, e.g. v1.0-trainval (default: the only one there)",
     )
     group.add_argument("--token", action="append", metavar="T", help="nuScenes sample token (repeatable)")
-    group.add_argument("--all-samples", action="store_true", help="every sample of the nuScenes version, in scene order")
-    group.add_argument("--timestamp", action="append", metavar="NS", help="Argoverse 2 pose timestamp in ns (repeatable)")
+    group.add_argument(
+        "--all-samples", action="store_true", help="every sample of the nuScenes version, in scene order"
+    )
+    group.add_argument(
+        "--timestamp", action="append", metavar="NS", help="Argoverse 2 pose timestamp in ns (repeatable)"
+    )
     group.add_argument("--all-timestamps", action="store_true", help="every pose of the Argoverse 2 log")
     return group
 
@@ -71,7 +83,9 @@ def poses_from_args(args: argparse.Namespace) -> PoseSet | None:
     return _av2_poses(args)
 
 
-def _check_companions(args: argparse.Namespace, owner: str | None, options: tuple[tuple[str, str], ...], flag: str) -> None:
+def _check_companions(
+    args: argparse.Namespace, owner: str | None, options: tuple[tuple[str, str], ...], flag: str
+) -> None:
     if owner:
         return
     for name, option in options:

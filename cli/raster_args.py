@@ -13,6 +13,7 @@ if TYPE_CHECKING:
     from sdprior.poses.poseset import PoseSet
 from sdprior.settings import DEFAULT_RANGE_M, DEFAULT_RESOLUTION_M, DEFAULT_THICKNESS_PX
 
+
 class RasterOptionError(SdpriorError):
     """Malformed --range/--res/--thickness option."""
 
@@ -33,26 +34,60 @@ def add_patch_arguments(parser: argparse.ArgumentParser) -> None:
     """--range, --res, --thickness / --thickness-m."""
     group = parser.add_argument_group("patch")
     default_range = f"{DEFAULT_RANGE_M[0]:g}x{DEFAULT_RANGE_M[1]:g}"
-    group.add_argument("--range", dest="range_m", type=parse_range, default=DEFAULT_RANGE_M, metavar="XxY",
-                       help=f"patch length forward x width sideways, metres (default {default_range}; paper: 60x30, 120x60, 240x60)")
-    group.add_argument("--res", dest="resolution", type=float, default=DEFAULT_RESOLUTION_M, metavar="M",
-                       help=f"metres per pixel (default {DEFAULT_RESOLUTION_M})")
+    group.add_argument(
+        "--range",
+        dest="range_m",
+        type=parse_range,
+        default=DEFAULT_RANGE_M,
+        metavar="XxY",
+        help=f"patch length forward x width sideways, metres (default {default_range}; paper: 60x30, 120x60, 240x60)",
+    )
+    group.add_argument(
+        "--res",
+        dest="resolution",
+        type=float,
+        default=DEFAULT_RESOLUTION_M,
+        metavar="M",
+        help=f"metres per pixel (default {DEFAULT_RESOLUTION_M})",
+    )
     thickness = group.add_mutually_exclusive_group()
-    thickness.add_argument("--thickness", dest="thickness_px", type=int, default=DEFAULT_THICKNESS_PX, metavar="PX",
-                           help=f"line thickness in pixels (default {DEFAULT_THICKNESS_PX}, P-MapNet's)")
+    thickness.add_argument(
+        "--thickness",
+        dest="thickness_px",
+        type=int,
+        default=DEFAULT_THICKNESS_PX,
+        metavar="PX",
+        help=f"line thickness in pixels (default {DEFAULT_THICKNESS_PX}, P-MapNet's)",
+    )
     thickness.add_argument("--thickness-m", type=float, metavar="M", help="line thickness in metres")
 
 
 def add_sd_raster_arguments(parser: argparse.ArgumentParser) -> None:
     """--channels and the misalignment augmentation options."""
     group = parser.add_argument_group("SD prior")
-    group.add_argument("--channels", choices=CHANNEL_MODES, default="skeleton",
-                       help="skeleton (1 plane), category (road/link/special/service), direction (angle classes), "
-                            "distance (float32 metres to the nearest line)")
-    group.add_argument("--noise-xy", dest="noise_xy_m", type=float, default=0.0, metavar="M",
-                       help="std of simulated GPS/OSM position misalignment, metres (default 0)")
-    group.add_argument("--noise-yaw", dest="noise_yaw_deg", type=float, default=0.0, metavar="DEG",
-                       help="std of simulated heading misalignment, degrees (default 0)")
+    group.add_argument(
+        "--channels",
+        choices=CHANNEL_MODES,
+        default="skeleton",
+        help="skeleton (1 plane), category (road/link/special/service), direction (angle classes), "
+        "distance (float32 metres to the nearest line)",
+    )
+    group.add_argument(
+        "--noise-xy",
+        dest="noise_xy_m",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="std of simulated GPS/OSM position misalignment, metres (default 0)",
+    )
+    group.add_argument(
+        "--noise-yaw",
+        dest="noise_yaw_deg",
+        type=float,
+        default=0.0,
+        metavar="DEG",
+        help="std of simulated heading misalignment, degrees (default 0)",
+    )
     group.add_argument("--seed", type=int, default=0, help="seed of the misalignment noise (default 0)")
 
 
@@ -60,10 +95,18 @@ def add_sdmap_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
     """--sdmap STORE (repeatable when ``multiple``) or --city NAME (its default store), --cities FILE."""
     group = parser.add_argument_group("SD map")
     source = group.add_mutually_exclusive_group()
-    source.add_argument("--sdmap", action="append" if multiple else "store", metavar="STORE",
-                        help="SD-map store from 'sdprior extract'" + (" (repeatable: one per city)" if multiple else ""))
-    source.add_argument("--city", action="append" if multiple else "store", metavar="NAME",
-                        help="use the city's default store (boston-seaport: built from the embedded data on first use)")
+    source.add_argument(
+        "--sdmap",
+        action="append" if multiple else "store",
+        metavar="STORE",
+        help="SD-map store from 'sdprior extract'" + (" (repeatable: one per city)" if multiple else ""),
+    )
+    source.add_argument(
+        "--city",
+        action="append" if multiple else "store",
+        metavar="NAME",
+        help="use the city's default store (boston-seaport: built from the embedded data on first use)",
+    )
     group.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
 
 
@@ -80,7 +123,7 @@ def check_outputs(npy: list[str | None] = (), png: list[str | None] = ()) -> Non
             check_writable(path)
 
 
-def canonical_cities(poses: "PoseSet", cities_file: str | None = None) -> "PoseSet":
+def canonical_cities(poses: PoseSet, cities_file: str | None = None) -> PoseSet:
     """Replace each row's city by its registry name (aliases such as ``boston`` or ``pit`` resolved,
     empty cells -> ``None``), so that every later lookup compares like with like."""
     from sdprior.cities import load_registry
@@ -128,7 +171,7 @@ def stores_from_args(args: argparse.Namespace, sample_cities: list[str]) -> dict
     return stores
 
 
-def rows_by_store(stores: dict[str | None, Path], cities: list[str | None]) -> dict[Path, "np.ndarray"]:
+def rows_by_store(stores: dict[str | None, Path], cities: list[str | None]) -> dict[Path, np.ndarray]:
     """Row indices of the samples each store serves: the store of the sample's city, else the single
     store given (samples without a city). :func:`stores_from_args` has checked the cities match."""
     import numpy as np

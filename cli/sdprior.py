@@ -11,7 +11,7 @@ import importlib
 import pkgutil
 import sys
 import warnings
-from typing import Sequence
+from collections.abc import Sequence
 
 from sdprior import __version__
 from sdprior.errors import SdpriorError
@@ -57,8 +57,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:
         return 0
     except MemoryError:
-        print("sdprior: error: not enough memory for this job; use fewer poses per call, a smaller --range "
-              "or a coarser --res (or build a cache, which works in chunks)", file=sys.stderr)
+        print(
+            "sdprior: error: not enough memory for this job; use fewer poses per call, a smaller --range "
+            "or a coarser --res (or build a cache, which works in chunks)",
+            file=sys.stderr,
+        )
         return 2
     except (FileNotFoundError, PermissionError, IsADirectoryError) as exc:
         print(f"sdprior: error: {exc.strerror or exc}: {exc.filename}", file=sys.stderr)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from ._lazy import lazy_exports
 
-
 __version__ = "0.1.0"
 
 # public name -> module that defines it

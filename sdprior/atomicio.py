@@ -10,8 +10,9 @@ import contextlib
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -64,11 +65,10 @@ def write_json_atomic(target: str | Path, obj: Any) -> None:
 
 def save_npy_atomic(target: str | Path, array: np.ndarray) -> None:
     """Save ``array`` in ``.npy`` format to ``target`` atomically (loadable with ``mmap_mode``)."""
-    with atomic_path(target, suffix=".npy") as tmp:
-        with open(tmp, "wb") as fh:
-            np.save(fh, np.ascontiguousarray(array), allow_pickle=False)
-            fh.flush()
-            os.fsync(fh.fileno())
+    with atomic_path(target, suffix=".npy") as tmp, open(tmp, "wb") as fh:
+        np.save(fh, np.ascontiguousarray(array), allow_pickle=False)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def check_writable(target: str | Path) -> None:

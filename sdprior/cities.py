@@ -20,9 +20,10 @@ import difflib
 import json
 import math
 import sys
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 import pyproj
@@ -67,8 +68,15 @@ class City:
         """WGS84 longitude/latitude (degrees) -> city-frame x east, y north (metres)."""
         lon = np.asarray(lon, dtype=float)
         lat = np.asarray(lat, dtype=float)
-        if np.any(~np.isfinite(lon)) or np.any(~np.isfinite(lat)) or np.any(np.abs(lat) > 90) or np.any(np.abs(lon) > 180):
-            raise FrameError(f"coordinates out of range for city {self.name!r}: longitude must be in [-180, 180], latitude in [-90, 90]")
+        if (
+            np.any(~np.isfinite(lon))
+            or np.any(~np.isfinite(lat))
+            or np.any(np.abs(lat) > 90)
+            or np.any(np.abs(lon) > 180)
+        ):
+            raise FrameError(
+                f"coordinates out of range for city {self.name!r}: longitude must be in [-180, 180], latitude in [-90, 90]"
+            )
         x, y = transformer_to_city(self.proj_string(frame)).transform(lon, lat)
         return np.asarray(x), np.asarray(y)
 
@@ -156,7 +164,9 @@ class CityRegistry:
             taken = self._names()
             for key in (city.name, *city.aliases):
                 if key.lower() in taken:
-                    raise CityError(f"city {city.name!r}: name or alias {key!r} is already used by {taken[key.lower()].name!r}")
+                    raise CityError(
+                        f"city {city.name!r}: name or alias {key!r} is already used by {taken[key.lower()].name!r}"
+                    )
             self.cities.append(city)
 
 
@@ -189,10 +199,14 @@ def read_cities_file(path: str | Path) -> list[City]:
         else:
             raise CityError(f"cities file {path.name}: unknown extension (use .toml or .json)")
     except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CityError(f"cities file {path.name} is not valid {path.suffix[1:].upper()}: {str(exc).splitlines()[0]}") from None
+        raise CityError(
+            f"cities file {path.name} is not valid {path.suffix[1:].upper()}: {str(exc).splitlines()[0]}"
+        ) from None
     entries = data.get("city", data.get("cities")) if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
-        raise CityError(f"cities file {path.name}: expected a list of cities ('[[city]]' tables in TOML, a list or {{\"cities\": [...]}} in JSON)")
+        raise CityError(
+            f"cities file {path.name}: expected a list of cities ('[[city]]' tables in TOML, a list or {{\"cities\": [...]}} in JSON)"
+        )
     return [_parse_city(entry, f"{path.name}: city #{i + 1}") for i, entry in enumerate(entries)]
 
 
@@ -204,7 +218,9 @@ def _parse_city(entry: Any, where: str) -> City:
         raise CityError(f"{where}: expected a table of fields")
     unknown = set(entry) - _CITY_KEYS
     if unknown:
-        raise CityError(f"{where}: unknown field(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(_CITY_KEYS))}")
+        raise CityError(
+            f"{where}: unknown field(s) {', '.join(sorted(unknown))}; allowed: {', '.join(sorted(_CITY_KEYS))}"
+        )
     name = entry.get("name")
     if not isinstance(name, str) or not name.strip():
         raise CityError(f"{where}: 'name' must be a non-empty string")
@@ -214,7 +230,9 @@ def _parse_city(entry: Any, where: str) -> City:
         raise CityError(f"{where}: 'origin' must be [latitude, longitude] in degrees")
     lat, lon = float(origin[0]), float(origin[1])
     if not (-90 <= lat <= 90 and -180 <= lon <= 180):
-        raise CityError(f"{where}: origin {lat}, {lon} is out of range (latitude in [-90, 90], longitude in [-180, 180])")
+        raise CityError(
+            f"{where}: origin {lat}, {lon} is out of range (latitude in [-90, 90], longitude in [-180, 180])"
+        )
     extent = entry.get("extent")
     if extent is not None:
         if not (isinstance(extent, list) and len(extent) == 2 and all(_is_number(v) and v > 0 for v in extent)):

@@ -56,9 +56,23 @@ class ShapeMismatchError(SdpriorError):
     """Arrays that must agree in shape do not (e.g. prediction vs ground truth)."""
 
 
-class RasterConfigError(SdpriorError, ValueError):
-    """Invalid raster configuration (range, resolution, thickness, channel mode...)."""
+class ConfigError(SdpriorError, ValueError):
+    """A bad argument value (range, resolution, thickness, channel mode, bands, thresholds, noise...).
+
+    The message names the library parameter (``range_m``, ``resolution``...); the command-line tools
+    map parameter names to their flags (see ``cli/``).
+    """
 
 
-class MetricConfigError(SdpriorError, ValueError):
-    """Invalid metric configuration (range, resolution, bands, thresholds, step...)."""
+# TEMPORARY aliases while the tree moves to ConfigError (removed before release)
+RasterConfigError = ConfigError
+MetricConfigError = ConfigError
+
+
+def first_line(message: object) -> str:
+    """The first non-empty line of ``str(message)`` (an exception or a text), or its class name if empty."""
+    text = str(message)
+    for line in text.splitlines():
+        if line.strip():
+            return line.strip()
+    return type(message).__name__ if isinstance(message, BaseException) else ""

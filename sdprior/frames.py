@@ -39,10 +39,7 @@ def frame_proj_string(frame: str, lat0: float, lon0: float, utm_zone: int | None
     if frame == "topocentric":
         return f"+proj=ortho +lat_0={lat0!r} +lon_0={lon0!r} +x_0=0 +y_0=0 +ellps=WGS84 +units=m +no_defs"
     if frame == "devkit-spherical":
-        return (
-            f"+proj=aeqd +lat_0={lat0!r} +lon_0={lon0!r} +x_0=0 +y_0=0 "
-            f"+R={SPHERE_RADIUS_M!r} +units=m +no_defs"
-        )
+        return f"+proj=aeqd +lat_0={lat0!r} +lon_0={lon0!r} +x_0=0 +y_0=0 +R={SPHERE_RADIUS_M!r} +units=m +no_defs"
     if frame == "mercator-scaled":
         k = math.cos(math.radians(lat0))
         northing = SPHERE_RADIUS_M * math.log(math.tan(math.pi / 4 + math.radians(lat0) / 2))

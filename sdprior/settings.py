@@ -22,6 +22,16 @@ DEFAULT_RANGE_M = (120.0, 60.0)
 DEFAULT_RESOLUTION_M = 0.3
 DEFAULT_THICKNESS_PX = 5
 
+#: SD-prior channel modes of ``sdprior.rasterize`` (see its docstring) and the default one
+CHANNEL_MODES = ("skeleton", "category", "direction", "distance")
+DEFAULT_CHANNELS = "skeleton"
+
+#: heading classes of the ``direction`` SD mode and of the HD direction targets (HDMapNet: 36 x 10°)
+N_DIRECTION_CLASSES = 36
+
+#: truncation distance (metres) of the ``distance`` SD mode
+DEFAULT_MAX_DISTANCE_M = 10.0
+
 
 def data_dir() -> Path:
     """Directory of sdprior's default stores (not created here)."""
@@ -36,6 +46,3 @@ def data_dir() -> Path:
 def default_store_path(city: str) -> Path:
     """Default SD-map store of a city: ``<data_dir>/sdmaps/<city>.parquet``."""
     return data_dir() / "sdmaps" / f"{city}.parquet"
-
-#: SD-prior channel modes of ``sdprior.rasterize`` (see its docstring)
-CHANNEL_MODES = ("skeleton", "category", "direction", "distance")

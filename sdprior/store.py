@@ -11,10 +11,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import geopandas as gpd
 import numpy as np
@@ -85,7 +86,7 @@ class SDMap:
         city: str = "custom",
         crs: Any = None,
         clip_bounds: tuple[float, float, float, float] | None = None,
-    ) -> "SDMap":
+    ) -> SDMap:
         """Build an in-memory SD map from city-frame coordinate arrays (for tests and hand-made maps)."""
         geoms = [shapely.linestrings(np.asarray(line, dtype=float)) for line in lines]
         cats = list(categories) if categories is not None else ["road"] * len(geoms)

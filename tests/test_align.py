@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 import pytest
 import shapely
+from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -17,8 +18,6 @@ from sdprior.align.stats import HISTOGRAM_EDGES_M, distance_stats, grid_stats, h
 from sdprior.errors import EmptyResultError, SdpriorError
 from sdprior.hdmap import HDMap, load_hdmap
 from sdprior.store import SDMap, load_sdmap
-
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
 
 
 @pytest.fixture(scope="module")
@@ -189,7 +188,18 @@ def test_errors(av2_hd):
 def test_pit_report_and_corrected_store(av2_hd, pit_sdmap, tmp_path):
     report = align(pit_sdmap, av2_hd, fit="rigid", reference="road_centre")
     data = report.to_dict()
-    assert set(data) >= {"fit", "reference", "transform", "icp", "stats", "histogram", "grid", "settings", "hdmap", "sdmap"}
+    assert set(data) >= {
+        "fit",
+        "reference",
+        "transform",
+        "icp",
+        "stats",
+        "histogram",
+        "grid",
+        "settings",
+        "hdmap",
+        "sdmap",
+    }
     assert set(data["stats"]) == {"before", "after"}
     assert sum(data["histogram"]["before"]) == data["stats"]["before"]["road_centre"]["count"]
     assert "median" in report.format_text()

@@ -5,11 +5,10 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
 
 from cli.sdprior import main
 from sdprior.store import load_sdmap
-
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +30,19 @@ def test_json_report_keys_and_pit_figures(pit_store, capsys):
     code, out, err = _run(capsys, "--sdmap", pit_store, "--hdmap", AV2_LOG, "--fit", "rigid", "--json")
     assert code == 0, err
     report = json.loads(out)
-    assert set(report) == {"fit", "reference", "transform", "icp", "stats", "histogram", "grid", "settings", "hdmap", "sdmap", "seconds"}
+    assert set(report) == {
+        "fit",
+        "reference",
+        "transform",
+        "icp",
+        "stats",
+        "histogram",
+        "grid",
+        "settings",
+        "hdmap",
+        "sdmap",
+        "seconds",
+    }
     assert set(report["transform"]) == {"tx_m", "ty_m", "rotation_deg", "scale", "pivot", "matrix"}
     assert set(report["icp"]) == {"iterations", "converged", "inliers", "last_step_m"}
     for phase in ("before", "after"):
@@ -52,8 +63,19 @@ def test_json_report_keys_and_pit_figures(pit_store, capsys):
 def test_apply_and_png(pit_store, tmp_path, capsys):
     out, png = tmp_path / "aligned.parquet", tmp_path / "align.png"
     code, text, err = _run(
-        capsys, "--sdmap", pit_store, "--hdmap", AV2_LOG, "--fit", "translation", "--reference", "road_centre",
-        "--apply", out, "--png", png,
+        capsys,
+        "--sdmap",
+        pit_store,
+        "--hdmap",
+        AV2_LOG,
+        "--fit",
+        "translation",
+        "--reference",
+        "road_centre",
+        "--apply",
+        out,
+        "--png",
+        png,
     )
     assert code == 0, err
     assert "median" in text and "tx" in text and f"wrote corrected store: {out}" in text
@@ -79,7 +101,9 @@ def test_option_errors(pit_store, tmp_path, capsys, extra, message):
 def test_input_errors(pit_store, tmp_path, capsys):
     code, _, err = _run(capsys, "--sdmap", pit_store, "--hdmap", tmp_path / "missing.json")
     assert code == 2 and "HD map not found" in err
-    code, _, err = _run(capsys, "--sdmap", pit_store, "--hdmap", NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json")
+    code, _, err = _run(
+        capsys, "--sdmap", pit_store, "--hdmap", NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
+    )
     assert code == 2 and "'PIT' but the HD map is of 'boston-seaport'" in err
     code, _, err = _run(capsys, "--sdmap", tmp_path / "none.parquet", "--hdmap", AV2_LOG)
     assert code == 2 and "store not found" in err

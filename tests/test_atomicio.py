@@ -15,10 +15,9 @@ from sdprior.errors import OutputError
 def test_failure_leaves_the_old_file_and_no_temporary(tmp_path):
     target = tmp_path / "out.bin"
     target.write_bytes(b"old")
-    with pytest.raises(RuntimeError):
-        with atomic_path(target) as tmp:
-            tmp.write_bytes(b"half")
-            raise RuntimeError("job died")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_bytes(b"half")
+        raise RuntimeError("job died")
     assert target.read_bytes() == b"old" and os.listdir(tmp_path) == ["out.bin"]
 
 

@@ -10,15 +10,13 @@ import time
 
 import numpy as np
 import pytest
+from conftest import NUSCENES_ROOT, REPO
 
+from cli.sdprior import main
 from sdprior.cache import CacheConfig, CacheDataset, build_cache, verify_cache
 from sdprior.errors import CacheError
 from sdprior.poses.nuscenes import NuScenesPoses
 from sdprior.raster.sd import rasterize
-
-from conftest import NUSCENES_ROOT, REPO
-
-from cli.sdprior import main
 
 
 @pytest.fixture(scope="module")
@@ -54,12 +52,16 @@ def test_rebuild_with_same_config_reuses_everything(tmp_path, samples, boston_st
 def test_another_configuration_is_never_silently_reused(tmp_path, samples, boston_store):
     build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32), progress=False)
     with pytest.raises(CacheError, match="another configuration.*config"):
-        build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32, resolution=0.15), progress=False)
+        build_cache(
+            tmp_path / "c", samples, stores(boston_store), CacheConfig(chunk_size=32, resolution=0.15), progress=False
+        )
 
 
 def test_shards_build_one_cache_together(tmp_path, samples, boston_store):
     for i in range(3):
-        build_cache(tmp_path / "sharded", samples, stores(boston_store), CacheConfig(chunk_size=8), shard=(i, 3), progress=False)
+        build_cache(
+            tmp_path / "sharded", samples, stores(boston_store), CacheConfig(chunk_size=8), shard=(i, 3), progress=False
+        )
         if i == 0:
             with pytest.raises(CacheError, match="incomplete"):
                 CacheDataset(tmp_path / "sharded")
@@ -79,8 +81,24 @@ def test_two_workers_give_the_same_cache(tmp_path, samples, boston_store):
 def test_resume_after_a_killed_build(tmp_path, boston_store):
     """Kill the CLI mid-build, rerun the same command: it finishes, and the cache equals a clean one."""
     out = tmp_path / "killed"
-    command = [sys.executable, "-m", "cli.sdprior", "cache", "--sdmap", str(boston_store), "--dataroot", str(NUSCENES_ROOT),
-               "--out", str(out), "--chunk-size", "1", "--res", "0.15", "--range", "120x60"]
+    command = [
+        sys.executable,
+        "-m",
+        "cli.sdprior",
+        "cache",
+        "--sdmap",
+        str(boston_store),
+        "--dataroot",
+        str(NUSCENES_ROOT),
+        "--out",
+        str(out),
+        "--chunk-size",
+        "1",
+        "--res",
+        "0.15",
+        "--range",
+        "120x60",
+    ]
     proc = subprocess.Popen(command, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and len(list((out / "chunks").glob("*.json"))) < 3:
@@ -118,9 +136,9 @@ def test_verify_finds_corrupt_and_missing_chunks(tmp_path, samples, boston_store
 
 
 def test_store_of_another_city_is_refused(tmp_path, samples, capsys):
-    from sdprior.osm.extract import extract
-
     from conftest import AV2_SD
+
+    from sdprior.osm.extract import extract
 
     pit = tmp_path / "pit.parquet"
     extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
@@ -151,10 +169,10 @@ def test_av2_root_uses_lidar_sweeps_and_each_logs_own_map(tmp_path, capsys):
     """A split root with one log that has sensors/lidar/: one sample per sweep, GT from the log's map."""
     import shutil
 
+    from conftest import AV2_LOG, AV2_SD
+
     from sdprior.osm.extract import extract
     from sdprior.poses.av2 import AV2Log
-
-    from conftest import AV2_LOG, AV2_SD
 
     root = tmp_path / "av2" / "val"
     log_dir = root / AV2_LOG.name
@@ -166,7 +184,10 @@ def test_av2_root_uses_lidar_sweeps_and_each_logs_own_map(tmp_path, capsys):
     pit = tmp_path / "pit.parquet"
     extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
     out = tmp_path / "cache"
-    assert main(["cache", "--sdmap", str(pit), "--av2-root", str(tmp_path / "av2"), "--hdmap", "auto", "--out", str(out)]) == 0
+    assert (
+        main(["cache", "--sdmap", str(pit), "--av2-root", str(tmp_path / "av2"), "--hdmap", "auto", "--out", str(out)])
+        == 0
+    )
     ds = CacheDataset(out)
     assert len(ds) == len(stamps) and ds[0]["gt"].shape == (3, 200, 400) and ds[0]["gt"].any()
     assert ds[3]["sample_id"] == f"{AV2_LOG.name}_{stamps[3]}" and ds[3]["city"] == "PIT"
@@ -177,8 +198,24 @@ def test_nuscenes_cache_with_ground_truth(tmp_path, samples, boston_store):
     from sdprior.raster.hd import rasterize_hdmap
 
     out = tmp_path / "c"
-    assert main(["cache", "--sdmap", str(boston_store), "--dataroot", str(NUSCENES_ROOT), "--hdmap", "auto",
-                 "--out", str(out), "--chunk-size", "32"]) == 0
+    assert (
+        main(
+            [
+                "cache",
+                "--sdmap",
+                str(boston_store),
+                "--dataroot",
+                str(NUSCENES_ROOT),
+                "--hdmap",
+                "auto",
+                "--out",
+                str(out),
+                "--chunk-size",
+                "32",
+            ]
+        )
+        == 0
+    )
     ds = CacheDataset(out)
     assert set(ds.arrays) == {"sd", "gt"}
     expected = rasterize_hdmap(load_hdmap(NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"), samples.poses)
@@ -189,16 +226,34 @@ def test_nuscenes_cache_with_ground_truth(tmp_path, samples, boston_store):
 
 
 def test_lane_poses_turn_one_av2_log_into_many_patches(tmp_path, capsys):
+    from conftest import AV2_LOG, AV2_SD
+
     from sdprior.hdmap import load_hdmap, sample_lane_poses
     from sdprior.osm.extract import extract
-
-    from conftest import AV2_LOG, AV2_SD
 
     pit = tmp_path / "pit.parquet"
     extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
     out = tmp_path / "lanes"
-    assert main(["cache", "--sdmap", str(pit), "--lane-poses", "10", "--hdmap", str(AV2_LOG), "--out", str(out),
-                 "--range", "60x30", "--res", "0.15"]) == 0
+    assert (
+        main(
+            [
+                "cache",
+                "--sdmap",
+                str(pit),
+                "--lane-poses",
+                "10",
+                "--hdmap",
+                str(AV2_LOG),
+                "--out",
+                str(out),
+                "--range",
+                "60x30",
+                "--res",
+                "0.15",
+            ]
+        )
+        == 0
+    )
     expected = sample_lane_poses(load_hdmap(AV2_LOG), spacing_m=10, seed=0)
     ds = CacheDataset(out)
     assert len(ds) == len(expected) > 300 and np.allclose(ds.poses, expected)

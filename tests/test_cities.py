@@ -39,7 +39,9 @@ def test_builtin_cities_present():
     assert {"ATX", "DTW", "MIA", "PAO", "PIT", "WDC"} <= names
 
 
-@pytest.mark.parametrize("alias,name", [("PIT", "PIT"), ("pittsburgh", "PIT"), ("pit", "PIT"), ("Boston", "boston-seaport")])
+@pytest.mark.parametrize(
+    "alias,name", [("PIT", "PIT"), ("pittsburgh", "PIT"), ("pit", "PIT"), ("Boston", "boston-seaport")]
+)
 def test_aliases(alias, name):
     assert get_city(alias).name == name
 
@@ -68,7 +70,9 @@ def test_devkit_spherical_frame_matches_the_bearing_distance_formula():
     bearing, dist = np.arctan2(x, y), np.hypot(x, y)
     la1, lo1 = np.radians(city.origin_lat), np.radians(city.origin_lon)
     la2 = np.arcsin(np.sin(la1) * np.cos(dist / r) + np.cos(la1) * np.sin(dist / r) * np.cos(bearing))
-    lo2 = lo1 + np.arctan2(np.sin(bearing) * np.sin(dist / r) * np.cos(la1), np.cos(dist / r) - np.sin(la1) * np.sin(la2))
+    lo2 = lo1 + np.arctan2(
+        np.sin(bearing) * np.sin(dist / r) * np.cos(la1), np.cos(dist / r) - np.sin(la1) * np.sin(la2)
+    )
     assert np.allclose(lat, np.degrees(la2), atol=1e-10) and np.allclose(lon, np.degrees(lo2), atol=1e-10)
 
 
@@ -148,7 +152,7 @@ def test_user_cities_from_toml_and_json(tmp_path):
 @pytest.mark.parametrize(
     "body,message",
     [
-        ('[[city]]\norigin = [1, 2]\n', "'name'"),
+        ("[[city]]\norigin = [1, 2]\n", "'name'"),
         ('[[city]]\nname = "x"\norigin = [95, 2]\n', "out of range"),
         ('[[city]]\nname = "x"\norigin = [1]\n', "'origin'"),
         ('[[city]]\nname = "x"\norigin = [1, 2]\nextent = [-5, 3]\n', "'extent'"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
 
 from cli.sdprior import main
 from sdprior.hdmap import load_hdmap
@@ -11,8 +12,6 @@ from sdprior.poses.av2 import AV2Log
 from sdprior.poses.nuscenes import NuScenesPoses
 from sdprior.raster.hd import rasterize_hdmap
 from sdprior.raster.sd import rasterize
-
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
 
 TOKEN = "6d9867a65ad3f44a760dd7b0e3bd9c6d"  # first sample of scene-sdprior-0001 (synthetic token)
 
@@ -26,7 +25,10 @@ def one_line_error(capsys, status, *fragments):
 
 def test_rasterize_a_sample_token_with_the_default_store(tmp_path, capsys, boston_sdmap):
     out, png = tmp_path / "r.npy", tmp_path / "r.png"
-    assert main(["rasterize", "--dataroot", str(NUSCENES_ROOT), "--token", TOKEN, "--out", str(out), "--png", str(png)]) == 0
+    assert (
+        main(["rasterize", "--dataroot", str(NUSCENES_ROOT), "--token", TOKEN, "--out", str(out), "--png", str(png)])
+        == 0
+    )
     array = np.load(out)
     pose, location = NuScenesPoses(NUSCENES_ROOT).pose(TOKEN)
     assert location == "boston-seaport" and array.shape == (1, 1, 200, 400)
@@ -37,8 +39,22 @@ def test_rasterize_a_sample_token_with_the_default_store(tmp_path, capsys, bosto
 
 def test_rasterize_explicit_poses_and_options(tmp_path, boston_store):
     out = tmp_path / "r.npy"
-    args = ["rasterize", "--sdmap", str(boston_store), "--pose", "1232.8,969.1,49.2", "--pose=1300,1000,-90",
-            "--range", "60x30", "--res", "0.15", "--channels", "category", "--out", str(out)]
+    args = [
+        "rasterize",
+        "--sdmap",
+        str(boston_store),
+        "--pose",
+        "1232.8,969.1,49.2",
+        "--pose=1300,1000,-90",
+        "--range",
+        "60x30",
+        "--res",
+        "0.15",
+        "--channels",
+        "category",
+        "--out",
+        str(out),
+    ]
     assert main(args) == 0
     array = np.load(out)
     assert array.shape == (2, 4, 200, 400) and array[0].any()
@@ -55,7 +71,9 @@ def test_rasterize_store_of_another_city(tmp_path, capsys):
     pit = tmp_path / "pit.parquet"
     extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=pit)
     out = tmp_path / "r.npy"
-    status = main(["rasterize", "--sdmap", str(pit), "--dataroot", str(NUSCENES_ROOT), "--token", TOKEN, "--out", str(out)])
+    status = main(
+        ["rasterize", "--sdmap", str(pit), "--dataroot", str(NUSCENES_ROOT), "--token", TOKEN, "--out", str(out)]
+    )
     one_line_error(capsys, status, "boston-seaport", "PIT")
     assert not out.exists()
 
@@ -73,8 +91,24 @@ def test_rasterize_city_without_a_store(capsys):
 
 def test_gt_of_a_nuscenes_sample_with_overlay_png(tmp_path, capsys):
     out, png = tmp_path / "gt.npy", tmp_path / "gt.png"
-    assert main(["gt", "--dataroot", str(NUSCENES_ROOT), "--token", TOKEN, "--city", "boston-seaport",
-                 "--out", str(out), "--png", str(png)]) == 0
+    assert (
+        main(
+            [
+                "gt",
+                "--dataroot",
+                str(NUSCENES_ROOT),
+                "--token",
+                TOKEN,
+                "--city",
+                "boston-seaport",
+                "--out",
+                str(out),
+                "--png",
+                str(png),
+            ]
+        )
+        == 0
+    )
     gt = np.load(out)
     hdmap = load_hdmap(NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json")
     pose, _ = NuScenesPoses(NUSCENES_ROOT).pose(TOKEN)
@@ -87,8 +121,24 @@ def test_gt_of_an_av2_timestamp_with_instances_and_directions(tmp_path):
     log = AV2Log(AV2_LOG)
     ts = int(log.timestamps[1000])
     out, inst, dirs = tmp_path / "gt.npy", tmp_path / "i.npy", tmp_path / "d.npy"
-    assert main(["gt", "--av2-log", str(AV2_LOG), "--timestamp", str(ts), "--out", str(out),
-                 "--instances", str(inst), "--directions", str(dirs)]) == 0
+    assert (
+        main(
+            [
+                "gt",
+                "--av2-log",
+                str(AV2_LOG),
+                "--timestamp",
+                str(ts),
+                "--out",
+                str(out),
+                "--instances",
+                str(inst),
+                "--directions",
+                str(dirs),
+            ]
+        )
+        == 0
+    )
     gt, ids, directions = np.load(out), np.load(inst), np.load(dirs)
     assert gt.shape == ids.shape == (1, 3, 200, 400) and directions.shape == (1, 37, 200, 400)
     assert ((ids > 0) == (gt > 0)).all() and ids[0, 0].max() > 1
@@ -120,8 +170,10 @@ def test_rasterize_samples_of_several_cities_with_their_default_stores(tmp_path,
 
     pit = load_sdmap(extract(city="PIT", osm=AV2_SD / "PIT.geojson").attrs["path"])  # default store of PIT
     csv = tmp_path / "poses.csv"
-    csv.write_text("x,y,yaw_deg,city,sample_id\n1232.8,969.1,49.2,boston-seaport,a\n"
-                   "1470,211.5,19.2,PIT,b\n1300,1000,-90,boston-seaport,c\n")
+    csv.write_text(
+        "x,y,yaw_deg,city,sample_id\n1232.8,969.1,49.2,boston-seaport,a\n"
+        "1470,211.5,19.2,PIT,b\n1300,1000,-90,boston-seaport,c\n"
+    )
     out = tmp_path / "r.npy"
     assert main(["rasterize", "--poses", str(csv), "--out", str(out)]) == 0
     array = np.load(out)
@@ -154,8 +206,21 @@ def test_gt_thickness_in_metres(tmp_path):
 def test_gt_writes_nothing_when_the_overlay_fails(tmp_path, capsys):
     ts = str(int(AV2Log(AV2_LOG).timestamps[10]))
     out = tmp_path / "gt.npy"
-    status = main(["gt", "--av2-log", str(AV2_LOG), "--timestamp", ts, "--out", str(out),
-                   "--png", str(tmp_path / "gt.png"), "--city", "boston-seaport"])
+    status = main(
+        [
+            "gt",
+            "--av2-log",
+            str(AV2_LOG),
+            "--timestamp",
+            ts,
+            "--out",
+            str(out),
+            "--png",
+            str(tmp_path / "gt.png"),
+            "--city",
+            "boston-seaport",
+        ]
+    )
     one_line_error(capsys, status, "PIT", "boston-seaport")
     assert not out.exists() and not (tmp_path / "gt.png").exists()
 

@@ -7,14 +7,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import shapely
+from conftest import AV2_SD, BOSTON_PBF, BOSTON_SHP
+from test_cities import enu_reference
 
 import sdprior
 from sdprior.cities import get_city
 from sdprior.osm.extract import embedded_osm_path
 from sdprior.store import load_sdmap, read_store_metadata, store_summary
-
-from conftest import AV2_SD, BOSTON_PBF, BOSTON_SHP
-from test_cities import enu_reference
 
 
 def test_default_preset_on_boston(boston_store):
@@ -71,7 +70,19 @@ def test_pit_geojson_lands_on_av2_city_coordinates(tmp_path):
 
 def test_store_columns_crs_and_metadata(boston_store):
     schema = pq.read_schema(boston_store)
-    for column in ("osm_id", "highway", "category", "name", "oneway", "lanes", "layer", "bridge", "tunnel", "length_m", "geometry"):
+    for column in (
+        "osm_id",
+        "highway",
+        "category",
+        "name",
+        "oneway",
+        "lanes",
+        "layer",
+        "bridge",
+        "tunnel",
+        "length_m",
+        "geometry",
+    ):
         assert column in schema.names
     assert schema.field("osm_id").type == "int64"
     assert b"geo" in schema.metadata  # GeoParquet
@@ -80,7 +91,9 @@ def test_store_columns_crs_and_metadata(boston_store):
     meta = read_store_metadata(boston_store)
     assert meta["city"] == "boston-seaport" and meta["dataset"] == "nuscenes" and meta["frame"] == "topocentric"
     assert meta["source"] == "boston-seaport.osm.pbf" and len(meta["source_sha256"]) == 64
-    assert meta["preset"] == "pmapnet" and "tertiary_link" in meta["categories"] and "living_street" in meta["categories"]
+    assert (
+        meta["preset"] == "pmapnet" and "tertiary_link" in meta["categories"] and "living_street" in meta["categories"]
+    )
     assert meta["margin_m"] == 250 and meta["tool"].startswith("sdprior ") and meta["created"]
 
 
@@ -94,7 +107,9 @@ def test_clipped_to_extent_plus_margin(tmp_path):
 def test_clipping_cuts_geometry_at_the_box(tmp_path):
     cities = tmp_path / "c.toml"
     cities.write_text('[[city]]\nname = "seaport-core"\norigin = [42.3468, -71.0440]\nextent = [600, 400]\n')
-    gdf = sdprior.extract(city="seaport-core", cities_file=cities, osm=BOSTON_PBF, margin_m=0, out=tmp_path / "c.parquet")
+    gdf = sdprior.extract(
+        city="seaport-core", cities_file=cities, osm=BOSTON_PBF, margin_m=0, out=tmp_path / "c.parquet"
+    )
     assert 0 < len(gdf) < 372
     xmin, ymin, xmax, ymax = gdf.total_bounds
     assert xmin == pytest.approx(0, abs=1e-6) or xmin > 0
@@ -128,7 +143,9 @@ def test_area_and_underground_ways_are_dropped(tmp_path):
     assert list(gdf["osm_id"]) == [10]
     meta = gdf.attrs["sdprior"]
     assert meta["dropped"]["underground"] == 3 and meta["dropped"]["area"] == 1
-    kept = sdprior.extract(city="boston-seaport", osm=osm, keep_tunnels=True, preset="osm-roads", out=tmp_path / "k.parquet")
+    kept = sdprior.extract(
+        city="boston-seaport", osm=osm, keep_tunnels=True, preset="osm-roads", out=tmp_path / "k.parquet"
+    )
     assert sorted(kept["osm_id"]) == [10, 11, 12, 14]
     assert kept.set_index("osm_id").loc[14, "lanes"] == 2
 
@@ -139,9 +156,11 @@ def test_compressed_xml_input(tmp_path):
 
     import pyproj
 
-    xml = ('<?xml version="1.0"?><osm version="0.6"><node id="1" version="1" lat="42.345" lon="-71.045"/>'
-           '<node id="2" version="1" lat="42.346" lon="-71.046"/><way id="5" version="1"><nd ref="1"/><nd ref="2"/>'
-           '<tag k="highway" v="tertiary"/></way></osm>').encode()
+    xml = (
+        b'<?xml version="1.0"?><osm version="0.6"><node id="1" version="1" lat="42.345" lon="-71.045"/>'
+        b'<node id="2" version="1" lat="42.346" lon="-71.046"/><way id="5" version="1"><nd ref="1"/><nd ref="2"/>'
+        b'<tag k="highway" v="tertiary"/></way></osm>'
+    )
     for suffix, data in ((".osm.gz", gzip.compress(xml)), (".osm.bz2", bz2.compress(xml))):
         path = tmp_path / f"x{suffix}"
         path.write_bytes(data)

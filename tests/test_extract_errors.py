@@ -7,10 +7,9 @@ import subprocess
 import sys
 
 import pytest
+from conftest import BOSTON_PBF, REPO
 
 from cli.sdprior import main
-
-from conftest import BOSTON_PBF, REPO
 
 
 def run_cli(capsys, *args):
@@ -74,14 +73,18 @@ def test_out_of_range_coordinates_in_osm(capsys, tmp_path, out):
 
 def test_out_of_range_coordinates_in_geojson(capsys, tmp_path, out):
     path = tmp_path / "bad.geojson"
-    path.write_text('{"type":"FeatureCollection","features":[{"type":"Feature","properties":{},'
-                    '"geometry":{"type":"LineString","coordinates":[[500000,4000000],[500100,4000100]]}}]}')
+    path.write_text(
+        '{"type":"FeatureCollection","features":[{"type":"Feature","properties":{},'
+        '"geometry":{"type":"LineString","coordinates":[[500000,4000000],[500100,4000100]]}}]}'
+    )
     status, _, err = run_cli(capsys, "extract", "--city", "boston-seaport", "--osm", str(path), "--out", str(out))
     assert_clean_failure(status, err, out, "out of range")
 
 
 def test_no_ways_inside_the_city(capsys, out):
-    status, _, err = run_cli(capsys, "extract", "--city", "singapore-onenorth", "--osm", str(BOSTON_PBF), "--out", str(out))
+    status, _, err = run_cli(
+        capsys, "extract", "--city", "singapore-onenorth", "--osm", str(BOSTON_PBF), "--out", str(out)
+    )
     assert_clean_failure(status, err, out, "singapore-onenorth")
 
 
@@ -136,10 +139,16 @@ def test_output_is_a_directory(capsys, tmp_path):
 def test_console_script_end_to_end(tmp_path):
     """The installed `sdprior` command: success line, then a clean failure."""
     exe = [sys.executable, "-m", "cli.sdprior"]
-    ok = subprocess.run(exe + ["extract", "--city", "boston", "--out", str(tmp_path / "b.parquet")],
-                        capture_output=True, text=True, cwd=REPO)
+    ok = subprocess.run(
+        exe + ["extract", "--city", "boston", "--out", str(tmp_path / "b.parquet")],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+    )
     assert ok.returncode == 0 and "372 ways, 34.47 km" in ok.stdout
-    info = subprocess.run(exe + ["info", str(tmp_path / "b.parquet"), "--json"], capture_output=True, text=True, cwd=REPO)
+    info = subprocess.run(
+        exe + ["info", str(tmp_path / "b.parquet"), "--json"], capture_output=True, text=True, cwd=REPO
+    )
     assert info.returncode == 0 and '"ways": 372' in info.stdout
     bad = subprocess.run(exe + ["info", str(tmp_path / "missing.parquet")], capture_output=True, text=True, cwd=REPO)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr

@@ -10,12 +10,11 @@ import shutil
 import numpy as np
 import pytest
 import shapely
+from conftest import AV2_LOG
 
 from sdprior.errors import HDMapError
 from sdprior.hdmap import CLASSES, load_hdmap
 from sdprior.hdmap.av2 import lane_centerline
-
-from conftest import AV2_LOG
 
 ARCHIVE = next((AV2_LOG / "map").glob("log_map_archive_*.json"))
 
@@ -141,7 +140,7 @@ def test_box(hdmap):
         for line in lines:
             assert (line >= np.array(box[:2]) - 1e-9).all() and (line <= np.array(box[2:]) + 1e-9).all()
     assert len(part.lane_types) == len(part.lane_centerlines)
-    assert 0 < len(part.lane_centerlines)
+    assert len(part.lane_centerlines) > 0
 
 
 def test_missing_archive(tmp_path):
@@ -175,7 +174,11 @@ def test_self_intersecting_drivable_area_is_repaired(tmp_path, raw):
     path = tmp_path / "log_map_archive_x____PIT_city_1.json"
     path.write_text(json.dumps(data))
     hd = load_hdmap(path)
-    assert hd.drivable_area.is_valid and hd.drivable_area.covers(shapely.Point(1, 5)) and hd.drivable_area.covers(shapely.Point(9, 5))
+    assert (
+        hd.drivable_area.is_valid
+        and hd.drivable_area.covers(shapely.Point(1, 5))
+        and hd.drivable_area.covers(shapely.Point(9, 5))
+    )
     assert hd.city == "PIT"
 
 

@@ -10,14 +10,13 @@ import math
 import numpy as np
 import pytest
 import shapely
+from conftest import NUSCENES_ROOT
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sdprior.errors import HDMapError
 from sdprior.hdmap import CLASSES, load_hdmap
 from sdprior.hdmap.nuscenes import discretize_arcline
-
-from conftest import NUSCENES_ROOT
 
 MAP_JSON = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
 
@@ -65,9 +64,7 @@ def test_classes_and_arrays(hdmap, raw):
 def test_boundary_is_outline_of_road_segments_and_lanes(hdmap, raw):
     rings = hdmap.class_lines["boundary"]
     assert all(np.array_equal(r[0], r[-1]) for r in rings), "boundary rings are closed"
-    polys = [
-        shapely.make_valid(_raw_polygon(raw, rec["polygon_token"])) for rec in raw["road_segment"] + raw["lane"]
-    ]
+    polys = [shapely.make_valid(_raw_polygon(raw, rec["polygon_token"])) for rec in raw["road_segment"] + raw["lane"]]
     union = shapely.union_all(polys)
     assert hdmap.drivable_area.is_valid
     assert math.isclose(hdmap.drivable_area.area, union.area, rel_tol=1e-9)
@@ -87,7 +84,10 @@ def test_polygon_holes_and_self_intersection_are_repaired(hdmap, raw):
     rings = [shapely.Polygon(r) for r in hdmap.class_lines["boundary"]]
     for poly in holed:
         island = shapely.Polygon(poly.interiors[0])
-        assert any(r.equals_exact(island, 1e-3) or abs(r.area - island.area) < 1e-3 and r.contains(island.centroid) for r in rings)
+        assert any(
+            r.equals_exact(island, 1e-3) or (abs(r.area - island.area) < 1e-3 and r.contains(island.centroid))
+            for r in rings
+        )
     # the repaired bow-tie lane still contributes its area (make_valid, no crash, no loss)
     bowtie = invalid[0]
     assert hdmap.drivable_area.buffer(1e-6).covers(shapely.make_valid(bowtie))
@@ -121,7 +121,9 @@ def test_box_restricts_and_matches_clipping(hdmap):
         assert (pts[:, 0] >= box[0] - 1e-9).all() and (pts[:, 0] <= box[2] + 1e-9).all()
         assert (pts[:, 1] >= box[1] - 1e-9).all() and (pts[:, 1] <= box[3] + 1e-9).all()
         # the geometry inside the box does not depend on whether the map was read for the box
-        full = shapely.clip_by_rect(shapely.multilinestrings([shapely.linestrings(l) for l in hdmap.class_lines[name]]), *box)
+        full = shapely.clip_by_rect(
+            shapely.multilinestrings([shapely.linestrings(l) for l in hdmap.class_lines[name]]), *box
+        )
         got = sum(shapely.length(shapely.linestrings(l)) for l in part.class_lines[name])
         assert math.isclose(got, full.length, rel_tol=1e-9), name
 
@@ -235,10 +237,10 @@ def test_malformed_records_and_dataroot(tmp_path, raw):
 def test_an_av2_archive_under_another_name_is_recognised(tmp_path):
     import shutil
 
+    from conftest import AV2_LOG
+
     from sdprior.errors import HDMapError
     from sdprior.hdmap import load_hdmap
-
-    from conftest import AV2_LOG
 
     archive = next((AV2_LOG / "map").glob("log_map_archive_*.json"))
     renamed = tmp_path / "x.json"

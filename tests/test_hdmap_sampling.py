@@ -5,13 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
+from conftest import AV2_LOG
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sdprior.errors import PoseError
 from sdprior.hdmap import HDMap, load_hdmap, sample_lane_poses
-
-from conftest import AV2_LOG
 
 
 def _map(lines, types=None) -> HDMap:
@@ -48,7 +47,7 @@ polylines = st.lists(st.tuples(decimetres, decimetres), min_size=2, max_size=8, 
 def test_poses_lie_on_the_line_every_spacing(line, spacing, seed):
     poses = sample_lane_poses(_map([line]), spacing_m=spacing, seed=seed)
     assert poses.shape[1] == 3 and poses.dtype == np.float64
-    assert (-180 <= poses[:, 2]).all() and (poses[:, 2] <= 180).all()
+    assert (poses[:, 2] >= -180).all() and (poses[:, 2] <= 180).all()
     if len(poses):
         _check_on_line(line, poses, spacing)
 
@@ -93,7 +92,9 @@ def test_lane_type_filter_and_short_lanes():
     assert sample_lane_poses(_map([]), 5.0).shape == (0, 3)
 
 
-@pytest.mark.parametrize("kwargs", [{"spacing_m": 0.0}, {"spacing_m": -1.0}, {"spacing_m": float("nan")}, {"jitter_m": -1.0}])
+@pytest.mark.parametrize(
+    "kwargs", [{"spacing_m": 0.0}, {"spacing_m": -1.0}, {"spacing_m": float("nan")}, {"jitter_m": -1.0}]
+)
 def test_bad_arguments(kwargs):
     with pytest.raises(PoseError):
         sample_lane_poses(_map([[[0, 0], [10, 0]]]), **kwargs)

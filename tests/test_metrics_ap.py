@@ -23,10 +23,10 @@ class FakeTensor:
     def __init__(self, array: np.ndarray) -> None:
         self._array = array
 
-    def detach(self) -> "FakeTensor":
+    def detach(self) -> FakeTensor:
         return self
 
-    def cpu(self) -> "FakeTensor":
+    def cpu(self) -> FakeTensor:
         return self
 
     def numpy(self) -> np.ndarray:
@@ -126,7 +126,10 @@ def test_ap_interpolations_hand_made():
 
 # -- AP on vectors -------------------------------------------------------------------------------------
 def test_ap_is_one_for_ground_truth_against_itself_polylines():
-    gt = [vec([line(0, 0, 20, 0), line(0, 5, 20, 8)], [line(5, -3, 5, 3)], [line(-30, -10, 40, -10, 5)]), vec([line(1, 1, 2, 2)])]
+    gt = [
+        vec([line(0, 0, 20, 0), line(0, 5, 20, 8)], [line(5, -3, 5, 3)], [line(-30, -10, 40, -10, 5)]),
+        vec([line(1, 1, 2, 2)]),
+    ]
     result = average_precision(gt, gt)
     np.testing.assert_array_equal(result.ap[:, :], np.ones((3, 3)))
     assert result.map == 1.0 and result.n_gt.tolist() == [3, 1, 1]
@@ -259,7 +262,9 @@ def test_confidence_from_probability_scores():
     probs[0, 0][fp > 0] = 0.55  # less confident than the true line
     assert average_precision(probs, gt, **kwargs).ap[0, 0] == pytest.approx(1.0)
     # the same as (N, 4, H, W) logits: background channel first
-    logits = np.concatenate([np.full((1, 1, 100, 200), 0.0, np.float32), np.log(probs + 1e-6) - np.log(1 - probs + 1e-6)], axis=1)
+    logits = np.concatenate(
+        [np.full((1, 1, 100, 200), 0.0, np.float32), np.log(probs + 1e-6) - np.log(1 - probs + 1e-6)], axis=1
+    )
     assert average_precision(logits, gt, **kwargs).ap[0, 0] == pytest.approx(1.0)
     assert average_precision(FakeTensor(probs), FakeTensor(gt), **kwargs).ap[0, 0] == pytest.approx(1.0)
 
@@ -324,7 +329,9 @@ def test_shape_and_channel_errors_are_one_line():
     one_line(exc)
 
 
-@pytest.mark.parametrize("kwargs", [dict(thresholds=()), dict(thresholds=(0.5, -1)), dict(step_m=0), dict(interpolation="x")])
+@pytest.mark.parametrize(
+    "kwargs", [dict(thresholds=()), dict(thresholds=(0.5, -1)), dict(step_m=0), dict(interpolation="x")]
+)
 def test_bad_configuration(kwargs):
     with pytest.raises(MetricConfigError) as exc:
         APAccumulator(**kwargs)

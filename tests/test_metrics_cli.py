@@ -58,7 +58,9 @@ def test_json_output_matches_the_library(files, capsys):
     ap = APAccumulator(range_m=(60, 30))
     ap.update(pred, gt)
     expected_ap = ap.compute()
-    assert result["ap"]["boundary"] == pytest.approx({"0.5": expected_ap.ap[2, 0], "1": expected_ap.ap[2, 1], "1.5": expected_ap.ap[2, 2]})
+    assert result["ap"]["boundary"] == pytest.approx(
+        {"0.5": expected_ap.ap[2, 0], "1": expected_ap.ap[2, 1], "1.5": expected_ap.ap[2, 2]}
+    )
     assert result["ap"]["ped_crossing"] == {"0.5": None, "1": None, "1.5": None}
     assert result["map"] == pytest.approx(expected_ap.map)
     assert result["samples"] == 7
@@ -66,16 +68,42 @@ def test_json_output_matches_the_library(files, capsys):
 
 def test_batch_size_does_not_change_results(files, capsys):
     pred_file, gt_file, _, _ = files
-    outputs = [json.loads(run_cli(capsys, pred_file, gt_file, "--range", "60x30", "--json", "--batch", b)[1]) for b in (1, 64)]
+    outputs = [
+        json.loads(run_cli(capsys, pred_file, gt_file, "--range", "60x30", "--json", "--batch", b)[1]) for b in (1, 64)
+    ]
     assert outputs[0] == outputs[1]
 
 
 def test_table_output_and_options(files, capsys):
     pred_file, gt_file, _, _ = files
-    code, out, _ = run_cli(capsys, pred_file, gt_file, "--range", "60x30", "--res", "0.3",
-                           "--bands", "0,10,20,40", "--thresholds", "1,2", "--interp", "10point")
+    code, out, _ = run_cli(
+        capsys,
+        pred_file,
+        gt_file,
+        "--range",
+        "60x30",
+        "--res",
+        "0.3",
+        "--bands",
+        "0,10,20,40",
+        "--thresholds",
+        "1,2",
+        "--interp",
+        "10point",
+    )
     assert code == 0
-    for text in ("IoU (%)", "AP (%)", "divider", "boundary", "0-10 m", "10-20 m", "20-30 m", "CD < 1 m", "CD < 2 m", "mAP:"):
+    for text in (
+        "IoU (%)",
+        "AP (%)",
+        "divider",
+        "boundary",
+        "0-10 m",
+        "10-20 m",
+        "20-30 m",
+        "CD < 1 m",
+        "CD < 2 m",
+        "mAP:",
+    ):
         assert text in out
     assert "10point" in out
 
@@ -133,8 +161,24 @@ def test_cache_directories_are_read_through_the_cache(capsys, tmp_path, boston_s
     from conftest import NUSCENES_ROOT
 
     cache_dir = tmp_path / "cache"
-    assert main(["cache", "--sdmap", str(boston_store), "--dataroot", str(NUSCENES_ROOT), "--hdmap", "auto",
-                 "--out", str(cache_dir), "--chunk-size", "16"]) == 0
+    assert (
+        main(
+            [
+                "cache",
+                "--sdmap",
+                str(boston_store),
+                "--dataroot",
+                str(NUSCENES_ROOT),
+                "--hdmap",
+                "auto",
+                "--out",
+                str(cache_dir),
+                "--chunk-size",
+                "16",
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     from sdprior.cache import CacheDataset
 

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdprior.errors import ShapeMismatchError, SdpriorError
+from sdprior.errors import SdpriorError, ShapeMismatchError
 from sdprior.metrics import IoUAccumulator, MetricConfigError, iou_per_class, to_numpy
 from sdprior.metrics.inputs import Canvas, class_probabilities, pred_masks
 
@@ -20,11 +20,11 @@ class FakeTensor:
     def __init__(self, array: np.ndarray, device: str = "cuda:0") -> None:
         self._array, self.device, self.calls = array, device, []
 
-    def detach(self) -> "FakeTensor":
+    def detach(self) -> FakeTensor:
         self.calls.append("detach")
         return self
 
-    def cpu(self) -> "FakeTensor":
+    def cpu(self) -> FakeTensor:
         self.calls.append("cpu")
         return FakeTensor(self._array, "cpu")
 
@@ -88,7 +88,11 @@ def test_three_channel_scores_threshold_inclusive_and_logit_threshold_zero():
     assert pred_masks(scores, 3)[0, 0, 0].tolist() == [False, True, True]
     logits = np.array([-1.0, 0.0, 2.0], np.float32).reshape(1, 1, 1, 3).repeat(3, axis=1)
     assert pred_masks(logits, 3, threshold=0.0)[0, 0, 0].tolist() == [False, True, True]
-    assert pred_masks(np.array([0, 3, 1], np.int32).reshape(1, 1, 1, 3).repeat(3, 1), 3)[0, 0, 0].tolist() == [False, True, True]
+    assert pred_masks(np.array([0, 3, 1], np.int32).reshape(1, 1, 1, 3).repeat(3, 1), 3)[0, 0, 0].tolist() == [
+        False,
+        True,
+        True,
+    ]
 
 
 def test_class_probabilities_auto_detects_probabilities_and_logits():

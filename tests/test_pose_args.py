@@ -7,11 +7,10 @@ import csv
 
 import numpy as np
 import pytest
+from conftest import AV2_LOG, NUSCENES_ROOT
 
 from cli.pose_args import add_pose_arguments, parse_pose, poses_from_args
 from sdprior.errors import DatasetError, PoseError, SdpriorError
-
-from conftest import AV2_LOG, NUSCENES_ROOT
 
 
 def parse(argv: list[str], required: bool = True):
@@ -79,7 +78,10 @@ def test_av2_timestamps_and_all_timestamps():
         (["--pose", "1,2,3", "--timestamp", "1"], "--timestamp needs --av2-log"),
         (["--pose", "1,2,3", "--all-timestamps"], "--all-timestamps needs --av2-log"),
         (["--dataroot", str(NUSCENES_ROOT)], "--dataroot needs --token T \\(repeatable\\) or --all-samples"),
-        (["--dataroot", str(NUSCENES_ROOT), "--token", "a", "--all-samples"], "give --token T or --all-samples, not both"),
+        (
+            ["--dataroot", str(NUSCENES_ROOT), "--token", "a", "--all-samples"],
+            "give --token T or --all-samples, not both",
+        ),
         (["--av2-log", str(AV2_LOG)], "--av2-log needs --timestamp NS"),
         (["--av2-log", str(AV2_LOG), "--timestamp", "1", "--all-timestamps"], "not both"),
     ],
@@ -110,7 +112,9 @@ def test_works_in_a_sub_command_next_to_the_top_level_version_flag(capsys):
     parser.add_argument("--version", action="version", version="sdprior 0")
     sub = parser.add_subparsers(dest="command").add_parser("rasterize")
     add_pose_arguments(sub)
-    args = parser.parse_args(["rasterize", "--dataroot", str(NUSCENES_ROOT), "--version", "v1.0-sdprior-fixture", "--all-samples"])
+    args = parser.parse_args(
+        ["rasterize", "--dataroot", str(NUSCENES_ROOT), "--version", "v1.0-sdprior-fixture", "--all-samples"]
+    )
     assert args.nuscenes_version == "v1.0-sdprior-fixture"
     assert len(poses_from_args(args)) == 70
     with pytest.raises(SystemExit):

@@ -8,11 +8,10 @@ import shutil
 import numpy as np
 import pyarrow.feather as feather
 import pytest
+from conftest import AV2_LOG
 
 from sdprior.errors import DatasetError
 from sdprior.poses.av2 import AV2Log, find_av2_log_dirs, iter_av2_logs
-
-from conftest import AV2_LOG
 
 LOG_ID = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 
@@ -21,12 +20,15 @@ def hamilton(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Quaternion products a * b, [w, x, y, z], row-wise."""
     aw, ax, ay, az = a.T
     bw, bx, by, bz = b.T
-    return np.stack([
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    ], axis=1)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=1,
+    )
 
 
 def angle_diff(a, b):
@@ -85,12 +87,14 @@ def test_yaw_agrees_with_the_direction_of_travel(log):
 def test_poses_lie_in_the_logs_map(log):
     """The poses and the log's HD map (city frame) cover the same area."""
     archive = json.loads(log.map_archive.read_text())
-    points = np.array([
-        [p["x"], p["y"]]
-        for lane in archive["lane_segments"].values()
-        for side in ("left_lane_boundary", "right_lane_boundary")
-        for p in lane[side]
-    ])
+    points = np.array(
+        [
+            [p["x"], p["y"]]
+            for lane in archive["lane_segments"].values()
+            for side in ("left_lane_boundary", "right_lane_boundary")
+            for p in lane[side]
+        ]
+    )
     low, high = points.min(axis=0), points.max(axis=0)
     assert np.all(log.poses[:, :2] > low) and np.all(log.poses[:, :2] < high)
 
@@ -153,7 +157,9 @@ def test_errors(tmp_path, log_copy):
     with pytest.raises(DatasetError, match="unknown city code 'XYZ'"):
         AV2Log(log_copy)
     (log_copy / "city_SE3_egovehicle.feather").unlink()
-    with pytest.raises(DatasetError, match="is not an Argoverse 2 log directory: it has no city_SE3_egovehicle.feather"):
+    with pytest.raises(
+        DatasetError, match="is not an Argoverse 2 log directory: it has no city_SE3_egovehicle.feather"
+    ):
         AV2Log(log_copy)
 
 

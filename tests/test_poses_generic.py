@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import NUSCENES_ROOT
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
@@ -11,8 +12,6 @@ from hypothesis.extra.numpy import arrays
 from sdprior.errors import InputFileError, PoseError, SdpriorError
 from sdprior.poses.generic import read_pose_file
 from sdprior.poses.poseset import PoseSet, as_pose_set
-
-from conftest import NUSCENES_ROOT
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 
@@ -79,7 +78,10 @@ def test_npy(tmp_path):
         (np.zeros((4, 2)), r"expected shape \(N, 3\) .*got \(4, 2\)"),
         (np.zeros(3), r"got \(3,\)"),
         (np.zeros((0, 3)), r"got \(0, 3\)"),
-        (np.array([[1, 2, 3], [4, np.nan, 6], [np.inf, 0, 0]]), r"row 1 is not finite: \[4.0, nan, 6.0\] \(and 1 more\)"),
+        (
+            np.array([[1, 2, 3], [4, np.nan, 6], [np.inf, 0, 0]]),
+            r"row 1 is not finite: \[4.0, nan, 6.0\] \(and 1 more\)",
+        ),
         (np.array([["a", "b", "c"]]), "float or integer array; got dtype <U1"),
         (np.array([[1, 2, None]], dtype=object), "not a numeric .npy array"),
     ],

@@ -15,12 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import BOSTON_SHP, NUSCENES_ROOT
 
 from sdprior.errors import DatasetError, SdpriorError
 from sdprior.poses import nuscenes as nuscenes_module
 from sdprior.poses.nuscenes import NuScenesPoses
-
-from conftest import BOSTON_SHP, NUSCENES_ROOT
 
 VERSION = "v1.0-sdprior-fixture"
 TABLES = NUSCENES_ROOT / VERSION
@@ -152,7 +151,9 @@ def test_generator_reproduces_the_committed_fixture(tmp_path):
     generator = load_generator()
     generator.write(tmp_path)
     for path in sorted(TABLES.glob("*.json")):
-        assert_close_json(json.loads((tmp_path / VERSION / path.name).read_text()), json.loads(path.read_text()), path.name)
+        assert_close_json(
+            json.loads((tmp_path / VERSION / path.name).read_text()), json.loads(path.read_text()), path.name
+        )
     assert sorted(p.name for p in (tmp_path / VERSION).glob("*.json")) == sorted(p.name for p in TABLES.glob("*.json"))
     regenerated = list(csv.DictReader(open(tmp_path / "fixture_poses.csv", newline="")))
     assert [r["sample_id"] for r in regenerated] == [r["sample_id"] for r in expected_poses()]
@@ -222,7 +223,11 @@ def test_sample_without_lidar_key_frame(copy_root):
     victim = rows[0]["sample_token"]
     lidar_sensor = next(s["token"] for s in table("sensor") if s["channel"] == "LIDAR_TOP")
     lidar_calibs = {c["token"] for c in table("calibrated_sensor") if c["sensor_token"] == lidar_sensor}
-    kept = [r for r in rows if not (r["sample_token"] == victim and r["is_key_frame"] and r["calibrated_sensor_token"] in lidar_calibs)]
+    kept = [
+        r
+        for r in rows
+        if not (r["sample_token"] == victim and r["is_key_frame"] and r["calibrated_sensor_token"] in lidar_calibs)
+    ]
     assert len(kept) == len(rows) - 1
     write_table(copy_root / VERSION, "sample_data", kept)
     reader = NuScenesPoses(copy_root, cache=False)
@@ -264,16 +269,31 @@ def test_large_sample_data_is_streamed(copy_root):
     for i in range(50_000):
         is_cam = i % 2 == 0
         ego_token = f"decoy-ego-{i:06d}"
-        rows.append({
-            "token": f"decoy-sd-{i:06d}", "sample_token": samples[i % len(samples)], "ego_pose_token": ego_token,
-            "calibrated_sensor_token": calib[sensors["CAM_FRONT" if is_cam else "LIDAR_TOP"]],
-            "timestamp": 1533150000000000 + i, "fileformat": "jpg" if is_cam else "pcd", "is_key_frame": is_cam,
-            "height": 900 if is_cam else 0, "width": 1600 if is_cam else 0,
-            "filename": f"sweeps/decoy/{i}.bin", "prev": "", "next": "",
-        })
+        rows.append(
+            {
+                "token": f"decoy-sd-{i:06d}",
+                "sample_token": samples[i % len(samples)],
+                "ego_pose_token": ego_token,
+                "calibrated_sensor_token": calib[sensors["CAM_FRONT" if is_cam else "LIDAR_TOP"]],
+                "timestamp": 1533150000000000 + i,
+                "fileformat": "jpg" if is_cam else "pcd",
+                "is_key_frame": is_cam,
+                "height": 900 if is_cam else 0,
+                "width": 1600 if is_cam else 0,
+                "filename": f"sweeps/decoy/{i}.bin",
+                "prev": "",
+                "next": "",
+            }
+        )
         if i % 10 == 0:  # decoys need no ego pose of their own: the others dangle, harmlessly
-            egos.append({"token": ego_token, "timestamp": 1533150000000000 + i,
-                         "rotation": [1.0, 0.0, 0.0, 0.0], "translation": [*rng.uniform(0, 3000, 2).tolist(), 0.0]})
+            egos.append(
+                {
+                    "token": ego_token,
+                    "timestamp": 1533150000000000 + i,
+                    "rotation": [1.0, 0.0, 0.0, 0.0],
+                    "translation": [*rng.uniform(0, 3000, 2).tolist(), 0.0],
+                }
+            )
     write_table(root, "sample_data", rows)
     write_table(root, "ego_pose", egos)
     size = (root / "sample_data.json").stat().st_size

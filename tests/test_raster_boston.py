@@ -8,11 +8,10 @@ import warnings
 import numpy as np
 import pytest
 import shapely
+from conftest import REPO
 
 from sdprior.raster.poses import poses_along_lines
 from sdprior.raster.sd import rasterize
-
-from conftest import REPO
 
 
 @pytest.fixture(scope="module")

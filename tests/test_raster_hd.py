@@ -31,7 +31,15 @@ def hline(y: float, x0: float = -200, x1: float = 200) -> np.ndarray:
 
 
 def square(cx: float, cy: float, half: float) -> np.ndarray:
-    return np.array([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half], [cx - half, cy - half]])
+    return np.array(
+        [
+            [cx - half, cy - half],
+            [cx + half, cy - half],
+            [cx + half, cy + half],
+            [cx - half, cy + half],
+            [cx - half, cy - half],
+        ]
+    )
 
 
 def lit_rows(plane):
@@ -39,11 +47,13 @@ def lit_rows(plane):
 
 
 def sample_map() -> TinyHDMap:
-    return TinyHDMap({
-        "divider": [hline(10.0), hline(-20.0, x1=-210.0 + 5), hline(-5.0)],  # the second is out of view
-        "ped_crossing": [square(30.0, 0.0, 3.0)],
-        "boundary": [hline(-12.0)],
-    })
+    return TinyHDMap(
+        {
+            "divider": [hline(10.0), hline(-20.0, x1=-210.0 + 5), hline(-5.0)],  # the second is out of view
+            "ped_crossing": [square(30.0, 0.0, 3.0)],
+            "boundary": [hline(-12.0)],
+        }
+    )
 
 
 def test_channels_in_order_divider_ped_crossing_boundary():
@@ -72,7 +82,9 @@ def test_instance_ids_are_distinct_per_polyline_within_the_patch():
     assert np.array_equal(ids > 0, result.semantic > 0)
 
 
-@pytest.mark.parametrize(("heading", "yaw", "expected"), [(0.0, 0.0, {1, 19}), (90.0, 0.0, {10, 28}), (90.0, 60.0, {4, 22})])
+@pytest.mark.parametrize(
+    ("heading", "yaw", "expected"), [(0.0, 0.0, {1, 19}), (90.0, 0.0, {10, 28}), (90.0, 60.0, {4, 22})]
+)
 def test_direction_masks_on_known_headings(heading, yaw, expected):
     theta = np.radians(heading)
     line = np.array([[-150 * np.cos(theta), -150 * np.sin(theta)], [150 * np.cos(theta), 150 * np.sin(theta)]])

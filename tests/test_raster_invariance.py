@@ -24,7 +24,10 @@ def random_world(seed: int, n_lines: int) -> list[np.ndarray]:
     """Polylines of 2-6 vertices near the origin (city metres); the first crosses the origin's area, so
     every pose of ``pose_strategy`` sees at least one line."""
     rng = np.random.default_rng(seed)
-    lines = [np.cumsum(rng.uniform(-40, 40, (rng.integers(2, 7), 2)), axis=0) + rng.uniform(-50, 50, 2) for _ in range(n_lines)]
+    lines = [
+        np.cumsum(rng.uniform(-40, 40, (rng.integers(2, 7), 2)), axis=0) + rng.uniform(-50, 50, 2)
+        for _ in range(n_lines)
+    ]
     lines[0] = np.array([[-100.0, rng.uniform(-10, 10)], [100.0, rng.uniform(-10, 10)]])
     return lines
 
@@ -42,15 +45,18 @@ def differing(a: np.ndarray, b: np.ndarray) -> int:
     return int((a != b).sum())
 
 
-pose_strategy = st.tuples(
-    st.floats(-20, 20), st.floats(-20, 20), st.floats(-180, 180)
-)
+pose_strategy = st.tuples(st.floats(-20, 20), st.floats(-20, 20), st.floats(-180, 180))
 shift_strategy = st.tuples(st.floats(-5e4, 5e4), st.floats(-5e4, 5e4)).map(np.array)
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 10_000), pose=pose_strategy, angle=st.floats(-360, 360), shift=shift_strategy,
-       channels=st.sampled_from(["skeleton", "direction"]))
+@given(
+    seed=st.integers(0, 10_000),
+    pose=pose_strategy,
+    angle=st.floats(-360, 360),
+    shift=shift_strategy,
+    channels=st.sampled_from(["skeleton", "direction"]),
+)
 def test_sd_raster_invariant_under_rigid_motion(seed, pose, angle, shift, channels):
     lines = random_world(seed, 6)
     new_lines, new_pose = moved(lines, pose, angle, shift)
@@ -103,5 +109,7 @@ def test_hd_raster_invariant_under_rigid_motion(seed, pose, angle, shift):
     after = rasterize_hdmap(hd(new_lines), new_pose, instances=True, directions=True)
     lit = before.semantic.sum()
     assert lit > 0
-    for a, b in zip((before.semantic, before.instances, before.directions), (after.semantic, after.instances, after.directions)):
+    for a, b in zip(
+        (before.semantic, before.instances, before.directions), (after.semantic, after.instances, after.directions)
+    ):
         assert differing(a, b) <= 0.001 * lit + 2

@@ -14,8 +14,9 @@ from sdprior.store import SDMap
 
 def left_road_map() -> SDMap:
     # a road 15 m to the left of an east-facing ego at the origin, and one ahead crossing the patch
-    return SDMap.from_lines([np.array([[-200.0, 15.0], [200.0, 15.0]]), np.array([[40.0, -100.0], [40.0, 100.0]])],
-                            ["road", "link"])
+    return SDMap.from_lines(
+        [np.array([[-200.0, 15.0], [200.0, 15.0]]), np.array([[40.0, -100.0], [40.0, 100.0]])], ["road", "link"]
+    )
 
 
 def test_png_is_written_and_shows_left_up(tmp_path):
@@ -43,10 +44,14 @@ def test_grid_overlay_and_other_modes(tmp_path):
     base = rasterize(sdmap, poses)
     overlay = rasterize(sdmap, poses, noise_xy_m=2.0, seed=1)
     one = cv2.imread(str(save_raster_png(tmp_path / "one.png", base[:1])))
-    three = cv2.imread(str(save_raster_png(tmp_path / "grid.png", base, poses, overlay=overlay, overlay_names=["noisy"])))
+    three = cv2.imread(
+        str(save_raster_png(tmp_path / "grid.png", base, poses, overlay=overlay, overlay_names=["noisy"]))
+    )
     assert three.shape[0] > one.shape[0]  # a grid of several samples
     for channels in ("distance", "direction"):
-        picture = cv2.imread(str(save_raster_png(tmp_path / f"{channels}.png", rasterize(sdmap, poses, channels=channels), poses)))
+        picture = cv2.imread(
+            str(save_raster_png(tmp_path / f"{channels}.png", rasterize(sdmap, poses, channels=channels), poses))
+        )
         assert picture is not None and picture.std() > 0
 
 

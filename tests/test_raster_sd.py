@@ -96,7 +96,14 @@ def test_category_channels_follow_categories_order():
 
 @pytest.mark.parametrize(
     ("line_heading", "yaw", "n_classes", "expected"),
-    [(0, 0, 36, {0, 18}), (120, 30, 36, {9, 27}), (45, 0, 8, {1, 5}), (90, 180, 36, {27, 9}), (6, 0, 36, {1, 19}), (4, 0, 36, {0, 18})],
+    [
+        (0, 0, 36, {0, 18}),
+        (120, 30, 36, {9, 27}),
+        (45, 0, 8, {1, 5}),
+        (90, 180, 36, {27, 9}),
+        (6, 0, 36, {1, 19}),
+        (4, 0, 36, {0, 18}),
+    ],
 )
 def test_direction_classes_on_known_headings(line_heading, yaw, n_classes, expected):
     theta = np.radians(line_heading)
@@ -142,7 +149,11 @@ def test_noise_is_reproducible_per_sample_regardless_of_batch():
     full = rasterize(sdmap, poses, sample_indices=[10, 11, 12, 13], **kwargs)
     alone = rasterize(sdmap, poses[2:3], sample_indices=[12], **kwargs)
     shuffled = rasterize(sdmap, poses[[3, 2]], sample_indices=[13, 12], **kwargs)
-    assert np.array_equal(full[2], alone[0]) and np.array_equal(full[2], shuffled[1]) and np.array_equal(full[3], shuffled[0])
+    assert (
+        np.array_equal(full[2], alone[0])
+        and np.array_equal(full[2], shuffled[1])
+        and np.array_equal(full[3], shuffled[0])
+    )
     assert np.array_equal(full, rasterize(sdmap, poses, sample_indices=[10, 11, 12, 13], **kwargs))
     clean = rasterize(sdmap, poses)
     other_seed = rasterize(sdmap, poses, sample_indices=[10, 11, 12, 13], noise_xy_m=2.0, noise_yaw_deg=3.0, seed=8)

@@ -56,22 +56,50 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="SRC",
         help="nuScenes map expansion .json, Argoverse 2 log directory or its log_map_archive_*.json",
     )
-    parser.add_argument("--fit", choices=("none", "translation", "rigid", "similarity"), default="none",
-                        help="transform to fit (default: none, measure only)")
-    parser.add_argument("--reference", choices=("lanes", "road_centre"), default="lanes",
-                        help="what the fit pulls SD points onto: HD lane centre lines (default) or the "
-                        "carriageway centres estimated from them")
-    parser.add_argument("--robust", choices=("trimmed", "huber"), default="trimmed",
-                        help="robust ICP loss (default: trimmed)")
-    parser.add_argument("--trim", type=float, default=0.8, help="share of closest pairs kept by trimmed ICP (default 0.8)")
+    parser.add_argument(
+        "--fit",
+        choices=("none", "translation", "rigid", "similarity"),
+        default="none",
+        help="transform to fit (default: none, measure only)",
+    )
+    parser.add_argument(
+        "--reference",
+        choices=("lanes", "road_centre"),
+        default="lanes",
+        help="what the fit pulls SD points onto: HD lane centre lines (default) or the "
+        "carriageway centres estimated from them",
+    )
+    parser.add_argument(
+        "--robust", choices=("trimmed", "huber"), default="trimmed", help="robust ICP loss (default: trimmed)"
+    )
+    parser.add_argument(
+        "--trim", type=float, default=0.8, help="share of closest pairs kept by trimmed ICP (default 0.8)"
+    )
     parser.add_argument("--huber", type=float, default=1.0, metavar="M", help="Huber threshold in metres (default 1.0)")
-    parser.add_argument("--spacing", type=float, default=1.0, metavar="M", help="SD sampling step in metres (default 1.0)")
-    parser.add_argument("--margin", type=float, default=3.0, metavar="M",
-                        help="grow the HD drivable area by this many metres to form the region (default 3)")
-    parser.add_argument("--reach", type=float, default=10.0, metavar="M",
-                        help="keep SD points within this many metres of an HD lane (default 10)")
-    parser.add_argument("--max-distance", type=float, default=8.0, metavar="M",
-                        help="ICP ignores pairs farther apart than this (default 8)")
+    parser.add_argument(
+        "--spacing", type=float, default=1.0, metavar="M", help="SD sampling step in metres (default 1.0)"
+    )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=3.0,
+        metavar="M",
+        help="grow the HD drivable area by this many metres to form the region (default 3)",
+    )
+    parser.add_argument(
+        "--reach",
+        type=float,
+        default=10.0,
+        metavar="M",
+        help="keep SD points within this many metres of an HD lane (default 10)",
+    )
+    parser.add_argument(
+        "--max-distance",
+        type=float,
+        default=8.0,
+        metavar="M",
+        help="ICP ignores pairs farther apart than this (default 8)",
+    )
     parser.add_argument("--apply", type=Path, metavar="OUT", help="write the corrected SD store here (needs --fit)")
     parser.add_argument("--png", type=Path, metavar="FILE", help="draw SD over HD before/after the fit into this PNG")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -33,7 +33,8 @@ def _shard(text: str) -> tuple[int, int]:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "cache", help="build (or verify) a training cache of SD priors and HD ground truth",
+        "cache",
+        help="build (or verify) a training cache of SD priors and HD ground truth",
         description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -42,24 +43,40 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     raster_args.add_sdmap_arguments(parser, multiple=True)
     source = parser.add_argument_group("samples").add_mutually_exclusive_group()
     source.add_argument("--dataroot", metavar="DIR", help="nuScenes dataroot: every sample of --version")
-    source.add_argument("--av2-root", metavar="DIR",
-                        help="Argoverse 2 split or dataset root: every lidar sweep of every log "
-                             "(every pose where a log has no sensors/lidar/)")
+    source.add_argument(
+        "--av2-root",
+        metavar="DIR",
+        help="Argoverse 2 split or dataset root: every lidar sweep of every log "
+        "(every pose where a log has no sensors/lidar/)",
+    )
     source.add_argument("--poses", metavar="FILE", help="pose file (.csv x,y,yaw_deg[,city][,sample_id] or .npy)")
-    source.add_argument("--lane-poses", type=float, metavar="M",
-                        help="poses sampled along the lanes of --hdmap SRC every M metres (lane heading; seeded by "
-                             "--seed): turns one HD map into thousands of patches")
-    parser.add_argument("--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)")
-    parser.add_argument("--stride", type=int, default=1, metavar="K", help="with --av2-root: keep every K-th pose (default 1)")
-    parser.add_argument("--hdmap", metavar="SRC",
-                        help="also cache HD ground truth: a nuScenes map-expansion JSON or AV2 log dir, or 'auto' "
-                             "(nuScenes: <dataroot>/maps/expansion/<location>.json; AV2: each log's own map)")
+    source.add_argument(
+        "--lane-poses",
+        type=float,
+        metavar="M",
+        help="poses sampled along the lanes of --hdmap SRC every M metres (lane heading; seeded by "
+        "--seed): turns one HD map into thousands of patches",
+    )
+    parser.add_argument(
+        "--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)"
+    )
+    parser.add_argument(
+        "--stride", type=int, default=1, metavar="K", help="with --av2-root: keep every K-th pose (default 1)"
+    )
+    parser.add_argument(
+        "--hdmap",
+        metavar="SRC",
+        help="also cache HD ground truth: a nuScenes map-expansion JSON or AV2 log dir, or 'auto' "
+        "(nuScenes: <dataroot>/maps/expansion/<location>.json; AV2: each log's own map)",
+    )
     parser.add_argument("--out", metavar="CACHE_DIR", help="cache directory to create or resume")
     raster_args.add_patch_arguments(parser)
     raster_args.add_sd_raster_arguments(parser)
     parser.add_argument("--chunk-size", type=int, default=256, metavar="N", help="samples per chunk file (default 256)")
     parser.add_argument("--workers", type=int, default=1, metavar="N", help="parallel worker processes (default 1)")
-    parser.add_argument("--shard", type=_shard, default=(0, 1), metavar="i/n", help="build only chunks c with c %% n == i")
+    parser.add_argument(
+        "--shard", type=_shard, default=(0, 1), metavar="i/n", help="build only chunks c with c %% n == i"
+    )
     parser.set_defaults(func=run)
 
 
@@ -67,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
     if args.action == "verify":
         return _verify(args)
     if args.cache_dir:
-        raise CacheOptionError(f"unexpected argument {args.cache_dir!r} (did you mean 'sdprior cache verify {args.cache_dir}'?)")
+        raise CacheOptionError(
+            f"unexpected argument {args.cache_dir!r} (did you mean 'sdprior cache verify {args.cache_dir}'?)"
+        )
     from sdprior.cache import CacheConfig, build_cache
 
     if not args.out:
@@ -78,11 +97,19 @@ def run(args: argparse.Namespace) -> int:
     raster_args.canonical_cities(samples, args.cities)
     stores = raster_args.stores_from_args(args, samples.unique_cities())
     config = CacheConfig(
-        range_m=tuple(args.range_m), resolution=args.resolution, thickness_px=args.thickness_px,
-        thickness_m=args.thickness_m, channels=args.channels, noise_xy_m=args.noise_xy_m,
-        noise_yaw_deg=args.noise_yaw_deg, seed=args.seed, chunk_size=args.chunk_size,
+        range_m=tuple(args.range_m),
+        resolution=args.resolution,
+        thickness_px=args.thickness_px,
+        thickness_m=args.thickness_m,
+        channels=args.channels,
+        noise_xy_m=args.noise_xy_m,
+        noise_yaw_deg=args.noise_yaw_deg,
+        seed=args.seed,
+        chunk_size=args.chunk_size,
     )
-    summary = build_cache(args.out, samples, stores, config, hd_sources=hd_sources, workers=args.workers, shard=args.shard)
+    summary = build_cache(
+        args.out, samples, stores, config, hd_sources=hd_sources, workers=args.workers, shard=args.shard
+    )
     print(
         f"{args.out}: {summary['samples']} samples in {summary['chunks']} chunks; shard {summary['shard']}: "
         f"built {summary['built']}, already done {summary['skipped']}"
@@ -155,8 +182,10 @@ def _verify(args: argparse.Namespace) -> int:
     report = verify_cache(args.cache_dir)
     if report["missing"] or report["corrupt"]:
         print(json.dumps(report, indent=2))
-        print(f"{args.cache_dir}: {report['ok']} of {report['chunks']} chunks OK, {len(report['missing'])} missing, "
-              f"{len({c['chunk'] for c in report['corrupt']})} corrupt; rerun the build command to repair")
+        print(
+            f"{args.cache_dir}: {report['ok']} of {report['chunks']} chunks OK, {len(report['missing'])} missing, "
+            f"{len({c['chunk'] for c in report['corrupt']})} corrupt; rerun the build command to repair"
+        )
         return 1
     print(f"{args.cache_dir}: all {report['chunks']} chunks OK")
     return 0

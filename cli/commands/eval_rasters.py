@@ -47,27 +47,63 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "(pooled over samples, also by forward-distance band) and vectorised AP with Chamfer-distance "
         "matching. Classes: " + ", ".join(CLASSES) + ".",
     )
-    parser.add_argument("pred", metavar="PRED",
-                        help=".npy (N, 3, H, W) masks/scores or (N, 4, H, W) scores with background first")
+    parser.add_argument(
+        "pred", metavar="PRED", help=".npy (N, 3, H, W) masks/scores or (N, 4, H, W) scores with background first"
+    )
     parser.add_argument("gt", metavar="GT", help=".npy (N, 3, H, W) ground-truth masks (or a cache directory)")
-    parser.add_argument("--range", dest="range_m", type=parse_range, default=DEFAULT_RANGE_M, metavar="XxY",
-                        help="patch size, forward x lateral metres (default 120x60)")
-    parser.add_argument("--res", type=float, default=None, metavar="M",
-                        help="metres per pixel (default: range / raster width; checked against the raster)")
-    parser.add_argument("--bands", type=_floats, default=DEFAULT_BANDS_M, metavar="EDGES",
-                        help="forward-distance band edges, metres of |x| (default 0,30,60,90,120)")
-    parser.add_argument("--thresholds", type=_floats, default=DEFAULT_THRESHOLDS_M, metavar="M,M,...",
-                        help="Chamfer-distance thresholds of AP, metres (default 0.5,1.0,1.5)")
-    parser.add_argument("--threshold", type=float, default=0.5,
-                        help="score threshold of 3-channel float predictions (default 0.5; 0 for logits)")
-    parser.add_argument("--step", type=float, default=DEFAULT_STEP_M, metavar="M",
-                        help=f"polyline resampling step for AP, metres (default {DEFAULT_STEP_M:g})")
-    parser.add_argument("--interp", choices=INTERPOLATIONS, default="all",
-                        help="AP interpolation: all-points (VOC) or HDMapNet's 10 recall points (default all)")
+    parser.add_argument(
+        "--range",
+        dest="range_m",
+        type=parse_range,
+        default=DEFAULT_RANGE_M,
+        metavar="XxY",
+        help="patch size, forward x lateral metres (default 120x60)",
+    )
+    parser.add_argument(
+        "--res",
+        type=float,
+        default=None,
+        metavar="M",
+        help="metres per pixel (default: range / raster width; checked against the raster)",
+    )
+    parser.add_argument(
+        "--bands",
+        type=_floats,
+        default=DEFAULT_BANDS_M,
+        metavar="EDGES",
+        help="forward-distance band edges, metres of |x| (default 0,30,60,90,120)",
+    )
+    parser.add_argument(
+        "--thresholds",
+        type=_floats,
+        default=DEFAULT_THRESHOLDS_M,
+        metavar="M,M,...",
+        help="Chamfer-distance thresholds of AP, metres (default 0.5,1.0,1.5)",
+    )
+    parser.add_argument(
+        "--threshold",
+        type=float,
+        default=0.5,
+        help="score threshold of 3-channel float predictions (default 0.5; 0 for logits)",
+    )
+    parser.add_argument(
+        "--step",
+        type=float,
+        default=DEFAULT_STEP_M,
+        metavar="M",
+        help=f"polyline resampling step for AP, metres (default {DEFAULT_STEP_M:g})",
+    )
+    parser.add_argument(
+        "--interp",
+        choices=INTERPOLATIONS,
+        default="all",
+        help="AP interpolation: all-points (VOC) or HDMapNet's 10 recall points (default all)",
+    )
     parser.add_argument("--pred-instance-ids", action="store_true", help="PRED holds instance ids (0 = background)")
     parser.add_argument("--gt-instance-ids", action="store_true", help="GT holds instance ids (0 = background)")
-    parser.add_argument("--pred-array", default="pred", metavar="NAME",
-                        help="array of a PRED cache directory to score (default pred)")
+    parser.add_argument(
+        "--pred-array", default="pred", metavar="NAME", help="array of a PRED cache directory to score (default pred)"
+    )
     parser.add_argument("--batch", type=int, default=64, help="samples evaluated at once (default 64)")
     parser.add_argument("--no-ap", action="store_true", help="skip the (slower) vectorised AP")
     parser.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
@@ -184,7 +220,9 @@ def format_tables(result: dict[str, Any]) -> str:
     ]
     head = "".join(f"{c:>14}" for c in (*CLASSES, "mean"))
     lines.append(f"{'IoU (%)':16}{head}")
-    lines.append(f"{'all':16}" + "".join(f"{_pct(result['iou'][c]):>14}" for c in CLASSES) + f"{_pct(result['miou']):>14}")
+    lines.append(
+        f"{'all':16}" + "".join(f"{_pct(result['iou'][c]):>14}" for c in CLASSES) + f"{_pct(result['miou']):>14}"
+    )
     for label, values in result["iou_by_band"].items():
         lines.append(f"{label + ' m':16}" + "".join(f"{_pct(values[c]):>14}" for c in (*CLASSES, "mean")))
     if result["ap"] is not None:
@@ -200,8 +238,10 @@ def format_tables(result: dict[str, Any]) -> str:
             vals = [v for v in result["ap"][c].values() if not math.isnan(v)]
             per_class.append(sum(vals) / len(vals) if vals else float("nan"))
         lines.append(f"{'mean':16}" + "".join(f"{_pct(v):>14}" for v in per_class) + f"{_pct(result['map']):>14}")
-        lines.append(f"mAP: {_pct(result['map'])}  (AP: {cfg['interpolation']} interpolation, "
-                     f"step {cfg['step_m']:g} m; - = no ground truth)")
+        lines.append(
+            f"mAP: {_pct(result['map'])}  (AP: {cfg['interpolation']} interpolation, "
+            f"step {cfg['step_m']:g} m; - = no ground truth)"
+        )
     return "\n".join(lines)
 
 

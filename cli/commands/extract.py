@@ -26,13 +26,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--city", required=True, help="city name or alias (see 'sdprior cities')")
     parser.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
     parser.add_argument("--osm", metavar="FILE", help="input file (default: the embedded extract, boston-seaport only)")
-    parser.add_argument("--preset", default=DEFAULT_PRESET, help=f"category preset: {', '.join(PRESETS)} (default {DEFAULT_PRESET})")
+    parser.add_argument(
+        "--preset", default=DEFAULT_PRESET, help=f"category preset: {', '.join(PRESETS)} (default {DEFAULT_PRESET})"
+    )
     parser.add_argument("--include-service", action="store_true", help="also keep highway=service")
-    parser.add_argument("--include", type=_csv, default=[], metavar="CAT,...", help="highway values or categories to add")
-    parser.add_argument("--exclude", type=_csv, default=[], metavar="CAT,...", help="highway values or categories to drop")
-    parser.add_argument("--keep-tunnels", action="store_true", help="keep underground ways (tunnel=yes/building_passage, layer<0)")
-    parser.add_argument("--margin", type=float, default=DEFAULT_MARGIN_M, metavar="M",
-                        help=f"metres added around the city extent before clipping (default {DEFAULT_MARGIN_M:g})")
+    parser.add_argument(
+        "--include", type=_csv, default=[], metavar="CAT,...", help="highway values or categories to add"
+    )
+    parser.add_argument(
+        "--exclude", type=_csv, default=[], metavar="CAT,...", help="highway values or categories to drop"
+    )
+    parser.add_argument(
+        "--keep-tunnels", action="store_true", help="keep underground ways (tunnel=yes/building_passage, layer<0)"
+    )
+    parser.add_argument(
+        "--margin",
+        type=float,
+        default=DEFAULT_MARGIN_M,
+        metavar="M",
+        help=f"metres added around the city extent before clipping (default {DEFAULT_MARGIN_M:g})",
+    )
     parser.add_argument("--frame", choices=FRAMES, help="map frame (default: the city's)")
     parser.add_argument("--out", metavar="FILE", help="output store (.parquet)")
     parser.set_defaults(func=run)
@@ -42,9 +55,17 @@ def run(args: argparse.Namespace) -> int:
     from sdprior.osm.extract import extract
 
     gdf = extract(
-        city=args.city, osm=args.osm, out=args.out, preset=args.preset, include_service=args.include_service,
-        include=args.include, exclude=args.exclude, margin_m=args.margin, frame=args.frame,
-        keep_tunnels=args.keep_tunnels, cities_file=args.cities,
+        city=args.city,
+        osm=args.osm,
+        out=args.out,
+        preset=args.preset,
+        include_service=args.include_service,
+        include=args.include,
+        exclude=args.exclude,
+        margin_m=args.margin,
+        frame=args.frame,
+        keep_tunnels=args.keep_tunnels,
+        cities_file=args.cities,
     )
     meta = gdf.attrs["sdprior"]
     print(

@@ -7,8 +7,11 @@ import json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser("info", help="summarise an SD-map store",
-                                   description="Way count and km per highway value and category, bounds and metadata.")
+    parser = subparsers.add_parser(
+        "info",
+        help="summarise an SD-map store",
+        description="Way count and km per highway value and category, bounds and metadata.",
+    )
     parser.add_argument("store", metavar="STORE", help="GeoParquet store written by 'sdprior extract'")
     parser.add_argument("--json", action="store_true", help="print a JSON object")
     parser.set_defaults(func=run)
@@ -25,9 +28,13 @@ def run(args: argparse.Namespace) -> int:
     print(f"{summary['path']}: {summary['ways']} ways, {summary['km']:.2f} km")
     if meta:
         print(f"  city {meta.get('city')} ({meta.get('dataset')}), frame {meta.get('frame')}: {meta.get('crs')}")
-        preset = meta.get("preset") if meta.get("source_has_tags", True) else "none (untagged source: every line is a road)"
-        print(f"  source {meta.get('source')} sha256 {meta.get('source_sha256', '')[:16]}..., preset {preset}, "
-              f"margin {meta.get('margin_m')} m, {meta.get('tool')}, created {meta.get('created')}")
+        preset = (
+            meta.get("preset") if meta.get("source_has_tags", True) else "none (untagged source: every line is a road)"
+        )
+        print(
+            f"  source {meta.get('source')} sha256 {meta.get('source_sha256', '')[:16]}..., preset {preset}, "
+            f"margin {meta.get('margin_m')} m, {meta.get('tool')}, created {meta.get('created')}"
+        )
     if summary["bounds"]:
         print("  bounds (m): " + ", ".join(f"{v:.1f}" for v in summary["bounds"]))
     for title, key in (("category", "by_category"), ("highway", "by_highway")):

@@ -41,9 +41,17 @@ def run(args: argparse.Namespace) -> int:
     parts = {}
     for store, rows in rows_by_store.items():  # one store per city: samples may span several cities
         parts[store] = rasterize(
-            load_sdmap(store), poses.poses[rows], range_m=args.range_m, resolution=args.resolution,
-            thickness_px=args.thickness_px, thickness_m=args.thickness_m, channels=args.channels,
-            noise_xy_m=args.noise_xy_m, noise_yaw_deg=args.noise_yaw_deg, seed=args.seed, sample_indices=rows,
+            load_sdmap(store),
+            poses.poses[rows],
+            range_m=args.range_m,
+            resolution=args.resolution,
+            thickness_px=args.thickness_px,
+            thickness_m=args.thickness_m,
+            channels=args.channels,
+            noise_xy_m=args.noise_xy_m,
+            noise_yaw_deg=args.noise_yaw_deg,
+            seed=args.seed,
+            sample_indices=rows,
         )
     first = next(iter(parts.values()))
     rasters = np.zeros((len(poses), *first.shape[1:]), dtype=first.dtype)
@@ -54,12 +62,19 @@ def run(args: argparse.Namespace) -> int:
         save_npy_atomic(args.out, rasters)
     if args.png:
         names = poses.sample_ids[:8]
-        save_raster_png(args.png, rasters, poses.poses, args.range_m, args.resolution,
-                        title=f"SD prior, {city}: " + ", ".join(n[:12] for n in names))
+        save_raster_png(
+            args.png,
+            rasters,
+            poses.poses,
+            args.range_m,
+            args.resolution,
+            title=f"SD prior, {city}: " + ", ".join(n[:12] for n in names),
+        )
     lit = float(np.mean(rasters > 0)) if rasters.dtype == np.uint8 else float(np.mean(rasters == 0))
     print(
         f"{len(poses)} sample(s), {city}: array {tuple(rasters.shape)} {rasters.dtype} "
         f"({args.channels}), {100 * lit:.2f}% of pixels on a road"
-        + (f" -> {args.out}" if args.out else "") + (f", {args.png}" if args.png else "")
+        + (f" -> {args.out}" if args.out else "")
+        + (f", {args.png}" if args.png else "")
     )
     return 0

@@ -81,7 +81,11 @@ class AlignmentReport:
             "",
             f"{'distance (m)':<28}{'median':>8}{'p90':>8}{'mean':>8}{'<=1 m':>8}{'<=2 m':>8}",
         ]
-        labels = {"lanes": "SD -> HD lane centres", "road_centre": "SD -> HD road centres", "hd_to_sd": "HD lane centres -> SD"}
+        labels = {
+            "lanes": "SD -> HD lane centres",
+            "road_centre": "SD -> HD road centres",
+            "hd_to_sd": "HD lane centres -> SD",
+        }
         for phase in [p for p in ("before", "after") if p in self.stats]:
             title = "before" if phase == "before" else f"after {self.fit} fit"
             lines.append(f"  {title}")
@@ -105,9 +109,15 @@ class AlignmentReport:
                 f"         tx {t.tx:+.3f} m, ty {t.ty:+.3f} m, rotation {t.rotation_deg:+.4f} deg, scale {t.scale:.6f} "
                 f"(about x {t.pivot[0]:.1f}, y {t.pivot[1]:.1f})",
             ]
-        lines += ["", f"histogram of SD -> HD {self.reference.replace('_', ' ')} distances ({' | '.join(self.histogram)})"]
+        lines += [
+            "",
+            f"histogram of SD -> HD {self.reference.replace('_', ' ')} distances ({' | '.join(self.histogram)})",
+        ]
         lines += histogram_lines({k: v for k, v in self.histogram.items()})
-        lines += ["", f"per region (3 x 3 over the HD bounds), SD -> HD {self.reference.replace('_', ' ')}: median / p90 m"]
+        lines += [
+            "",
+            f"per region (3 x 3 over the HD bounds), SD -> HD {self.reference.replace('_', ' ')}: median / p90 m",
+        ]
         for cell in self.grid:
             txt = f"    row {cell['row']} col {cell['col']}  n {cell['count']:5d}  before {cell['before_median_m']:5.2f} / {cell['before_p90_m']:5.2f}"
             if "after_median_m" in cell:

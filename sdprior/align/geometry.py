@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import shapely
@@ -66,7 +66,11 @@ def hd_region(hdmap: HDMap, margin_m: float = 3.0, reach_m: float = 10.0) -> Bas
     drivable area grown by ``margin_m`` (the bounds box when the map has no drivable area)."""
     lanes = carriageway_lanes(hdmap) or hdmap.lane_centerlines
     near_lanes = shapely.union_all(shapely.buffer(to_linestrings(lanes), reach_m, quad_segs=4)) if lanes else None
-    area = hdmap.drivable_area.buffer(margin_m, quad_segs=4) if hdmap.drivable_area is not None else shapely.box(*hdmap.bounds)
+    area = (
+        hdmap.drivable_area.buffer(margin_m, quad_segs=4)
+        if hdmap.drivable_area is not None
+        else shapely.box(*hdmap.bounds)
+    )
     region = area if near_lanes is None else shapely.intersection(area, near_lanes)
     shapely.prepare(region)
     return region

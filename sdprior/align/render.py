@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -24,7 +25,9 @@ _SD_AFTER = (40, 160, 40)
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
-def render_alignment_png(report: Any, hdmap: HDMap, out: str | Path, max_side_px: int = 1000, margin_m: float = 10.0) -> None:
+def render_alignment_png(
+    report: Any, hdmap: HDMap, out: str | Path, max_side_px: int = 1000, margin_m: float = 10.0
+) -> None:
     """Draw ``report``'s SD lines over ``hdmap``: one panel before, one after the fit (if any)."""
     check_writable(out)
     xmin, ymin, xmax, ymax = hdmap.bounds
@@ -51,7 +54,9 @@ def render_alignment_png(report: Any, hdmap: HDMap, out: str | Path, max_side_px
     before = report.stats["before"][report.reference]
     panel = base.copy()
     polylines(panel, sd_lines, _SD_BEFORE, 2)
-    panels.append(_decorate(panel, f"before: SD -> {report.reference} median {before['median_m']:.2f} m", _SD_BEFORE, scale))
+    panels.append(
+        _decorate(panel, f"before: SD -> {report.reference} median {before['median_m']:.2f} m", _SD_BEFORE, scale)
+    )
     if report.fit != "none":
         after = report.stats["after"][report.reference]
         panel = base.copy()
@@ -75,7 +80,9 @@ def _decorate(img: np.ndarray, title: str, sd_colour: tuple[int, int, int], scal
     bar = np.full((28, width, 3), 255, np.uint8)
     cv2.putText(bar, title, (6, 19), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     img = np.vstack([bar, img])
-    entries = [("SD centre lines", sd_colour), ("HD lane centre lines", _LANE)] + [(label, c) for _, c, label in _HD_STYLE]
+    entries = [("SD centre lines", sd_colour), ("HD lane centre lines", _LANE)] + [
+        (label, c) for _, c, label in _HD_STYLE
+    ]
     x0, y0 = 8, img.shape[0] - 8 - 16 * len(entries)
     cv2.rectangle(img, (x0 - 4, y0 - 14), (x0 + 190, img.shape[0] - 6), (255, 255, 255), -1)
     cv2.rectangle(img, (x0 - 4, y0 - 14), (x0 + 190, img.shape[0] - 6), (120, 120, 120), 1)

@@ -51,13 +51,13 @@ class Similarity2D:
         c = np.asarray(self.pivot, dtype=float)
         return (xy - c) @ self.linear.T + c + np.array([self.tx, self.ty])
 
-    def inverse(self) -> "Similarity2D":
+    def inverse(self) -> Similarity2D:
         """The inverse transform, about the same pivot."""
         inv_lin = np.linalg.inv(self.linear)
         t = -inv_lin @ np.array([self.tx, self.ty])
         return Similarity2D(float(t[0]), float(t[1]), -self.rotation_deg, 1.0 / self.scale, self.pivot)
 
-    def with_pivot(self, pivot: tuple[float, float]) -> "Similarity2D":
+    def with_pivot(self, pivot: tuple[float, float]) -> Similarity2D:
         """The same mapping expressed about another pivot."""
         m = self.matrix
         c = np.asarray(pivot, dtype=float)
@@ -77,7 +77,11 @@ class Similarity2D:
 
 
 def fit_similarity(
-    src: np.ndarray, dst: np.ndarray, kind: str, weights: np.ndarray | None = None, pivot: tuple[float, float] = (0.0, 0.0)
+    src: np.ndarray,
+    dst: np.ndarray,
+    kind: str,
+    weights: np.ndarray | None = None,
+    pivot: tuple[float, float] = (0.0, 0.0),
 ) -> Similarity2D:
     """Weighted least-squares transform of ``kind`` taking ``src`` (N, 2) onto ``dst`` (N, 2).
 

@@ -7,9 +7,10 @@ import io
 import json
 import multiprocessing
 import os
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -19,9 +20,9 @@ from tqdm import tqdm
 from .. import __version__
 from ..atomicio import atomic_path, write_bytes_atomic, write_json_atomic
 from ..errors import CacheError, InputFileError
+from ..poses.poseset import PoseSet
 from ..settings import DEFAULT_RANGE_M, DEFAULT_RESOLUTION_M, DEFAULT_THICKNESS_PX
 from ..store import file_sha256
-from ..poses.poseset import PoseSet
 
 FORMAT = "sdprior-cache"
 FORMAT_VERSION = 1
@@ -43,14 +44,23 @@ class CacheConfig:
 
     def raster_kwargs(self) -> dict[str, Any]:
         return {
-            "range_m": tuple(self.range_m), "resolution": self.resolution, "thickness_px": self.thickness_px,
-            "thickness_m": self.thickness_m, "channels": self.channels, "noise_xy_m": self.noise_xy_m,
-            "noise_yaw_deg": self.noise_yaw_deg, "seed": self.seed,
+            "range_m": tuple(self.range_m),
+            "resolution": self.resolution,
+            "thickness_px": self.thickness_px,
+            "thickness_m": self.thickness_m,
+            "channels": self.channels,
+            "noise_xy_m": self.noise_xy_m,
+            "noise_yaw_deg": self.noise_yaw_deg,
+            "seed": self.seed,
         }
 
     def gt_kwargs(self) -> dict[str, Any]:
-        return {"range_m": tuple(self.range_m), "resolution": self.resolution, "thickness_px": self.thickness_px,
-                "thickness_m": self.thickness_m}
+        return {
+            "range_m": tuple(self.range_m),
+            "resolution": self.resolution,
+            "thickness_px": self.thickness_px,
+            "thickness_m": self.thickness_m,
+        }
 
 
 def hd_source_digest(source: str | Path) -> str:
@@ -111,7 +121,9 @@ def _render_chunk(job: _Job, chunk: int) -> dict[str, np.ndarray]:
     arrays: dict[str, np.ndarray] = {}
     for (store_key, hd_source), rows in groups.items():
         rows_arr = np.asarray(rows)
-        sd = rasterize(_load("sd", job.stores[store_key]), job.poses[rows_arr], sample_indices=rows_arr, **cfg.raster_kwargs())
+        sd = rasterize(
+            _load("sd", job.stores[store_key]), job.poses[rows_arr], sample_indices=rows_arr, **cfg.raster_kwargs()
+        )
         parts = {"sd": sd}
         if job.with_gt:
             from ..raster.hd import rasterize_hdmap
@@ -187,7 +199,10 @@ def _read_record(out: Path, chunk: int) -> dict[str, Any] | None:
     arrays = record.get("arrays") if isinstance(record, dict) else None
     if not isinstance(arrays, dict) or not arrays:
         return None
-    if not all(isinstance(i, dict) and isinstance(i.get("bytes"), int) and isinstance(i.get("sha256"), str) for i in arrays.values()):
+    if not all(
+        isinstance(i, dict) and isinstance(i.get("bytes"), int) and isinstance(i.get("sha256"), str)
+        for i in arrays.values()
+    ):
         return None
     return record
 
@@ -278,7 +293,9 @@ def build_cache(
         "format_version": FORMAT_VERSION,
         "tool": f"sdprior {__version__}",
         "config": {**asdict(config), "range_m": list(config.range_m)},
-        "stores": {city: {"path": str(Path(p).resolve()), "sha256": _load("sd", p).sha256} for city, p in store_paths.items()},
+        "stores": {
+            city: {"path": str(Path(p).resolve()), "sha256": _load("sd", p).sha256} for city, p in store_paths.items()
+        },
         "hd_sources": hd_digests,
         "samples": len(samples),
         "samples_sha256": samples_digest(samples, hd_list),
@@ -291,7 +308,13 @@ def build_cache(
     mine = list(iter_chunk_ids(n_chunks, shard))
     todo = [c for c in mine if not _chunk_done(out, c)]
     _remove_stale_temporaries(out, todo)
-    bar = tqdm(total=len(mine), initial=len(mine) - len(todo), desc=f"caching {out.name}", unit=" chunks", disable=_bar_disabled(progress))
+    bar = tqdm(
+        total=len(mine),
+        initial=len(mine) - len(todo),
+        desc=f"caching {out.name}",
+        unit=" chunks",
+        disable=_bar_disabled(progress),
+    )
     try:
         if workers <= 1 or len(todo) <= 1:
             for chunk in todo:
@@ -306,7 +329,13 @@ def build_cache(
                     bar.update()
     finally:
         bar.close()
-    return {"chunks": n_chunks, "built": len(todo), "skipped": len(mine) - len(todo), "shard": f"{i_shard}/{n_shard}", "samples": len(samples)}
+    return {
+        "chunks": n_chunks,
+        "built": len(todo),
+        "skipped": len(mine) - len(todo),
+        "shard": f"{i_shard}/{n_shard}",
+        "samples": len(samples),
+    }
 
 
 def _resolve_stores(samples: PoseSet, stores: Mapping[str | None, str | Path]) -> dict[str, str]:
@@ -392,7 +421,9 @@ def read_manifest(path: str | Path) -> dict[str, Any]:
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
         raise CacheError(f"{path} is not an sdprior cache")
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise CacheError(f"{path}: cache format version {manifest.get('format_version')} is not supported (expected {FORMAT_VERSION})")
+        raise CacheError(
+            f"{path}: cache format version {manifest.get('format_version')} is not supported (expected {FORMAT_VERSION})"
+        )
     missing = [k for k in ("n_chunks", "chunk_size", "samples", "arrays", "config") if k not in manifest]
     if missing:
         raise CacheError(f"{manifest_path}: manifest lacks {', '.join(missing)}; the cache is damaged")
@@ -429,7 +460,9 @@ def verify_cache(path: str | Path, progress: bool | None = None) -> dict[str, An
             else:
                 array = np.load(array_path, mmap_mode="r")
                 if array.shape != (expected_count, *spec["shape"]) or str(array.dtype) != spec["dtype"]:
-                    problem = f"shape/dtype {array.shape} {array.dtype} != {(expected_count, *spec['shape'])} {spec['dtype']}"
+                    problem = (
+                        f"shape/dtype {array.shape} {array.dtype} != {(expected_count, *spec['shape'])} {spec['dtype']}"
+                    )
             if problem:
                 corrupt.append({"chunk": chunk, "array": name, "problem": problem})
     bad = len({c["chunk"] for c in corrupt})

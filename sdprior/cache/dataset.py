@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -33,7 +34,9 @@ class CacheDataset:
         self.arrays = list(arrays) if arrays is not None else available
         unknown = [a for a in self.arrays if a not in available]
         if unknown:
-            raise CacheError(f"{self.path}: no array {', '.join(unknown)} in this cache (it has {', '.join(available)})")
+            raise CacheError(
+                f"{self.path}: no array {', '.join(unknown)} in this cache (it has {', '.join(available)})"
+            )
         index = pq.read_table(self.path / "index.parquet")
         self._chunk = index.column("chunk").to_numpy()
         self._offset = index.column("offset").to_numpy()

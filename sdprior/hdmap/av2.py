@@ -44,7 +44,17 @@ import shapely
 import shapely.errors
 
 from ..errors import HDMapError
-from .geometry import Box, ccw_ring, clip_lines, clip_typed, outline_rings, resample_polyline, sample_polylines, to_linestrings, union_polygons
+from .geometry import (
+    Box,
+    ccw_ring,
+    clip_lines,
+    clip_typed,
+    outline_rings,
+    resample_polyline,
+    sample_polylines,
+    to_linestrings,
+    union_polygons,
+)
 from .jsonio import load_json_object
 from .model import HDMap, geometry_bounds
 
@@ -118,7 +128,9 @@ def read_av2_map(
         else:
             ped = [edge for c in crossings for edge in (_xy(c["edge1"]), _xy(c["edge2"]))]
     except (KeyError, TypeError, AttributeError, ValueError, shapely.errors.ShapelyError) as exc:
-        raise HDMapError(f"{path.name}: malformed map record ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+        raise HDMapError(
+            f"{path.name}: malformed map record ({type(exc).__name__}: {str(exc).splitlines()[0]})"
+        ) from None
 
     rings = outline_rings(drivable)
     keep = _unique_lines(bounds_lines, dedupe_tol_m)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import math
-
-from typing import Any, Iterable, Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import shapely
@@ -95,7 +95,9 @@ def clip_lines(lines: Sequence[np.ndarray], box: Box | None) -> list[np.ndarray]
     return line_arrays(shapely.clip_by_rect(to_linestrings(lines), *box))
 
 
-def clip_typed(lines: Sequence[np.ndarray], kinds: Sequence[Any], box: Box | None) -> tuple[list[np.ndarray], list[Any]]:
+def clip_typed(
+    lines: Sequence[np.ndarray], kinds: Sequence[Any], box: Box | None
+) -> tuple[list[np.ndarray], list[Any]]:
     """:func:`clip_lines` that carries one attribute per line over to each of its clipped parts."""
     if box is None:
         return list(lines), list(kinds)

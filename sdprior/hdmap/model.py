@@ -57,6 +57,7 @@ class HDMap:
 
     def summary(self) -> dict[str, Any]:
         """Counts and lengths (metres) per class, for reports and ``--json`` output."""
+
         def total(lines: list[np.ndarray]) -> float:
             return float(sum(np.linalg.norm(np.diff(line, axis=0), axis=1).sum() for line in lines))
 
@@ -66,9 +67,13 @@ class HDMap:
             "city": self.city,
             "bounds": [round(v, 3) for v in self.bounds],
             "classes": {
-                name: {"count": len(lines), "length_m": round(total(lines), 1)} for name, lines in self.class_lines.items()
+                name: {"count": len(lines), "length_m": round(total(lines), 1)}
+                for name, lines in self.class_lines.items()
             },
-            "lane_centerlines": {"count": len(self.lane_centerlines), "length_m": round(total(self.lane_centerlines), 1)},
+            "lane_centerlines": {
+                "count": len(self.lane_centerlines),
+                "length_m": round(total(self.lane_centerlines), 1),
+            },
         }
 
 

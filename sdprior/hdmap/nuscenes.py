@@ -44,7 +44,16 @@ import shapely
 import shapely.errors
 
 from ..errors import HDMapError
-from .geometry import Box, clip_lines, clip_typed, exterior_rings, longest_edges, outline_rings, polygonal_parts, union_polygons
+from .geometry import (
+    Box,
+    clip_lines,
+    clip_typed,
+    exterior_rings,
+    longest_edges,
+    outline_rings,
+    polygonal_parts,
+    union_polygons,
+)
 from .jsonio import load_json_object
 from .model import HDMap, geometry_bounds
 
@@ -60,7 +69,9 @@ def read_nuscenes_map(path: str | Path, box: Box | None = None, ped_crossing_mod
     """Read a nuScenes map expansion JSON file into an :class:`HDMap` (city frame)."""
     path = Path(path)
     if ped_crossing_mode not in PED_CROSSING_MODES:
-        raise HDMapError(f"unknown ped_crossing_mode {ped_crossing_mode!r}; use one of: {', '.join(PED_CROSSING_MODES)}")
+        raise HDMapError(
+            f"unknown ped_crossing_mode {ped_crossing_mode!r}; use one of: {', '.join(PED_CROSSING_MODES)}"
+        )
     data = load_json_object(path)
     _check_version(data, path)
     missing = [name for name in REQUIRED_LAYERS if not isinstance(data.get(name), list)]
@@ -69,7 +80,9 @@ def read_nuscenes_map(path: str | Path, box: Box | None = None, ped_crossing_mod
     try:
         return _build(data, path, box, ped_crossing_mode)
     except (KeyError, TypeError, AttributeError, ValueError, shapely.errors.ShapelyError) as exc:
-        raise HDMapError(f"{path.name}: malformed map record ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+        raise HDMapError(
+            f"{path.name}: malformed map record ({type(exc).__name__}: {str(exc).splitlines()[0]})"
+        ) from None
 
 
 def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode: str) -> HDMap:
@@ -230,7 +243,10 @@ def discretize_arcline(path: dict[str, Any], resolution_m: float = ARCLINE_RESOL
             k = sign / radius
             out[sel, 0] = x + (np.sin(yaw + k * s) - math.sin(yaw)) / k
             out[sel, 1] = y - (np.cos(yaw + k * s) - math.cos(yaw)) / k
-            x, y = x + (math.sin(yaw + k * length) - math.sin(yaw)) / k, y - (math.cos(yaw + k * length) - math.cos(yaw)) / k
+            x, y = (
+                x + (math.sin(yaw + k * length) - math.sin(yaw)) / k,
+                y - (math.cos(yaw + k * length) - math.cos(yaw)) / k,
+            )
             yaw += k * length
         start += length
     return out

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 
@@ -36,7 +36,9 @@ def sample_lane_poses(
     for line, kind in zip(hdmap.lane_centerlines, hdmap.lane_types):
         if wanted is not None and kind not in wanted:
             continue
-        offset = rng.uniform(0.0, spacing_m)  # drawn for every kept lane, so later lanes do not depend on earlier lengths
+        offset = rng.uniform(
+            0.0, spacing_m
+        )  # drawn for every kept lane, so later lanes do not depend on earlier lengths
         poses = _poses_along(np.asarray(line, dtype=np.float64), offset, spacing_m)
         if len(poses):
             out.append(poses)

@@ -29,13 +29,13 @@ from .iou import DEFAULT_BANDS_M, IoUAccumulator, IoUResult, iou_per_class
 from .vectorize import instance_mask_to_polylines, mask_to_polylines, thin, trace_skeleton
 
 __all__ = [
-    "APAccumulator",
-    "APResult",
     "CLASSES",
-    "Canvas",
     "DEFAULT_BANDS_M",
     "DEFAULT_STEP_M",
     "DEFAULT_THRESHOLDS_M",
+    "APAccumulator",
+    "APResult",
+    "Canvas",
     "IoUAccumulator",
     "IoUResult",
     "MetricConfigError",

@@ -43,8 +43,9 @@ across runs of this module, not digit for digit with the papers.
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -229,12 +230,16 @@ def _instance_parts(instance: Any) -> list[np.ndarray]:
         arr = None
     if arr is not None and arr.ndim == 1 and arr.shape == (2,):
         arr = arr[None]
-    parts = [arr] if arr is not None and arr.ndim == 2 else [np.asarray(to_numpy(p), dtype=np.float64) for p in instance]
+    parts = (
+        [arr] if arr is not None and arr.ndim == 2 else [np.asarray(to_numpy(p), dtype=np.float64) for p in instance]
+    )
     if not parts:
         raise ShapeMismatchError("an instance needs at least one (K, 2) polyline; got an empty one")
     for p in parts:
         if p.ndim != 2 or p.shape[1] != 2 or len(p) == 0:
-            raise ShapeMismatchError(f"a polyline must be a (K, 2) array of ego metres with K >= 1; got shape {p.shape}")
+            raise ShapeMismatchError(
+                f"a polyline must be a (K, 2) array of ego metres with K >= 1; got shape {p.shape}"
+            )
     return parts
 
 
@@ -293,7 +298,9 @@ class APAccumulator:
         self.samples = 0
 
     # -- inputs → per-sample, per-class instances (resampled point sets) and confidences -------------
-    def _from_vectors(self, data: Any, name: str, scores: Any = None) -> list[list[tuple[list[np.ndarray], np.ndarray]]]:
+    def _from_vectors(
+        self, data: Any, name: str, scores: Any = None
+    ) -> list[list[tuple[list[np.ndarray], np.ndarray]]]:
         samples = []
         for n, entry in enumerate(data):
             per_class = self._class_lists(entry, name)
@@ -382,7 +389,9 @@ class APAccumulator:
             return 1.0
         row = table[n] if table.ndim == 2 else table[n, c]
         if inst_id >= row.shape[-1]:
-            raise ShapeMismatchError(f"pred_confidence has {row.shape[-1]} entries per sample; instance id {inst_id} has none")
+            raise ShapeMismatchError(
+                f"pred_confidence has {row.shape[-1]} entries per sample; instance id {inst_id} has none"
+            )
         return float(row[inst_id])
 
     def _side(self, data: Any, is_pred: bool, instance_ids: bool, confidence: Any) -> list:

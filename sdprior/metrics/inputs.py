@@ -21,12 +21,13 @@ Torch tensors (any device) are accepted by duck typing: anything with ``.detach(
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
-from ..errors import MetricConfigError, ShapeMismatchError  # noqa: F401  (MetricConfigError re-exported)
+from ..errors import MetricConfigError, ShapeMismatchError
 
 #: HDMapNet/P-MapNet map classes, in channel order.
 CLASSES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
@@ -82,7 +83,9 @@ def pred_masks(pred: np.ndarray, num_classes: int, threshold: float = 0.5) -> np
         label = np.argmax(pred, axis=1)
         return label[:, None] == np.arange(1, num_classes + 1).reshape(1, -1, 1, 1)
     if pred.shape[1] != num_classes:
-        raise ShapeMismatchError(f"prediction must have {num_classes} or {num_classes + 1} channels; got {pred.shape[1]}")
+        raise ShapeMismatchError(
+            f"prediction must have {num_classes} or {num_classes + 1} channels; got {pred.shape[1]}"
+        )
     if pred.dtype == bool:
         return pred
     if np.issubdtype(pred.dtype, np.floating):
@@ -128,7 +131,9 @@ class Canvas:
     resolution: float
 
     @classmethod
-    def make(cls, range_m: Sequence[float], resolution: float | None, shape_hw: tuple[int, int] | None = None) -> "Canvas":
+    def make(
+        cls, range_m: Sequence[float], resolution: float | None, shape_hw: tuple[int, int] | None = None
+    ) -> Canvas:
         """Validate ``range_m = (X, Y)`` metres and ``resolution``; with ``shape_hw`` check (or infer) it.
 
         ``resolution=None`` infers it from ``shape_hw`` (X / W, which must equal Y / H).
@@ -143,11 +148,16 @@ class Canvas:
             resolution = range_x / shape_hw[1]
         resolution = float(resolution)
         if not all(math.isfinite(v) and v > 0 for v in (range_x, range_y, resolution)):
-            raise MetricConfigError(f"range and resolution must be positive; got range_m={range_m!r}, resolution={resolution!r}")
+            raise MetricConfigError(
+                f"range and resolution must be positive; got range_m={range_m!r}, resolution={resolution!r}"
+            )
         canvas = cls(range_x, range_y, resolution)
         if shape_hw is not None:
             h, w = shape_hw
-            if not (math.isclose(w * resolution, range_x, rel_tol=1e-6) and math.isclose(h * resolution, range_y, rel_tol=1e-6)):
+            if not (
+                math.isclose(w * resolution, range_x, rel_tol=1e-6)
+                and math.isclose(h * resolution, range_y, rel_tol=1e-6)
+            ):
                 raise ShapeMismatchError(
                     f"a {h}x{w} px raster at {resolution:g} m/px covers {w * resolution:g}x{h * resolution:g} m, "
                     f"not the {range_x:g}x{range_y:g} m range given; check --range/--res"

@@ -16,8 +16,9 @@ Prediction → mask rule: see :mod:`sdprior.metrics.inputs`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -76,7 +77,9 @@ def parse_bands(edges: Sequence[float]) -> list[tuple[float, float]]:
     return list(zip(values[:-1], values[1:]))
 
 
-def band_columns(canvas: Canvas, bands: Sequence[tuple[float, float]], width: int | None = None) -> dict[str, np.ndarray]:
+def band_columns(
+    canvas: Canvas, bands: Sequence[tuple[float, float]], width: int | None = None
+) -> dict[str, np.ndarray]:
     """Label → boolean column selector of each band that has columns on the canvas (truncated labels)."""
     ax = np.abs(canvas.column_x(width))
     reach = canvas.range_x / 2

@@ -18,7 +18,8 @@ y left), see :class:`sdprior.metrics.inputs.Canvas`.
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -133,7 +134,9 @@ def _walk_all(skel: np.ndarray) -> tuple[list[list[int]], bytes, int]:
     return paths, degree, stride
 
 
-def trace_skeleton(skeleton: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS) -> list[np.ndarray]:
+def trace_skeleton(
+    skeleton: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
+) -> list[np.ndarray]:
     """Polylines of a 1-pixel skeleton (2-D, non-zero = on), as (K, 2) int arrays of (row, column).
 
     Spurs of at most ``spur_px`` pixels are pruned first; polylines with fewer than ``min_pixels``
@@ -170,7 +173,9 @@ def trace_skeleton(skeleton: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: in
     return out
 
 
-def mask_to_pixel_paths(mask: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS) -> list[np.ndarray]:
+def mask_to_pixel_paths(
+    mask: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
+) -> list[np.ndarray]:
     """Thin a 2-D binary mask and trace it: (K, 2) int (row, column) polylines."""
     return trace_skeleton(thin(mask), spur_px=spur_px, min_pixels=min_pixels)
 
@@ -223,5 +228,6 @@ def instance_mask_to_polylines(
     a = to_numpy(ids)
     canvas = Canvas.make(range_m, resolution, a.shape)
     return {
-        k: [canvas.pixels_to_ego(p[:, 0], p[:, 1]) for p in parts] for k, parts in instance_pixel_paths(a, **kwargs).items()
+        k: [canvas.pixels_to_ego(p[:, 0], p[:, 1]) for p in parts]
+        for k, parts in instance_pixel_paths(a, **kwargs).items()
     }

@@ -15,14 +15,21 @@ a set of highway values to keep:
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 from ..errors import CategoryError
 
 ROADS = ("motorway", "trunk", "primary", "secondary", "tertiary", "unclassified", "residential")
 LINK_ROADS = ("motorway_link", "trunk_link", "primary_link", "secondary_link", "tertiary_link")
 SPECIAL_ROADS = (
-    "living_street", "pedestrian", "track", "bus_guideway", "escape", "raceway", "road", "busway",
+    "living_street",
+    "pedestrian",
+    "track",
+    "bus_guideway",
+    "escape",
+    "raceway",
+    "road",
+    "busway",
 )
 SERVICE = ("service",)
 
@@ -39,8 +46,18 @@ CATEGORIES = ("road", "link", "special", "service")
 
 PRESETS: dict[str, tuple[str, ...]] = {
     "pmapnet": (
-        "trunk", "primary", "secondary", "tertiary", "unclassified", "residential",
-        "trunk_link", "primary_link", "secondary_link", "tertiary_link", "living_street", "road",
+        "trunk",
+        "primary",
+        "secondary",
+        "tertiary",
+        "unclassified",
+        "residential",
+        "trunk_link",
+        "primary_link",
+        "secondary_link",
+        "tertiary_link",
+        "living_street",
+        "road",
     ),
     "osm-roads": ROADS + LINK_ROADS + SPECIAL_ROADS,
 }

@@ -12,9 +12,9 @@ import datetime as _dt
 import hashlib
 import json
 import warnings
+from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
-from typing import Any, Iterable
 
 import geopandas as gpd
 import numpy as np
@@ -59,9 +59,7 @@ def _resolve_source(city: City, osm: str | Path | None) -> Path:
         return embedded
     path = Path(osm)
     if not (is_osm_file(path) or is_vector_file(path)):
-        raise InputFileError(
-            f"{path.name}: unknown file type; supported: {', '.join(OSM_SUFFIXES + VECTOR_SUFFIXES)}"
-        )
+        raise InputFileError(f"{path.name}: unknown file type; supported: {', '.join(OSM_SUFFIXES + VECTOR_SUFFIXES)}")
     if not path.is_file():
         raise InputFileError(f"OSM file not found: {path}")
     return path
@@ -104,8 +102,19 @@ def extract(
     source = _resolve_source(city_obj, osm)
     if out is None:
         default = (preset, include_service, tuple(include), tuple(exclude), frame, keep_tunnels, margin_m) == (
-            DEFAULT_PRESET, False, (), (), city_obj.default_frame, False, DEFAULT_MARGIN_M)
-        name = city_obj.name if default else f"{city_obj.name}-{config_tag(preset, categories, frame, keep_tunnels, margin_m)}"
+            DEFAULT_PRESET,
+            False,
+            (),
+            (),
+            city_obj.default_frame,
+            False,
+            DEFAULT_MARGIN_M,
+        )
+        name = (
+            city_obj.name
+            if default
+            else f"{city_obj.name}-{config_tag(preset, categories, frame, keep_tunnels, margin_m)}"
+        )
         out = default_store_path(name)
     out = Path(out)
     if write:
@@ -114,7 +123,11 @@ def extract(
     raw = read_osm_ways(source, categories) if is_osm_file(source) else read_vector_ways(source)
     table, dropped = _select(raw, categories, keep_tunnels)
     if len(table) == 0:
-        reasons = ", ".join(f"{n} {why.replace('_', ' ')}" for why, n in (dropped | {"missing_nodes": raw.skipped_missing_nodes}).items() if n)
+        reasons = ", ".join(
+            f"{n} {why.replace('_', ' ')}"
+            for why, n in (dropped | {"missing_nodes": raw.skipped_missing_nodes}).items()
+            if n
+        )
         raise EmptyResultError(
             f"{source.name}: no highway way of the selected categories ({preset}) is left"
             + (f" (dropped: {reasons})" if reasons else " in the file")
@@ -191,7 +204,9 @@ def _select(raw: RawWays, categories: Iterable[str], keep_tunnels: bool) -> tupl
     dropped["area"] = int(area.sum())
     table = table[~area]
     if not keep_tunnels:
-        underground = (table["tunnel"].isin(UNDERGROUND_TUNNEL_VALUES) | (table["layer"].fillna(0) < 0)).to_numpy(dtype=bool)
+        underground = (table["tunnel"].isin(UNDERGROUND_TUNNEL_VALUES) | (table["layer"].fillna(0) < 0)).to_numpy(
+            dtype=bool
+        )
         dropped["underground"] = int(underground.sum())
         table = table[~underground]
     table = table.drop(columns="_area").reset_index(drop=True)
@@ -213,6 +228,7 @@ def _leading_int(value: str | None) -> int | None:
 
 def _to_city(geoms: np.ndarray, city: City, frame: str) -> np.ndarray:
     """WGS84 geometries -> city frame (metres), vectorised over all coordinates."""
+
     def project(coords: np.ndarray) -> np.ndarray:
         x, y = city.to_city(coords[:, 0], coords[:, 1], frame)
         return np.column_stack([x, y])

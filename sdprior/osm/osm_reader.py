@@ -10,9 +10,9 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 import osmium
@@ -112,7 +112,7 @@ def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
     return out
 
 
-def _raise_if_out_of_range(way: "osmium.osm.Way", path: Path) -> None:
+def _raise_if_out_of_range(way: osmium.osm.Way, path: Path) -> None:
     for node in way.nodes:
         loc = node.location
         undefined = loc.x == _UNDEFINED_COORDINATE and loc.y == _UNDEFINED_COORDINATE

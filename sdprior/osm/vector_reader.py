@@ -89,7 +89,9 @@ def _normalise(key: str, value: Any) -> str | None:
         return None
     if key == "oneway":
         text = str(value).strip()
-        return {"1": "yes", "0": "no", "F": "yes", "T": "-1", "B": "no", "True": "yes", "False": "no"}.get(text, text or None)
+        return {"1": "yes", "0": "no", "F": "yes", "T": "-1", "B": "no", "True": "yes", "False": "no"}.get(
+            text, text or None
+        )
     if key in ("bridge", "tunnel", "area"):
         text = str(value).strip()
         if text in ("0", "F", "False", "no", ""):

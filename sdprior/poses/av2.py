@@ -10,9 +10,9 @@ MIA, PAO, PIT, WDC). Poses are city-frame x east, y north (metres) and the yaw o
 from __future__ import annotations
 
 import re
+from collections.abc import Iterator, Sequence
 from functools import cached_property
 from pathlib import Path
-from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -59,7 +59,9 @@ class AV2Log:
         try:
             table = feather.read_table(self.poses_file)
         except (pa.ArrowException, OSError) as exc:
-            raise DatasetError(f"{self.poses_file} is not a readable feather file: {str(exc).splitlines()[0]}") from None
+            raise DatasetError(
+                f"{self.poses_file} is not a readable feather file: {str(exc).splitlines()[0]}"
+            ) from None
         missing = [c for c in POSE_COLUMNS if c not in table.column_names]
         if missing:
             raise DatasetError(f"{self.poses_file.name} of log {self.log_id} lacks column(s) {', '.join(missing)}")
@@ -158,11 +160,15 @@ def _find_map_archive(log_dir: Path) -> tuple[Path, str]:
             "(needed for the city code)"
         )
     if len(matches) > 1:
-        raise DatasetError(f"log {log_dir.name}: several map archives ({', '.join(p.name for p, _ in matches)}); keep one")
+        raise DatasetError(
+            f"log {log_dir.name}: several map archives ({', '.join(p.name for p, _ in matches)}); keep one"
+        )
     path, match = matches[0]
     city = match.group("city").upper()
     if city not in AV2_CITY_CODES:
-        raise DatasetError(f"log {log_dir.name}: unknown city code {city!r} in {path.name}; known: {', '.join(AV2_CITY_CODES)}")
+        raise DatasetError(
+            f"log {log_dir.name}: unknown city code {city!r} in {path.name}; known: {', '.join(AV2_CITY_CODES)}"
+        )
     return path, city
 
 
@@ -185,11 +191,12 @@ def find_av2_log_dirs(root: str | Path) -> list[Path]:
         else:
             logs.extend(sorted(g for g in child.iterdir() if g.is_dir() and is_av2_log_dir(g)))
     if not logs:
-        raise DatasetError(f"no Argoverse 2 log under {root} (looked for <log_id>/{POSES_FILE} and <split>/<log_id>/{POSES_FILE})")
+        raise DatasetError(
+            f"no Argoverse 2 log under {root} (looked for <log_id>/{POSES_FILE} and <split>/<log_id>/{POSES_FILE})"
+        )
     return logs
 
 
 def iter_av2_logs(root: str | Path) -> Iterator[AV2Log]:
     """The logs under a dataset root (see :func:`find_av2_log_dirs`); raises at once if there is none."""
     return (AV2Log(path) for path in find_av2_log_dirs(root))
-

@@ -31,7 +31,9 @@ def read_pose_file(path: str | Path) -> PoseSet:
         return read_pose_csv(path)
     if suffix == ".npy":
         return read_pose_npy(path)
-    raise PoseError(f"pose file {path.name}: unknown type {suffix or '(no extension)'!r}; use .csv (x,y,yaw_deg) or .npy (N x 3)")
+    raise PoseError(
+        f"pose file {path.name}: unknown type {suffix or '(no extension)'!r}; use .csv (x,y,yaw_deg) or .npy (N x 3)"
+    )
 
 
 def read_pose_csv(path: str | Path) -> PoseSet:
@@ -69,7 +71,9 @@ def read_pose_csv(path: str | Path) -> PoseSet:
                     if not sample_id:
                         raise PoseError(f"{name} line {line}: empty sample_id")
                     if sample_id in id_lines:
-                        raise PoseError(f"{name} line {line}: duplicate sample_id {sample_id!r} (first on line {id_lines[sample_id]})")
+                        raise PoseError(
+                            f"{name} line {line}: duplicate sample_id {sample_id!r} (first on line {id_lines[sample_id]})"
+                        )
                     id_lines[sample_id] = line
                     ids.append(sample_id)
     except UnicodeDecodeError:
@@ -111,7 +115,9 @@ def read_pose_npy(path: str | Path) -> PoseSet:
     if not isinstance(array, np.ndarray):
         raise PoseError(f"{name}: expected a single array (.npy), not an archive")
     if array.ndim != 2 or array.shape[1] != 3 or array.shape[0] == 0:
-        raise PoseError(f"{name}: expected shape (N, 3) with N >= 1 (x, y in metres, yaw in degrees); got {array.shape}")
+        raise PoseError(
+            f"{name}: expected shape (N, 3) with N >= 1 (x, y in metres, yaw in degrees); got {array.shape}"
+        )
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise PoseError(f"{name}: expected a float or integer array; got dtype {array.dtype}")
     poses = array.astype(np.float64)

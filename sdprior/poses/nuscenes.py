@@ -19,14 +19,14 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
 
 import ijson
-from tqdm import tqdm
 import numpy as np
+from tqdm import tqdm
 
 from ..errors import DatasetError, OutputError
 from .poseset import PoseSet
@@ -80,7 +80,9 @@ class NuScenesPoses:
         self.table_dir = self.dataroot / self.version
         if not self.table_dir.is_dir():
             found = ", ".join(_versions(self.dataroot)) or "none"
-            raise DatasetError(f"nuScenes version {self.version!r} not found under {self.dataroot} (versions there: {found})")
+            raise DatasetError(
+                f"nuScenes version {self.version!r} not found under {self.dataroot} (versions there: {found})"
+            )
         for name in TABLES:
             if not (self.table_dir / f"{name}.json").is_file():
                 raise DatasetError(f"nuScenes table {name}.json is missing from {self.table_dir}")
@@ -146,8 +148,12 @@ class NuScenesPoses:
         if bad.size:
             token = self._index.tokens[rows_array[bad[0]]]
             if status[bad[0]] == _NO_KEY_FRAME:
-                raise DatasetError(f"sample {token} has no {self.channel} key frame in sample_data.json ({self.version})")
-            raise DatasetError(f"the {self.channel} ego pose of sample {token} is missing from ego_pose.json ({self.version})")
+                raise DatasetError(
+                    f"sample {token} has no {self.channel} key frame in sample_data.json ({self.version})"
+                )
+            raise DatasetError(
+                f"the {self.channel} ego pose of sample {token} is missing from ego_pose.json ({self.version})"
+            )
         return rows_array
 
     def pose(self, token: str) -> tuple[np.ndarray, str]:
@@ -203,10 +209,18 @@ def _rows(table_dir: Path, name: str, fields: Sequence[str]) -> Iterator[tuple]:
     path = table_dir / f"{name}.json"
     try:
         size = path.stat().st_size
-        with open(path, "rb") as raw, tqdm.wrapattr(
-            raw, "read", total=size, desc=f"indexing {name}.json", unit="B", unit_scale=True,
-            disable=None if size > _PROGRESS_MIN_BYTES else True,
-        ) as fh:
+        with (
+            open(path, "rb") as raw,
+            tqdm.wrapattr(
+                raw,
+                "read",
+                total=size,
+                desc=f"indexing {name}.json",
+                unit="B",
+                unit_scale=True,
+                disable=None if size > _PROGRESS_MIN_BYTES else True,
+            ) as fh,
+        ):
             for i, row in enumerate(ijson.items(fh, "item", use_float=True)):
                 try:
                     yield tuple(row[f] for f in fields)
@@ -214,7 +228,9 @@ def _rows(table_dir: Path, name: str, fields: Sequence[str]) -> Iterator[tuple]:
                     missing = [f for f in fields if not isinstance(row, dict) or f not in row]
                     raise DatasetError(f"{path}: row {i} lacks field(s) {', '.join(missing)}") from None
     except ijson.JSONError as exc:
-        raise DatasetError(f"{path} is not valid JSON: {str(exc).splitlines()[0] if str(exc) else 'truncated'}") from None
+        raise DatasetError(
+            f"{path} is not valid JSON: {str(exc).splitlines()[0] if str(exc) else 'truncated'}"
+        ) from None
     except OSError as exc:
         raise DatasetError(f"cannot read {path}: {exc.strerror or exc}") from None
 
@@ -225,7 +241,11 @@ def _build_index(table_dir: Path, channel: str) -> _Index:
     if not channel_sensors:
         channels = ", ".join(sorted({ch for _, ch in sensors})) or "none"
         raise DatasetError(f"{table_dir}/sensor.json has no {channel} sensor (channels: {channels})")
-    calibrated = {tok for tok, sensor in _rows(table_dir, "calibrated_sensor", ("token", "sensor_token")) if sensor in channel_sensors}
+    calibrated = {
+        tok
+        for tok, sensor in _rows(table_dir, "calibrated_sensor", ("token", "sensor_token"))
+        if sensor in channel_sensors
+    }
 
     log_location = dict(_rows(table_dir, "log", ("token", "location")))
     scene_rows = list(_rows(table_dir, "scene", ("token", "name", "log_token")))
@@ -240,7 +260,9 @@ def _build_index(table_dir: Path, channel: str) -> _Index:
     samples = []  # (scene position, timestamp, token)
     for token, scene_token, timestamp in _rows(table_dir, "sample", ("token", "scene_token", "timestamp")):
         if scene_token not in scene_pos:
-            raise DatasetError(f"{table_dir}/sample.json: sample {token} refers to scene {scene_token}, which scene.json lacks")
+            raise DatasetError(
+                f"{table_dir}/sample.json: sample {token} refers to scene {scene_token}, which scene.json lacks"
+            )
         samples.append((scene_pos[scene_token], timestamp, token))
     if not samples:
         raise DatasetError(f"{table_dir}/sample.json has no samples")
@@ -265,12 +287,16 @@ def _build_index(table_dir: Path, channel: str) -> _Index:
         xy_arr = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
         quat_arr = np.asarray(quats, dtype=np.float64).reshape(-1, 4)
     except (TypeError, ValueError):
-        raise DatasetError(f"{table_dir}/ego_pose.json: translation must be [x, y, z] and rotation [w, x, y, z] numbers") from None
+        raise DatasetError(
+            f"{table_dir}/ego_pose.json: translation must be [x, y, z] and rotation [w, x, y, z] numbers"
+        ) from None
     ego_poses = np.column_stack([xy_arr, yaw_deg_from_quaternion(quat_arr)])
     bad = np.flatnonzero(~np.isfinite(ego_poses).all(axis=1) | (quaternion_norms(quat_arr) < 1e-6))
     if bad.size:
         token = next(t for t, r in ego_row.items() if r == bad[0])
-        raise DatasetError(f"{table_dir}/ego_pose.json: ego pose {token} has a non-finite position or a zero quaternion")
+        raise DatasetError(
+            f"{table_dir}/ego_pose.json: ego pose {token} has a non-finite position or a zero quaternion"
+        )
 
     n = len(samples)
     poses = np.full((n, 3), np.nan)
@@ -345,8 +371,7 @@ def _save_cached(path: Path, index: _Index) -> None:
     from ..atomicio import atomic_path
 
     try:
-        with atomic_path(path, suffix=".npz") as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **index.arrays())
+        with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **index.arrays())
     except (OutputError, OSError):  # the cache only saves time: a read-only data dir is fine
         pass

@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -52,7 +53,7 @@ class PoseSet:
         return sorted({c for c in self.cities if c is not None})
 
     @classmethod
-    def concatenate(cls, parts: Sequence["PoseSet"]) -> "PoseSet":
+    def concatenate(cls, parts: Sequence[PoseSet]) -> PoseSet:
         """Rows of several pose sets, in order."""
         if not parts:
             return cls(np.zeros((0, 3)))
@@ -67,7 +68,9 @@ class PoseSet:
         return f"PoseSet({len(self)} poses, {cities})"
 
 
-def as_pose_set(poses: Any, cities: Sequence[str | None] | None = None, sample_ids: Sequence[str] | None = None) -> PoseSet:
+def as_pose_set(
+    poses: Any, cities: Sequence[str | None] | None = None, sample_ids: Sequence[str] | None = None
+) -> PoseSet:
     """A :class:`PoseSet` from an (N, 3) or (3,) array-like (CPU torch tensors work via ``np.asarray``)."""
     if isinstance(poses, PoseSet):
         return poses

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from .._lazy import lazy_exports
 
-
 _EXPORTS = {
     "rasterize": "sdprior.raster.sd",
     "CHANNEL_MODES": "sdprior.raster.sd",

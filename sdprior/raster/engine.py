@@ -88,8 +88,9 @@ def draw(
     stops = np.concatenate((cuts, [len(keys)])).tolist()
     for start, stop in zip(starts, stops):
         target, colour = divmod(int(keys[start]), n_values)
-        cv2.polylines(canvas[target], pixels[start:stop], False, colour if values is not None else 1,
-                      thickness, cv2.LINE_8, SHIFT)
+        cv2.polylines(
+            canvas[target], pixels[start:stop], False, colour if values is not None else 1, thickness, cv2.LINE_8, SHIFT
+        )
 
 
 def direction_class(heading_deg: np.ndarray, n_classes: int) -> np.ndarray:

@@ -9,11 +9,10 @@ to the left, and the ego vehicle sits at the centre of the array.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
-from ..errors import RasterConfigError  # noqa: F401  (re-exported: sdprior.raster.RasterConfigError)
-
+from ..errors import RasterConfigError
 
 #: fixed-point fraction bits given to OpenCV's drawing functions (``shift``): 1/256 pixel
 SHIFT = 8
@@ -31,7 +30,7 @@ class PatchGrid:
     resolution: float
 
     @classmethod
-    def make(cls, range_m: Sequence[float], resolution: float) -> "PatchGrid":
+    def make(cls, range_m: Sequence[float], resolution: float) -> PatchGrid:
         """Validate ``range_m=(X, Y)`` (metres) and ``resolution`` (metres/pixel)."""
         try:
             range_x, range_y = (float(v) for v in range_m)

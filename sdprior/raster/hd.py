@@ -6,8 +6,9 @@ pixel-aligned by construction.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -131,7 +132,9 @@ def rasterize_hdmap(
         n_dir = int(n_direction_classes) + 1
         direction_mask = np.zeros((n, n_dir, height, width), dtype=np.uint8)
         sample, classes, pixels = engine.both_direction_planes(lineset, selection, drawn, n_dir - 1)
-        engine.draw(direction_mask.reshape(n * n_dir, height, width), near[sample] * n_dir + classes + 1, pixels, thickness)
+        engine.draw(
+            direction_mask.reshape(n * n_dir, height, width), near[sample] * n_dir + classes + 1, pixels, thickness
+        )
         direction_mask[:, 0] = semantic.max(axis=1) == 0
     return HDRaster(semantic, instance_mask, direction_mask)
 

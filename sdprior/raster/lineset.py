@@ -9,8 +9,9 @@ pairs to draw. Per-sample cost then depends on the geometry near the patch, not 
 from __future__ import annotations
 
 import weakref
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Hashable, Sequence
+from typing import Any
 
 import numpy as np
 import shapely
@@ -41,8 +42,11 @@ class LineSet:
 
     @classmethod
     def build(
-        cls, lines: Sequence[np.ndarray], labels: Sequence[int] | np.ndarray | None = None, max_piece_m: float = MAX_PIECE_M
-    ) -> "LineSet":
+        cls,
+        lines: Sequence[np.ndarray],
+        labels: Sequence[int] | np.ndarray | None = None,
+        max_piece_m: float = MAX_PIECE_M,
+    ) -> LineSet:
         """Split ``lines`` ((K, 2) arrays, city metres) into pieces and index them.
 
         Zero-length segments are dropped; segments longer than ``max_piece_m`` are cut into equal parts.
@@ -80,7 +84,7 @@ class LineSet:
         return cls(starts, ends, line, labels[line], heading[seg_of_piece], len(arrays), tree, bounds)
 
     @classmethod
-    def _empty(cls, n_lines: int) -> "LineSet":
+    def _empty(cls, n_lines: int) -> LineSet:
         empty2 = np.zeros((0, 2))
         empty = np.zeros(0, dtype=np.int64)
         return cls(empty2, empty2, empty, empty, np.zeros(0), n_lines, None)

@@ -9,8 +9,9 @@ raster set (e.g. HD ground truth) can be overlaid in other colours on the first 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -80,9 +81,20 @@ def save_raster_png(
 
     columns = 1 if tiles[0].shape[1] >= 800 or n == 1 else 2
     sheet = _grid(tiles, columns)
-    legend = _legend(base, base_names, top, _default_names(top.shape[1], overlay_names, overlay=True) if top is not None else None, sheet.shape[1])
-    header = _text_strip(title or f"ego rasters {grid.range_x:g} x {grid.range_y:g} m @ {grid.resolution:g} m/px "
-                         f"({n} of {len(base)} samples)", sheet.shape[1], 34, 0.7)
+    legend = _legend(
+        base,
+        base_names,
+        top,
+        _default_names(top.shape[1], overlay_names, overlay=True) if top is not None else None,
+        sheet.shape[1],
+    )
+    header = _text_strip(
+        title
+        or f"ego rasters {grid.range_x:g} x {grid.range_y:g} m @ {grid.resolution:g} m/px ({n} of {len(base)} samples)",
+        sheet.shape[1],
+        34,
+        0.7,
+    )
     image = np.concatenate([header, sheet, legend], axis=0)
 
     path = Path(path)
@@ -222,9 +234,13 @@ def _legend(
 ) -> np.ndarray:
     entries: list[tuple[tuple[int, int, int], str]] = []
     if np.issubdtype(base.dtype, np.floating):
-        entries.append(((255, 255, 255), f"distance heat map: bright = on a line, dark = {float(base.max()):g} m or more"))
+        entries.append(
+            ((255, 255, 255), f"distance heat map: bright = on a line, dark = {float(base.max()):g} m or more")
+        )
     elif base.shape[1] > len(_BASE_PALETTE):
-        entries.append(((255, 255, 255), f"{base.shape[1]} direction classes: hue = line orientation (heading mod 180 deg)"))
+        entries.append(
+            ((255, 255, 255), f"{base.shape[1]} direction classes: hue = line orientation (heading mod 180 deg)")
+        )
     else:
         entries += list(zip(_palette(base.shape[1], False), base_names))
     if top is not None and top_names is not None:

@@ -54,9 +54,7 @@ def as_sample_indices(sample_indices: Any, n: int) -> np.ndarray:
     return indices.astype(np.int64)
 
 
-def pose_noise(
-    n: int, noise_xy_m: float, noise_yaw_deg: float, seed: int, sample_indices: np.ndarray
-) -> np.ndarray:
+def pose_noise(n: int, noise_xy_m: float, noise_yaw_deg: float, seed: int, sample_indices: np.ndarray) -> np.ndarray:
     """Seeded misalignment noise, (n, 3): ego-frame offset dx, dy (metres) and yaw offset (degrees).
 
     Sample ``i`` draws three standard normals from ``np.random.default_rng([seed, i])`` (so its noise

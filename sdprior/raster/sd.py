@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 
 from ..osm.categories import CATEGORIES
+from ..settings import CHANNEL_MODES  # re-exported as sdprior.raster.CHANNEL_MODES
 from . import engine
 from .grid import PatchGrid, RasterConfigError, positive_float, positive_int
 from .lineset import LineSet, cached_lineset
-from ..settings import CHANNEL_MODES  # re-exported as sdprior.raster.CHANNEL_MODES
 from .poses import apply_noise, as_poses, as_sample_indices, far_pose_mask, pose_noise, warn_far
 
 
