@@ -42,3 +42,65 @@ def boston_sdmap(boston_store):
     from sdprior.store import load_sdmap
 
     return load_sdmap(boston_store)
+
+
+# -- shared helpers (import them with ``from conftest import ...``) ------------------------------------
+
+
+def run_cli(capsys, *argv) -> tuple[int, str, str]:
+    """Run the ``sdprior`` command in-process: (exit status, stdout, stderr)."""
+    from cli.sdprior import main
+
+    status = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err
+
+
+def assert_one_line_error(status: int, err: str, *fragments: str, prog: str = "sdprior") -> str:
+    """The promised failure form: exit 2, exactly one stderr line ``<prog>: error: ...``, no traceback,
+    containing every fragment. Returns the line."""
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert status == 2, (status, err)
+    assert len(lines) == 1 and lines[0].startswith(f"{prog}: error: "), err
+    assert "Traceback" not in err, err
+    for fragment in fragments:
+        assert fragment in lines[0], (fragment, lines[0])
+    return lines[0]
+
+
+def assert_no_leftovers(directory: Path, *names: str) -> None:
+    """None of ``names`` exists in ``directory`` and no hidden temporary file (``.name...``) is left there."""
+    for name in names:
+        assert not (directory / name).exists(), name
+    hidden = [p.name for p in directory.iterdir() if p.name.startswith(".")] if directory.exists() else []
+    assert not hidden, hidden
+
+
+def one_line_message(exc: pytest.ExceptionInfo) -> str:
+    """An exception's message, checked to be one non-empty line."""
+    message = str(exc.value)
+    assert message and "\n" not in message, message
+    return message
+
+
+class FakeTensor:
+    """Quacks like a torch tensor on an accelerator: only ``.detach().cpu().numpy()`` gives the data."""
+
+    def __init__(self, array, device: str = "cuda:0") -> None:
+        self._array, self.device, self.calls = array, device, []
+
+    def detach(self) -> FakeTensor:
+        self.calls.append("detach")
+        return self
+
+    def cpu(self) -> FakeTensor:
+        self.calls.append("cpu")
+        return FakeTensor(self._array, "cpu")
+
+    def numpy(self):
+        if self.device != "cpu":
+            raise TypeError("can't convert cuda tensor to numpy")
+        return self._array
+
+    def __array__(self, *args, **kwargs):  # a real tensor on a GPU refuses this; so do we
+        raise TypeError("use detach().cpu().numpy()")
