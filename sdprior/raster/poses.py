@@ -7,7 +7,6 @@ counter-clockwise from east. Poses are (N, 3) float64 arrays.
 from __future__ import annotations
 
 import warnings
-from typing import Any
 
 import numpy as np
 
