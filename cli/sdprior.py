@@ -9,12 +9,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import re
 import sys
 import warnings
 from collections.abc import Sequence
 
 from sdprior import __version__
-from sdprior.errors import SdpriorError
+from sdprior.errors import ConfigError, SdpriorError, first_line
 
 from . import commands
 
@@ -34,6 +35,43 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: library parameter names -> the flags that set them, so a ConfigError names what the user typed
+PARAMETER_FLAGS = {
+    "range_m": "--range",
+    "resolution": "--res",
+    "thickness_px": "--thickness",
+    "thickness_m": "--thickness-m",
+    "channels": "--channels",
+    "noise_xy_m": "--noise-xy",
+    "noise_yaw_deg": "--noise-yaw",
+    "seed": "--seed",
+    "max_distance_m": "--max-distance",
+    "chunk_size": "--chunk-size",
+    "workers": "--workers",
+    "stride": "--stride",
+    "bands_m": "--bands",
+    "thresholds_m": "--thresholds",
+    "threshold": "--threshold",
+    "step_m": "--step",
+    "interpolation": "--interp",
+    "batch_size": "--batch",
+    "spacing_m": "--spacing",
+    "lane_spacing_m": "--lane-poses",
+    "margin_m": "--margin",
+    "trim": "--trim",
+    "huber_m": "--huber",
+    "reach_m": "--reach",
+    "shard": "--shard",
+}
+
+_PARAMETER = re.compile(r"\b(" + "|".join(sorted(PARAMETER_FLAGS, key=len, reverse=True)) + r")\b")
+
+
+def flag_message(message: str) -> str:
+    """A library message with its parameter names replaced by the command's flags (``range_m`` -> ``--range``)."""
+    return _PARAMETER.sub(lambda m: PARAMETER_FLAGS[m.group(1)], message)
+
+
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """Warnings (far poses, skipped ways...) as one line each, like errors."""
     print(f"sdprior: warning: {message}", file=file or sys.stderr)
@@ -48,8 +86,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"sdprior: error: {flag_message(first_line(exc))}", file=sys.stderr)
+        return 2
     except SdpriorError as exc:
-        print(f"sdprior: error: {exc}", file=sys.stderr)
+        print(f"sdprior: error: {first_line(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("sdprior: interrupted", file=sys.stderr)
