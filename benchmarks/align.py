@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 
 from sdprior.align import align  # noqa: E402
 from sdprior.hdmap import load_hdmap  # noqa: E402
-from sdprior.osm.extract import extract  # noqa: E402
+from sdprior.osm.extract import extract_store  # noqa: E402
 from sdprior.store import load_sdmap  # noqa: E402
 
 LOG = REPO / "fixtures" / "av2" / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
@@ -39,7 +39,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        extract(city="PIT", osm=SD_GEOJSON, out=Path(tmp) / "PIT.parquet")
+        extract_store(city="PIT", osm=SD_GEOJSON, out=Path(tmp) / "PIT.parquet")
         sdmap = load_sdmap(Path(tmp) / "PIT.parquet")
         t1 = time.perf_counter()
         hdmap = load_hdmap(LOG)

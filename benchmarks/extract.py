@@ -1,13 +1,14 @@
-"""Extraction speed: `sdprior.extract` vs a bare pyosmium pass over the same large PBF.
+"""Extraction speed: `sdprior.osm.extract` vs a bare pyosmium pass over the same large PBF.
 
 Builds a large PBF by tiling the embedded Boston Seaport ways (default 100 copies on a 10 x 10 grid,
 fresh node and way ids, each copy shifted by the map extent), then times, each in a fresh process so
 peak memory is its own:
 
 - bare: pyosmium reads the file with node locations and counts the ways with a highway tag;
-- extract: `sdprior.extract` of the whole file (default preset) for boston-seaport (only the first tile
-  lies inside its extent + margin; every way is still read, projected and clipped), and for a custom
-  city covering all the tiles (every selected way is kept and written).
+- extract: `sdprior.osm.extract.extract_store` (extract, then write the store) of the whole file
+  (default preset) for boston-seaport (only the first tile lies inside its extent + margin; every way
+  is still read, projected and clipped), and for a custom city covering all the tiles (every selected
+  way is kept and written).
 
 Target: extract time / bare time <= 2.0. Prints medians of --repeat runs and peak RSS.
 Usage: .venv/bin/python benchmarks/extract.py [--copies 100] [--repeat 5]
@@ -81,10 +82,12 @@ print(json.dumps({"seconds": time.perf_counter() - t, "ways": count,
 EXTRACT = """
 import json, resource, sys, time
 sys.path.insert(0, sys.argv[4])
-from sdprior import extract  # imports (geopandas...) are not part of the timed extraction
+from sdprior.osm.extract import extract_store
+import geopandas, osmium, pandas, pyarrow.parquet, pyproj, tqdm  # imports are not part of the timed extraction
 t = time.perf_counter()
-gdf = extract(city=sys.argv[2], osm=sys.argv[1], out=sys.argv[3], cities_file=sys.argv[5] or None)
-print(json.dumps({"seconds": time.perf_counter() - t, "ways": len(gdf), "km": float(gdf["length_m"].sum() / 1000),
+sdmap = extract_store(sys.argv[2], osm=sys.argv[1], out=sys.argv[3], cities_file=sys.argv[5] or None)
+print(json.dumps({"seconds": time.perf_counter() - t, "ways": len(sdmap),
+                  "km": float(sdmap.column("length_m").sum() / 1000),
                   "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
 

@@ -25,7 +25,7 @@ import cv2  # noqa: E402
 
 from sdprior.hdmap import load_hdmap, sample_lane_poses  # noqa: E402
 from sdprior.poses.av2 import AV2Log  # noqa: E402
-from sdprior.raster.hd import rasterize_hdmap  # noqa: E402
+from sdprior.raster import rasterize_hdmap  # noqa: E402
 
 LOG = REPO / "fixtures" / "av2" / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 

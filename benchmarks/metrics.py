@@ -91,13 +91,13 @@ def main() -> None:
         n = min(args.batch, args.samples - done)
         gt, pred = make_batch(rng, n)
         scores = probabilities(rng, pred)
-        for name, call in (
-            ("iou", lambda: iou.update(pred, gt)),
-            ("ap", lambda: ap.update(pred, gt)),
-            ("ap_scores", lambda: ap_scores.update(scores, gt)),
+        for name, update, p in (
+            ("iou", iou.update, pred),
+            ("ap", ap.update, pred),
+            ("ap_scores", ap_scores.update, scores),
         ):
             start = time.perf_counter()
-            call()
+            update(p, gt)
             times[name].append(time.perf_counter() - start)
         sizes.append(n)
         done += n

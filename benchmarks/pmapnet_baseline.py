@@ -22,15 +22,17 @@ import numpy as np
 import shapely
 from shapely import affinity
 
+from sdprior.settings import DEFAULT_RANGE_M, DEFAULT_RESOLUTION_M, DEFAULT_THICKNESS_PX
+
 RESAMPLE_POINTS = 50
 
 
 def pmapnet_patch_raster(
     lines: Sequence[shapely.LineString],
     pose: Sequence[float],
-    range_m: Sequence[float] = (120, 60),
-    resolution: float = 0.3,
-    thickness: int = 5,
+    range_m: Sequence[float] = DEFAULT_RANGE_M,
+    resolution: float = DEFAULT_RESOLUTION_M,
+    thickness: int = DEFAULT_THICKNESS_PX,
     resample: str = "loop",
 ) -> np.ndarray:
     """(H, W) uint8 0/1 raster of ``lines`` (city-frame shapely LineStrings) for one pose (x, y, yaw_deg)."""
@@ -63,9 +65,9 @@ def pmapnet_patch_raster(
 def pmapnet_rasterize(
     lines: Sequence[shapely.LineString],
     poses: np.ndarray,
-    range_m: Sequence[float] = (120, 60),
-    resolution: float = 0.3,
-    thickness: int = 5,
+    range_m: Sequence[float] = DEFAULT_RANGE_M,
+    resolution: float = DEFAULT_RESOLUTION_M,
+    thickness: int = DEFAULT_THICKNESS_PX,
     resample: str = "loop",
 ) -> np.ndarray:
     """(N, 1, H, W) uint8 0/1 rasters of ``poses`` (N, 3), one :func:`pmapnet_patch_raster` per pose."""

@@ -32,8 +32,9 @@ import shapely  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from pmapnet_baseline import agreement_within_1px, pmapnet_rasterize  # noqa: E402
 
+from sdprior.raster import rasterize  # noqa: E402
 from sdprior.raster.poses import poses_along_lines  # noqa: E402
-from sdprior.raster.sd import rasterize, sd_lineset  # noqa: E402
+from sdprior.raster.sd import sd_index  # noqa: E402
 from sdprior.store import SDMap, load_sdmap  # noqa: E402
 
 CONFIGS = [((120, 60), 0.3), ((60, 30), 0.15), ((240, 60), 0.3)]
@@ -44,10 +45,10 @@ REFERENCE_MS = 10.3  # P-MapNet's own code, Boston 120x60 m @0.3, one core of th
 
 def load_boston(workdir: Path) -> SDMap:
     """The default-preset Boston Seaport store (extracted from the embedded OSM PBF), loaded."""
-    from sdprior.osm.extract import extract
+    from sdprior.osm.extract import extract_store
 
     out = workdir / "boston-seaport.parquet"
-    extract(city="boston-seaport", out=out)
+    extract_store(city="boston-seaport", out=out)
     return load_sdmap(out)
 
 
@@ -102,10 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     geoms = list(shapely.linestrings(line) for line in boston.lines)
     poses = poses_along_lines(boston.lines, args.poses, seed=args.seed)
     start = time.process_time()
-    sd_lineset(boston)
+    sd_index(boston)
     build_ms = 1e3 * (time.process_time() - start)
     print(
-        f"Boston Seaport: {len(boston.lines)} lines, {len(sd_lineset(boston))} indexed pieces "
+        f"Boston Seaport: {len(boston.lines)} lines, {len(sd_index(boston))} indexed pieces "
         f"(index built once in {build_ms:.1f} ms); {len(poses)} poses on the roads, seed {args.seed}; "
         f"single thread (cv2 threads = {cv2.getNumThreads()})"
     )
@@ -147,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     range_m, resolution = MAIN_CONFIG
     big = tiled(boston)
     start = time.process_time()
-    sd_lineset(big)
+    sd_index(big)
     big_build_ms = 1e3 * (time.process_time() - start)
     boston_ms = time_ours(boston, poses, range_m, resolution, args.repeats)
     big_ms = time_ours(big, poses, range_m, resolution, args.repeats)

@@ -17,6 +17,8 @@ from __future__ import annotations
 import argparse
 import math
 
+import numpy as np
+
 from sdprior.errors import PoseError
 from sdprior.poses.poseset import PoseSet, default_sample_ids
 
@@ -83,6 +85,14 @@ def poses_from_args(args: argparse.Namespace) -> PoseSet | None:
     return _av2_poses(args)
 
 
+def required_poses(args: argparse.Namespace) -> PoseSet:
+    """:func:`poses_from_args` for a command whose pose source is required (argparse has checked it)."""
+    poses = poses_from_args(args)
+    if poses is None:
+        raise PoseError("give a pose source: --pose, --poses, --dataroot or --av2-log")
+    return poses
+
+
 def _check_companions(
     args: argparse.Namespace, owner: str | None, options: tuple[tuple[str, str], ...], flag: str
 ) -> None:
@@ -102,11 +112,12 @@ def parse_pose(text: str) -> tuple[float, float, float]:
         values = ()
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise PoseError(f"--pose {text!r}: expected X,Y,YAW (three finite numbers: metres, metres, degrees)")
-    return values  # type: ignore[return-value]
+    x, y, yaw = values
+    return x, y, yaw
 
 
 def _parse_pose_options(texts: list[str]) -> PoseSet:
-    poses = [parse_pose(text) for text in texts]
+    poses = np.array([parse_pose(text) for text in texts], dtype=np.float64).reshape(-1, 3)
     return PoseSet(poses, [None] * len(poses), default_sample_ids(len(poses)))
 
 

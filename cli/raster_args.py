@@ -3,19 +3,23 @@
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sdprior.errors import SdpriorError
-from sdprior.settings import CHANNEL_MODES
+from sdprior import routing
+from sdprior.errors import ConfigError, first_line
+from sdprior.settings import (
+    CHANNEL_MODES,
+    DEFAULT_CHANNELS,
+    DEFAULT_RANGE_M,
+    DEFAULT_RESOLUTION_M,
+    DEFAULT_THICKNESS_PX,
+)
 
 if TYPE_CHECKING:
+    from sdprior.grid import PoseNoise, RasterSpec
     from sdprior.poses.poseset import PoseSet
-from sdprior.settings import DEFAULT_RANGE_M, DEFAULT_RESOLUTION_M, DEFAULT_THICKNESS_PX
-
-
-class RasterOptionError(SdpriorError):
-    """Malformed --range/--res/--thickness option."""
 
 
 def parse_range(text: str) -> tuple[float, float]:
@@ -68,7 +72,7 @@ def add_sd_raster_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--channels",
         choices=CHANNEL_MODES,
-        default="skeleton",
+        default=DEFAULT_CHANNELS,
         help="skeleton (1 plane), category (road/link/special/service), direction (angle classes), "
         "distance (float32 metres to the nearest line)",
     )
@@ -110,7 +114,7 @@ def add_sdmap_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
     group.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
 
 
-def check_outputs(npy: list[str | None] = (), png: list[str | None] = ()) -> None:
+def check_outputs(npy: Sequence[str | None] = (), png: Sequence[str | None] = ()) -> None:
     """Before any work: each output can be written and has the extension of what will be in it."""
     from sdprior.atomicio import check_writable
 
@@ -119,69 +123,55 @@ def check_outputs(npy: list[str | None] = (), png: list[str | None] = ()) -> Non
             if not path:
                 continue
             if Path(path).suffix.lower() != suffix:
-                raise RasterOptionError(f"{path}: this output is a {suffix} file; name it *{suffix}")
+                raise ConfigError(f"{path}: this output is a {suffix} file; name it *{suffix}")
             check_writable(path)
 
 
+def spec_from_args(args: argparse.Namespace) -> RasterSpec:
+    """The :class:`~sdprior.grid.RasterSpec` of --range, --res, --thickness / --thickness-m and --channels
+    (skeleton where the command has no --channels)."""
+    from sdprior.grid import RasterSpec
+
+    return RasterSpec.make(
+        args.range_m,
+        args.resolution,
+        args.thickness_px,
+        args.thickness_m,
+        getattr(args, "channels", DEFAULT_CHANNELS),
+    )
+
+
+def noise_from_args(args: argparse.Namespace) -> PoseNoise:
+    """The :class:`~sdprior.grid.PoseNoise` of --noise-xy, --noise-yaw and --seed."""
+    from sdprior.grid import PoseNoise
+
+    return PoseNoise(args.noise_xy_m, args.noise_yaw_deg, args.seed)
+
+
 def canonical_cities(poses: PoseSet, cities_file: str | None = None) -> PoseSet:
-    """Replace each row's city by its registry name (aliases such as ``boston`` or ``pit`` resolved,
-    empty cells -> ``None``), so that every later lookup compares like with like."""
-    from sdprior.cities import load_registry
-
-    registry = load_registry(cities_file)
-    names: dict[str, str] = {}
-    for city in set(poses.cities) - {None, ""}:
-        names[city] = registry.get(city).name
-    poses.cities = [names.get(c) if c else None for c in poses.cities]
-    return poses
+    """:func:`sdprior.routing.canonical_cities`: a copy of ``poses`` with registry city names."""
+    return routing.canonical_cities(poses, cities_file)
 
 
-def stores_from_args(args: argparse.Namespace, sample_cities: list[str]) -> dict[str | None, Path]:
-    """City -> store path for the options given; with neither --sdmap nor --city, the default stores
-    of the samples' own cities (registry names: see :func:`canonical_cities`). Checks that each
-    sample's city has a store of that city."""
-    from sdprior.cities import get_city
-    from sdprior.osm.extract import default_store
-    from sdprior.store import read_store_metadata
-
-    def as_list(value: object) -> list[str]:
-        if value is None:
-            return []
-        return list(value) if isinstance(value, list) else [str(value)]
-
-    stores: dict[str | None, Path] = {}
-    for path in as_list(args.sdmap):
-        if not Path(path).is_file():
-            raise RasterOptionError(f"SD-map store not found: {path}")
-        city = read_store_metadata(path).get("city")
-        stores[city] = Path(path)
-    cities = as_list(args.city) or ([] if stores else sample_cities)
-    for name in cities:
-        city = get_city(name, args.cities)
-        stores[city.name] = default_store(city)
-    if not stores:
-        raise RasterOptionError("no SD map: give --sdmap STORE or --city NAME (the poses do not say their city)")
-    known = {c for c in stores if c is not None}
-    for city in sample_cities:
-        if city and known and city not in known and None not in stores:
-            raise RasterOptionError(
-                f"the samples are in {city!r} but the SD map is for {', '.join(sorted(known))}; "
-                f"give the store of {city!r} (e.g. --city {city})"
-            )
-    return stores
+# the parameters of sdprior.routing.resolve_stores, as this command's flags (in its messages only)
+_STORE_FLAGS = {"sdmaps=": "--sdmap ", "cities=": "--city "}
 
 
-def rows_by_store(stores: dict[str | None, Path], cities: list[str | None]) -> dict[Path, np.ndarray]:
-    """Row indices of the samples each store serves: the store of the sample's city, else the single
-    store given (samples without a city). :func:`stores_from_args` has checked the cities match."""
-    import numpy as np
+def stores_from_args(args: argparse.Namespace, sample_cities: Sequence[str | None]) -> dict[str | None, Path]:
+    """City -> store path for --sdmap / --city (and --cities FILE), by
+    :func:`sdprior.routing.resolve_stores`; its messages name the flags."""
+    try:
+        return routing.resolve_stores(
+            sample_cities, _as_list(args.sdmap), _as_list(args.city), getattr(args, "cities", None)
+        )
+    except ConfigError as exc:
+        message = first_line(exc)
+        for name, flag in _STORE_FLAGS.items():
+            message = message.replace(name, flag)
+        raise ConfigError(message) from None
 
-    groups: dict[Path, list[int]] = {}
-    single = next(iter(stores.values())) if len(stores) == 1 else stores.get(None)
-    for row, city in enumerate(cities):
-        store = stores.get(city, single) if city is not None else single
-        if store is None:
-            where = f"is in {city!r}, which has no store" if city else "has no city"
-            raise RasterOptionError(f"sample row {row} {where} and several SD maps are in use; give its city")
-        groups.setdefault(store, []).append(row)
-    return {store: np.asarray(rows, dtype=np.int64) for store, rows in groups.items()}
+
+def _as_list(value: object) -> list[str]:
+    if value is None:
+        return []
+    return [str(v) for v in value] if isinstance(value, list) else [str(value)]

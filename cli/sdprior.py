@@ -62,9 +62,15 @@ PARAMETER_FLAGS = {
     "huber_m": "--huber",
     "reach_m": "--reach",
     "shard": "--shard",
+    "include": "--include",
+    "hdmap": "--hdmap",
+    "dataroot": "--dataroot",
+    "av2_root": "--av2-root",
+    "pose_file": "--poses",
+    "exclude": "--exclude",
 }
 
-_PARAMETER = re.compile(r"\b(" + "|".join(sorted(PARAMETER_FLAGS, key=len, reverse=True)) + r")\b")
+_PARAMETER = re.compile(r"(?<![-\w])(" + "|".join(sorted(PARAMETER_FLAGS, key=len, reverse=True)) + r")\b")
 
 
 def flag_message(message: str) -> str:

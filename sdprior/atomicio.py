@@ -12,7 +12,6 @@ import os
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -20,7 +19,7 @@ from .errors import OutputError
 
 
 @contextlib.contextmanager
-def atomic_path(target: str | Path, suffix: str | None = None) -> Iterator[Path]:
+def atomic_path(target: str | os.PathLike[str], suffix: str | None = None) -> Iterator[Path]:
     """Yield a temporary path in ``target``'s directory; on success rename it to ``target``.
 
     On any exception the temporary file is removed and ``target`` is left untouched.
@@ -52,18 +51,18 @@ def _umask() -> int:
     return mask
 
 
-def write_bytes_atomic(target: str | Path, data: bytes) -> None:
+def write_bytes_atomic(target: str | os.PathLike[str], data: bytes) -> None:
     """Write ``data`` to ``target`` atomically."""
     with atomic_path(target) as tmp:
         tmp.write_bytes(data)
 
 
-def write_json_atomic(target: str | Path, obj: Any) -> None:
+def write_json_atomic(target: str | os.PathLike[str], obj: object) -> None:
     """Write ``obj`` as indented JSON to ``target`` atomically."""
     write_bytes_atomic(target, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode("utf-8"))
 
 
-def save_npy_atomic(target: str | Path, array: np.ndarray) -> None:
+def save_npy_atomic(target: str | os.PathLike[str], array: np.ndarray) -> None:
     """Save ``array`` in ``.npy`` format to ``target`` atomically (loadable with ``mmap_mode``)."""
     with atomic_path(target, suffix=".npy") as tmp, open(tmp, "wb") as fh:
         np.save(fh, np.ascontiguousarray(array), allow_pickle=False)
@@ -71,7 +70,7 @@ def save_npy_atomic(target: str | Path, array: np.ndarray) -> None:
         os.fsync(fh.fileno())
 
 
-def check_writable(target: str | Path) -> None:
+def check_writable(target: str | os.PathLike[str]) -> None:
     """Fail early, before any long work, if ``target`` cannot be created."""
     target = Path(target)
     if target.is_dir():

@@ -23,18 +23,16 @@ import sys
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pyproj
+import numpy.typing as npt
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover - Python 3.10
-    import tomli as tomllib
-
-from .errors import CityError, FrameError
+from .errors import CityError, FrameError, first_line
 from .frames import FRAMES, frame_crs, frame_proj_string, transformer_to_city
+
+if TYPE_CHECKING:
+    import pyproj
 
 
 @dataclass(frozen=True)
@@ -64,23 +62,25 @@ class City:
         """pyproj CRS of the city frame."""
         return frame_crs(self.proj_string(frame))
 
-    def to_city(self, lon: Any, lat: Any, frame: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def to_city(
+        self, lon: npt.ArrayLike, lat: npt.ArrayLike, frame: str | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """WGS84 longitude/latitude (degrees) -> city-frame x east, y north (metres)."""
-        lon = np.asarray(lon, dtype=float)
-        lat = np.asarray(lat, dtype=float)
+        lon_a = np.asarray(lon, dtype=float)
+        lat_a = np.asarray(lat, dtype=float)
         if (
-            np.any(~np.isfinite(lon))
-            or np.any(~np.isfinite(lat))
-            or np.any(np.abs(lat) > 90)
-            or np.any(np.abs(lon) > 180)
+            np.any(~np.isfinite(lon_a))
+            or np.any(~np.isfinite(lat_a))
+            or np.any(np.abs(lat_a) > 90)
+            or np.any(np.abs(lon_a) > 180)
         ):
             raise FrameError(
                 f"coordinates out of range for city {self.name!r}: longitude must be in [-180, 180], latitude in [-90, 90]"
             )
-        x, y = transformer_to_city(self.proj_string(frame)).transform(lon, lat)
+        x, y = transformer_to_city(self.proj_string(frame)).transform(lon_a, lat_a)
         return np.asarray(x), np.asarray(y)
 
-    def to_wgs84(self, x: Any, y: Any, frame: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def to_wgs84(self, x: npt.ArrayLike, y: npt.ArrayLike, frame: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """City-frame x, y (metres) -> WGS84 longitude, latitude (degrees)."""
         lon, lat = transformer_to_city(self.proj_string(frame)).transform(
             np.asarray(x, dtype=float), np.asarray(y, dtype=float), direction="INVERSE"
@@ -93,7 +93,7 @@ class City:
             return None
         return (-margin_m, -margin_m, self.extent[0] + margin_m, self.extent[1] + margin_m)
 
-    def as_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:
         """JSON-friendly description (used by ``sdprior cities --json`` and store metadata)."""
         return {
             "name": self.name,
@@ -178,8 +178,8 @@ def load_registry(cities_file: str | Path | None = None) -> CityRegistry:
     return registry
 
 
-def get_city(name: str, cities_file: str | Path | None = None) -> City:
-    """Look a city up by name or alias, in the built-ins and the optional user file."""
+def get_city(name: str | City, cities_file: str | Path | None = None) -> City:
+    """Look a city up by name or alias, in the built-ins and the optional user file (a :class:`City` as is)."""
     if isinstance(name, City):
         return name
     return load_registry(cities_file).get(name)
@@ -187,6 +187,11 @@ def get_city(name: str, cities_file: str | Path | None = None) -> City:
 
 def read_cities_file(path: str | Path) -> list[City]:
     """Parse and validate a TOML or JSON city file (see the module docstring for its fields)."""
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover - Python 3.10
+        import tomli as tomllib
+
     path = Path(path)
     if not path.is_file():
         raise CityError(f"cities file not found: {path}")
@@ -199,9 +204,7 @@ def read_cities_file(path: str | Path) -> list[City]:
         else:
             raise CityError(f"cities file {path.name}: unknown extension (use .toml or .json)")
     except (tomllib.TOMLDecodeError, json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CityError(
-            f"cities file {path.name} is not valid {path.suffix[1:].upper()}: {str(exc).splitlines()[0]}"
-        ) from None
+        raise CityError(f"cities file {path.name} is not valid {path.suffix[1:].upper()}: {first_line(exc)}") from None
     entries = data.get("city", data.get("cities")) if isinstance(data, dict) else data
     if not isinstance(entries, list) or not entries:
         raise CityError(
@@ -213,7 +216,7 @@ def read_cities_file(path: str | Path) -> list[City]:
 _CITY_KEYS = {"name", "dataset", "aliases", "origin", "extent", "frame", "utm_zone"}
 
 
-def _parse_city(entry: Any, where: str) -> City:
+def _parse_city(entry: object, where: str) -> City:
     if not isinstance(entry, dict):
         raise CityError(f"{where}: expected a table of fields")
     unknown = set(entry) - _CITY_KEYS
@@ -257,5 +260,5 @@ def _parse_city(entry: Any, where: str) -> City:
     return City(name.strip(), dataset, lat, lon, extent, tuple(aliases), frame, frames, zone)
 
 
-def _is_number(value: Any) -> bool:
+def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)

@@ -28,10 +28,6 @@ class FrameError(SdpriorError):
     """Unknown or inapplicable map frame, or coordinates that cannot be converted."""
 
 
-class CategoryError(SdpriorError):
-    """Unknown preset or highway category."""
-
-
 class EmptyResultError(SdpriorError):
     """A job selected nothing (e.g. an OSM file with no road inside the city)."""
 
@@ -64,9 +60,8 @@ class ConfigError(SdpriorError, ValueError):
     """
 
 
-# TEMPORARY aliases while the tree moves to ConfigError (removed before release)
-RasterConfigError = ConfigError
-MetricConfigError = ConfigError
+class CategoryError(ConfigError):
+    """Unknown preset or highway category."""
 
 
 def first_line(message: object) -> str:

@@ -23,10 +23,12 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
-
-import pyproj
+from typing import TYPE_CHECKING
 
 from .errors import FrameError
+
+if TYPE_CHECKING:
+    import pyproj
 
 FRAMES = ("topocentric", "devkit-spherical", "mercator-scaled", "utm-offset")
 
@@ -62,6 +64,8 @@ def frame_proj_string(frame: str, lat0: float, lon0: float, utm_zone: int | None
 
 def _utm_of(lat: float, lon: float, zone: int) -> tuple[float, float]:
     """UTM (northern hemisphere, WGS84) easting/northing of a point, metres."""
+    import pyproj
+
     utm = pyproj.CRS.from_proj4(f"+proj=utm +zone={zone} +datum=WGS84 +units=m +no_defs")
     east, north = pyproj.Transformer.from_crs("EPSG:4326", utm, always_xy=True).transform(lon, lat)
     return float(east), float(north)
@@ -70,10 +74,14 @@ def _utm_of(lat: float, lon: float, zone: int) -> tuple[float, float]:
 @lru_cache(maxsize=64)
 def frame_crs(proj_string: str) -> pyproj.CRS:
     """The pyproj CRS of a PROJ string (cached)."""
+    import pyproj
+
     return pyproj.CRS.from_proj4(proj_string)
 
 
 @lru_cache(maxsize=64)
 def transformer_to_city(proj_string: str) -> pyproj.Transformer:
     """Transformer WGS84 (lon, lat degrees) -> city frame (x east, y north metres)."""
+    import pyproj
+
     return pyproj.Transformer.from_crs("EPSG:4326", frame_crs(proj_string), always_xy=True)

@@ -142,13 +142,18 @@ class EgoGrid:
         if range_m is None:
             r = positive_float("resolution", resolution)
             return cls(w * r, h * r, r)
-        grid = cls.make(range_m, resolution if resolution is not None else float(tuple(range_m)[0]) / max(w, 1))
-        if grid.shape != (h, w):
+        try:
+            range_x, range_y = (float(v) for v in range_m)
+        except (TypeError, ValueError):
+            raise ConfigError(f"range_m must be two numbers (forward, lateral metres); got {range_m!r}") from None
+        r = range_x / max(w, 1) if resolution is None else positive_float("resolution", resolution)
+        # the raster must cover the range at that resolution: a shape question before any grid rule
+        if not (math.isclose(w * r, range_x, rel_tol=1e-6) and math.isclose(h * r, range_y, rel_tol=1e-6)):
             raise ShapeMismatchError(
-                f"a {h}x{w} px raster does not fit a {grid.range_x:g}x{grid.range_y:g} m range at "
-                f"{grid.resolution:g} m/px ({grid.height}x{grid.width} px); check range and resolution"
+                f"a {h}x{w} px raster at {r:g} m/px covers {w * r:g}x{h * r:g} m, not the "
+                f"{range_x:g}x{range_y:g} m range given; check range and resolution"
             )
-        return grid
+        return cls(range_x, range_y, r)
 
     @property
     def range_m(self) -> tuple[float, float]:

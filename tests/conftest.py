@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import pytest
 from hypothesis import settings
+from hypothesis.configuration import set_hypothesis_home_dir
+
+# hypothesis keeps its example database and constants outside the working tree
+set_hypothesis_home_dir(str(Path(tempfile.gettempdir()) / "sdprior-hypothesis"))
 
 # deterministic property tests: the same examples on every run and machine
-settings.register_profile("sdprior", derandomize=True, deadline=None, print_blob=True)
+settings.register_profile("sdprior", derandomize=True, deadline=None, print_blob=True, database=None)
 settings.load_profile("sdprior")
 
 REPO = Path(__file__).resolve().parents[1]
@@ -30,9 +35,10 @@ def _isolated_data_dir(tmp_path_factory, monkeypatch):
 def boston_store(tmp_path_factory) -> Path:
     """The default-preset Boston Seaport store, extracted once per test session."""
     from sdprior.osm.extract import extract
+    from sdprior.store import write_sdmap_store
 
     out = tmp_path_factory.mktemp("stores") / "boston-seaport.parquet"
-    extract(city="boston-seaport", osm=BOSTON_PBF, out=out)
+    write_sdmap_store(extract(city="boston-seaport", osm=BOSTON_PBF), out)
     return out
 
 

@@ -2,20 +2,29 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import cv2
 import numpy as np
 import pytest
 import shapely
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT
+from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT, assert_no_leftovers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdprior.align import Similarity2D, align, fit_similarity, render_alignment_png, write_aligned_store
-from sdprior.align.geometry import LineIndex, carriageway_lanes, road_centre_lines
+from sdprior.align import (
+    ICPResult,
+    Similarity2D,
+    align,
+    fit_icp,
+    fit_similarity,
+    render_alignment_png,
+    write_aligned_store,
+)
+from sdprior.align.geometry import carriageway_lanes, line_index, road_centre_lines
 from sdprior.align.stats import HISTOGRAM_EDGES_M, distance_stats, grid_stats, histogram
-from sdprior.errors import EmptyResultError, SdpriorError
+from sdprior.errors import ConfigError, EmptyResultError
 from sdprior.hdmap import HDMap, load_hdmap
 from sdprior.store import SDMap, load_sdmap
 
@@ -27,10 +36,10 @@ def av2_hd() -> HDMap:
 
 @pytest.fixture(scope="module")
 def pit_sdmap(tmp_path_factory) -> SDMap:
-    from sdprior.osm.extract import extract
+    from sdprior.osm.extract import extract_store
 
     out = tmp_path_factory.mktemp("pit") / "PIT.parquet"
-    extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=out)
+    extract_store(city="PIT", osm=AV2_SD / "PIT.geojson", out=out)
     return load_sdmap(out)
 
 
@@ -81,8 +90,17 @@ def test_fit_never_reflects():
     mirrored = pts * np.array([-1.0, 1.0])
     got = fit_similarity(pts, mirrored, "rigid")
     assert np.linalg.det(got.linear) > 0
-    with pytest.raises(SdpriorError, match="unknown fit"):
+    with pytest.raises(ConfigError, match="kind: unknown fit 'affine'"):
         fit_similarity(pts, pts, "affine")
+
+
+def test_transform_to_dict_matches_the_matrix():
+    t = Similarity2D(1.5, -2.0, 30.0, 1.1, (100.0, 50.0))
+    data = t.to_dict()
+    assert set(data) == {"tx_m", "ty_m", "rotation_deg", "scale", "pivot", "matrix"}
+    assert np.allclose(data["matrix"], t.matrix) and data["pivot"] == [100.0, 50.0]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        t.tx = 0.0  # type: ignore[misc]
 
 
 @pytest.mark.parametrize("kind", ["translation", "rigid", "similarity"])
@@ -155,9 +173,48 @@ def test_road_centre_of_a_two_lane_road():
 
 
 def test_line_index_nearest():
-    index = LineIndex([np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[0.0, 5.0], [0.0, 15.0]])])
-    foot, dist = index.nearest(np.array([[3.0, 2.0], [-1.0, 9.0], [12.0, 0.0]]))
+    lines = [np.array([[0.0, 0.0], [10.0, 0.0]]), np.array([[0.0, 5.0], [0.0, 5.0], [0.0, 15.0]])]
+    index = line_index(lines)
+    assert len(index) == 2 and index.n_lines == 2  # the zero-length segment is dropped, nothing is cut
+    foot, dist, piece = index.nearest(np.array([[3.0, 2.0], [-1.0, 9.0], [12.0, 0.0]]))
     assert np.allclose(foot, [[3.0, 0.0], [0.0, 9.0], [10.0, 0.0]]) and np.allclose(dist, [2.0, 1.0, 2.0])
+    assert index.line[piece].tolist() == [0, 1, 0]
+    # long segments stay whole: the feet lie on the very segments of the lines
+    long = line_index([np.array([[0.0, 0.0], [1000.0, 0.0]])])
+    assert len(long) == 1 and np.array_equal(long.ends, [[1000.0, 0.0]])
+
+
+def test_icp_on_a_segment_index():
+    square = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 100.0], [0.0, 100.0], [0.0, 0.0]])
+    index = line_index([square])
+    along = np.linspace(5, 95, 30)
+    pts = np.concatenate([np.column_stack([along, np.zeros(30)]), np.column_stack([np.zeros(30), along])])
+    shifted = pts + [0.6, -0.4]
+    result = fit_icp(shifted, index, "translation", pivot=(50.0, 50.0))
+    assert isinstance(result, ICPResult) and result.converged and result.inliers >= 0.8 * len(pts) - 1
+    assert np.allclose(result.transform.apply(shifted), pts, atol=1e-4)  # converged: steps below 1e-5 m
+    with pytest.raises(EmptyResultError, match="fewer than 3 SD points"):
+        fit_icp(shifted + 1000.0, index, "rigid")
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"kind": "affine"}, "fit"),
+        ({"robust": "cauchy"}, "robust"),
+        ({"trim": 0.0}, "trim"),
+        ({"trim": 1.5}, "trim"),
+        ({"huber_m": -1.0}, "huber_m"),
+        ({"max_distance_m": float("nan")}, "max_distance_m"),
+        ({"max_iterations": 0}, "max_iterations"),
+        ({"tol_m": 0.0}, "tol_m"),
+    ],
+)
+def test_icp_bad_arguments_name_the_parameter(kwargs, name):
+    index = line_index([np.array([[0.0, 0.0], [10.0, 0.0]])])
+    with pytest.raises(ConfigError, match=rf"^{name}\b") as info:
+        fit_icp(np.zeros((5, 2)), index, **kwargs)
+    assert "\n" not in str(info.value)
 
 
 def test_statistics_helpers():
@@ -176,19 +233,47 @@ def test_errors(av2_hd):
     far = SDMap.from_lines([np.array([[1e5, 1e5], [1e5 + 100, 1e5]])])
     with pytest.raises(EmptyResultError, match="no SD line lies on the HD map"):
         align(far, av2_hd)
-    with pytest.raises(SdpriorError, match="unknown fit"):
-        align(far, av2_hd, fit="affine")
-    with pytest.raises(SdpriorError, match="unknown reference"):
-        align(far, av2_hd, reference="kerb")
     no_lanes = HDMap(av2_hd.class_lines, [], av2_hd.bounds)
     with pytest.raises(EmptyResultError, match="no lane centre lines"):
         align(far, no_lanes)
 
 
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        ({"fit": "affine"}, "fit"),
+        ({"reference": "kerb"}, "reference"),
+        ({"robust": "cauchy"}, "robust"),
+        ({"trim": 0.0}, "trim"),
+        ({"trim": 1.01}, "trim"),
+        ({"huber_m": -0.5}, "huber_m"),
+        ({"spacing_m": 0.0}, "spacing_m"),
+        ({"spacing_m": float("inf")}, "spacing_m"),
+        ({"margin_m": -1.0}, "margin_m"),
+        ({"reach_m": -1.0}, "reach_m"),
+        ({"max_distance_m": -8.0}, "max_distance_m"),
+        ({"grid_cells": 0}, "grid_cells"),
+    ],
+)
+def test_bad_arguments_name_the_parameter(av2_hd, kwargs, name):
+    sdmap = SDMap.from_lines([np.array([[0.0, 0.0], [100.0, 0.0]])])
+    with pytest.raises(ConfigError, match=rf"^{name}\b") as info:
+        align(sdmap, av2_hd, **kwargs)
+    assert "\n" not in str(info.value)
+
+
+def test_maps_of_different_cities_are_refused(av2_hd):
+    boston = SDMap.from_lines([np.array([[0.0, 0.0], [100.0, 0.0]])], city="boston")
+    with pytest.raises(ConfigError, match="'boston-seaport' but the HD map is of 'PIT'"):
+        align(boston, av2_hd)
+    unknown = SDMap.from_lines(carriageway_lanes(av2_hd), city="not-a-registry-city")
+    assert align(unknown, av2_hd).stats["before"]["lanes"]["median_m"] == 0.0  # unknown cities are not compared
+
+
 def test_pit_report_and_corrected_store(av2_hd, pit_sdmap, tmp_path):
     report = align(pit_sdmap, av2_hd, fit="rigid", reference="road_centre")
     data = report.to_dict()
-    assert set(data) >= {
+    assert set(data) == {
         "fit",
         "reference",
         "transform",
@@ -199,30 +284,50 @@ def test_pit_report_and_corrected_store(av2_hd, pit_sdmap, tmp_path):
         "settings",
         "hdmap",
         "sdmap",
+        "seconds",
     }
+    assert data["transform"] == report.transform.to_dict()
     assert set(data["stats"]) == {"before", "after"}
     assert sum(data["histogram"]["before"]) == data["stats"]["before"]["road_centre"]["count"]
-    assert "median" in report.format_text()
+    text = report.format_text()
+    before = data["stats"]["before"]["road_centre"]
+    assert f"{before['median_m']:8.2f}{before['p90_m']:8.2f}" in text and "after rigid fit" in text
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        report.fit = "none"  # type: ignore[misc]
 
     out = tmp_path / "PIT-aligned.parquet"
     write_aligned_store(pit_sdmap, report, out)
     moved = load_sdmap(out)
     meta = moved.metadata["alignment"]
     assert meta["fit"] == "rigid" and meta["residuals_after"] == report.stats["after"]
+    assert meta["transform"] == report.transform.to_dict()
     assert moved.city == "PIT" and len(moved.gdf) == len(pit_sdmap.gdf)
     for a, b in zip(pit_sdmap.lines[:20], moved.lines[:20]):
         assert np.allclose(report.transform.apply(a), b)
     assert np.allclose(moved.gdf["length_m"], shapely.length(np.asarray(moved.gdf.geometry.values)))
 
 
+def _near_colour(img: np.ndarray, bgr: tuple[int, int, int], tol: int = 40) -> np.ndarray:
+    return (np.abs(img.astype(int) - np.array(bgr)) <= tol).all(axis=2)
+
+
 def test_png(av2_hd, pit_sdmap, tmp_path):
+    from sdprior.align.render import _SD_AFTER, _SD_BEFORE
+
     report = align(pit_sdmap, av2_hd, fit="translation")
     out = tmp_path / "align.png"
     render_alignment_png(report, av2_hd, out)
     img = cv2.imread(str(out))
-    assert img is not None and img.shape[1] > 1.8 * img.shape[0] * 0.8  # two panels side by side
-    assert (img < 250).any(axis=2).mean() > 0.01  # something is drawn
-    assert [p.name for p in tmp_path.iterdir()] == ["align.png"]  # no temporary file left behind
+    assert img is not None
     single = align(pit_sdmap, av2_hd)
     render_alignment_png(single, av2_hd, tmp_path / "one.png")
-    assert cv2.imread(str(tmp_path / "one.png")).shape[1] < img.shape[1]
+    one = cv2.imread(str(tmp_path / "one.png"))
+    # two panels side by side: the before panel, then the after panel of the same width
+    assert img.shape[0] == one.shape[0] and img.shape[1] == 2 * one.shape[1]
+    left, right = img[:, : one.shape[1]], img[:, one.shape[1] :]
+    assert np.array_equal(left, one)  # the before panel does not depend on the fit
+    # the SD lines themselves are drawn (the legend's sample line alone is 25 x 2 pixels)
+    assert _near_colour(left, _SD_BEFORE).sum() > 2000 and _near_colour(right, _SD_AFTER).sum() > 2000
+    assert _near_colour(right, _SD_BEFORE).sum() < 100  # the after panel shows the moved lines only
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["align.png", "one.png"]
+    assert_no_leftovers(tmp_path)

@@ -173,3 +173,28 @@ def test_invalid_user_cities(tmp_path, body, message):
 def test_out_of_range_coordinates():
     with pytest.raises(FrameError, match="out of range"):
         get_city("boston-seaport").to_city(200.0, 42.0)
+
+
+def test_to_dict_describes_the_city():
+    d = get_city("PIT").to_dict()
+    assert d["name"] == "PIT" and d["dataset"] == "av2" and d["extent"] is None and d["utm_zone"] == 17
+    assert d["aliases"] == ["pit", "pittsburgh"] and d["frames"] == ["utm-offset"] and "+proj=tmerc" in d["crs"]
+    assert json.loads(json.dumps(d)) == d
+    boston = get_city("boston").to_dict()
+    assert boston["origin"] == [42.336849169438615, -71.05785369873047] and boston["extent"] == [2979.5, 2118.1]
+
+
+def test_importing_the_data_modules_loads_no_heavy_dependency():
+    """numpy and shapely only: pyproj, pyarrow, geopandas... come with the first call that needs them."""
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    code = (
+        "import sys; import sdprior.cities, sdprior.frames, sdprior.store, sdprior.atomicio, sdprior.osm, "
+        "sdprior.poses; heavy = ('geopandas', 'pandas', 'osmium', 'pyproj', 'pyarrow', 'ijson', 'tqdm', 'cv2', "
+        "'torch'); print([m for m in heavy if m in sys.modules])"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, check=True)
+    assert done.stdout.strip() == "[]", done.stdout + done.stderr

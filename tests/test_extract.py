@@ -1,4 +1,7 @@
-"""sdprior.extract on the embedded Boston data and the AV2 GeoJSONs: counts, coordinates, store format."""
+"""sdprior.extract on the embedded Boston data and the AV2 GeoJSONs: counts, coordinates, store format.
+
+``extract`` is pure (an :class:`SDMap`, nothing written); ``extract_store`` writes the store as well.
+"""
 
 from __future__ import annotations
 
@@ -10,25 +13,44 @@ import shapely
 from conftest import AV2_SD, BOSTON_PBF, BOSTON_SHP
 from test_cities import enu_reference
 
-import sdprior
 from sdprior.cities import get_city
-from sdprior.osm.extract import embedded_osm_path
-from sdprior.store import load_sdmap, read_store_metadata, store_summary
+from sdprior.errors import ConfigError, EmptyResultError, InputFileError
+from sdprior.osm.extract import default_store, embedded_osm_path, extract, extract_store
+from sdprior.settings import default_store_path
+from sdprior.store import SDMap, load_sdmap, read_store_metadata, write_sdmap_store
 
 
 def test_default_preset_on_boston(boston_store):
     sdmap = load_sdmap(boston_store)
     assert len(sdmap) == 372
-    assert sdmap.gdf["length_m"].sum() / 1000 == pytest.approx(34.47, rel=1e-3)
+    assert round(sdmap.gdf["length_m"].sum() / 1000, 3) == 34.471
     assert set(sdmap.gdf["category"]) == {"road", "link"}
     assert "motorway" not in set(sdmap.gdf["highway"])
 
 
-def test_include_service_on_boston(tmp_path):
-    gdf = sdprior.extract(city="boston-seaport", include_service=True, out=tmp_path / "s.parquet")
-    assert len(gdf) == 766
-    assert gdf["length_m"].sum() / 1000 == pytest.approx(69.81, rel=1e-3)
-    assert (gdf["category"] == "service").sum() == 394
+def test_extract_writes_nothing_and_the_writer_writes_the_same_store(tmp_path, monkeypatch, boston_store):
+    monkeypatch.chdir(tmp_path)
+    stores = default_store_path("boston-seaport").parent
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in stores.iterdir()) if stores.is_dir() else []
+    sdmap = extract("boston-seaport")
+    assert isinstance(sdmap, SDMap) and sdmap.path is None and sdmap.sha256 is None
+    after = sorted((p.name, p.stat().st_mtime_ns) for p in stores.iterdir()) if stores.is_dir() else []
+    assert list(tmp_path.iterdir()) == [] and after == before
+    assert len(sdmap) == 372 and round(float(sdmap.column("length_m").sum()) / 1000, 3) == 34.471
+    written = write_sdmap_store(sdmap, tmp_path / "w.parquet")
+    assert written.path == tmp_path / "w.parquet" and len(written.sha256) == 64
+    ours, reference = pq.read_table(written.path), pq.read_table(boston_store)
+    assert ours.equals(reference)  # same rows and columns as the store extract_store wrote
+    meta, ref_meta = read_store_metadata(written.path), read_store_metadata(boston_store)
+    assert {k: v for k, v in meta.items() if k != "created"} == {k: v for k, v in ref_meta.items() if k != "created"}
+    assert set(ours.schema.metadata) == set(reference.schema.metadata)  # geo, pandas, sdprior, PANDAS_ATTRS
+
+
+def test_include_service_on_boston():
+    sdmap = extract("boston-seaport", include_service=True)
+    assert len(sdmap) == 766
+    assert round(float(sdmap.column("length_m").sum()) / 1000, 2) == 69.81
+    assert (sdmap.column("category") == "service").sum() == 394
 
 
 def test_reproduces_pmapnet_topocentric_coordinates_to_a_centimetre(boston_sdmap):
@@ -45,8 +67,8 @@ def test_reproduces_pmapnet_topocentric_coordinates_to_a_centimetre(boston_sdmap
     assert worst < 0.01
 
 
-def test_shapefile_and_pbf_give_the_same_store(tmp_path, boston_sdmap):
-    gdf = sdprior.extract(city="boston-seaport", osm=BOSTON_SHP, out=tmp_path / "shp.parquet")
+def test_shapefile_and_pbf_give_the_same_store(boston_sdmap):
+    gdf = extract("boston-seaport", osm=BOSTON_SHP).gdf
     assert len(gdf) == 372
     assert gdf["length_m"].sum() == pytest.approx(boston_sdmap.gdf["length_m"].sum(), rel=1e-6)
     assert sorted(gdf["osm_id"]) == sorted(boston_sdmap.gdf["osm_id"])
@@ -56,7 +78,7 @@ def test_pit_geojson_lands_on_av2_city_coordinates(tmp_path):
     """Undo the WGS84 export the way the AV2 devkit defines city coordinates: UTM 17N minus the origin."""
     import pyproj
 
-    gdf = sdprior.extract(city="PIT", osm=AV2_SD / "PIT.geojson", out=tmp_path / "pit.parquet")
+    gdf = extract_store("PIT", osm=AV2_SD / "PIT.geojson", out=tmp_path / "pit.parquet").gdf
     source = gpd.read_file(AV2_SD / "PIT.geojson")
     assert len(gdf) == len(source) and gdf["osm_id"].isna().all() and set(gdf["category"]) == {"road"}
     utm = pyproj.Proj(proj="utm", zone=17, ellps="WGS84", datum="WGS84", units="m")
@@ -97,9 +119,10 @@ def test_store_columns_crs_and_metadata(boston_store):
     assert meta["margin_m"] == 250 and meta["tool"].startswith("sdprior ") and meta["created"]
 
 
-def test_clipped_to_extent_plus_margin(tmp_path):
-    gdf = sdprior.extract(city="boston-seaport", margin_m=0, out=tmp_path / "m0.parquet")
-    xmin, ymin, xmax, ymax = gdf.total_bounds
+def test_clipped_to_extent_plus_margin():
+    sdmap = extract("boston-seaport", margin_m=0)
+    assert sdmap.metadata["margin_m"] == 0 and sdmap.clip_bounds == (0, 0, 2979.5, 2118.1)
+    xmin, ymin, xmax, ymax = sdmap.bounds
     city = get_city("boston-seaport")
     assert xmin >= -1e-6 and ymin >= -1e-6 and xmax <= city.extent[0] + 1e-6 and ymax <= city.extent[1] + 1e-6
 
@@ -107,23 +130,21 @@ def test_clipped_to_extent_plus_margin(tmp_path):
 def test_clipping_cuts_geometry_at_the_box(tmp_path):
     cities = tmp_path / "c.toml"
     cities.write_text('[[city]]\nname = "seaport-core"\norigin = [42.3468, -71.0440]\nextent = [600, 400]\n')
-    gdf = sdprior.extract(
-        city="seaport-core", cities_file=cities, osm=BOSTON_PBF, margin_m=0, out=tmp_path / "c.parquet"
-    )
+    gdf = extract("seaport-core", cities_file=cities, osm=BOSTON_PBF, margin_m=0).gdf
     assert 0 < len(gdf) < 372
     xmin, ymin, xmax, ymax = gdf.total_bounds
     assert xmin == pytest.approx(0, abs=1e-6) or xmin > 0
-    assert xmax <= 600 + 1e-6 and ymax <= 400 + 1e-6
+    assert ymin >= -1e-6 and xmax <= 600 + 1e-6 and ymax <= 400 + 1e-6
     assert gdf["length_m"].sum() < 34470
 
 
-def test_presets_and_adjustments(tmp_path):
-    roads = sdprior.extract(city="boston-seaport", preset="osm-roads", out=tmp_path / "a.parquet")
-    assert {"motorway", "motorway_link", "busway", "pedestrian"} <= set(roads["highway"])
-    assert set(roads["category"]) == {"road", "link", "special"}
-    no_link = sdprior.extract(city="boston-seaport", exclude=["link"], out=tmp_path / "b.parquet")
+def test_presets_and_adjustments():
+    roads = extract("boston-seaport", preset="osm-roads")
+    assert {"motorway", "motorway_link", "busway", "pedestrian"} <= set(roads.column("highway"))
+    assert set(roads.column("category")) == {"road", "link", "special"}
+    no_link = extract("boston-seaport", exclude=["link"])
     assert len(no_link) == 372 - 7
-    plus = sdprior.extract(city="boston-seaport", include=["motorway"], out=tmp_path / "c.parquet")
+    plus = extract("boston-seaport", include=["motorway"])
     assert len(plus) == 372 + 13
 
 
@@ -139,13 +160,11 @@ def test_area_and_underground_ways_are_dropped(tmp_path):
         '<tag k="lanes" v="2"/><tag k="name" v="Passage"/></way>'
     )
     osm.write_text(f'<?xml version="1.0"?><osm version="0.6" generator="test">{nodes}{ways}</osm>')
-    gdf = sdprior.extract(city="boston-seaport", osm=osm, preset="osm-roads", out=tmp_path / "t.parquet")
-    assert list(gdf["osm_id"]) == [10]
-    meta = gdf.attrs["sdprior"]
+    sdmap = extract("boston-seaport", osm=osm, preset="osm-roads")
+    assert list(sdmap.column("osm_id")) == [10]
+    meta = sdmap.metadata
     assert meta["dropped"]["underground"] == 3 and meta["dropped"]["area"] == 1
-    kept = sdprior.extract(
-        city="boston-seaport", osm=osm, keep_tunnels=True, preset="osm-roads", out=tmp_path / "k.parquet"
-    )
+    kept = extract("boston-seaport", osm=osm, keep_tunnels=True, preset="osm-roads").gdf
     assert sorted(kept["osm_id"]) == [10, 11, 12, 14]
     assert kept.set_index("osm_id").loc[14, "lanes"] == 2
 
@@ -164,35 +183,44 @@ def test_compressed_xml_input(tmp_path):
     for suffix, data in ((".osm.gz", gzip.compress(xml)), (".osm.bz2", bz2.compress(xml))):
         path = tmp_path / f"x{suffix}"
         path.write_bytes(data)
-        gdf = sdprior.extract(city="boston-seaport", osm=path, out=tmp_path / f"x{suffix}.parquet")
+        gdf = extract("boston-seaport", osm=path).gdf
         geodesic = pyproj.Geod(ellps="WGS84").inv(-71.045, 42.345, -71.046, 42.346)[2]
         assert list(gdf["osm_id"]) == [5] and gdf["length_m"].iloc[0] == pytest.approx(geodesic, abs=0.01)
 
 
-def test_frame_option_changes_coordinates(tmp_path, boston_sdmap):
-    gdf = sdprior.extract(city="boston-seaport", frame="devkit-spherical", out=tmp_path / "d.parquet")
-    a = shapely.get_coordinates(gdf.geometry.values)
-    b = shapely.get_coordinates(boston_sdmap.gdf.geometry.values)
+def test_frame_option_changes_coordinates(boston_sdmap):
+    sdmap = extract("boston-seaport", frame="devkit-spherical")
+    a = shapely.get_coordinates(sdmap.geometry)
+    b = shapely.get_coordinates(boston_sdmap.geometry)
     shift = np.abs(a - b).max()
     assert 0.1 < shift < 10
-    assert gdf.attrs["sdprior"]["frame"] == "devkit-spherical"
+    assert sdmap.metadata["frame"] == "devkit-spherical"
 
 
 def test_default_output_goes_to_the_data_dir():
-    from sdprior.settings import default_store_path
+    default = default_store_path("boston-seaport")
+    default.unlink(missing_ok=True)
+    written = extract_store("boston-seaport")
+    assert written.path == default and default.is_file() and written.sha256 == load_sdmap(default).sha256
+    other = extract_store("boston-seaport", include_service=True)
+    assert other.path != default and other.path.parent == default.parent
+    assert other.path.name.startswith("boston-seaport-") and len(load_sdmap(other.path)) == 766
 
-    gdf = sdprior.extract(city="boston-seaport")
-    assert gdf.attrs["path"] == str(default_store_path("boston-seaport"))
-    other = sdprior.extract(city="boston-seaport", include_service=True)
-    assert other.attrs["path"] != gdf.attrs["path"]
+
+def test_default_store_builds_boston_on_first_use():
+    default = default_store_path("boston-seaport")
+    default.unlink(missing_ok=True)
+    assert default_store("boston") == default and len(load_sdmap(default)) == 372
+    mtime = default.stat().st_mtime_ns
+    assert default_store("boston-seaport") == default and default.stat().st_mtime_ns == mtime  # reused
+    with pytest.raises(InputFileError, match="no SD-map store for 'singapore-onenorth'"):
+        default_store("singapore-onenorth")
 
 
-def test_info_summary(boston_sdmap):
-    summary = store_summary(boston_sdmap)
-    assert summary["ways"] == 372 and summary["km"] == pytest.approx(34.47, rel=1e-3)
-    assert summary["by_highway"]["secondary"]["ways"] == 182
-    assert summary["by_category"]["link"]["ways"] == 7
-    assert summary["metadata"]["city"] == "boston-seaport"
+def test_bad_margin_names_the_parameter():
+    for bad in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="margin_m must be a non-negative number"):
+            extract("boston-seaport", margin_m=bad)
 
 
 def test_load_sdmap_lines(boston_sdmap):
@@ -207,8 +235,6 @@ def test_embedded_data_is_found():
 
 
 def test_big_layer_values_and_the_reason_when_nothing_is_left(tmp_path):
-    from sdprior.errors import EmptyResultError
-
     osm = tmp_path / "t.osm"
     osm.write_text(
         '<?xml version="1.0"?><osm version="0.6"><node id="1" version="1" lat="42.345" lon="-71.045"/>'
@@ -217,9 +243,8 @@ def test_big_layer_values_and_the_reason_when_nothing_is_left(tmp_path):
         '<way id="6" version="1"><nd ref="2"/><nd ref="3"/><tag k="highway" v="primary"/><tag k="tunnel" v="yes"/></way>'
         "</osm>"
     )
-    gdf = sdprior.extract(city="boston-seaport", osm=osm, out=tmp_path / "a.parquet")
-    assert list(gdf["layer"]) == [500]
+    assert list(extract("boston-seaport", osm=osm).column("layer")) == [500]
     only_tunnel = tmp_path / "u.osm"
     only_tunnel.write_text(osm.read_text().replace('<tag k="layer" v="500"/>', '<tag k="layer" v="-2"/>'))
     with pytest.raises(EmptyResultError, match="dropped: .*2 underground"):
-        sdprior.extract(city="boston-seaport", osm=only_tunnel, out=tmp_path / "b.parquet")
+        extract("boston-seaport", osm=only_tunnel)

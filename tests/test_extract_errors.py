@@ -2,31 +2,19 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 
 import pytest
-from conftest import BOSTON_PBF, REPO
-
-from cli.sdprior import main
-
-
-def run_cli(capsys, *args):
-    status = main(list(args))
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
+from conftest import BOSTON_PBF, REPO, assert_no_leftovers, assert_one_line_error, run_cli
 
 
 def assert_clean_failure(status, err, out_file, *fragments):
-    assert status == 2
-    lines = [line for line in err.strip().splitlines() if line]
-    assert len(lines) == 1 and lines[0].startswith("sdprior: error: "), err
-    assert "Traceback" not in err
-    for fragment in fragments:
-        assert fragment in lines[0]
-    assert not out_file.exists()
-    assert not [p for p in out_file.parent.iterdir() if p.name.startswith(f".{out_file.name}")]  # no temp left
+    """One-line error, exit 2, and neither the output nor a temporary file beside it."""
+    assert_one_line_error(status, err, *fragments)
+    assert_no_leftovers(out_file.parent, out_file.name)
 
 
 @pytest.fixture
@@ -108,6 +96,18 @@ def test_unknown_category(capsys, out):
     assert_clean_failure(status, err, out, "unknown highway category", "motorway")
 
 
+def test_bad_margin_names_the_flag(capsys, out):
+    status, _, err = run_cli(capsys, "extract", "--city", "boston-seaport", "--margin", "-5", "--out", out)
+    assert_clean_failure(status, err, out, "--margin must be a non-negative number", "-5")
+
+
+def test_empty_selection(capsys, out):
+    status, _, err = run_cli(
+        capsys, "extract", "--city", "boston-seaport", "--exclude", "road,link,special", "--out", out
+    )
+    assert_clean_failure(status, err, out, "the category selection is empty")
+
+
 def test_unwritable_output(capsys, tmp_path):
     locked = tmp_path / "locked"
     locked.mkdir()
@@ -128,12 +128,14 @@ def test_output_under_a_file(capsys, tmp_path):
     blocker.write_text("x")
     target = blocker / "s.parquet"
     status, _, err = run_cli(capsys, "extract", "--city", "boston-seaport", "--out", str(target))
-    assert status == 2 and "cannot write" in err and err.count("\n") == 1 and not target.exists()
+    assert_one_line_error(status, err, "cannot write")
+    assert not target.exists() and blocker.read_text() == "x"
 
 
 def test_output_is_a_directory(capsys, tmp_path):
     status, _, err = run_cli(capsys, "extract", "--city", "boston-seaport", "--out", str(tmp_path))
-    assert status == 2 and "is a directory" in err and "Traceback" not in err
+    assert_one_line_error(status, err, "is a directory")
+    assert_no_leftovers(tmp_path)
 
 
 def test_console_script_end_to_end(tmp_path):
@@ -145,21 +147,31 @@ def test_console_script_end_to_end(tmp_path):
         text=True,
         cwd=REPO,
     )
-    assert ok.returncode == 0 and "372 ways, 34.47 km" in ok.stdout
+    assert ok.returncode == 0, ok.stderr
+    assert ok.stdout == (
+        "boston-seaport: 372 ways, 34.47 km (pmapnet; frame topocentric) from boston-seaport.osm.pbf -> "
+        f"{tmp_path / 'b.parquet'}\n"
+    )
     info = subprocess.run(
         exe + ["info", str(tmp_path / "b.parquet"), "--json"], capture_output=True, text=True, cwd=REPO
     )
-    assert info.returncode == 0 and '"ways": 372' in info.stdout
+    summary = json.loads(info.stdout)
+    assert info.returncode == 0 and summary["ways"] == 372 and summary["km"] == pytest.approx(34.471, abs=5e-4)
+    text = subprocess.run(exe + ["info", str(tmp_path / "b.parquet")], capture_output=True, text=True, cwd=REPO)
+    assert text.returncode == 0 and text.stdout.startswith(f"{tmp_path / 'b.parquet'}: 372 ways, 34.47 km\n")
+    assert "    secondary         182" in text.stdout
     bad = subprocess.run(exe + ["info", str(tmp_path / "missing.parquet")], capture_output=True, text=True, cwd=REPO)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+    assert_one_line_error(bad.returncode, bad.stderr, "SD-map store not found")
 
 
 def test_cities_command(capsys, tmp_path):
     status, out, _ = run_cli(capsys, "cities", "--json")
-    import json
-
-    assert status == 0 and {c["name"] for c in json.loads(out)} >= {"boston-seaport", "PIT"}
+    cities = {c["name"]: c for c in json.loads(out)}
+    assert status == 0 and set(cities) >= {"boston-seaport", "PIT"}
+    assert cities["PIT"]["default_frame"] == "utm-offset" and cities["PIT"]["utm_zone"] == 17
+    status, out, _ = run_cli(capsys, "cities")
+    assert status == 0 and out.splitlines()[0].startswith("name") and "boston-seaport" in out
     bad = tmp_path / "c.toml"
     bad.write_text('[[city]]\nname = "x"\n')
     status, _, err = run_cli(capsys, "cities", "--cities", str(bad))
-    assert status == 2 and "origin" in err
+    assert_one_line_error(status, err, "origin")

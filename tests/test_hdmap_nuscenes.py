@@ -6,16 +6,18 @@ import copy
 import importlib.util
 import json
 import math
+import shutil
 
 import numpy as np
 import pytest
 import shapely
-from conftest import NUSCENES_ROOT
+from conftest import AV2_LOG, NUSCENES_ROOT, one_line_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdprior.errors import HDMapError
-from sdprior.hdmap import CLASSES, load_hdmap
+from sdprior.classes import CLASSES
+from sdprior.errors import ConfigError, DatasetError, HDMapError
+from sdprior.hdmap import load_hdmap, map_expansion_dir, map_expansion_path
 from sdprior.hdmap.nuscenes import discretize_arcline
 
 MAP_JSON = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
@@ -56,9 +58,9 @@ def test_classes_and_arrays(hdmap, raw):
     assert len(hdmap.class_lines["divider"]) == len(raw["road_divider"]) + len(raw["lane_divider"])
     # one centre line per lane that has arc-line paths, in driving direction (from_edge -> to_edge)
     assert len(hdmap.lane_centerlines) == len(raw["arcline_path_3"])
-    xmin, ymin, xmax, ymax = hdmap.bounds
-    pts = np.concatenate([line for lines in hdmap.class_lines.values() for line in lines])
-    assert pts[:, 0].min() == xmin and pts[:, 1].max() <= ymax
+    # the bounds are the extent of all the geometry (class lines and lane centre lines)
+    pts = np.concatenate([line for lines in [*hdmap.class_lines.values(), hdmap.lane_centerlines] for line in lines])
+    assert hdmap.bounds == (*pts.min(axis=0).tolist(), *pts.max(axis=0).tolist())
 
 
 def test_boundary_is_outline_of_road_segments_and_lanes(hdmap, raw):
@@ -106,8 +108,26 @@ def test_ped_crossing_modes(raw):
         lengths = np.sort(np.linalg.norm(np.diff(ring, axis=0), axis=1))
         got = sorted(float(np.linalg.norm(e[1] - e[0])) for e in pair)
         assert np.allclose(got, lengths[-2:]), "edges mode keeps the two longest edges"
-    with pytest.raises(HDMapError, match="ped_crossing_mode"):
+    with pytest.raises(ConfigError, match="^ped_crossing_mode: unknown mode 'middle'"):
         load_hdmap(MAP_JSON, ped_crossing_mode="middle")
+
+
+@pytest.mark.parametrize("kwargs", [{"include_unmarked": True}, {"dedupe_tol_m": 1.0}, {"boundary_tol_m": 1.0}])
+def test_av2_options_are_refused_for_nuscenes(kwargs):
+    with pytest.raises(ConfigError, match=f"^{next(iter(kwargs))}: Argoverse 2 map option"):
+        load_hdmap(MAP_JSON, **kwargs)
+
+
+def test_map_expansion_path(tmp_path):
+    assert map_expansion_path(NUSCENES_ROOT, "boston-seaport") == MAP_JSON
+    assert map_expansion_path(str(NUSCENES_ROOT), "boston-seaport") == MAP_JSON
+    assert map_expansion_dir(NUSCENES_ROOT) == MAP_JSON.parent
+    with pytest.raises(DatasetError, match="'singapore-onenorth' not found: .*maps there: boston-seaport") as info:
+        map_expansion_path(NUSCENES_ROOT, "singapore-onenorth")
+    one_line_message(info)
+    with pytest.raises(DatasetError, match="does not exist: unpack the nuScenes map expansion") as info:
+        map_expansion_path(tmp_path, "boston-seaport")
+    one_line_message(info)
 
 
 def test_box_restricts_and_matches_clipping(hdmap):
@@ -122,9 +142,9 @@ def test_box_restricts_and_matches_clipping(hdmap):
         assert (pts[:, 1] >= box[1] - 1e-9).all() and (pts[:, 1] <= box[3] + 1e-9).all()
         # the geometry inside the box does not depend on whether the map was read for the box
         full = shapely.clip_by_rect(
-            shapely.multilinestrings([shapely.linestrings(l) for l in hdmap.class_lines[name]]), *box
+            shapely.multilinestrings([shapely.linestrings(line) for line in hdmap.class_lines[name]]), *box
         )
-        got = sum(shapely.length(shapely.linestrings(l)) for l in part.class_lines[name])
+        got = sum(shapely.length(shapely.linestrings(line)) for line in part.class_lines[name])
         assert math.isclose(got, full.length, rel_tol=1e-9), name
 
 
@@ -136,7 +156,7 @@ def test_fixture_poses_lie_on_the_synthetic_roads(hdmap):
     assert shapely.contains_xy(hdmap.drivable_area, poses["x"].to_numpy(), poses["y"].to_numpy()).all()
 
 
-def test_fixture_is_reproducible(tmp_path):
+def test_fixture_is_reproducible():
     spec = importlib.util.spec_from_file_location("make_map_expansion", NUSCENES_ROOT / "make_map_expansion.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
@@ -153,7 +173,15 @@ def test_old_or_missing_version_is_refused(tmp_path, raw, version):
         data["version"] = version
     with pytest.raises(HDMapError, match="too old") as info:
         load_hdmap(_write(tmp_path, data))
-    assert "\n" not in str(info.value)
+    one_line_message(info)
+
+
+@pytest.mark.parametrize("data", [{}, {"token": "abc", "scene_token": "def"}, {"version": "1.3", "meta": {}}])
+def test_a_json_without_map_layers_is_not_an_hd_map(tmp_path, data):
+    # e.g. a nuScenes table record or some other JSON: not "version 1.0 too old"
+    with pytest.raises(HDMapError, match="boston-seaport.json: not an HD map") as info:
+        load_hdmap(_write(tmp_path, data))
+    one_line_message(info)
 
 
 def test_unknown_version_string(tmp_path, raw):
@@ -173,7 +201,7 @@ def test_unreadable_json(tmp_path):
     with pytest.raises(HDMapError, match="not valid JSON"):
         load_hdmap(path)
     path.write_text("[1, 2]")
-    with pytest.raises(HDMapError, match="JSON object"):
+    with pytest.raises(HDMapError, match="not an HD map \\(expected a JSON object of map layers, got list\\)"):
         load_hdmap(path)
     with pytest.raises(HDMapError, match="not found"):
         load_hdmap(tmp_path / "nowhere.json")
@@ -190,7 +218,7 @@ def test_unknown_keys_and_missing_arclines_are_fine(tmp_path, raw):
     data = {k: v for k, v in raw.items() if k != "arcline_path_3"}
     data["extra_layer"] = [{"token": "x"}]
     hd = load_hdmap(_write(tmp_path, data))
-    assert hd.lane_centerlines == [] and hd.class_lines["boundary"]
+    assert hd.lane_centerlines == () and hd.lane_types == () and hd.class_lines["boundary"]
 
 
 def test_quarter_circle_arcline():
@@ -235,15 +263,8 @@ def test_malformed_records_and_dataroot(tmp_path, raw):
 
 
 def test_an_av2_archive_under_another_name_is_recognised(tmp_path):
-    import shutil
-
-    from conftest import AV2_LOG
-
-    from sdprior.errors import HDMapError
-    from sdprior.hdmap import load_hdmap
-
     archive = next((AV2_LOG / "map").glob("log_map_archive_*.json"))
     renamed = tmp_path / "x.json"
     shutil.copy(archive, renamed)
-    with pytest.raises(HDMapError, match="Argoverse 2 map archive"):
+    with pytest.raises(HDMapError, match="looks like an Argoverse 2 map archive"):
         load_hdmap(renamed)

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
-from conftest import AV2_LOG
+from conftest import AV2_LOG, one_line_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdprior.errors import PoseError
+from sdprior.errors import ConfigError
 from sdprior.hdmap import HDMap, load_hdmap, sample_lane_poses
 
 
@@ -93,8 +93,11 @@ def test_lane_type_filter_and_short_lanes():
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"spacing_m": 0.0}, {"spacing_m": -1.0}, {"spacing_m": float("nan")}, {"jitter_m": -1.0}]
+    "kwargs",
+    [{"spacing_m": 0.0}, {"spacing_m": -1.0}, {"spacing_m": float("nan")}, {"jitter_m": -1.0}, {"jitter_m": "x"}],
 )
-def test_bad_arguments(kwargs):
-    with pytest.raises(PoseError):
+def test_bad_arguments_name_the_parameter(kwargs):
+    name = next(iter(kwargs))
+    with pytest.raises(ConfigError, match=f"^{name} must be a") as info:
         sample_lane_poses(_map([[[0, 0], [10, 0]]]), **kwargs)
+    one_line_message(info)

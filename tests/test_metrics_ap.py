@@ -4,46 +4,20 @@ from __future__ import annotations
 
 import glob
 import math
+import pickle
 
 import cv2
 import numpy as np
 import pytest
+from conftest import AV2_LOG, FakeTensor, one_line_message
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
+from metrics_helpers import instance_input, regression_input, synthetic_rasters
 
-from sdprior.errors import ShapeMismatchError
-from sdprior.metrics import APAccumulator, MetricConfigError, average_precision, chamfer_matrix, resample_polyline
+from sdprior.errors import ConfigError, ShapeMismatchError
+from sdprior.geometry import resample_by_step
+from sdprior.metrics import APAccumulator, average_precision, chamfer_matrix
 from sdprior.metrics.ap import ap_from_curve, match_greedy, precision_recall
-from tests.conftest import AV2_LOG
-
-
-class FakeTensor:
-    """Quacks like a torch tensor on an accelerator: only .detach().cpu().numpy() gives the data."""
-
-    def __init__(self, array: np.ndarray) -> None:
-        self._array = array
-
-    def detach(self) -> FakeTensor:
-        return self
-
-    def cpu(self) -> FakeTensor:
-        return self
-
-    def numpy(self) -> np.ndarray:
-        return self._array
-
-
-def synthetic_rasters(seed: int, n: int, shape=(200, 400), thickness=5) -> np.ndarray:
-    """Synthetic GT: a few random thick polylines per class and sample (seeded)."""
-    rng = np.random.default_rng(seed)
-    h, w = shape
-    out = np.zeros((n, 3, h, w), np.uint8)
-    for i in range(n):
-        for c in range(3):
-            for _ in range(rng.integers(1, 4)):
-                pts = rng.integers([0, 0], [w, h], size=(rng.integers(2, 4), 2)).astype(np.int32)
-                cv2.polylines(out[i, c], [pts], False, 1, thickness)
-    return out
 
 
 def line(x0, y0, x1, y1, n=2):
@@ -55,21 +29,21 @@ def vec(divider=(), ped=(), boundary=()):
     return [list(divider), list(ped), list(boundary)]
 
 
-def one_line(exc: pytest.ExceptionInfo) -> str:
-    message = str(exc.value)
-    assert message and "\n" not in message
-    return message
-
-
 # -- building blocks -----------------------------------------------------------------------------------
-def test_resample_polyline_spacing_and_ends():
-    pts = resample_polyline([[0, 0], [1, 0], [1, 0], [1, 1.1]], step_m=0.25)
+def test_polylines_are_resampled_every_step_plus_their_end():
+    # the resampling AP matches on (sdprior.geometry.resample_by_step)
+    pts = resample_by_step([[0, 0], [1, 0], [1, 0], [1, 1.1]], step_m=0.25)
     steps = np.hypot(*np.diff(pts, axis=0).T)
     assert pts[0].tolist() == [0, 0] and pts[-1].tolist() == pytest.approx([1, 1.1])
     np.testing.assert_allclose(steps[:-1], 0.25)
     assert 0 < steps[-1] <= 0.25
-    assert resample_polyline([[3, 4]]).tolist() == [[3, 4]]
-    assert resample_polyline([[3, 4], [3, 4]]).tolist() == [[3, 4]]
+    assert resample_by_step([[3, 4]], 0.25).tolist() == [[3, 4]]
+    assert resample_by_step([[3, 4], [3, 4]], 0.25).tolist() == [[3, 4]]
+    # an AP step of 1 m: a 10 m prediction matches its 10 m ground truth exactly, 11 points each
+    acc = APAccumulator(step_m=1.0)
+    acc.update([[[line(0, 0, 10, 0)], [], []]], [[[line(0, 0, 10, 0)], [], []]])
+    assert acc.compute().ap[0].tolist() == [1.0, 1.0, 1.0]
+    assert acc._points([line(0, 0, 10, 0)]).shape == (11, 2)
 
 
 def test_chamfer_hand_made_values():
@@ -88,9 +62,9 @@ def test_chamfer_of_parallel_segments_is_their_distance_and_symmetric(seed, offs
     theta = rng.uniform(0, np.pi)
     u, n = np.array([np.cos(theta), np.sin(theta)]), np.array([-np.sin(theta), np.cos(theta)])
     base = rng.uniform(-20, 20, 2)
-    a = resample_polyline(np.stack([base, base + 10 * u]))
+    a = resample_by_step(np.stack([base, base + 10 * u]), 0.25)
     b = a + offset * n
-    others = [resample_polyline(rng.uniform(-30, 30, (3, 2))) for _ in range(3)]
+    others = [resample_by_step(rng.uniform(-30, 30, (3, 2)), 0.25) for _ in range(3)]
     cd = chamfer_matrix([a] + others, [b] + others)
     assert cd[0, 0] == pytest.approx(offset, abs=1e-6)
     np.testing.assert_allclose(cd, chamfer_matrix([b] + others, [a] + others).T, atol=1e-9)
@@ -120,8 +94,9 @@ def test_ap_interpolations_hand_made():
     assert ap_from_curve(precision, recall, "all") == pytest.approx(0.5 + 0.5 * 2 / 3)
     assert ap_from_curve(precision, recall, "10point") == pytest.approx((5 * 1.0 + 5 * 2 / 3) / 10)
     assert ap_from_curve(np.array([1.0]), np.array([0.3]), "10point") == pytest.approx(0.3)  # 0.3 counts as >= 0.3
-    with pytest.raises(MetricConfigError):
+    with pytest.raises(ConfigError) as exc:
         ap_from_curve(precision, recall, "11point")
+    assert "interpolation" in one_line_message(exc)
 
 
 # -- AP on vectors -------------------------------------------------------------------------------------
@@ -147,7 +122,7 @@ def test_one_exact_match_and_one_false_positive(confidences, expected_all, expec
     gt = [vec([line(0, 0, 20, 0)])]
     pred = [vec([line(0, 0, 20, 0), line(0, 10, 20, 10)])]
     scores = [vec(list(confidences))]
-    acc = APAccumulator(thresholds=(1.0,))
+    acc = APAccumulator(thresholds_m=(1.0,))
     acc.update(pred, gt, pred_confidence=scores)
     result = acc.compute()
     precision, recall = result.curves[(0, 0)]
@@ -162,7 +137,7 @@ def test_shift_of_0_7_m_counts_at_1_0_and_1_5_but_not_0_5():
     pred = [vec(boundary=[line(-20, 2.7, 30, 2.7)])]
     result = average_precision(pred, gt)
     assert result.ap[2].tolist() == [0.0, 1.0, 1.0]
-    assert result.as_dict()["ap"]["boundary"] == {"0.5": 0.0, "1": 1.0, "1.5": 1.0}
+    assert result.to_dict()["ap"]["boundary"] == {"0.5": 0.0, "1": 1.0, "1.5": 1.0}
 
 
 @settings(max_examples=25, deadline=None)
@@ -220,7 +195,7 @@ def test_vectors_as_class_mappings_and_multi_part_instances():
     for bad in ([], np.zeros((0, 2)), np.zeros((4, 3))):
         with pytest.raises(ShapeMismatchError) as exc:
             average_precision([{"divider": [bad]}], gt)
-        one_line(exc)
+        one_line_message(exc)
 
 
 # -- AP on rasters -------------------------------------------------------------------------------------
@@ -257,7 +232,7 @@ def test_confidence_from_probability_scores():
     fp = np.zeros((100, 200), np.uint8)
     cv2.line(fp, (20, 70), (180, 70), 1, 5)
     probs[0, 0][fp > 0] = 0.9  # a more confident false positive
-    kwargs = dict(range_m=(20, 10), thresholds=(1.0,))
+    kwargs = dict(range_m=(20, 10), thresholds_m=(1.0,))
     assert average_precision(probs, gt, **kwargs).ap[0, 0] == pytest.approx(0.5)
     probs[0, 0][fp > 0] = 0.55  # less confident than the true line
     assert average_precision(probs, gt, **kwargs).ap[0, 0] == pytest.approx(1.0)
@@ -278,16 +253,18 @@ def test_instance_id_masks_with_confidence_table():
     pred = gt.copy()
     cv2.line(pred[0, 2], (20, 80), (60, 80), 3, 5)  # a false positive, instance 3
     table = np.array([[0.0, 0.2, 0.3, 0.9]])  # (N, K): confidence of instance id k
-    kwargs = dict(range_m=(20, 10), thresholds=(1.0,), pred_instance_ids=True, gt_instance_ids=True)
+    kwargs = dict(range_m=(20, 10), thresholds_m=(1.0,), pred_instance_ids=True, gt_instance_ids=True)
     low = average_precision(pred, gt, pred_confidence=table, **kwargs).ap[2, 0]
     high = average_precision(pred, gt, pred_confidence=np.array([[0.0, 0.9, 0.8, 0.1]]), **kwargs).ap[2, 0]
     assert high == pytest.approx(1.0) and low == pytest.approx(2 / 3)
     with pytest.raises(ShapeMismatchError):
         average_precision(pred, gt, pred_confidence=np.ones((1, 2)), **kwargs)
-    with pytest.raises(MetricConfigError):
+    with pytest.raises(ConfigError) as exc:
         average_precision(pred, gt, pred_confidence=np.array([[0.0, np.nan, 1.0, 1.0]]), **kwargs)
-    with pytest.raises(MetricConfigError):  # plain masks take no confidence table
+    assert "pred_confidence" in one_line_message(exc)
+    with pytest.raises(ConfigError) as exc:  # plain masks take no confidence table
         average_precision(pred != 0, gt, pred_confidence=table, range_m=(20, 10))
+    assert "pred_confidence" in one_line_message(exc)
 
 
 def test_raster_predictions_against_vector_ground_truth():
@@ -314,28 +291,164 @@ def test_shape_and_channel_errors_are_one_line():
     gt = np.zeros((2, 3, 100, 200), np.uint8)
     with pytest.raises(ShapeMismatchError) as exc:
         average_precision(np.zeros((2, 3, 100, 100), np.uint8), gt, range_m=(20, 10))
-    assert "differ" in one_line(exc)
+    assert "differ" in one_line_message(exc)
     with pytest.raises(ShapeMismatchError) as exc:
         average_precision(np.zeros((1, 3, 100, 200), np.uint8), gt, range_m=(20, 10))
-    one_line(exc)
+    one_line_message(exc)
     with pytest.raises(ShapeMismatchError) as exc:
         average_precision(np.zeros((2, 2, 100, 200)), gt, range_m=(20, 10))
-    assert "channels" in one_line(exc)
+    assert "channels" in one_line_message(exc)
     with pytest.raises(ShapeMismatchError) as exc:
         average_precision(gt, gt, range_m=(20, 10), resolution=0.3)
-    one_line(exc)
+    one_line_message(exc)
     with pytest.raises(ShapeMismatchError) as exc:
         average_precision([vec()] * 2, np.zeros((2, 4, 100, 200), np.uint8), range_m=(20, 10))
-    one_line(exc)
+    one_line_message(exc)
 
 
 @pytest.mark.parametrize(
-    "kwargs", [dict(thresholds=()), dict(thresholds=(0.5, -1)), dict(step_m=0), dict(interpolation="x")]
+    "kwargs, name",
+    [
+        (dict(thresholds_m=()), "thresholds_m"),
+        (dict(thresholds_m=(0.5, -1)), "thresholds_m"),
+        (dict(thresholds_m=("a",)), "thresholds_m"),
+        (dict(step_m=0), "step_m"),
+        (dict(interpolation="x"), "interpolation"),
+        (dict(threshold=float("inf")), "threshold"),
+        (dict(range_m=(0, 60)), "range_m"),
+        (dict(resolution=-0.3), "resolution"),
+        (dict(spur_px=-1), "spur_px"),
+    ],
 )
-def test_bad_configuration(kwargs):
-    with pytest.raises(MetricConfigError) as exc:
+def test_bad_configuration_names_the_parameter(kwargs, name):
+    with pytest.raises(ConfigError) as exc:
         APAccumulator(**kwargs)
-    one_line(exc)
+    assert name in one_line_message(exc)
+
+
+# -- today's figures, reset, merge ---------------------------------------------------------------------
+# Obtained with sdprior 0.1 (commit cb4e33a, before the EgoGrid / merge refactor) by running
+# APAccumulator((60, 30), 0.3, interpolation=...).update(*regression_input()) and, for the instance ids,
+# APAccumulator((60, 30)).update(pred, gt, pred_confidence=table, pred_instance_ids=True,
+# gt_instance_ids=True) on instance_input(); values printed with repr().
+PINNED_AP = {
+    "all": [
+        [0.6464646464646465, 0.8181818181818181, 0.8181818181818181],
+        [0.6000000000000001, 0.9375, 0.9375],
+        [0.5005228758169934, 0.762962962962963, 0.762962962962963],
+    ],
+    "10point": [
+        [0.5818181818181818, 0.8181818181818181, 0.8181818181818181],
+        [0.6, 0.9375, 0.9375],
+        [0.476078431372549, 0.7333333333333333, 0.7333333333333333],
+    ],
+}
+PINNED_MAP = {"all": 0.7538085649523557, "10point": 0.7373252129134482}
+PINNED_COUNTS = {"n_gt": [9, 15, 15], "n_pred": [12, 16, 18]}
+PINNED_INSTANCE_AP = [
+    [0.125, 0.6875, 0.6875],
+    [0.16666666666666666, 0.6666666666666666, 1.0],
+    [0.42857142857142855, 0.8163265306122448, 0.8163265306122448],
+]
+
+
+@pytest.mark.parametrize("interpolation", ["all", "10point"])
+def test_figures_are_those_of_sdprior_0_1(interpolation):
+    scores, gt = regression_input()
+    acc = APAccumulator((60, 30), 0.3, interpolation=interpolation)
+    acc.update(scores, gt)
+    result = acc.compute()
+    assert result.n_gt.tolist() == PINNED_COUNTS["n_gt"] and result.n_pred.tolist() == PINNED_COUNTS["n_pred"]
+    assert result.ap.tolist() == PINNED_AP[interpolation]
+    assert result.map == PINNED_MAP[interpolation]
+
+
+def test_instance_id_figures_are_those_of_sdprior_0_1():
+    pred, gt, table = instance_input()
+    acc = APAccumulator((60, 30))
+    acc.update(pred, gt, pred_confidence=table, pred_instance_ids=True, gt_instance_ids=True)
+    result = acc.compute()
+    assert result.ap.tolist() == PINNED_INSTANCE_AP
+    assert result.n_gt.tolist() == [4, 6, 7] and result.n_pred.tolist() == [4, 6, 7]
+
+
+def assert_same_figures(a: APAccumulator, b: APAccumulator) -> None:
+    ra, rb = a.compute(), b.compute()
+    np.testing.assert_array_equal(ra.ap, rb.ap)
+    np.testing.assert_array_equal(ra.n_gt, rb.n_gt)
+    np.testing.assert_array_equal(ra.n_pred, rb.n_pred)
+    assert ra.curves.keys() == rb.curves.keys()
+    for key in ra.curves:
+        for x, y in zip(ra.curves[key], rb.curves[key]):
+            np.testing.assert_array_equal(x, y)
+    assert a.samples == b.samples
+
+
+@pytest.mark.parametrize("split", [1, 3])
+@pytest.mark.parametrize("interpolation", ["all", "10point"])
+def test_merging_disjoint_accumulators_equals_one_accumulator(split, interpolation):
+    """Float scores give every predicted line its own confidence: merging must rank them across the split."""
+    scores, gt = regression_input()
+    whole = APAccumulator((60, 30), interpolation=interpolation)
+    whole.update(scores, gt)
+    conf = np.concatenate(whole._conf[0])
+    assert np.unique(conf).size == conf.size > 1  # ranked confidences, not ties
+    first = APAccumulator((60, 30), interpolation=interpolation)
+    second = APAccumulator((60, 30), interpolation=interpolation)
+    first.update(scores[:split], gt[:split])
+    second.update(FakeTensor(scores[split:]), gt[split:])
+    # the second half's lines are ranked among the first half's: neither half alone gives the figures
+    assert not np.array_equal(first.compute().ap, whole.compute().ap)
+    # as after torch.distributed.all_gather_object: the state travels pickled; merge in either order
+    for a, b in ((first, second), (second, first)):
+        merged = pickle.loads(pickle.dumps(a)).merge(pickle.loads(pickle.dumps(b)))
+        assert_same_figures(merged, whole)
+        assert merged.compute().map == PINNED_MAP[interpolation]
+
+
+def test_merging_vector_accumulators_with_confidences_across_the_split():
+    gt = [vec([line(0, 0, 20, 0)]), vec([line(0, 5, 20, 5)])]
+    pred = [vec([line(0, 0, 20, 0), line(0, 10, 20, 10)]), vec([line(0, 5.2, 20, 5.2)])]
+    conf = [vec([0.4, 0.9]), vec([0.6])]  # the first sample's false positive outranks both hits
+    whole = APAccumulator(thresholds_m=(1.0,))
+    whole.update(pred, gt, pred_confidence=conf)
+    first, second = APAccumulator(thresholds_m=(1.0,)), APAccumulator(thresholds_m=(1.0,))
+    first.update(pred[:1], gt[:1], pred_confidence=conf[:1])
+    second.update(pred[1:], gt[1:], pred_confidence=conf[1:])
+    assert first.compute().ap[0, 0] == pytest.approx(0.5)  # alone: 0.9 FP, 0.4 TP of 1
+    assert_same_figures(first.merge(second), whole)
+    # ranked 0.9 FP, 0.6 TP (precision 1/2, recall 1/2), 0.4 TP (2/3, 1): envelope 2/3 at both recalls
+    assert whole.compute().ap[0, 0] == pytest.approx(2 / 3)
+
+
+def test_merge_with_an_empty_accumulator_and_reset():
+    scores, gt = regression_input()
+    reference = APAccumulator((60, 30))
+    reference.update(scores, gt)
+    full = APAccumulator((60, 30))
+    full.update(scores, gt)
+    assert_same_figures(full.merge(APAccumulator((60, 30))), reference)  # full + empty
+    merged = APAccumulator((60, 30)).merge(full)  # empty + full
+    assert_same_figures(merged, reference)
+    full.update(scores, gt)  # the merged accumulator does not share full's lists
+    assert_same_figures(merged, reference)
+    full.reset()
+    assert full.samples == 0 and np.isnan(full.compute().ap).all() and full.compute().n_pred.sum() == 0
+    full.update(scores, gt)
+    assert_same_figures(full, reference)
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(thresholds_m=(0.5, 1.0)), dict(step_m=0.5), dict(interpolation="10point"), dict(range_m=(120, 60))],
+)
+def test_merge_refuses_other_configurations(kwargs):
+    other = APAccumulator(**{"range_m": (60, 30), **kwargs})
+    with pytest.raises(ConfigError) as exc:
+        APAccumulator((60, 30)).merge(other)
+    assert "configuration" in one_line_message(exc)
+    with pytest.raises(ConfigError):
+        APAccumulator().merge("not an accumulator")
 
 
 # -- real data: Argoverse 2 Pittsburgh log (fixtures/av2) ---------------------------------------------

@@ -4,30 +4,19 @@ from __future__ import annotations
 
 import json
 
-import cv2
 import numpy as np
 import pytest
+from conftest import NUSCENES_ROOT, assert_one_line_error
+from conftest import run_cli as run_sdprior
+from metrics_helpers import synthetic_rasters
 
-from cli.sdprior import main
-from sdprior.metrics import CLASSES, APAccumulator, IoUAccumulator
-
-
-def synthetic_rasters(seed: int, n: int, shape=(100, 200)) -> np.ndarray:
-    """Synthetic GT: random thick polylines per class and sample (seeded)."""
-    rng = np.random.default_rng(seed)
-    h, w = shape
-    out = np.zeros((n, 3, h, w), np.uint8)
-    for i in range(n):
-        for c in range(3):
-            for _ in range(rng.integers(1, 3)):
-                pts = rng.integers([0, 0], [w, h], size=(rng.integers(2, 4), 2)).astype(np.int32)
-                cv2.polylines(out[i, c], [pts], False, 1, 3)
-    return out
+from sdprior.classes import CLASSES
+from sdprior.metrics import APAccumulator, IoUAccumulator
 
 
 @pytest.fixture()
 def files(tmp_path):
-    gt = synthetic_rasters(0, 7)
+    gt = synthetic_rasters(0, 7, shape=(100, 200), thickness=3, max_lines=2)
     gt[:, 1] = 0  # no ped crossings anywhere: NaN IoU and AP -> null
     pred = np.roll(gt, 2, axis=2)
     np.save(tmp_path / "gt.npy", gt)
@@ -36,9 +25,8 @@ def files(tmp_path):
 
 
 def run_cli(capsys, *argv):
-    code = main(["eval-rasters", *map(str, argv)])
-    out, err = capsys.readouterr()
-    return code, out, err
+    """``sdprior eval-rasters ARGV...``: (status, stdout, stderr)."""
+    return run_sdprior(capsys, "eval-rasters", *argv)
 
 
 def test_json_output_matches_the_library(files, capsys):
@@ -124,15 +112,14 @@ def test_no_ap_and_four_channel_scores(files, capsys, tmp_path):
 
 
 def errors_of(capsys, *argv) -> str:
+    """The one-line error of ``sdprior eval-rasters ARGV...`` (nothing on stdout)."""
     code, out, err = run_cli(capsys, *argv)
-    assert code == 2 and out == ""
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("sdprior: error: ")
-    return lines[0]
+    assert out == ""
+    return assert_one_line_error(code, err)
 
 
 def test_errors_are_one_line(files, capsys, tmp_path):
-    pred_file, gt_file, pred, gt = files
+    pred_file, gt_file, _, gt = files
     assert "not found" in errors_of(capsys, tmp_path / "missing.npy", gt_file)
     (tmp_path / "text.npy").write_text("not an array")
     assert "not a readable .npy" in errors_of(capsys, tmp_path / "text.npy", gt_file)
@@ -147,7 +134,14 @@ def test_errors_are_one_line(files, capsys, tmp_path):
     np.save(tmp_path / "flat.npy", np.zeros((7, 100)))
     assert "(N, C, H, W)" in errors_of(capsys, tmp_path / "flat.npy", gt_file)
     assert "120x60" in errors_of(capsys, pred_file, gt_file, "--res", "0.3")  # 100 x 200 px at 0.3 m is 60 x 30 m
-    assert "band edges" in errors_of(capsys, pred_file, gt_file, "--range", "60x30", "--bands", "10,5")
+    assert "--bands: band edges" in errors_of(capsys, pred_file, gt_file, "--range", "60x30", "--bands", "10,5")
+    assert "--batch must be a positive integer" in errors_of(
+        capsys, pred_file, gt_file, "--range", "60x30", "--batch", "0"
+    )
+    assert "--step must be a positive number" in errors_of(
+        capsys, pred_file, gt_file, "--range", "60x30", "--step", "0"
+    )
+    assert "--thresholds" in errors_of(capsys, pred_file, gt_file, "--range", "60x30", "--thresholds", "0,1")
 
 
 def test_directory_that_is_not_a_cache_is_a_one_line_error(files, capsys, tmp_path):
@@ -158,28 +152,22 @@ def test_directory_that_is_not_a_cache_is_a_one_line_error(files, capsys, tmp_pa
 
 def test_cache_directories_are_read_through_the_cache(capsys, tmp_path, boston_store):
     """GT from a real `sdprior cache ... --hdmap` directory equals GT from the same rasters as .npy."""
-    from conftest import NUSCENES_ROOT
-
     cache_dir = tmp_path / "cache"
-    assert (
-        main(
-            [
-                "cache",
-                "--sdmap",
-                str(boston_store),
-                "--dataroot",
-                str(NUSCENES_ROOT),
-                "--hdmap",
-                "auto",
-                "--out",
-                str(cache_dir),
-                "--chunk-size",
-                "16",
-            ]
-        )
-        == 0
+    status, _, err = run_sdprior(
+        capsys,
+        "cache",
+        "--sdmap",
+        boston_store,
+        "--dataroot",
+        NUSCENES_ROOT,
+        "--hdmap",
+        "auto",
+        "--out",
+        cache_dir,
+        "--chunk-size",
+        "16",
     )
-    capsys.readouterr()
+    assert status == 0, err
     from sdprior.cache import CacheDataset
 
     ds = CacheDataset(cache_dir)

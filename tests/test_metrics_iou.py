@@ -3,48 +3,24 @@
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
+from conftest import FakeTensor, one_line_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from metrics_helpers import regression_input
 
-from sdprior.errors import SdpriorError, ShapeMismatchError
-from sdprior.metrics import IoUAccumulator, MetricConfigError, iou_per_class, to_numpy
-from sdprior.metrics.inputs import Canvas, class_probabilities, pred_masks
-
-
-class FakeTensor:
-    """Quacks like a torch tensor on an accelerator: only .detach().cpu().numpy() gives the data."""
-
-    def __init__(self, array: np.ndarray, device: str = "cuda:0") -> None:
-        self._array, self.device, self.calls = array, device, []
-
-    def detach(self) -> FakeTensor:
-        self.calls.append("detach")
-        return self
-
-    def cpu(self) -> FakeTensor:
-        self.calls.append("cpu")
-        return FakeTensor(self._array, "cpu")
-
-    def numpy(self) -> np.ndarray:
-        if self.device != "cpu":
-            raise TypeError("can't convert cuda tensor to numpy")
-        return self._array
-
-    def __array__(self, *args, **kwargs):  # a real tensor on a GPU refuses this; so do we
-        raise TypeError("use detach().cpu().numpy()")
+from sdprior.errors import ConfigError, ShapeMismatchError
+from sdprior.grid import EgoGrid
+from sdprior.metrics import IoUAccumulator, iou_per_class, to_numpy
+from sdprior.metrics.inputs import class_probabilities, pred_masks
+from sdprior.metrics.iou import band_columns, parse_bands
 
 
 def random_masks(rng: np.random.Generator, n: int = 4, h: int = 20, w: int = 40, p: float = 0.2) -> np.ndarray:
     return (rng.random((n, 3, h, w)) < p).astype(np.uint8)
-
-
-def one_line(exc: pytest.ExceptionInfo) -> str:
-    message = str(exc.value)
-    assert message and "\n" not in message
-    return message
 
 
 # -- inputs --------------------------------------------------------------------------------------------
@@ -104,11 +80,16 @@ def test_class_probabilities_auto_detects_probabilities_and_logits():
     assert class_probabilities(np.ones((1, 3, 2, 2), np.uint8), 3) is None
 
 
-def test_canvas_pixel_centres_follow_the_raster_convention():
-    canvas = Canvas.make((120, 60), 0.3)
-    assert canvas.shape == (200, 400)
-    np.testing.assert_allclose(canvas.pixels_to_ego([0, 199], [0, 399]), [[-59.85, -29.85], [59.85, 29.85]])
-    assert Canvas.make((60, 30), None, (200, 400)).resolution == pytest.approx(0.15)
+def test_grid_of_a_raster_places_pixel_centres_as_the_metrics_use_them():
+    grid = EgoGrid.from_shape((200, 400), (120, 60), 0.3)
+    assert grid.shape == (200, 400)
+    np.testing.assert_allclose(grid.pixel_to_ego([0, 199], [0, 399]), [[-59.85, -29.85], [59.85, 29.85]])
+    assert EgoGrid.from_shape((200, 400), (60, 30)).resolution == pytest.approx(0.15)  # inferred: X / W
+    # the band selectors are the |x| of the grid's column centres
+    cols = band_columns(EgoGrid.from_shape((10, 40), (40, 10)), parse_bands((0, 10, 30)))
+    assert list(cols) == ["0-10", "10-20"]
+    np.testing.assert_array_equal(np.flatnonzero(cols["0-10"]), np.arange(10, 30))
+    np.testing.assert_array_equal(np.flatnonzero(cols["10-20"]), [*range(10), *range(30, 40)])
 
 
 # -- IoU -----------------------------------------------------------------------------------------------
@@ -121,11 +102,11 @@ def test_iou_per_class_hand_made():
     # boundary: nothing anywhere -> NaN
     iou = iou_per_class(pred, gt)
     assert iou[0] == pytest.approx(2 / 3) and iou[1] == 0 and math.isnan(iou[2])
-    acc = IoUAccumulator(range_m=(4, 2), bands=None)
+    acc = IoUAccumulator(range_m=(4, 2), bands_m=None)
     acc.update(pred, gt)
     result = acc.compute()
     assert result.miou == pytest.approx(1 / 3)  # NaN class left out
-    assert math.isnan(result.as_dict()["iou"]["boundary"])
+    assert math.isnan(result.to_dict()["iou"]["boundary"])
 
 
 def test_iou_pools_pixels_over_samples():
@@ -168,15 +149,14 @@ def test_iou_is_bounded_and_one_for_identical(seed):
 
 def test_bands_select_columns_by_forward_distance():
     # 120 x 60 m at 0.3 m: |x| of column centres runs 0.15 .. 59.85 m; default bands 60-90, 90-120 are off-canvas
-    canvas = Canvas.make((120, 60), 0.3)
-    x = canvas.column_x()
+    x = EgoGrid.make((120, 60), 0.3).column_x()
     gt = np.zeros((1, 3, 200, 400), np.uint8)
     gt[0, :, :, np.abs(x) >= 30] = 1
     pred = gt.copy()
     pred[0, 0, :, (np.abs(x) < 45) & (np.abs(x) >= 30)] = 0  # divider: half of the 30-60 band missed
     acc = IoUAccumulator(range_m=(120, 60), resolution=0.3)
     acc.update(pred, gt)
-    out = acc.compute().as_dict()["iou_by_band"]
+    out = acc.compute().to_dict()["iou_by_band"]
     assert list(out) == ["0-30", "30-60"]
     assert all(math.isnan(out["0-30"][c]) for c in ("divider", "ped_crossing", "boundary"))
     assert math.isnan(out["0-30"]["mean"])
@@ -190,7 +170,7 @@ def test_bands_cover_long_canvas_and_are_truncated():
     acc = IoUAccumulator(range_m=(240, 60))
     acc.update(gt, gt)
     assert list(acc.compute().band_iou) == ["0-30", "30-60", "60-90", "90-120"]
-    acc = IoUAccumulator(range_m=(100, 50), bands=(0, 30, 60, 90))
+    acc = IoUAccumulator(range_m=(100, 50), bands_m=(0, 30, 60, 90))
     acc.update(np.ones((1, 3, 100, 200), bool), np.ones((1, 3, 100, 200), bool))
     assert list(acc.compute().band_iou) == ["0-30", "30-50"]
 
@@ -198,7 +178,7 @@ def test_bands_cover_long_canvas_and_are_truncated():
 def test_columns_outside_every_band_are_ignored():
     gt = np.zeros((1, 3, 10, 40), np.uint8)
     gt[0, 0, :, 0] = 1  # |x| = 19.5 m at 1 m/px on a 40 m patch: outside band 0-10
-    acc = IoUAccumulator(range_m=(40, 10), resolution=1.0, bands=(0, 10))
+    acc = IoUAccumulator(range_m=(40, 10), resolution=1.0, bands_m=(0, 10))
     acc.update(np.zeros_like(gt), gt)
     result = acc.compute()
     assert result.iou[0] == 0.0
@@ -214,10 +194,10 @@ def test_shape_errors_are_one_line():
     gt = np.zeros((2, 3, 20, 40), np.uint8)
     with pytest.raises(ShapeMismatchError) as exc:
         iou_per_class(np.zeros((2, 3, 20, 41), np.uint8), gt)
-    assert "differ" in one_line(exc)
+    assert "differ" in one_line_message(exc)
     with pytest.raises(ShapeMismatchError) as exc:
         iou_per_class(np.zeros((2, 5, 20, 40)), gt)
-    assert "channels" in one_line(exc)
+    assert "channels" in one_line_message(exc)
     with pytest.raises(ShapeMismatchError):
         iou_per_class(gt, np.zeros((2, 4, 20, 40)))
     with pytest.raises(ShapeMismatchError):
@@ -226,15 +206,111 @@ def test_shape_errors_are_one_line():
     acc.update(gt, gt)
     with pytest.raises(ShapeMismatchError) as exc:
         acc.update(np.zeros((1, 3, 40, 80)), np.zeros((1, 3, 40, 80)))
-    one_line(exc)
+    one_line_message(exc)
     with pytest.raises(ShapeMismatchError) as exc:
         IoUAccumulator(range_m=(120, 60), resolution=0.3).update(gt, gt)
-    assert "120x60" in one_line(exc)
+    assert "120x60" in one_line_message(exc)
 
 
-@pytest.mark.parametrize("bands", [(30,), (0, 30, 20), (-5, 10), ("a", "b")])
-def test_bad_bands_raise_config_error(bands):
-    with pytest.raises(MetricConfigError) as exc:
-        IoUAccumulator(bands=bands)
-    assert isinstance(exc.value, SdpriorError)
-    one_line(exc)
+@pytest.mark.parametrize("bands", [(30,), (0, 30, 20), (-5, 10), ("a", "b"), (0, float("nan"))])
+def test_bad_bands_raise_config_error_naming_the_parameter(bands):
+    with pytest.raises(ConfigError) as exc:
+        IoUAccumulator(bands_m=bands)
+    assert "bands_m" in one_line_message(exc)
+
+
+@pytest.mark.parametrize(
+    "kwargs, name",
+    [
+        (dict(range_m=(120, -60)), "range_m"),
+        (dict(range_m=(120,)), "range_m"),
+        (dict(range_m=(120, 60), resolution=0), "resolution"),
+        (dict(threshold=float("nan")), "threshold"),
+    ],
+)
+def test_bad_configuration_names_the_parameter(kwargs, name):
+    with pytest.raises(ConfigError) as exc:
+        IoUAccumulator(**kwargs)
+    assert name in one_line_message(exc)
+
+
+# -- today's figures, reset, merge ---------------------------------------------------------------------
+PINNED_IOU = [0.7667031763417306, 0.6156561780506523, 0.5729397713700733]
+
+
+def test_figures_are_those_of_sdprior_0_1():
+    # Obtained with sdprior 0.1 (commit cb4e33a, before the EgoGrid / merge refactor) by running
+    # IoUAccumulator((60, 30), 0.3, bands=(0, 10, 20, 30)).update(*regression_input()) and printing
+    # compute() with repr(); intersections and unions are exact pixel counts.
+    scores, gt = regression_input()
+    acc = IoUAccumulator((60, 30), 0.3, bands_m=(0, 10, 20, 30))
+    acc.update(scores, gt)
+    result = acc.compute()
+    assert result.intersection.tolist() == [4200, 4011, 3358]
+    assert result.union.tolist() == [5478, 6515, 5861]
+    assert result.iou.tolist() == PINNED_IOU
+    assert {k: v.tolist() for k, v in result.band_iou.items()} == {
+        "0-10": [0.7102294826915597, 0.6274509803921569, 0.5940277284038393],
+        "10-20": [0.8188904172397983, 0.6257261410788382, 0.5672766415500539],
+        "20-30": [0.8099173553719008, 0.5578947368421052, 0.5319327731092437],
+    }
+
+
+def assert_same_figures(a: IoUAccumulator, b: IoUAccumulator) -> None:
+    ra, rb = a.compute(), b.compute()
+    np.testing.assert_array_equal(ra.intersection, rb.intersection)
+    np.testing.assert_array_equal(ra.union, rb.union)
+    np.testing.assert_array_equal(ra.iou, rb.iou)
+    assert ra.band_iou.keys() == rb.band_iou.keys()
+    for label in ra.band_iou:
+        np.testing.assert_array_equal(ra.band_iou[label], rb.band_iou[label])
+    assert a.samples == b.samples
+
+
+@pytest.mark.parametrize("split", [1, 2, 4])
+def test_merging_disjoint_accumulators_equals_one_accumulator(split):
+    scores, gt = regression_input()
+    bands = (0, 10, 20, 30)
+    whole = IoUAccumulator((60, 30), bands_m=bands)
+    whole.update(scores, gt)
+    first, second = IoUAccumulator((60, 30), bands_m=bands), IoUAccumulator((60, 30), bands_m=bands)
+    first.update(scores[:split], gt[:split])
+    second.update(FakeTensor(scores[split:]), gt[split:])
+    # as after torch.distributed.all_gather_object: the state travels pickled
+    merged = pickle.loads(pickle.dumps(first)).merge(pickle.loads(pickle.dumps(second)))
+    assert_same_figures(merged, whole)
+    assert merged.samples == 5 and merged.compute().iou.tolist() == PINNED_IOU
+
+
+def test_merge_with_an_empty_accumulator_and_reset():
+    scores, gt = regression_input()
+    reference = IoUAccumulator((60, 30))
+    reference.update(scores, gt)
+    full = IoUAccumulator((60, 30))
+    full.update(scores, gt)
+    assert_same_figures(full.merge(IoUAccumulator((60, 30))), reference)  # full + empty
+    merged = IoUAccumulator((60, 30)).merge(full)  # empty + full
+    assert_same_figures(merged, reference)
+    full.update(scores, gt)  # the merged accumulator does not share full's arrays
+    assert_same_figures(merged, reference)
+    full.reset()
+    assert full.samples == 0 and full.grid is None and np.isnan(full.compute().iou).all()
+    full.update(scores, gt)
+    assert_same_figures(full, reference)
+
+
+def test_merge_refuses_other_configurations_and_grids():
+    scores, gt = regression_input()
+    acc = IoUAccumulator((60, 30))
+    for other in (IoUAccumulator((60, 30), bands_m=(0, 10)), IoUAccumulator((60, 30), threshold=0.3), IoUAccumulator()):
+        with pytest.raises(ConfigError) as exc:
+            acc.merge(other)
+        assert "configuration" in one_line_message(exc)
+    with pytest.raises(ConfigError):
+        acc.merge("not an accumulator")
+    acc.update(scores, gt)
+    other = IoUAccumulator((60, 30))
+    other.update(np.zeros((1, 3, 50, 100), np.uint8), np.zeros((1, 3, 50, 100), np.uint8))
+    with pytest.raises(ShapeMismatchError) as exc:
+        acc.merge(other)
+    assert "canvas size" in one_line_message(exc)

@@ -5,9 +5,11 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from conftest import one_line_message
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sdprior.errors import ShapeMismatchError
 from sdprior.metrics import instance_mask_to_polylines, mask_to_polylines, thin, trace_skeleton
 
 
@@ -133,9 +135,13 @@ def test_touching_instances_stay_separate():
     assert sorted(out) == [1, 2, 3]
     assert all(len(parts) == 1 for parts in out.values())
     assert out[1][0][:, 0].max() < out[2][0][:, 0].min()
-    assert len(out[3][0]) >= 1
+    blob = out[3][0]  # too small to trace: its skeleton pixels, inside the blob (ego x -39.5..-38.5, y 10.5..12.5)
+    assert len(blob) >= 1
+    assert (blob[:, 0] >= -39.5).all() and (blob[:, 0] <= -38.5).all()
+    assert (blob[:, 1] >= 10.5).all() and (blob[:, 1] <= 12.5).all()
 
 
 def test_thin_rejects_non_2d():
-    with pytest.raises(ValueError):
+    with pytest.raises(ShapeMismatchError) as exc:
         thin(np.zeros((2, 3, 4)))
+    assert "2-D" in one_line_message(exc)

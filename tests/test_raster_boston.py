@@ -10,8 +10,8 @@ import pytest
 import shapely
 from conftest import REPO
 
+from sdprior.raster import rasterize
 from sdprior.raster.poses import poses_along_lines
-from sdprior.raster.sd import rasterize
 
 
 @pytest.fixture(scope="module")
@@ -73,3 +73,11 @@ def test_agreement_with_the_pmapnet_path(boston_sdmap, baseline):
         assert ours.shape == theirs.shape and ours.sum() > 0
         ours_in_theirs, theirs_in_ours = baseline.agreement_within_1px(ours, theirs)
         assert ours_in_theirs >= 0.98 and theirs_in_ours >= 0.98
+
+
+def test_a_store_path_is_read_like_its_map(boston_store, boston_sdmap):
+    poses = poses_along_lines(boston_sdmap.lines, 4, seed=4)
+    expected = rasterize(boston_sdmap, poses, channels="category")
+    assert expected.any()
+    for source in (boston_store, str(boston_store)):
+        assert np.array_equal(rasterize(source, poses, channels="category"), expected)

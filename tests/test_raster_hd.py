@@ -7,19 +7,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
+from conftest import AV2_LOG
 
-from sdprior.errors import HDMapError, PoseError
-from sdprior.raster.hd import HD_CLASSES, HDRaster, rasterize_hdmap
-from sdprior.raster.poses import FarPoseWarning
-from sdprior.raster.sd import rasterize
+from sdprior.classes import CLASSES
+from sdprior.errors import ConfigError, HDMapError, PoseError
+from sdprior.grid import EgoGrid, RasterSpec
+from sdprior.raster import FarPoseWarning, HDRaster, rasterize, rasterize_hdmap
+from sdprior.raster.hd import hd_index
 from sdprior.store import SDMap
 
 H, W = 200, 400  # 120 x 60 m at 0.3 m
 
 
-@dataclass
+@dataclass(eq=False)
 class TinyHDMap:
-    """Minimal HD map: the interface rasterize_hdmap reads."""
+    """Minimal HD map: the interface rasterize_hdmap reads (hashed by identity, as real maps are)."""
 
     class_lines: dict[str, list[np.ndarray]] = field(default_factory=dict)
     bounds: tuple[float, float, float, float] | None = None
@@ -57,8 +59,10 @@ def sample_map() -> TinyHDMap:
 
 
 def test_channels_in_order_divider_ped_crossing_boundary():
-    assert HD_CLASSES == ("divider", "ped_crossing", "boundary")
-    raster = rasterize_hdmap(sample_map(), [0, 0, 0])
+    assert CLASSES == ("divider", "ped_crossing", "boundary")
+    result = rasterize_hdmap(sample_map(), [0, 0, 0])
+    assert isinstance(result, HDRaster) and result.instances is None and result.directions is None
+    raster = result.semantic
     assert raster.shape == (1, 3, H, W) and raster.dtype == np.uint8 and set(np.unique(raster)) == {0, 1}
     divider, crossing, boundary = raster[0]
     assert set(lit_rows(divider)) <= set(range(79, 88)) | set(range(129, 138))  # y = -5 and +10 m
@@ -102,25 +106,24 @@ def test_direction_masks_on_known_headings(heading, yaw, expected):
 def test_hd_and_sd_share_the_engine_pixel_for_pixel():
     lines = [hline(3.0), np.array([[-40.0, -30.0], [10.0, 5.0], [50.0, 40.0]])]
     poses = np.array([[0, 0, 0], [5, -3, 33.0]])
-    hd = rasterize_hdmap(TinyHDMap({"boundary": lines}), poses)
+    hd = rasterize_hdmap(TinyHDMap({"boundary": lines}), poses).semantic
     sd = rasterize(SDMap.from_lines(lines), poses)
     assert np.array_equal(hd[:, 2], sd[:, 0]) and not hd[:, :2].any()
 
 
 def test_hd_ranges_and_thickness():
-    hd = rasterize_hdmap(sample_map(), [0, 0, 0], range_m=(60, 30), resolution=0.15, thickness_px=2)
+    hd = rasterize_hdmap(sample_map(), [0, 0, 0], range_m=(60, 30), resolution=0.15, thickness_px=2).semantic
     assert hd.shape == (1, 3, 200, 400)
     rows = lit_rows(hd[0, 2])  # boundary at y = -12 m -> row (15 - 12) / 0.15 = 20
     assert rows.min() >= 17 and rows.max() <= 22
 
 
 def test_index_is_cached_per_map_object():
-    from sdprior.raster.hd import hd_lineset
-
     hdmap = sample_map()
-    assert hd_lineset(hdmap) is hd_lineset(hdmap)
+    assert hd_index(hdmap) is hd_index(hdmap)
+    assert not rasterize_hdmap(hdmap, [0, 0, 0]).semantic[0, 0, 166].any()
     hdmap.class_lines["divider"].append(hline(20.0))  # a changed map is re-indexed
-    assert rasterize_hdmap(hdmap, [0, 0, 0])[0, 0, 166].all()
+    assert rasterize_hdmap(hdmap, [0, 0, 0]).semantic[0, 0, 166].all()
 
 
 def test_far_poses_warn_and_are_empty():
@@ -141,3 +144,39 @@ def test_errors():
         rasterize_hdmap(TinyHDMap({"divider": [np.zeros(4)]}), [0, 0, 0])
     with pytest.raises(PoseError, match="row 1"):
         rasterize_hdmap(sample_map(), [[0, 0, 0], [np.nan, 0, 0]])
+
+
+def test_grid_and_spec_objects_give_the_plain_keywords_rasters():
+    poses = np.array([[0, 0, 0], [5, -3, 33.0]])
+    plain = rasterize_hdmap(
+        sample_map(), poses, range_m=(60, 30), resolution=0.15, thickness_m=0.45, instances=True, directions=True
+    )
+    grid = EgoGrid.make((60, 30), 0.15)
+    spec = RasterSpec.make((60, 30), 0.15, thickness_m=0.45)
+    for result in (
+        rasterize_hdmap(sample_map(), poses, thickness_m=0.45, instances=True, directions=True, grid=grid),
+        rasterize_hdmap(sample_map(), poses, instances=True, directions=True, spec=spec),
+        rasterize_hdmap(sample_map(), poses, instances=True, directions=True, spec=spec, grid=grid),
+    ):
+        for name in ("semantic", "instances", "directions"):
+            assert np.array_equal(getattr(result, name), getattr(plain, name)), name
+    assert plain.semantic.any()
+    eight = rasterize_hdmap(sample_map(), poses, directions=True, spec=RasterSpec(n_direction_classes=8))
+    assert eight.directions.shape == (2, 9, H, W)
+    with pytest.raises(ConfigError, match="resolution=0.2 conflicts with the grid"):
+        rasterize_hdmap(sample_map(), poses, resolution=0.2, grid=grid)
+    with pytest.raises(ConfigError, match="conflicts with the grid of the spec"):
+        rasterize_hdmap(sample_map(), poses, spec=spec, grid=EgoGrid())
+    with pytest.raises(ConfigError, match="thickness_px=4 conflicts with the spec"):
+        rasterize_hdmap(sample_map(), poses, thickness_px=4, spec=spec)
+
+
+def test_an_hd_map_source_path_is_read():
+    from sdprior.hdmap import load_hdmap
+    from sdprior.poses.av2 import AV2Log
+
+    poses = AV2Log(AV2_LOG).poses[[0, 1000]]
+    from_path = rasterize_hdmap(AV2_LOG, poses)
+    assert isinstance(from_path, HDRaster) and from_path.semantic.any()
+    assert np.array_equal(from_path.semantic, rasterize_hdmap(load_hdmap(AV2_LOG), poses).semantic)
+    assert np.array_equal(from_path.semantic, rasterize_hdmap(str(AV2_LOG), poses).semantic)

@@ -15,8 +15,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sdprior.raster.hd import rasterize_hdmap
-from sdprior.raster.sd import rasterize
+from sdprior.raster import rasterize, rasterize_hdmap
 from sdprior.store import SDMap
 
 
@@ -91,7 +90,7 @@ def test_distance_raster_invariant_under_rigid_motion(seed, pose, angle, shift):
     assert (np.abs(before - after) > 1e-4).mean() <= 0.01
 
 
-@dataclass
+@dataclass(eq=False)
 class TinyHDMap:
     class_lines: dict[str, list[np.ndarray]] = field(default_factory=dict)
 

@@ -5,11 +5,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from conftest import assert_no_leftovers
 
-from sdprior.raster.grid import RasterConfigError
-from sdprior.raster.png import render_sample, save_raster_png
-from sdprior.raster.sd import rasterize
+from sdprior.errors import ConfigError
+from sdprior.grid import EgoGrid
+from sdprior.raster import rasterize, save_raster_png
+from sdprior.raster.png import render_sample
 from sdprior.store import SDMap
+
+# where the first sample's picture lies in a saved PNG: below the title strip (34 px), the sheet's gap
+# (6 px) and the sample's label strip (24 px); 6 px from the left edge
+FIRST_TILE_AT = (34 + 6 + 24, 6)
 
 
 def left_road_map() -> SDMap:
@@ -19,13 +25,24 @@ def left_road_map() -> SDMap:
     )
 
 
+def assert_shows_first_sample(image: np.ndarray, raster: np.ndarray, overlay: np.ndarray | None = None) -> None:
+    """The saved picture holds the first sample's rendering (all but the decorations drawn over it)."""
+    expected = render_sample(raster, overlay, scale=2)  # 400 x 200 px patches are drawn at scale 2
+    row, col = FIRST_TILE_AT
+    shown = image[row : row + expected.shape[0], col : col + expected.shape[1]]
+    assert shown.shape == expected.shape
+    assert np.all(shown == expected, axis=2).mean() > 0.95  # ego box, scale bar, axis glyph cover the rest
+    assert (expected != (40, 40, 40)).any()  # and that rendering is not empty
+
+
 def test_png_is_written_and_shows_left_up(tmp_path):
     poses = np.array([[0.0, 0.0, 0.0]])
     raster = rasterize(left_road_map(), poses, channels="category")
     out = save_raster_png(tmp_path / "preview.png", raster, poses, title="test")
     image = cv2.imread(str(out))
-    assert image is not None and image.ndim == 3 and image.shape[1] >= 400
-    assert [p.name for p in tmp_path.iterdir()] == ["preview.png"]  # no temporary file left behind
+    assert out == tmp_path / "preview.png" and image is not None and image.ndim == 3 and image.shape[1] >= 400
+    assert_no_leftovers(tmp_path)  # no temporary file left behind
+    assert_shows_first_sample(image, raster[0])
 
 
 def test_picture_orientation_left_up_forward_right():
@@ -48,19 +65,30 @@ def test_grid_overlay_and_other_modes(tmp_path):
         str(save_raster_png(tmp_path / "grid.png", base, poses, overlay=overlay, overlay_names=["noisy"]))
     )
     assert three.shape[0] > one.shape[0]  # a grid of several samples
+    assert_shows_first_sample(three, base[0], overlay[0])
     for channels in ("distance", "direction"):
-        picture = cv2.imread(
-            str(save_raster_png(tmp_path / f"{channels}.png", rasterize(sdmap, poses, channels=channels), poses))
-        )
-        assert picture is not None and picture.std() > 0
+        rasters = rasterize(sdmap, poses, channels=channels)
+        picture = cv2.imread(str(save_raster_png(tmp_path / f"{channels}.png", rasters, poses)))
+        assert_shows_first_sample(picture, rasters[0])
+        tile = render_sample(rasters[0])
+        if channels == "distance":  # a heat map: many shades, brightest on the lines
+            assert len(np.unique(tile.reshape(-1, 3), axis=0)) > 20
+            on_line = tile[::-1][rasters[0, 0] == 0].astype(int)
+            assert len(on_line) and (on_line == on_line[0]).all()  # one colour at distance 0...
+            assert on_line[0].sum() == tile.astype(int).sum(axis=2).max()  # ...the brightest
+        else:  # line pixels coloured by orientation, the rest background
+            assert np.array_equal((tile != (40, 40, 40)).any(axis=2)[::-1], rasters[0].any(axis=0))
+            assert len(np.unique(tile.reshape(-1, 3), axis=0)) >= 3  # two orientations + background
 
 
 def test_png_errors(tmp_path):
     raster = rasterize(left_road_map(), [0, 0, 0])
-    with pytest.raises(RasterConfigError, match="do not match"):
+    with pytest.raises(ConfigError, match="do not match"):
         save_raster_png(tmp_path / "x.png", raster, range_m=(60, 30), resolution=0.3)
-    with pytest.raises(RasterConfigError, match="overlay"):
+    with pytest.raises(ConfigError, match="do not match"):
+        save_raster_png(tmp_path / "x.png", raster, grid=EgoGrid.make((60, 30), 0.3))
+    with pytest.raises(ConfigError, match="overlay"):
         save_raster_png(tmp_path / "x.png", raster, overlay=np.zeros((1, 1, 10, 10), np.uint8))
-    with pytest.raises(RasterConfigError, match="channel names"):
+    with pytest.raises(ConfigError, match="channel names"):
         save_raster_png(tmp_path / "x.png", raster, channel_names=["a", "b"])
     assert not any(tmp_path.iterdir())

@@ -7,11 +7,11 @@ import warnings
 import numpy as np
 import pytest
 
-from sdprior.errors import PoseError, SdpriorError
-from sdprior.raster.grid import RasterConfigError
-from sdprior.raster.lineset import MAX_PIECE_M
-from sdprior.raster.poses import FarPoseWarning
-from sdprior.raster.sd import rasterize, sd_lineset
+from sdprior.errors import ConfigError, PoseError, SdpriorError
+from sdprior.geometry import MAX_PIECE_M, SegmentIndex
+from sdprior.grid import EgoGrid, PoseNoise, RasterSpec
+from sdprior.raster import FarPoseWarning, rasterize
+from sdprior.raster.sd import sd_index
 from sdprior.store import SDMap
 
 # 120 x 60 m at 0.3 m: H = 200 rows (lateral), W = 400 columns (forward); the ego sits between rows
@@ -124,7 +124,7 @@ def test_distance_mode_values():
     raster = rasterize(sdmap, [0, 0, 0], channels="distance", max_distance_m=10.0)
     assert raster.shape == (1, 1, H, W) and raster.dtype == np.float32
     column = raster[0, 0, :, 200]
-    centre_y = (np.arange(H) + 0.5) * 0.3 - 30.0
+    centre_y = EgoGrid().row_y()  # ego y of each row's pixel centre
     expected = np.minimum(np.minimum(np.abs(centre_y), np.abs(centre_y - 35.0)), 10.0)
     assert min(column[99], column[100]) == 0.0  # on the line
     assert np.abs(column - expected).max() <= 0.3 + 1e-6  # within a pixel (the 1-px skeleton)
@@ -162,9 +162,17 @@ def test_noise_is_reproducible_per_sample_regardless_of_batch():
     assert np.array_equal(rasterize(sdmap, poses[:1], **kwargs), rasterize(sdmap, poses, **kwargs)[:1])
 
 
-def test_zero_noise_leaves_poses_unchanged():
-    sdmap = hand_map([[(-200, 0), (200, 0)]])
-    assert np.array_equal(rasterize(sdmap, [0, 0, 0], seed=3), rasterize(sdmap, [0, 0, 0]))
+def test_the_seed_matters_only_with_noise():
+    sdmap = hand_map([[(-200, 0), (200, 0)], [(-100, -100), (100, 100)]])
+    poses = [[0, 0, 0], [3, 1, 20]]
+    clean = rasterize(sdmap, poses)
+    # zero noise: the seed is not used and the poses are drawn as given
+    assert np.array_equal(rasterize(sdmap, poses, seed=3), clean)
+    assert np.array_equal(rasterize(sdmap, poses, seed=3, sample_indices=[7, 8]), clean)
+    # with noise: two seeds move the poses differently
+    three = rasterize(sdmap, poses, noise_xy_m=1.0, noise_yaw_deg=2.0, seed=3)
+    four = rasterize(sdmap, poses, noise_xy_m=1.0, noise_yaw_deg=2.0, seed=4)
+    assert not np.array_equal(three, clean) and not np.array_equal(three, four)
 
 
 def test_far_poses_warn_once_and_are_empty():
@@ -200,18 +208,23 @@ def test_nan_pose_error_names_the_row():
 @pytest.mark.parametrize(
     ("kwargs", "error", "message"),
     [
-        (dict(range_m=(100, 60), resolution=0.7), RasterConfigError, "whole number"),
-        (dict(range_m=(120, -60)), RasterConfigError, "positive"),
-        (dict(channels="colour"), RasterConfigError, "unknown channels"),
-        (dict(thickness_px=0), RasterConfigError, "thickness"),
-        (dict(thickness_m=-1.0), RasterConfigError, "thickness_m"),
-        (dict(channels="direction", n_direction_classes=0), RasterConfigError, "n_direction_classes"),
-        (dict(channels="direction", n_direction_classes="many"), RasterConfigError, "n_direction_classes"),
-        (dict(channels="distance", max_distance_m=None), RasterConfigError, "max_distance_m"),
-        (dict(noise_yaw_deg="x"), PoseError, "noise_yaw_deg"),
-        (dict(noise_xy_m=-1.0), PoseError, "noise_xy_m"),
+        (dict(range_m=(100, 60), resolution=0.7), ConfigError, "whole number"),
+        (dict(range_m=(120, -60)), ConfigError, "positive"),
+        (dict(channels="colour"), ConfigError, "channels: unknown mode 'colour'"),
+        (dict(thickness_px=0), ConfigError, "thickness"),
+        (dict(thickness_m=-1.0), ConfigError, "thickness_m"),
+        (dict(channels="direction", n_direction_classes=0), ConfigError, "n_direction_classes"),
+        (dict(channels="direction", n_direction_classes="many"), ConfigError, "n_direction_classes"),
+        (dict(channels="distance", max_distance_m=None), ConfigError, "max_distance_m"),
+        (dict(noise_yaw_deg="x"), ConfigError, "noise_yaw_deg"),
+        (dict(noise_xy_m=-1.0), ConfigError, "noise_xy_m"),
         (dict(sample_indices=[0, 1]), PoseError, "sample_indices"),
-        (dict(seed=-1, noise_xy_m=1.0), PoseError, "seed"),
+        (dict(seed=-1, noise_xy_m=1.0), ConfigError, "seed"),
+        (dict(spec=RasterSpec(), range_m=(60, 30)), ConfigError, "range_m=.* conflicts with the spec"),
+        (dict(spec=RasterSpec(), thickness_m=3.0), ConfigError, "thickness_m=3.0 conflicts"),
+        (dict(spec=RasterSpec(), channels="category"), ConfigError, "channels='category' conflicts"),
+        (dict(noise=PoseNoise(1.0), seed=2), ConfigError, "seed=2 conflicts with the noise"),
+        (dict(spec=EgoGrid()), ConfigError, "spec must be a RasterSpec"),
     ],
 )
 def test_invalid_settings_raise_one_line_errors(kwargs, error, message):
@@ -219,6 +232,13 @@ def test_invalid_settings_raise_one_line_errors(kwargs, error, message):
     with pytest.raises(error, match=message) as info:
         rasterize(sdmap, [0, 0, 0], **kwargs)
     assert isinstance(info.value, SdpriorError) and "\n" not in str(info.value)
+
+
+def test_a_map_that_is_neither_an_sd_map_nor_a_path(tmp_path):
+    with pytest.raises(ConfigError, match="sdmap must be an SDMap .* got dict"):
+        rasterize({"lines": []}, [0, 0, 0])
+    with pytest.raises(SdpriorError, match="not found"):
+        rasterize(tmp_path / "missing.parquet", [0, 0, 0])
 
 
 @pytest.mark.parametrize("shape", [(3, 2), (2, 3, 1), (4,)])
@@ -243,10 +263,68 @@ def test_empty_map_and_empty_batch():
 
 def test_index_is_built_once_per_map_and_long_segments_are_split():
     sdmap = hand_map([[(-1000, 0), (1000, 0)]])
-    first = sd_lineset(sdmap)
+    first = sd_index(sdmap)
+    assert isinstance(first, SegmentIndex)
     rasterize(sdmap, [0, 0, 0])
-    assert sd_lineset(sdmap) is first
+    assert sd_index(sdmap) is first
     lengths = np.hypot(*(first.ends - first.starts).T)
     assert lengths.max() <= MAX_PIECE_M + 1e-9 and lengths.sum() == pytest.approx(2000.0)  # a 2 km segment, cut
     other = hand_map([[(-1000, 0), (1000, 0)]])
-    assert sd_lineset(other) is not first
+    assert sd_index(other) is not first
+
+
+def test_spec_and_noise_objects_give_the_plain_keywords_arrays():
+    sdmap = hand_map(
+        [[(-200, 0), (200, 0)], [(0, -200), (0, 200)], [(-100, -100), (100, 100)]], ["road", "link", "service"]
+    )
+    poses = np.array([[0, 0, 0], [5, 3, 40], [-4, 2, 100]], float)
+    plain = dict(range_m=(60, 30), resolution=0.15, thickness_m=0.6, noise_xy_m=1.5, noise_yaw_deg=2.0, seed=5)
+    spec = RasterSpec.make((60, 30), 0.15, thickness_m=0.6, channels="category")
+    noise = PoseNoise(1.5, 2.0, 5)
+    expected = rasterize(sdmap, poses, channels="category", sample_indices=[4, 5, 6], **plain)
+    assert expected.any()
+    assert np.array_equal(rasterize(sdmap, poses, sample_indices=[4, 5, 6], spec=spec, noise=noise), expected)
+    # plain values that agree with the objects are accepted
+    again = rasterize(sdmap, poses, range_m=(60, 30), seed=5, sample_indices=[4, 5, 6], spec=spec, noise=noise)
+    assert np.array_equal(again, expected)
+    for channels in ("direction", "distance"):
+        spec = RasterSpec.make(channels=channels, n_direction_classes=8, max_distance_m=5.0)
+        assert np.array_equal(
+            rasterize(sdmap, poses, spec=spec),
+            rasterize(sdmap, poses, channels=channels, n_direction_classes=8, max_distance_m=5.0),
+        )
+
+
+def test_a_raster_takes_its_shape_and_dtype_from_the_spec():
+    sdmap = hand_map([[(-200, 0), (200, 0)]])
+    for channels in ("skeleton", "category", "direction", "distance"):
+        spec = RasterSpec.make((60, 30), 0.3, channels=channels)
+        raster = rasterize(sdmap, [0, 0, 0], spec=spec)
+        assert raster.shape == (1, spec.n_channels, *spec.grid.shape) and raster.dtype == spec.dtype
+
+
+def test_maps_without_weak_references_are_rasterised_uncached():
+    class Lines:
+        __slots__ = ("lines",)  # neither weak-referenceable nor carrying category / clip box
+
+        def __init__(self, lines):
+            self.lines = lines
+
+    plain = Lines([np.array([[-200.0, 0.0], [200.0, 0.0]])])
+    assert sd_index(plain) is not sd_index(plain)  # rebuilt each time, still correct
+    assert np.array_equal(rasterize(plain, [0, 0, 0]), rasterize(hand_map(plain.lines), [0, 0, 0]))
+
+
+def test_the_cache_entry_goes_with_its_map():
+    import gc
+    import weakref
+
+    from sdprior.raster import maps
+
+    sdmap = hand_map([[(-200, 0), (200, 0)]])
+    sd_index(sdmap)
+    assert sdmap in maps._INDEXES
+    entries, ref = len(maps._INDEXES), weakref.ref(sdmap)
+    del sdmap
+    gc.collect()
+    assert ref() is None and len(maps._INDEXES) < entries  # the index does not keep its map alive

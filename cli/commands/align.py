@@ -33,8 +33,19 @@ import json
 import sys
 from pathlib import Path
 
+from sdprior.align import (
+    DEFAULT_HUBER_M,
+    DEFAULT_MARGIN_M,
+    DEFAULT_MAX_DISTANCE_M,
+    DEFAULT_REACH_M,
+    DEFAULT_SPACING_M,
+    DEFAULT_TRIM,
+    FIT_KINDS,
+    REFERENCES,
+    ROBUST_KINDS,
+)
 from sdprior.atomicio import check_writable
-from sdprior.errors import CityError, SdpriorError
+from sdprior.errors import ConfigError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,48 +68,56 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="nuScenes map expansion .json, Argoverse 2 log directory or its log_map_archive_*.json",
     )
     parser.add_argument(
-        "--fit",
-        choices=("none", "translation", "rigid", "similarity"),
-        default="none",
-        help="transform to fit (default: none, measure only)",
+        "--fit", choices=FIT_KINDS, default="none", help="transform to fit (default: none, measure only)"
     )
     parser.add_argument(
         "--reference",
-        choices=("lanes", "road_centre"),
+        choices=REFERENCES,
         default="lanes",
         help="what the fit pulls SD points onto: HD lane centre lines (default) or the "
         "carriageway centres estimated from them",
     )
+    parser.add_argument("--robust", choices=ROBUST_KINDS, default="trimmed", help="robust ICP loss (default: trimmed)")
     parser.add_argument(
-        "--robust", choices=("trimmed", "huber"), default="trimmed", help="robust ICP loss (default: trimmed)"
+        "--trim",
+        type=float,
+        default=DEFAULT_TRIM,
+        help=f"share of closest pairs kept by trimmed ICP (default {DEFAULT_TRIM})",
     )
     parser.add_argument(
-        "--trim", type=float, default=0.8, help="share of closest pairs kept by trimmed ICP (default 0.8)"
+        "--huber",
+        type=float,
+        default=DEFAULT_HUBER_M,
+        metavar="M",
+        help=f"Huber threshold in metres (default {DEFAULT_HUBER_M})",
     )
-    parser.add_argument("--huber", type=float, default=1.0, metavar="M", help="Huber threshold in metres (default 1.0)")
     parser.add_argument(
-        "--spacing", type=float, default=1.0, metavar="M", help="SD sampling step in metres (default 1.0)"
+        "--spacing",
+        type=float,
+        default=DEFAULT_SPACING_M,
+        metavar="M",
+        help=f"SD sampling step in metres (default {DEFAULT_SPACING_M})",
     )
     parser.add_argument(
         "--margin",
         type=float,
-        default=3.0,
+        default=DEFAULT_MARGIN_M,
         metavar="M",
-        help="grow the HD drivable area by this many metres to form the region (default 3)",
+        help=f"grow the HD drivable area by this many metres to form the region (default {DEFAULT_MARGIN_M:g})",
     )
     parser.add_argument(
         "--reach",
         type=float,
-        default=10.0,
+        default=DEFAULT_REACH_M,
         metavar="M",
-        help="keep SD points within this many metres of an HD lane (default 10)",
+        help=f"keep SD points within this many metres of an HD lane (default {DEFAULT_REACH_M:g})",
     )
     parser.add_argument(
         "--max-distance",
         type=float,
-        default=8.0,
+        default=DEFAULT_MAX_DISTANCE_M,
         metavar="M",
-        help="ICP ignores pairs farther apart than this (default 8)",
+        help=f"ICP ignores pairs farther apart than this (default {DEFAULT_MAX_DISTANCE_M:g})",
     )
     parser.add_argument("--apply", type=Path, metavar="OUT", help="write the corrected SD store here (needs --fit)")
     parser.add_argument("--png", type=Path, metavar="FILE", help="draw SD over HD before/after the fit into this PNG")
@@ -112,13 +131,12 @@ def run(args: argparse.Namespace) -> int:
     from sdprior.store import load_sdmap
 
     if args.apply is not None and args.fit == "none":
-        raise SdpriorError("--apply needs a fit: add --fit translation, rigid or similarity")
+        raise ConfigError("--apply needs a fit: add --fit translation, rigid or similarity")
     for out in (args.apply, args.png):
         if out is not None:
             check_writable(out)
     sdmap = load_sdmap(args.sdmap)
     hdmap = load_hdmap(args.hdmap)
-    _check_same_city(sdmap.city, hdmap.city)
     report = align(
         sdmap,
         hdmap,
@@ -145,17 +163,3 @@ def run(args: argparse.Namespace) -> int:
             if out is not None:
                 print(f"wrote {label}: {out}")
     return 0
-
-
-def _check_same_city(sd_city: str | None, hd_city: str | None) -> None:
-    """Refuse an SD store and an HD map of different cities (when both are known)."""
-    if not sd_city or not hd_city:
-        return
-    from sdprior.cities import get_city
-
-    try:
-        sd_name, hd_name = get_city(sd_city).name, get_city(hd_city).name
-    except CityError:
-        return
-    if sd_name != hd_name:
-        raise SdpriorError(f"the SD store is for city {sd_name!r} but the HD map is of {hd_name!r}")

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import json
 
-from sdprior.cities import load_registry
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -20,9 +18,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sdprior.cities import load_registry
+
     cities = load_registry(args.cities).cities
     if args.json:
-        print(json.dumps([c.as_dict() for c in cities], indent=2))
+        print(json.dumps([c.to_dict() for c in cities], indent=2))
         return 0
     print(f"{'name':26} {'dataset':9} {'origin (lat, lon)':38} {'extent (m)':18} {'frame':17} aliases")
     for c in cities:

@@ -5,8 +5,10 @@ PRED and GT are ``.npy`` arrays (N, 3, H, W) in channel order divider, ped_cross
 may also be float scores (N, 3, H, W; thresholded at ``--threshold``) or (N, 4, H, W) with channel 0
 background (arg-max). A directory is read as an sdprior training cache: its ``gt`` array for GT,
 the array named by ``--pred-array`` (default ``pred``; ``sd`` scores the SD prior itself when it has
-the three classes' channels) for PRED, read through :class:`sdprior.cache.dataset.CacheDataset`. Arrays are memory-mapped and evaluated in batches of
-``--batch`` samples, so large evaluation sets need little memory. Definitions: :mod:`sdprior.metrics`.
+the three classes' channels) for PRED (:func:`sdprior.metrics.load_rasters`). Arrays are memory-mapped
+and evaluated in batches of ``--batch`` samples by :func:`sdprior.metrics.evaluate`, so large evaluation
+sets need little memory. Definitions: :mod:`sdprior.metrics`. This module only maps flags to those
+calls and formats the tables.
 """
 
 from __future__ import annotations
@@ -14,16 +16,22 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from sdprior.classes import CLASSES
 from sdprior.errors import InputFileError
-from sdprior.metrics import CLASSES, APAccumulator, Canvas, IoUAccumulator
-from sdprior.metrics.ap import DEFAULT_STEP_M, DEFAULT_THRESHOLDS_M, INTERPOLATIONS
-from sdprior.metrics.inputs import MetricConfigError, check_pair
-from sdprior.metrics.iou import DEFAULT_BANDS_M
+from sdprior.metrics import (
+    DEFAULT_BANDS_M,
+    DEFAULT_BATCH_SIZE,
+    DEFAULT_INTERPOLATION,
+    DEFAULT_SCORE_THRESHOLD,
+    DEFAULT_STEP_M,
+    DEFAULT_THRESHOLDS_M,
+    INTERPOLATIONS,
+    evaluate,
+    load_rasters,
+    raster_grid,
+)
 from sdprior.settings import DEFAULT_RANGE_M
 
 from ..raster_args import parse_range
@@ -37,6 +45,10 @@ def _floats(text: str) -> tuple[float, ...]:
     if not values:
         raise argparse.ArgumentTypeError("expected at least one number")
     return values
+
+
+def _listed(values: tuple[float, ...]) -> str:
+    return ",".join(f"{v:g}" for v in values)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -57,7 +69,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=parse_range,
         default=DEFAULT_RANGE_M,
         metavar="XxY",
-        help="patch size, forward x lateral metres (default 120x60)",
+        help=f"patch size, forward x lateral metres (default {DEFAULT_RANGE_M[0]:g}x{DEFAULT_RANGE_M[1]:g})",
     )
     parser.add_argument(
         "--res",
@@ -71,20 +83,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         type=_floats,
         default=DEFAULT_BANDS_M,
         metavar="EDGES",
-        help="forward-distance band edges, metres of |x| (default 0,30,60,90,120)",
+        help=f"forward-distance band edges, metres of |x| (default {_listed(DEFAULT_BANDS_M)})",
     )
     parser.add_argument(
         "--thresholds",
         type=_floats,
         default=DEFAULT_THRESHOLDS_M,
         metavar="M,M,...",
-        help="Chamfer-distance thresholds of AP, metres (default 0.5,1.0,1.5)",
+        help=f"Chamfer-distance thresholds of AP, metres (default {_listed(DEFAULT_THRESHOLDS_M)})",
     )
     parser.add_argument(
         "--threshold",
         type=float,
-        default=0.5,
-        help="score threshold of 3-channel float predictions (default 0.5; 0 for logits)",
+        default=DEFAULT_SCORE_THRESHOLD,
+        help=f"score threshold of 3-channel float predictions (default {DEFAULT_SCORE_THRESHOLD:g}; 0 for logits)",
     )
     parser.add_argument(
         "--step",
@@ -96,121 +108,36 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--interp",
         choices=INTERPOLATIONS,
-        default="all",
-        help="AP interpolation: all-points (VOC) or HDMapNet's 10 recall points (default all)",
+        default=DEFAULT_INTERPOLATION,
+        help=f"AP interpolation: all-points (VOC) or HDMapNet's 10 recall points (default {DEFAULT_INTERPOLATION})",
     )
     parser.add_argument("--pred-instance-ids", action="store_true", help="PRED holds instance ids (0 = background)")
     parser.add_argument("--gt-instance-ids", action="store_true", help="GT holds instance ids (0 = background)")
     parser.add_argument(
         "--pred-array", default="pred", metavar="NAME", help="array of a PRED cache directory to score (default pred)"
     )
-    parser.add_argument("--batch", type=int, default=64, help="samples evaluated at once (default 64)")
+    parser.add_argument(
+        "--batch",
+        type=int,
+        default=DEFAULT_BATCH_SIZE,
+        help=f"samples evaluated at once (default {DEFAULT_BATCH_SIZE})",
+    )
     parser.add_argument("--no-ap", action="store_true", help="skip the (slower) vectorised AP")
     parser.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
     parser.set_defaults(func=run)
-
-
-class _CacheArray:
-    """(N, C, H, W) read-only view of one array of a training cache, read sample by sample.
-
-    Wraps :class:`sdprior.cache.dataset.CacheDataset` (memory-mapped chunks), so only the batch being
-    evaluated is in memory. Supports ``.shape``, ``.ndim``, ``.dtype`` and slicing by sample.
-    """
-
-    def __init__(self, dataset: Any, name: str, path: Path) -> None:
-        if len(dataset) == 0:
-            raise InputFileError(f"cache {path} holds no samples")
-        first = np.asarray(dataset[0][name])
-        self._dataset, self._name = dataset, name
-        self.shape = (len(dataset), *first.shape)
-        self.ndim, self.dtype = len(self.shape), first.dtype
-
-    def __getitem__(self, index: slice) -> np.ndarray:
-        rows = range(*index.indices(self.shape[0]))
-        return np.stack([np.asarray(self._dataset[i][self._name]) for i in rows])
-
-
-def _load_cache(path: Path, array: str) -> Any:
-    """One array of a training cache directory, read batch by batch through :class:`CacheDataset`."""
-    from sdprior.cache.dataset import CacheDataset
-
-    return _CacheArray(CacheDataset(path, arrays=[array]), array, path)
-
-
-def _load_rasters(path: str | Path, array: str) -> Any:
-    """A raster array (memory-mapped where possible) from an ``.npy`` file or a cache directory.
-
-    ``array`` names the cache array to read from a directory (``"gt"`` or ``"pred"``).
-    """
-    path = Path(path)
-    if path.is_dir():
-        data = _load_cache(path, array)
-        if len(data.shape) != 4:
-            raise InputFileError(f"cache {path}: array {array!r} has shape {tuple(data.shape)}; expected (N, C, H, W)")
-        return data
-    if not path.exists():
-        raise InputFileError(f"file not found: {path}")
-    try:
-        data = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputFileError(f"{path} is not a readable .npy array ({reason})") from None
-    if not isinstance(data, np.ndarray):  # an .npz archive
-        data.close()
-        raise InputFileError(f"{path} is an .npz archive; save one (N, C, H, W) array with numpy.save (.npy)")
-    if data.ndim == 3:
-        data = data[None]
-    if data.ndim != 4:
-        raise InputFileError(f"{path} holds an array of shape {data.shape}; expected (N, C, H, W)")
-    return data
-
-
-def evaluate(pred: Any, gt: Any, args: argparse.Namespace) -> dict[str, Any]:
-    """Metrics of ``pred`` vs ``gt`` (N, C, H, W) in batches; the JSON-ready result object."""
-    check_pair(pred, gt, len(CLASSES))
-    canvas = Canvas.make(args.range_m, args.res, gt.shape[2:])
-    if args.batch < 1:
-        raise MetricConfigError(f"--batch must be at least 1; got {args.batch}")
-    iou = IoUAccumulator(args.range_m, canvas.resolution, args.bands, args.threshold)
-    ap = None
-    if not args.no_ap:
-        ap = APAccumulator(args.range_m, canvas.resolution, args.thresholds, args.step, args.interp, args.threshold)
-    for start in range(0, gt.shape[0], args.batch):
-        p = np.asarray(pred[start : start + args.batch])
-        g = np.asarray(gt[start : start + args.batch])
-        iou.update(p, g)  # instance ids count as masks (non-zero)
-        if ap is not None:
-            ap.update(p, g, pred_instance_ids=args.pred_instance_ids, gt_instance_ids=args.gt_instance_ids)
-    result: dict[str, Any] = {"samples": int(gt.shape[0]), **iou.compute().as_dict(), "ap": None, "map": None}
-    if ap is not None:
-        result.update(ap.compute().as_dict())
-    result["config"] = {
-        "range_m": list(args.range_m),
-        "resolution_m": canvas.resolution,
-        "canvas_px": list(gt.shape[2:]),
-        "thresholds_m": list(args.thresholds),
-        "step_m": args.step,
-        "interpolation": args.interp,
-    }
-    return result
-
-
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, float):
-        return None if math.isnan(obj) else obj
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return obj
 
 
 def _pct(value: float | None) -> str:
     return "-" if value is None or math.isnan(value) else f"{100 * value:.2f}"
 
 
+def _mean(values: list[float | None]) -> float | None:
+    finite = [v for v in values if v is not None and not math.isnan(v)]
+    return sum(finite) / len(finite) if finite else None
+
+
 def format_tables(result: dict[str, Any]) -> str:
-    """Readable tables (percent) of an :func:`evaluate` result."""
+    """Readable tables (percent) of an :func:`sdprior.metrics.evaluate` result (None: no value)."""
     cfg = result["config"]
     h, w = cfg["canvas_px"]
     lines = [
@@ -230,13 +157,8 @@ def format_tables(result: dict[str, Any]) -> str:
         for t in cfg["thresholds_m"]:
             key = f"{t:g}"
             row = [result["ap"][c][key] for c in CLASSES]
-            finite = [v for v in row if not math.isnan(v)]
-            mean = sum(finite) / len(finite) if finite else float("nan")
-            lines.append(f"{'CD < ' + key + ' m':16}" + "".join(f"{_pct(v):>14}" for v in (*row, mean)))
-        per_class = []
-        for c in CLASSES:
-            vals = [v for v in result["ap"][c].values() if not math.isnan(v)]
-            per_class.append(sum(vals) / len(vals) if vals else float("nan"))
+            lines.append(f"{'CD < ' + key + ' m':16}" + "".join(f"{_pct(v):>14}" for v in (*row, _mean(row))))
+        per_class = [_mean(list(result["ap"][c].values())) for c in CLASSES]
         lines.append(f"{'mean':16}" + "".join(f"{_pct(v):>14}" for v in per_class) + f"{_pct(result['map']):>14}")
         lines.append(
             f"mAP: {_pct(result['map'])}  (AP: {cfg['interpolation']} interpolation, "
@@ -246,14 +168,25 @@ def format_tables(result: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    pred = _load_rasters(args.pred, args.pred_array)
-    gt = _load_rasters(args.gt, "gt")
+    pred = load_rasters(args.pred, args.pred_array)
+    gt = load_rasters(args.gt, "gt")
+    grid = raster_grid(gt.shape[2:], args.range_m, args.res)
     try:
-        result = evaluate(pred, gt, args)
+        result = evaluate(
+            pred,
+            gt,
+            grid,
+            batch_size=args.batch,
+            bands_m=args.bands,
+            thresholds_m=args.thresholds,
+            step_m=args.step,
+            threshold=args.threshold,
+            interpolation=args.interp,
+            ap=not args.no_ap,
+            pred_instance_ids=args.pred_instance_ids,
+            gt_instance_ids=args.gt_instance_ids,
+        )
     except MemoryError:
         raise InputFileError(f"out of memory evaluating {args.pred}; lower --batch (now {args.batch})") from None
-    if args.json:
-        print(json.dumps(_json_safe(result), indent=2))
-    else:
-        print(format_tables(result))
+    print(json.dumps(result, indent=2) if args.json else format_tables(result))
     return 0

@@ -52,10 +52,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdprior.osm.extract import extract
+    from sdprior.osm.extract import extract_store
 
-    gdf = extract(
-        city=args.city,
+    sdmap = extract_store(
+        args.city,
         osm=args.osm,
         out=args.out,
         preset=args.preset,
@@ -67,10 +67,11 @@ def run(args: argparse.Namespace) -> int:
         keep_tunnels=args.keep_tunnels,
         cities_file=args.cities,
     )
-    meta = gdf.attrs["sdprior"]
+    meta = sdmap.metadata
+    km = float(sdmap.column("length_m").sum()) / 1000
     print(
-        f"{meta['city']}: {len(gdf)} ways, {gdf['length_m'].sum() / 1000:.2f} km "
+        f"{meta['city']}: {len(sdmap)} ways, {km:.2f} km "
         f"({meta['preset']}{', +service' if meta['include_service'] else ''}; frame {meta['frame']}) "
-        f"from {meta['source']} -> {gdf.attrs['path']}"
+        f"from {meta['source']} -> {sdmap.path}"
     )
     return 0

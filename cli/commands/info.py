@@ -18,9 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sdprior.store import load_sdmap, store_summary
+    from sdprior.store import load_sdmap
 
-    summary = store_summary(load_sdmap(args.store))
+    summary = load_sdmap(args.store).to_dict()
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
         return 0

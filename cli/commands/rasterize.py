@@ -30,33 +30,17 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from sdprior.atomicio import save_npy_atomic
-    from sdprior.raster.png import save_raster_png
-    from sdprior.raster.sd import rasterize
-    from sdprior.store import load_sdmap
+    from sdprior.raster import rasterize, save_raster_png
+    from sdprior.routing import rows_by_store
 
     raster_args.check_outputs(npy=[args.out], png=[args.png])
-    poses = raster_args.canonical_cities(pose_args.poses_from_args(args), args.cities)
+    spec, noise = raster_args.spec_from_args(args), raster_args.noise_from_args(args)
+    poses = raster_args.canonical_cities(pose_args.required_poses(args), args.cities)
     stores = raster_args.stores_from_args(args, poses.unique_cities())
-    rows_by_store = raster_args.rows_by_store(stores, poses.cities)
-    parts = {}
-    for store, rows in rows_by_store.items():  # one store per city: samples may span several cities
-        parts[store] = rasterize(
-            load_sdmap(store),
-            poses.poses[rows],
-            range_m=args.range_m,
-            resolution=args.resolution,
-            thickness_px=args.thickness_px,
-            thickness_m=args.thickness_m,
-            channels=args.channels,
-            noise_xy_m=args.noise_xy_m,
-            noise_yaw_deg=args.noise_yaw_deg,
-            seed=args.seed,
-            sample_indices=rows,
-        )
-    first = next(iter(parts.values()))
-    rasters = np.zeros((len(poses), *first.shape[1:]), dtype=first.dtype)
-    for store, rows in rows_by_store.items():
-        rasters[rows] = parts[store]
+    groups = rows_by_store(stores, poses.cities)
+    rasters = np.zeros((len(poses), spec.n_channels, *spec.grid.shape), dtype=spec.dtype)
+    for store, rows in groups.items():  # one store per city: samples may span several cities
+        rasters[rows] = rasterize(store, poses.poses[rows], sample_indices=rows, spec=spec, noise=noise)
     city = ", ".join(sorted(str(c) for c in stores))
     if args.out:
         save_npy_atomic(args.out, rasters)
@@ -66,14 +50,13 @@ def run(args: argparse.Namespace) -> int:
             args.png,
             rasters,
             poses.poses,
-            args.range_m,
-            args.resolution,
+            grid=spec.grid,
             title=f"SD prior, {city}: " + ", ".join(n[:12] for n in names),
         )
     lit = float(np.mean(rasters > 0)) if rasters.dtype == np.uint8 else float(np.mean(rasters == 0))
     print(
         f"{len(poses)} sample(s), {city}: array {tuple(rasters.shape)} {rasters.dtype} "
-        f"({args.channels}), {100 * lit:.2f}% of pixels on a road"
+        f"({spec.channels}), {100 * lit:.2f}% of pixels on a road"
         + (f" -> {args.out}" if args.out else "")
         + (f", {args.png}" if args.png else "")
     )

@@ -3,45 +3,35 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
-
-import numpy as np
-import shapely
+from typing import TYPE_CHECKING
 
 from ..atomicio import check_writable
-from ..store import SDMap, write_store
-from .transform import Similarity2D
+from .core import AlignmentReport
+
+if TYPE_CHECKING:  # geopandas: imported where the store is written
+    from ..store import SDMap
 
 
-def transform_sdmap(sdmap: SDMap, transform: Similarity2D) -> SDMap:
-    """A copy of ``sdmap`` with every geometry transformed (``length_m`` updated when present)."""
-    gdf = sdmap.gdf.copy()
-    geoms = np.asarray(gdf.geometry.values, dtype=object)
-    gdf = gdf.set_geometry(shapely.transform(geoms, transform.apply), crs=sdmap.gdf.crs)
-    if "length_m" in gdf.columns:
-        gdf["length_m"] = shapely.length(np.asarray(gdf.geometry.values, dtype=object))
-    return SDMap(gdf, dict(sdmap.metadata))
-
-
-def write_aligned_store(sdmap: SDMap, report: Any, out: str | Path) -> SDMap:
-    """Write ``sdmap`` moved by ``report.transform`` to ``out`` (GeoParquet, atomically).
+def write_aligned_store(sdmap: SDMap, report: AlignmentReport, out: str | Path) -> SDMap:
+    """Write ``sdmap`` moved by ``report.transform`` (:meth:`SDMap.transformed <sdprior.store.SDMap.transformed>`,
+    ``length_m`` updated) to ``out`` (GeoParquet, atomically); return the written map.
 
     The store's metadata is the source's, plus ``alignment``: the fit kind, reference, transform
     parameters and 3×3 matrix, the HD map it was fitted to, the source store's sha256 and the
     residual statistics before and after the fit.
     """
+    from ..store import write_sdmap_store
+
     check_writable(out)
-    moved = transform_sdmap(sdmap, report.transform)
-    moved.metadata["alignment"] = {
+    alignment = {
         "fit": report.fit,
         "reference": report.reference,
-        "transform": report.transform.as_dict(),
+        "transform": report.transform.to_dict(),
         "hdmap": report.hdmap.get("source"),
         "source_store": report.sdmap.get("source"),
         "source_sha256": report.sdmap.get("sha256"),
         "residuals_before": report.stats["before"],
         "residuals_after": report.stats.get("after", report.stats["before"]),
     }
-    write_store(moved.gdf, out, moved.metadata)
-    moved.path = Path(out)
-    return moved
+    moved = sdmap.transformed(report.transform.apply, {**sdmap.metadata, "alignment": alignment})
+    return write_sdmap_store(moved, out)

@@ -19,23 +19,34 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import shapely
 
-from ..errors import EmptyResultError, SdpriorError
+from ..errors import CityError, ConfigError, EmptyResultError
+from ..geometry import sample_polylines
+from ..grid import non_negative_float, positive_float, positive_int
 from ..hdmap.model import HDMap
-from ..store import SDMap
-from .geometry import LineIndex, carriageway_lanes, hd_region, road_centre_lines, sample_polylines
-from .icp import ROBUST_KINDS, fit_icp
+from .geometry import carriageway_lanes, hd_region, line_index, road_centre_lines
+from .icp import DEFAULT_HUBER_M, DEFAULT_MAX_DISTANCE_M, DEFAULT_TRIM, check_fit_options, fit_icp
 from .stats import HISTOGRAM_EDGES_M, distance_stats, grid_stats, histogram, histogram_lines
-from .transform import FIT_KINDS, Similarity2D
+from .transform import Similarity2D
+
+if TYPE_CHECKING:  # geopandas: only where a store is read or written
+    from ..store import SDMap
 
 REFERENCES = ("lanes", "road_centre")
 
+#: defaults of :func:`align`: SD sampling step, growth of the drivable area, reach around the HD lanes
+#: (metres), cells per side of the per-region statistics
+DEFAULT_SPACING_M = 1.0
+DEFAULT_MARGIN_M = 3.0
+DEFAULT_REACH_M = 10.0
+DEFAULT_GRID_CELLS = 3
 
-@dataclass
+
+@dataclass(frozen=True)
 class AlignmentReport:
     """Result of :func:`align`: parameters, statistics before/after and the geometry to draw them."""
 
@@ -58,7 +69,7 @@ class AlignmentReport:
         return {
             "fit": self.fit,
             "reference": self.reference,
-            "transform": self.transform.as_dict(),
+            "transform": self.transform.to_dict(),
             "icp": self.icp,
             "stats": self.stats,
             "histogram": {"edges_m": [e if np.isfinite(e) else None for e in HISTOGRAM_EDGES_M], **self.histogram},
@@ -133,34 +144,30 @@ def align(
     fit: str = "none",
     reference: str = "lanes",
     robust: str = "trimmed",
-    trim: float = 0.8,
-    huber_m: float = 1.0,
-    spacing_m: float = 1.0,
-    margin_m: float = 3.0,
-    reach_m: float = 10.0,
-    max_distance_m: float = 8.0,
-    grid_cells: int = 3,
+    trim: float = DEFAULT_TRIM,
+    huber_m: float = DEFAULT_HUBER_M,
+    spacing_m: float = DEFAULT_SPACING_M,
+    margin_m: float = DEFAULT_MARGIN_M,
+    reach_m: float = DEFAULT_REACH_M,
+    max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
+    grid_cells: int = DEFAULT_GRID_CELLS,
 ) -> AlignmentReport:
     """Distances between ``sdmap``'s centre lines and ``hdmap`` before (and after) a ``fit``.
 
     Both maps must be in the same city frame (metres). ``fit`` is one of ``none``, ``translation``,
     ``rigid``, ``similarity``; ``reference`` (``lanes`` or ``road_centre``) is what the fit pulls
-    the SD points onto. See the module docstring for the statistics.
+    the SD points onto. See the module docstring for the statistics. Bad argument values:
+    :class:`~sdprior.errors.ConfigError` naming the parameter.
     """
     started = time.perf_counter()
-    if fit not in FIT_KINDS:
-        raise SdpriorError(f"unknown fit {fit!r}; use one of: {', '.join(FIT_KINDS)}")
+    check_fit_options(kind=fit, robust=robust, trim=trim, huber_m=huber_m, max_distance_m=max_distance_m)
     if reference not in REFERENCES:
-        raise SdpriorError(f"unknown reference {reference!r}; use one of: {', '.join(REFERENCES)}")
-    if robust not in ROBUST_KINDS:
-        raise SdpriorError(f"unknown robust loss {robust!r}; use one of: {', '.join(ROBUST_KINDS)}")
-    if not spacing_m > 0:
-        raise SdpriorError(f"spacing must be a positive number of metres, got {spacing_m}")
-    if not 0 < trim <= 1:
-        raise SdpriorError(f"trim must be in (0, 1], got {trim}")
-    for name, value in (("margin", margin_m), ("reach", reach_m), ("max distance", max_distance_m), ("huber", huber_m)):
-        if not value >= 0:
-            raise SdpriorError(f"{name} must be a non-negative number of metres, got {value}")
+        raise ConfigError(f"reference: unknown reference {reference!r}; use one of: {', '.join(REFERENCES)}")
+    spacing_m = positive_float("spacing_m", spacing_m)
+    margin_m = non_negative_float("margin_m", margin_m)
+    reach_m = non_negative_float("reach_m", reach_m)
+    grid_cells = positive_int("grid_cells", grid_cells)
+    check_same_city(sdmap.city, hdmap.city)
     lanes = carriageway_lanes(hdmap)
     if not lanes:
         raise EmptyResultError(f"the HD map {hdmap.source} has no lane centre lines to align with")
@@ -174,8 +181,8 @@ def align(
             f"no SD line lies on the HD map's roads (bounds {', '.join(f'{v:.0f}' for v in hdmap.bounds)}); "
             "are both maps of the same city and frame?"
         )
-    lane_index = LineIndex(lanes)
-    centre_index = LineIndex(road_centre_lines(hdmap))
+    lane_index = line_index(lanes)
+    centre_index = line_index(road_centre_lines(hdmap))
     target = lane_index if reference == "lanes" else centre_index
     lane_pts, _ = sample_polylines(lanes, 1.0)
     pivot = (float(pts[:, 0].mean()), float(pts[:, 1].mean()))
@@ -183,7 +190,7 @@ def align(
     def measure(transform: Similarity2D) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         moved = transform.apply(pts)
         d = {"lanes": lane_index.distance(moved), "road_centre": centre_index.distance(moved)}
-        sd_index = LineIndex([transform.apply(line) for line in sd_lines])
+        sd_index = line_index([transform.apply(line) for line in sd_lines])
         d["hd_to_sd"] = sd_index.distance(lane_pts)
         return {k: distance_stats(v) for k, v in d.items()}, d
 
@@ -233,3 +240,18 @@ def align(
         sd_lines=sd_lines,
         sd_points=pts,
     )
+
+
+def check_same_city(sd_city: str | None, hd_city: str | None) -> None:
+    """:class:`~sdprior.errors.ConfigError` when an SD store and an HD map are of different registry cities
+    (nothing is checked when either city is unknown or not in the registry)."""
+    if not sd_city or not hd_city:
+        return
+    from ..cities import get_city  # pyproj: only when both cities are known
+
+    try:
+        sd_name, hd_name = get_city(sd_city).name, get_city(hd_city).name
+    except CityError:
+        return
+    if sd_name != hd_name:
+        raise ConfigError(f"the SD store is for city {sd_name!r} but the HD map is of {hd_name!r}")

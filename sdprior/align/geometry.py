@@ -1,4 +1,5 @@
-"""Point sampling, nearest points on polylines, the HD map's region and its road centres (city frame, metres)."""
+"""The alignment's geometry: the segment index it measures with, the HD map's region and its road centres
+(city frame, metres)."""
 
 from __future__ import annotations
 
@@ -9,51 +10,17 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from ..hdmap.geometry import sample_polylines, to_linestrings  # noqa: F401  (sample_polylines re-exported)
+from ..geometry import SegmentIndex, to_linestrings
 from ..hdmap.model import HDMap
 
 #: lane types left out of the alignment references (bike lanes lie outside the carriageway)
 NON_CARRIAGEWAY_TYPES = frozenset({"BIKE", "PEDESTRIAN"})
 
 
-class LineIndex:
-    """Nearest points on a set of polylines.
-
-    The lines are indexed as their 2-point segments in a shapely STRtree, so a nearest query costs a
-    few segment distances instead of whole-line distances (long lanes have hundreds of vertices);
-    the foot point on the nearest segment is then found in closed form with numpy.
-    """
-
-    def __init__(self, lines: Sequence[np.ndarray]) -> None:
-        arrays = [np.asarray(line, dtype=np.float64)[:, :2] for line in lines if len(line) >= 2]
-        self.lines = arrays
-        if arrays:
-            self.seg_a = np.concatenate([a[:-1] for a in arrays])
-            self.seg_e = np.concatenate([np.diff(a, axis=0) for a in arrays])
-        else:
-            self.seg_a = self.seg_e = np.empty((0, 2))
-        self.tree = shapely.STRtree(shapely.linestrings(np.stack([self.seg_a, self.seg_a + self.seg_e], axis=1)))
-
-    def __len__(self) -> int:
-        return len(self.lines)
-
-    def nearest(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """For (N, 2) points: the nearest point on any line (N, 2) and its distance (N,), metres."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-        if len(xy) == 0 or len(self.seg_a) == 0:
-            return np.full((len(xy), 2), np.nan), np.full(len(xy), np.inf)
-        pairs = self.tree.query_nearest(shapely.points(xy), all_matches=False)
-        seg = np.empty(len(xy), dtype=np.intp)
-        seg[pairs[0]] = pairs[1]
-        a, e = self.seg_a[seg], self.seg_e[seg]
-        ee = (e * e).sum(axis=1)
-        t = np.clip(((xy - a) * e).sum(axis=1) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
-        foot = a + t[:, None] * e
-        return foot, np.hypot(*(xy - foot).T)
-
-    def distance(self, xy: np.ndarray) -> np.ndarray:
-        """Distance (metres) from each (N, 2) point to the nearest line."""
-        return self.nearest(xy)[1]
+def line_index(lines: Sequence[np.ndarray]) -> SegmentIndex:
+    """The :class:`~sdprior.geometry.SegmentIndex` the alignment measures with: every 2-point segment of
+    ``lines`` as it is (never cut), so nearest points are found on the very segments of the lines."""
+    return SegmentIndex.build(lines, max_piece_m=None)
 
 
 def carriageway_lanes(hdmap: HDMap) -> list[np.ndarray]:
@@ -103,12 +70,11 @@ def road_centre_lines(
     if len(pts) == 0:
         return []
     # every lane as 2-point segments: the crossings are then solved in closed form with numpy
-    seg_a = np.concatenate([np.asarray(line, dtype=np.float64)[:-1] for line in lanes])
-    seg_e = np.concatenate([np.diff(np.asarray(line, dtype=np.float64), axis=0) for line in lanes])
-    tree = shapely.STRtree(shapely.linestrings(np.stack([seg_a, seg_a + seg_e], axis=1)))
+    index = line_index(lanes)
     cuts = shapely.linestrings(np.stack([pts - half_width_m * normals, pts + half_width_m * normals], axis=1))
-    sec, seg = tree.query(cuts, predicate="intersects")
-    n, e, ap = normals[sec], seg_e[seg], seg_a[seg] - pts[sec]
+    sec, piece = index.query_geometries(cuts, "intersects")
+    seg_a, seg_e = index.starts[piece], index.ends[piece] - index.starts[piece]
+    n, e, ap = normals[sec], seg_e, seg_a - pts[sec]
     denom = n[:, 0] * e[:, 1] - n[:, 1] * e[:, 0]
     offsets = (ap[:, 0] * e[:, 1] - ap[:, 1] * e[:, 0]) / np.where(denom != 0, denom, 1.0)
     # keep crossed lanes running parallel or anti-parallel to the station's own lane

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-import cv2
 import numpy as np
 
 from ..atomicio import check_writable, write_bytes_atomic
 from ..errors import OutputError
 from ..hdmap.model import HDMap
+from .core import AlignmentReport
 
 # BGR colours
 _HD_STYLE = (
@@ -22,13 +21,14 @@ _HD_STYLE = (
 _LANE = (230, 200, 140)
 _SD_BEFORE = (40, 40, 220)
 _SD_AFTER = (40, 160, 40)
-_FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
 def render_alignment_png(
-    report: Any, hdmap: HDMap, out: str | Path, max_side_px: int = 1000, margin_m: float = 10.0
+    report: AlignmentReport, hdmap: HDMap, out: str | Path, max_side_px: int = 1000, margin_m: float = 10.0
 ) -> None:
     """Draw ``report``'s SD lines over ``hdmap``: one panel before, one after the fit (if any)."""
+    import cv2
+
     check_writable(out)
     xmin, ymin, xmax, ymax = hdmap.bounds
     xmin, ymin, xmax, ymax = xmin - margin_m, ymin - margin_m, xmax + margin_m, ymax + margin_m
@@ -76,9 +76,12 @@ def render_alignment_png(
 
 def _decorate(img: np.ndarray, title: str, sd_colour: tuple[int, int, int], scale: float) -> np.ndarray:
     """Title bar on top, legend bottom-left, scale bar bottom-right."""
-    height, width = img.shape[:2]
+    import cv2
+
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    width = img.shape[1]
     bar = np.full((28, width, 3), 255, np.uint8)
-    cv2.putText(bar, title, (6, 19), _FONT, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(bar, title, (6, 19), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     img = np.vstack([bar, img])
     entries = [("SD centre lines", sd_colour), ("HD lane centre lines", _LANE)] + [
         (label, c) for _, c, label in _HD_STYLE
@@ -89,7 +92,7 @@ def _decorate(img: np.ndarray, title: str, sd_colour: tuple[int, int, int], scal
     for i, (label, colour) in enumerate(entries):
         y = y0 + 16 * i
         cv2.line(img, (x0, y - 4), (x0 + 24, y - 4), colour, 2, cv2.LINE_AA)
-        cv2.putText(img, label, (x0 + 32, y), _FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, label, (x0 + 32, y), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
     metres = _nice_length(width / scale / 5)
     px = int(round(metres * scale))
     xr, yb = img.shape[1] - 12, img.shape[0] - 14
@@ -97,7 +100,7 @@ def _decorate(img: np.ndarray, title: str, sd_colour: tuple[int, int, int], scal
     cv2.line(img, (xr - px, yb), (xr, yb), (0, 0, 0), 2)
     for x in (xr - px, xr):
         cv2.line(img, (x, yb - 5), (x, yb + 5), (0, 0, 0), 2)
-    cv2.putText(img, f"{metres:g} m", (xr - px, yb - 8), _FONT, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, f"{metres:g} m", (xr - px, yb - 8), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     return img
 
 

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import SdpriorError
+from ..errors import ConfigError
 
 FIT_KINDS = ("none", "translation", "rigid", "similarity")
 
@@ -64,7 +64,7 @@ class Similarity2D:
         t = m[:2, :2] @ c + m[:2, 2] - c
         return Similarity2D(float(t[0]), float(t[1]), self.rotation_deg, self.scale, (float(c[0]), float(c[1])))
 
-    def as_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> dict[str, Any]:
         """JSON-friendly parameters, with the equivalent 3×3 matrix (about the city origin)."""
         return {
             "tx_m": self.tx,
@@ -89,7 +89,7 @@ def fit_similarity(
     uniform scale (Umeyama 1991). Closed form, via the SVD of the 2×2 weighted cross-covariance.
     """
     if kind not in FIT_KINDS:
-        raise SdpriorError(f"unknown fit {kind!r}; use one of: {', '.join(FIT_KINDS)}")
+        raise ConfigError(f"kind: unknown fit {kind!r}; use one of: {', '.join(FIT_KINDS)}")
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
     w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)

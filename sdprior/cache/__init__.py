@@ -1,19 +1,56 @@
-"""Training caches: every sample's SD prior (and optional HD ground truth) rasterised once, stored in
-chunked ``.npy`` arrays readable by memory map in O(1) per sample.
+"""Training caches: every sample's SD prior (and optional HD targets) rasterised once, stored in chunked
+``.npy`` arrays readable by memory map in O(1) per sample.
 
 Layout of a cache directory::
 
-    manifest.json          configuration, store/map hashes, sample digest, chunk size, array shapes
-    index.parquet          one row per sample: index, sample_id, city, x, y, yaw_deg, chunk, offset
-    chunks/sd-00000.npy    (chunk_size, C, H, W) SD rasters of samples 0..chunk_size-1
-    chunks/gt-00000.npy    (chunk_size, 3, H, W) HD ground truth (only with an HD map)
-    chunks/00000.json      completion record: sample count and sha256 of each array file
+    manifest.json                configuration (raster spec, pose noise, chunk size, targets), store and
+                                 HD-map hashes and paths, sample digest, per-array dtype/shape/encoding
+    index.parquet                one row per sample: index, sample_id, city, x, y, yaw_deg, hd_source,
+                                 chunk, offset
+    chunks/sd-00000.npy          (chunk_size, C, H, W) SD priors of samples 0..chunk_size-1
+    chunks/gt-00000.npy          (chunk_size, 3, H, W) uint8 HD ground truth (only with an HD map)
+    chunks/instances-00000.npy   (chunk_size, 3, H, W) uint16 instance ids (``instances=True``)
+    chunks/directions-00000.npy  (chunk_size, 5, H, W) uint8: the 37 0/1 direction planes bit-packed
+                                 along the plane axis (``directions=True``; unpacked by CacheDataset)
+    chunks/00000.json            completion record: sample count and sha256 of each array file
 
 Each chunk's arrays are written atomically and its completion record last, so an interrupted build
 never leaves a chunk that looks complete; rerunning the same command finishes the missing chunks.
+
+Importing this package loads numpy only; the builder imports pyarrow, OpenCV and the map readers when
+it runs.
 """
 
-from .build import CacheConfig, build_cache, read_manifest, verify_cache
+from .build import BuildSummary, VerifyReport, build_cache, verify_cache
+from .config import DEFAULT_CHUNK_SIZE, CacheConfig
 from .dataset import CacheDataset
+from .layout import FORMAT_VERSION, ArrayInfo, read_manifest
+from .samples import (
+    AUTO,
+    CacheSamples,
+    av2_samples,
+    lane_samples,
+    nuscenes_samples,
+    pose_file_samples,
+    select_samples,
+)
 
-__all__ = ["CacheConfig", "CacheDataset", "build_cache", "read_manifest", "verify_cache"]
+__all__ = [
+    "AUTO",
+    "DEFAULT_CHUNK_SIZE",
+    "FORMAT_VERSION",
+    "ArrayInfo",
+    "BuildSummary",
+    "CacheConfig",
+    "CacheDataset",
+    "CacheSamples",
+    "VerifyReport",
+    "av2_samples",
+    "build_cache",
+    "lane_samples",
+    "nuscenes_samples",
+    "pose_file_samples",
+    "read_manifest",
+    "select_samples",
+    "verify_cache",
+]

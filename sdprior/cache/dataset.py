@@ -1,56 +1,128 @@
-"""`CacheDataset`: a map-style dataset over a training cache (torch-compatible, no torch import)."""
+"""`CacheDataset`: a map-style dataset over a training cache (torch-compatible, no torch import).
+
+Only numpy is imported at module level (pyarrow when a dataset is opened), so ``from sdprior import
+CacheDataset`` is cheap in every DataLoader worker and DDP rank.
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import operator
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, SupportsIndex
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from ..errors import CacheError
-from .build import _chunk_done, read_manifest
+from ..grid import EgoGrid, PoseNoise, RasterSpec
+from .config import CacheConfig
+from .layout import ArrayInfo, array_infos, chunk_array_path, chunk_done, read_manifest
+
+#: a sample as ``ds[i]`` returns it before ``transforms``: arrays, ``pose``, ``index``, ``sample_id``, ``city``
+Sample = dict[str, Any]
+
+#: torchgeo-style transform: takes the sample dict, returns what ``ds[i]`` gives (e.g. tensors, augmented)
+Transform = Callable[[Sample], Any]
 
 
 class CacheDataset:
-    """Samples of a cache: ``ds[i]`` -> dict with the arrays (``sd``, and ``gt`` when cached), ``pose``
-    ((3,) float64 city x, y metres, yaw degrees), ``index``, ``sample_id`` and ``city``.
+    """Samples of a cache: ``ds[i]`` -> a dict with
+
+    - one entry per cached array (``arrays``; default all): ``sd`` (C, H, W) uint8 (float32 for the
+      ``distance`` channel mode), ``gt`` (3, H, W) uint8 0/1, ``instances`` (3, H, W) uint16 (0 background,
+      1..k per class), ``directions`` (n_direction_classes + 1, H, W) uint8 0/1 (channel 0 background;
+      bit-packed on disk, unpacked here);
+    - ``pose`` (3,) float64: city x, y (metres), yaw (degrees CCW from east), the true (noise-free) pose;
+    - ``index`` (int), ``sample_id`` (str) and ``city`` (str, ``""`` where unknown, so it collates).
+
+    ``transforms`` (torchgeo style) is applied to that dict and ``ds[i]`` returns its result. With
+    ``copy=True`` (default) arrays are writable plain ``np.ndarray`` copies; ``copy=False`` gives
+    read-only views into the memory-mapped chunk (no copy; unpacked ``directions`` are always new
+    arrays). Indices are integers (``int``, numpy integers, anything with ``__index__`` except bools).
 
     Implements ``__len__``/``__getitem__``, so it can be handed to ``torch.utils.data.DataLoader``
-    directly (the default collate turns the arrays into tensors; ``city`` is ``""`` where unknown, so
-    it collates). Chunks are opened by memory map on first use in each process, so reading sample i is
-    O(1) and worker processes share the page cache. Arrays are writable copies by default;
-    ``copy=False`` returns read-only views into the memory map instead (no copy at all).
+    directly. Chunks are opened by memory map on first use in each process, so reading sample i is O(1)
+    and worker processes share the page cache. ``check_complete`` refuses a cache with unfinished chunks.
     """
 
     def __init__(
-        self, path: str | Path, arrays: Sequence[str] | None = None, check_complete: bool = True, copy: bool = True
+        self,
+        path: str | Path,
+        arrays: Sequence[str] | None = None,
+        transforms: Transform | None = None,
+        check_complete: bool = True,
+        copy: bool = True,
     ) -> None:
+        import pyarrow.parquet as pq
+
         self.path = Path(path)
         self.copy = copy
+        self.transforms = transforms
         self.manifest = read_manifest(self.path)
-        available = list(self.manifest["arrays"])
-        self.arrays = list(arrays) if arrays is not None else available
-        unknown = [a for a in self.arrays if a not in available]
+        self._infos: dict[str, ArrayInfo] = array_infos(self.manifest)
+        self.available: tuple[str, ...] = tuple(self._infos)
+        if isinstance(arrays, str):
+            arrays = [arrays]
+        self.arrays: list[str] = list(arrays) if arrays is not None else list(self.available)
+        unknown = [a for a in self.arrays if a not in self._infos]
         if unknown:
             raise CacheError(
-                f"{self.path}: no array {', '.join(unknown)} in this cache (it has {', '.join(available)})"
+                f"{self.path}: no array {', '.join(unknown)} in this cache (it has {', '.join(self.available)})"
             )
+        self.config = CacheConfig.from_dict(self.manifest["config"])
         index = pq.read_table(self.path / "index.parquet")
         self._chunk = index.column("chunk").to_numpy()
         self._offset = index.column("offset").to_numpy()
-        self.poses = np.column_stack([index.column(c).to_numpy() for c in ("x", "y", "yaw_deg")])
-        self.sample_ids = index.column("sample_id").to_pylist()
-        self.cities = [c or "" for c in index.column("city").to_pylist()]
+        self.poses: np.ndarray = np.column_stack([index.column(c).to_numpy() for c in ("x", "y", "yaw_deg")])
+        self.sample_ids: list[str] = index.column("sample_id").to_pylist()
+        self.cities: list[str] = [c or "" for c in index.column("city").to_pylist()]
         if check_complete:
-            missing = [c for c in range(self.manifest["n_chunks"]) if not _chunk_done(self.path, c)]
+            n_chunks = self.manifest["n_chunks"]
+            missing = [c for c in range(n_chunks) if not chunk_done(self.path, c, self._infos)]
             if missing:
                 raise CacheError(
-                    f"{self.path}: cache incomplete ({len(missing)} of {self.manifest['n_chunks']} chunks missing, "
+                    f"{self.path}: cache incomplete ({len(missing)} of {n_chunks} chunks missing, "
                     f"first {missing[0]}); rerun the same 'sdprior cache' command to finish it"
                 )
         self._maps: dict[tuple[str, int], np.ndarray] = {}
+
+    # -- what the cache is -------------------------------------------------------------------------
+
+    @property
+    def spec(self) -> RasterSpec:
+        """The raster spec of the SD priors (its grid and thickness are those of the HD targets too)."""
+        return self.config.spec
+
+    @property
+    def grid(self) -> EgoGrid:
+        """The ego grid of every array (H, W = ``grid.shape``)."""
+        return self.config.spec.grid
+
+    @property
+    def noise(self) -> PoseNoise:
+        """The pose noise the SD priors were drawn with (the HD targets and ``pose`` are noise-free)."""
+        return self.config.noise
+
+    @property
+    def store_paths(self) -> dict[str, Path]:
+        """City -> the SD-map store its samples' priors were drawn from (absolute path at build time;
+        ``"unknown"`` for a store without a city serving samples without one)."""
+        return {city: Path(info["path"]) for city, info in self.manifest["stores"].items()}
+
+    def has(self, name: str) -> bool:
+        """Whether ``ds[i]`` carries the array ``name`` (it is in the cache and selected by ``arrays``)."""
+        return name in self.arrays
+
+    def array_info(self, name: str) -> ArrayInfo:
+        """Per-sample dtype and shape of array ``name`` as ``ds[i]`` returns it, and its on-disk encoding."""
+        if name not in self._infos:
+            raise CacheError(f"{self.path}: no array {name} in this cache (it has {', '.join(self.available)})")
+        return self._infos[name]
+
+    def __repr__(self) -> str:
+        return f"CacheDataset({str(self.path)!r}, {len(self)} samples, arrays={self.arrays})"
+
+    # -- reading -----------------------------------------------------------------------------------
 
     def __len__(self) -> int:
         return len(self._chunk)
@@ -59,25 +131,45 @@ class CacheDataset:
         key = (name, chunk)
         mapped = self._maps.get(key)
         if mapped is None:
-            path = self.path / "chunks" / f"{name}-{chunk:05d}.npy"
             try:
-                mapped = np.load(path, mmap_mode="r")
+                # a plain ndarray over the map (it keeps the map open): indexing it skips np.memmap's
+                # Python-level bookkeeping, and samples come out as plain ndarrays
+                mapped = np.load(chunk_array_path(self.path, name, chunk), mmap_mode="r").view(np.ndarray)
             except FileNotFoundError:
                 raise CacheError(f"{self.path}: chunk {chunk} is missing; rerun 'sdprior cache'") from None
             self._maps[key] = mapped
         return mapped
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
+    def _row(self, i: object) -> int:
+        if isinstance(i, (bool, np.bool_)):
+            raise TypeError(f"CacheDataset indices must be integers, not bool ({i!r})")
+        try:
+            row = operator.index(i)  # type: ignore[arg-type]
+        except TypeError:
+            raise TypeError(
+                f"CacheDataset indices must be integers (int or numpy integer); got {type(i).__name__} {i!r}"
+            ) from None
         n = len(self._chunk)
-        if not -n <= i < n:
-            raise IndexError(f"sample index {i} out of range for a cache of {n} samples")
-        i = int(i) % n
-        chunk, offset = int(self._chunk[i]), int(self._offset[i])
-        item: dict[str, Any] = {name: self._array(name, chunk)[offset] for name in self.arrays}
-        if self.copy:
-            item = {name: array.copy() for name, array in item.items()}
-        item.update(pose=self.poses[i].copy(), index=i, sample_id=self.sample_ids[i], city=self.cities[i])
-        return item
+        if not -n <= row < n:
+            raise IndexError(f"sample index {row} out of range for a cache of {n} samples")
+        return row % n
+
+    def __getitem__(self, i: SupportsIndex) -> Any:
+        row = self._row(i)
+        chunk, offset = int(self._chunk[row]), int(self._offset[row])
+        item: Sample = {}
+        for name in self.arrays:
+            info = self._infos[name]
+            stored = self._array(name, chunk)[offset]
+            if info.encoding != "raw":
+                item[name] = info.decode(stored)
+            else:
+                item[name] = stored.copy() if self.copy else stored
+        item["pose"] = self.poses[row].copy()
+        item["index"] = row
+        item["sample_id"] = self.sample_ids[row]
+        item["city"] = self.cities[row]
+        return item if self.transforms is None else self.transforms(item)
 
     def __getstate__(self) -> dict[str, Any]:  # memory maps are reopened in each worker process
         state = dict(self.__dict__)

@@ -80,7 +80,7 @@ class SegmentIndex:
         tree = shapely.STRtree(shapely.linestrings(np.stack((starts, ends), axis=1)))
         both = np.concatenate((starts, ends))
         bounds = (*both.min(axis=0).tolist(), *both.max(axis=0).tolist())
-        return cls(starts, ends, line, labels[line], heading[seg_of_piece], len(arrays), tree, bounds)  # type: ignore[arg-type]
+        return cls(starts, ends, line, labels[line], heading[seg_of_piece], len(arrays), tree, bounds)
 
     @classmethod
     def _empty(cls, n_lines: int) -> SegmentIndex:

@@ -3,39 +3,83 @@
 ``load_hdmap(src)`` accepts a nuScenes map expansion ``.json`` file, an Argoverse 2 log directory
 (or its ``map/`` directory) or an AV2 map archive ``log_map_archive_*.json``. See
 :mod:`sdprior.hdmap.nuscenes` and :mod:`sdprior.hdmap.av2` for how each class is built, and
-:func:`sdprior.hdmap.sampling.sample_lane_poses` for training poses along the lanes.
+:func:`sdprior.hdmap.sampling.sample_lane_poses` for training poses along the lanes. Where the maps
+lie: :func:`map_expansion_path` (a nuScenes location's file), :func:`find_archive` /
+:func:`parse_archive_name` (an AV2 log's archive and its city).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
 
-from ..errors import HDMapError
-from .av2 import ARCHIVE_GLOB, read_av2_map
+from ..classes import CLASSES
+from ..errors import ConfigError, HDMapError
+from .av2 import (
+    ARCHIVE_GLOB,
+    BOUNDARY_TOL_M,
+    DEDUPE_TOL_M,
+    find_archive,
+    parse_archive_name,
+    read_av2_map,
+)
 from .geometry import Box
-from .model import CLASSES, HDMap
-from .nuscenes import read_nuscenes_map
+from .model import HDMap
+from .nuscenes import map_expansion_dir, map_expansion_path, read_nuscenes_map
 from .sampling import sample_lane_poses
 
-__all__ = ["CLASSES", "HDMap", "load_hdmap", "read_av2_map", "read_nuscenes_map", "sample_lane_poses"]
+__all__ = [
+    "CLASSES",
+    "Box",
+    "HDMap",
+    "find_archive",
+    "load_hdmap",
+    "map_expansion_dir",
+    "map_expansion_path",
+    "parse_archive_name",
+    "read_av2_map",
+    "read_nuscenes_map",
+    "sample_lane_poses",
+]
 
 
-def load_hdmap(src: str | Path, box: Box | None = None, ped_crossing_mode: str = "outline", **options: Any) -> HDMap:
+def load_hdmap(
+    src: str | Path,
+    box: Box | None = None,
+    ped_crossing_mode: str = "outline",
+    include_unmarked: bool = False,
+    dedupe_tol_m: float = DEDUPE_TOL_M,
+    boundary_tol_m: float = BOUNDARY_TOL_M,
+) -> HDMap:
     """Read an HD map; the format is told from ``src`` (file name, directory layout).
 
     ``box`` (xmin, ymin, xmax, ymax, city-frame metres) restricts the geometry to a query box;
-    ``ped_crossing_mode`` is ``"outline"`` or ``"edges"``; further ``options`` go to the reader.
+    ``ped_crossing_mode`` is ``"outline"`` or ``"edges"``. ``include_unmarked``, ``dedupe_tol_m`` and
+    ``boundary_tol_m`` tune the Argoverse 2 dividers (see :func:`~sdprior.hdmap.av2.read_av2_map`).
     """
     path = Path(src)
-    expansion = path / "maps" / "expansion"
+    expansion = map_expansion_dir(path)
     if path.is_dir() and expansion.is_dir():
         names = ", ".join(sorted(p.name for p in expansion.glob("*.json"))) or "none"
         raise HDMapError(f"{path} is a nuScenes dataroot: pass one map file of {expansion} ({names})")
     if path.is_dir() or path.match(ARCHIVE_GLOB):
-        return read_av2_map(path, box=box, ped_crossing_mode=ped_crossing_mode, **options)
+        return read_av2_map(
+            path,
+            box=box,
+            ped_crossing_mode=ped_crossing_mode,
+            include_unmarked=include_unmarked,
+            dedupe_tol_m=dedupe_tol_m,
+            boundary_tol_m=boundary_tol_m,
+        )
     if path.suffix.lower() == ".json":
-        return read_nuscenes_map(path, box=box, ped_crossing_mode=ped_crossing_mode, **options)
+        av2_only = {
+            "include_unmarked": bool(include_unmarked),
+            "dedupe_tol_m": dedupe_tol_m != DEDUPE_TOL_M,
+            "boundary_tol_m": boundary_tol_m != BOUNDARY_TOL_M,
+        }
+        given = [name for name, changed in av2_only.items() if changed]
+        if given:
+            raise ConfigError(f"{', '.join(given)}: Argoverse 2 map option(s), not for the nuScenes map {path.name}")
+        return read_nuscenes_map(path, box=box, ped_crossing_mode=ped_crossing_mode)
     if not path.exists():
         raise HDMapError(f"HD map not found: {path}")
     raise HDMapError(

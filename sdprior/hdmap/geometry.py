@@ -1,16 +1,27 @@
-"""Shapely helpers shared by the HD-map readers: make-valid unions, outlines, clipping (city frame, metres)."""
+"""Shapely helpers shared by the HD-map readers: make-valid unions, outlines, clipping (city frame, metres).
+
+Polyline sampling, rings and linestring building are :mod:`sdprior.geometry`'s; this module adds what
+only the HD readers need.
+"""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Sequence
-from typing import Any
+from typing import TypeVar
 
 import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from ..geometry import rings_of, to_linestrings
+
+#: (xmin, ymin, xmax, ymax), city-frame metres
 Box = tuple[float, float, float, float]
+
+T = TypeVar("T")
+
+_POLYGON = 3
+_LINE_TYPES = (1, 2)  # LineString, LinearRing
 
 
 def polygonal_parts(geoms: Iterable[BaseGeometry | None]) -> np.ndarray:
@@ -23,10 +34,9 @@ def polygonal_parts(geoms: Iterable[BaseGeometry | None]) -> np.ndarray:
     if arr.size == 0:
         return np.empty(0, dtype=object)
     arr = shapely.make_valid(arr)
-    parts = shapely.get_parts(arr)
-    # collections nest one level at most after make_valid; flatten again to reach their polygons
-    parts = shapely.get_parts(parts)
-    keep = (shapely.get_type_id(parts) == 3) & ~shapely.is_empty(parts)
+    # collections nest one level at most after make_valid; flatten twice to reach their polygons
+    parts = shapely.get_parts(shapely.get_parts(arr))
+    keep = (shapely.get_type_id(parts) == _POLYGON) & ~shapely.is_empty(parts)
     return parts[keep]
 
 
@@ -46,33 +56,46 @@ def outline_rings(geom: BaseGeometry | None) -> list[np.ndarray]:
     """Exterior and interior rings of every polygon part, each as a closed ``(K, 2)`` float64 array.
 
     Oriented as HDMapNet orients road boundaries: exteriors clockwise, holes counter-clockwise (the
-    drivable side is then always on the right of the ring's direction).
+    drivable side is then always on the right of the ring's direction) — the reverse of
+    :func:`~sdprior.geometry.rings_of`'s canonical order.
     """
     if geom is None or geom.is_empty:
         return []
-    rings: list[np.ndarray] = []
-    for poly in shapely.orient_polygons(polygonal_parts([geom]), exterior_cw=True):
-        rings.append(np.asarray(poly.exterior.coords, dtype=np.float64)[:, :2])
-        rings.extend(np.asarray(hole.coords, dtype=np.float64)[:, :2] for hole in poly.interiors)
-    return rings
+    return [np.ascontiguousarray(ring[::-1]) for part in polygonal_parts([geom]) for ring in rings_of(part)]
 
 
 def exterior_rings(geom: BaseGeometry | None) -> list[np.ndarray]:
     """Exterior ring of every polygon part, counter-clockwise (as HDMapNet orients crossings), closed."""
     if geom is None or geom.is_empty:
         return []
-    polys = shapely.orient_polygons(polygonal_parts([geom]), exterior_cw=False)
-    return [np.asarray(poly.exterior.coords, dtype=np.float64)[:, :2] for poly in polys]
+    return [rings_of(part)[0] for part in polygonal_parts([geom])]
 
 
 def ccw_ring(ring: np.ndarray) -> np.ndarray:
-    """A closed ring, reversed if needed so that it runs counter-clockwise."""
+    """A closed ring, reversed if needed so that it runs counter-clockwise (``shapely.is_ccw``)."""
     ring = np.asarray(ring, dtype=np.float64)
     if not np.array_equal(ring[0], ring[-1]):
         ring = np.vstack([ring, ring[:1]])
-    x, y = ring[:, 0], ring[:, 1]
-    signed_area = 0.5 * float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1]))
-    return ring if signed_area >= 0 else ring[::-1].copy()
+    if len(ring) < 4 or shapely.is_ccw(shapely.linestrings(ring)):
+        return ring
+    return ring[::-1].copy()
+
+
+def _line_parts(geoms: np.ndarray) -> tuple[list[np.ndarray], np.ndarray]:
+    """Every LineString/LinearRing part of ``geoms`` with >= 2 points, as ``(K, 2)`` float64 arrays, and
+    the index in ``geoms`` each part comes from."""
+    parts, owner = shapely.get_parts(geoms, return_index=True)
+    # a clipped line can be a collection of lines and points: flatten once more
+    parts, inner = shapely.get_parts(parts, return_index=True)
+    owner = owner[inner]
+    keep = np.isin(shapely.get_type_id(parts), _LINE_TYPES) & ~shapely.is_empty(parts)
+    arrays, owners = [], []
+    for part, i in zip(parts[keep], owner[keep]):
+        coords = np.asarray(part.coords, dtype=np.float64)[:, :2]
+        if len(coords) >= 2:
+            arrays.append(coords)
+            owners.append(i)
+    return arrays, np.asarray(owners, dtype=np.int64)
 
 
 def line_arrays(geoms: Iterable[BaseGeometry | None]) -> list[np.ndarray]:
@@ -80,9 +103,7 @@ def line_arrays(geoms: Iterable[BaseGeometry | None]) -> list[np.ndarray]:
     arr = np.asarray([g for g in geoms if g is not None and not g.is_empty], dtype=object)
     if arr.size == 0:
         return []
-    parts = shapely.get_parts(shapely.get_parts(arr))
-    parts = parts[np.isin(shapely.get_type_id(parts), (1, 2))]
-    return [c for c in (np.asarray(p.coords, dtype=np.float64)[:, :2] for p in parts) if len(c) >= 2]
+    return _line_parts(arr)[0]
 
 
 def clip_lines(lines: Sequence[np.ndarray], box: Box | None) -> list[np.ndarray]:
@@ -90,32 +111,19 @@ def clip_lines(lines: Sequence[np.ndarray], box: Box | None) -> list[np.ndarray]
 
     Lines are cut, not polygons, so the box edge never appears as a fake boundary.
     """
-    if box is None or not lines:
-        return [np.asarray(line, dtype=np.float64) for line in lines]
-    return line_arrays(shapely.clip_by_rect(to_linestrings(lines), *box))
+    return clip_typed(lines, [None] * len(lines), box)[0]
 
 
-def clip_typed(
-    lines: Sequence[np.ndarray], kinds: Sequence[Any], box: Box | None
-) -> tuple[list[np.ndarray], list[Any]]:
-    """:func:`clip_lines` that carries one attribute per line over to each of its clipped parts."""
+def clip_typed(lines: Sequence[np.ndarray], kinds: Sequence[T], box: Box | None) -> tuple[list[np.ndarray], list[T]]:
+    """:func:`clip_lines` that carries one attribute per line over to each of its clipped parts
+    (one vectorised ``clip_by_rect`` for all lines)."""
     if box is None:
-        return list(lines), list(kinds)
-    out_lines: list[np.ndarray] = []
-    out_kinds: list[Any] = []
-    for line, kind in zip(lines, kinds):
-        parts = clip_lines([line], box)
-        out_lines.extend(parts)
-        out_kinds.extend([kind] * len(parts))
-    return out_lines, out_kinds
-
-
-def to_linestrings(lines: Sequence[np.ndarray]) -> np.ndarray:
-    """Object array of shapely LineStrings, one per ``(K, 2)`` array."""
-    out = np.empty(len(lines), dtype=object)
-    for i, line in enumerate(lines):
-        out[i] = shapely.linestrings(np.asarray(line, dtype=np.float64))
-    return out
+        return [np.asarray(line, dtype=np.float64) for line in lines], list(kinds)
+    if not lines:
+        return [], []
+    clipped = shapely.clip_by_rect(to_linestrings(lines), *box)
+    arrays, owner = _line_parts(clipped)
+    return arrays, [kinds[i] for i in owner]
 
 
 def longest_edges(poly: BaseGeometry, count: int = 2) -> list[np.ndarray]:
@@ -124,31 +132,3 @@ def longest_edges(poly: BaseGeometry, count: int = 2) -> list[np.ndarray]:
     lengths = np.linalg.norm(np.diff(ring, axis=0), axis=1)
     order = np.sort(np.argsort(lengths, kind="stable")[-count:])
     return [ring[i : i + 2].copy() for i in order]
-
-
-def resample_polyline(line: np.ndarray, count: int) -> np.ndarray:
-    """``count`` points evenly spaced by arc length along ``line`` (ends kept)."""
-    line = np.asarray(line, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(line, axis=0), axis=1)
-    line = line[np.concatenate([[True], seg > 0])]  # np.interp needs increasing arc lengths
-    seg = seg[seg > 0]
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0:
-        return np.repeat(line[:1], count, axis=0)
-    target = np.linspace(0.0, s[-1], count)
-    return np.column_stack([np.interp(target, s, line[:, 0]), np.interp(target, s, line[:, 1])])
-
-
-def sample_polylines(lines: Sequence[np.ndarray], spacing_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """Points every ``spacing_m`` metres along each polyline (ends included) and the index of their line."""
-    pts, owner = [], []
-    for i, geom in enumerate(to_linestrings(lines)):
-        length = geom.length
-        if length <= 0:
-            continue
-        count = max(int(math.ceil(length / spacing_m)) + 1, 2)
-        pts.append(shapely.get_coordinates(shapely.line_interpolate_point(geom, np.linspace(0.0, length, count))))
-        owner.append(np.full(count, i))
-    if not pts:
-        return np.empty((0, 2)), np.empty(0, dtype=int)
-    return np.concatenate(pts), np.concatenate(owner)

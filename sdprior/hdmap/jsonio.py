@@ -24,5 +24,7 @@ def load_json_object(path: str | Path) -> dict[str, Any]:
     except OSError as exc:
         raise HDMapError(f"cannot read HD map {path}: {exc.strerror or exc}") from None
     if not isinstance(data, dict):
-        raise HDMapError(f"{path.name}: expected a JSON object of map layers, got {type(data).__name__}")
+        raise HDMapError(
+            f"{path.name}: not an HD map (expected a JSON object of map layers, got {type(data).__name__})"
+        )
     return data

@@ -7,58 +7,72 @@ draw every entry as an open polyline.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from shapely.geometry.base import BaseGeometry
 
-from ..errors import HDMapError
-
-#: HD-map classes in raster channel order (HDMapNet / P-MapNet).
-CLASSES = ("divider", "ped_crossing", "boundary")
-
-Bounds = tuple[float, float, float, float]
+from ..classes import CLASSES
+from ..errors import ConfigError
+from .geometry import Box
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class HDMap:
-    """HD-map ground truth of one map (a nuScenes map, an Argoverse 2 log map), city frame.
+    """HD-map ground truth of one map (a nuScenes map, an Argoverse 2 log map), city frame. A value:
+    frozen, compared and hashed by identity (so it can key a ``weakref.WeakKeyDictionary`` cache).
 
-    ``class_lines`` maps each name of :data:`CLASSES` (in that order) to a list of ``(K, 2)`` float64
-    polylines. ``lane_centerlines`` are the lanes' centre lines in driving direction, with
-    ``lane_types`` (dataset lane type, e.g. ``VEHICLE``/``BIKE``/``BUS`` or ``CAR``) per line.
-    ``drivable_area`` is the (valid) union polygon the boundaries outline, or ``None``.
+    ``class_lines`` maps each name of :data:`~sdprior.classes.CLASSES` (in that order; a missing class
+    is empty) to a tuple of ``(K, 2)`` float64 polylines. ``lane_centerlines`` are the lanes' centre
+    lines in driving direction, with ``lane_types`` (dataset lane type, e.g. ``VEHICLE``/``BIKE``/
+    ``BUS`` or ``CAR``; ``None`` when unknown) per line; ``divider_types`` gives the mark type of each
+    divider. ``drivable_area`` is the (valid) union polygon the boundaries outline, or ``None``.
     ``bounds`` is (xmin, ymin, xmax, ymax): the query box when the map was read for one, else the
-    extent of the geometry.
+    extent of the geometry. Sequences given as lists are stored as tuples.
     """
 
-    class_lines: dict[str, list[np.ndarray]]
-    lane_centerlines: list[np.ndarray]
-    bounds: Bounds
+    class_lines: Mapping[str, Sequence[np.ndarray]]
+    lane_centerlines: Sequence[np.ndarray]
+    bounds: Box
     city: str | None = None
     source: Path | None = None
     dataset: str | None = None
-    lane_types: list[str | None] = field(default_factory=list)
-    divider_types: list[str | None] = field(default_factory=list)
-    drivable_area: Any = None
+    lane_types: Sequence[str | None] = ()
+    divider_types: Sequence[str | None] = ()
+    drivable_area: BaseGeometry | None = None
 
     def __post_init__(self) -> None:
-        # the classes first, in CLASSES order (a missing class is empty), then any extra ones
-        ordered = {name: list(self.class_lines.get(name, [])) for name in CLASSES}
-        ordered.update({k: v for k, v in self.class_lines.items() if k not in ordered})
-        self.class_lines = ordered
-        self.lane_types = list(self.lane_types) or [None] * len(self.lane_centerlines)
-        self.divider_types = list(self.divider_types) or [None] * len(self.class_lines["divider"])
-        if len(self.lane_types) != len(self.lane_centerlines):
-            raise HDMapError(f"{len(self.lane_types)} lane types for {len(self.lane_centerlines)} lane centre lines")
-        if len(self.divider_types) != len(self.class_lines["divider"]):
-            raise HDMapError(f"{len(self.divider_types)} divider types for {len(self.class_lines['divider'])} dividers")
+        # the classes first, in CLASSES order, then any extra ones
+        ordered = {name: tuple(self.class_lines.get(name, ())) for name in CLASSES}
+        ordered.update({k: tuple(v) for k, v in self.class_lines.items() if k not in ordered})
+        lanes = tuple(self.lane_centerlines)
+        lane_types = tuple(self.lane_types) or (None,) * len(lanes)
+        divider_types = tuple(self.divider_types) or (None,) * len(ordered["divider"])
+        if len(lane_types) != len(lanes):
+            raise ConfigError(f"lane_types: {len(lane_types)} lane types for {len(lanes)} lane centre lines")
+        if len(divider_types) != len(ordered["divider"]):
+            raise ConfigError(
+                f"divider_types: {len(divider_types)} divider types for {len(ordered['divider'])} dividers"
+            )
+        if len(self.bounds) != 4:
+            raise ConfigError(f"bounds must be (xmin, ymin, xmax, ymax); got {self.bounds!r}")
+        for name, value in (
+            ("class_lines", ordered),
+            ("lane_centerlines", lanes),
+            ("lane_types", lane_types),
+            ("divider_types", divider_types),
+            ("bounds", tuple(float(v) for v in self.bounds)),
+            ("source", None if self.source is None else Path(self.source)),
+        ):
+            object.__setattr__(self, name, value)
 
     def summary(self) -> dict[str, Any]:
         """Counts and lengths (metres) per class, for reports and ``--json`` output."""
 
-        def total(lines: list[np.ndarray]) -> float:
+        def total(lines: Sequence[np.ndarray]) -> float:
             return float(sum(np.linalg.norm(np.diff(line, axis=0), axis=1).sum() for line in lines))
 
         return {
@@ -77,7 +91,7 @@ class HDMap:
         }
 
 
-def geometry_bounds(*groups: list[np.ndarray]) -> Bounds:
+def geometry_bounds(*groups: Sequence[np.ndarray]) -> Box:
     """(xmin, ymin, xmax, ymax) of every polyline in ``groups``; zeros when there is none."""
     arrays = [line for group in groups for line in group if len(line)]
     if not arrays:

@@ -1,4 +1,5 @@
-"""nuScenes map expansion reader (``<dataroot>/maps/expansion/<map>.json``, version >= 1.3).
+"""nuScenes map expansion reader (``<dataroot>/maps/expansion/<map>.json``, version >= 1.3;
+:func:`map_expansion_path` gives a location's file).
 
 The file is one JSON object of layers (lists of records keyed by ``token``). Geometric layers:
 ``node`` {token, x, y}; ``line`` {token, node_tokens}; ``polygon`` {token, exterior_node_tokens,
@@ -36,14 +37,15 @@ box cuts them; the box edge never becomes a boundary).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import shapely
 import shapely.errors
 
-from ..errors import HDMapError
+from ..errors import ConfigError, DatasetError, HDMapError, first_line
 from .geometry import (
     Box,
     clip_lines,
@@ -57,6 +59,8 @@ from .geometry import (
 from .jsonio import load_json_object
 from .model import HDMap, geometry_bounds
 
+#: where a nuScenes dataroot keeps the map-expansion files (one ``<location>.json`` per map)
+EXPANSION_DIR = Path("maps", "expansion")
 MIN_VERSION = (1, 3)
 REQUIRED_LAYERS = ("node", "line", "polygon", "road_segment", "lane", "ped_crossing", "road_divider", "lane_divider")
 PED_CROSSING_MODES = ("outline", "edges")
@@ -65,24 +69,43 @@ PED_CROSSING_MODES = ("outline", "edges")
 ARCLINE_RESOLUTION_M = 0.5
 
 
+def map_expansion_dir(dataroot: str | Path) -> Path:
+    """The folder of a nuScenes dataroot's map-expansion files: ``<dataroot>/maps/expansion`` (not checked)."""
+    return Path(dataroot) / EXPANSION_DIR
+
+
+def map_expansion_path(dataroot: str | Path, location: str) -> Path:
+    """The nuScenes map-expansion JSON of ``location`` (e.g. ``boston-seaport``):
+    ``<dataroot>/maps/expansion/<location>.json``. :class:`DatasetError` (one line, naming the maps
+    present) when the file is missing."""
+    folder = map_expansion_dir(dataroot)
+    path = folder / f"{location}.json"
+    if path.is_file():
+        return path
+    if folder.is_dir():
+        names = ", ".join(sorted(p.stem for p in folder.glob("*.json"))) or "none"
+        hint = f"maps there: {names}"
+    else:
+        hint = f"{folder} does not exist: unpack the nuScenes map expansion v1.3 into {Path(dataroot) / 'maps'}"
+    raise DatasetError(f"nuScenes map expansion of {location!r} not found: {path} ({hint})")
+
+
 def read_nuscenes_map(path: str | Path, box: Box | None = None, ped_crossing_mode: str = "outline") -> HDMap:
     """Read a nuScenes map expansion JSON file into an :class:`HDMap` (city frame)."""
     path = Path(path)
     if ped_crossing_mode not in PED_CROSSING_MODES:
-        raise HDMapError(
-            f"unknown ped_crossing_mode {ped_crossing_mode!r}; use one of: {', '.join(PED_CROSSING_MODES)}"
+        raise ConfigError(
+            f"ped_crossing_mode: unknown mode {ped_crossing_mode!r}; use one of: {', '.join(PED_CROSSING_MODES)}"
         )
     data = load_json_object(path)
-    _check_version(data, path)
+    _check_kind_and_version(data, path)
     missing = [name for name in REQUIRED_LAYERS if not isinstance(data.get(name), list)]
     if missing:
         raise HDMapError(f"{path.name}: missing map layer(s) {', '.join(missing)} (not a nuScenes map expansion file?)")
     try:
         return _build(data, path, box, ped_crossing_mode)
     except (KeyError, TypeError, AttributeError, ValueError, shapely.errors.ShapelyError) as exc:
-        raise HDMapError(
-            f"{path.name}: malformed map record ({type(exc).__name__}: {str(exc).splitlines()[0]})"
-        ) from None
+        raise HDMapError(f"{path.name}: malformed map record ({type(exc).__name__}: {first_line(exc)})") from None
 
 
 def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode: str) -> HDMap:
@@ -91,7 +114,7 @@ def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode:
     polygons = {rec["token"]: rec for rec in data["polygon"] if "token" in rec}
     box_geom = shapely.box(*box) if box is not None else None
 
-    def polygon_of(token: str, layer: str) -> Any:
+    def polygon_of(token: str, layer: str) -> shapely.Polygon | None:
         rec = polygons.get(token)
         if rec is None:
             raise HDMapError(f"{path.name}: {layer} refers to unknown polygon {token!r}")
@@ -101,7 +124,7 @@ def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode:
         holes = [nodes.coords(h.get("node_tokens", []), layer) for h in rec.get("holes", []) or []]
         return shapely.Polygon(exterior, [h for h in holes if len(h) >= 3])
 
-    def layer_polygons(layer: str) -> list[Any]:
+    def layer_polygons(layer: str) -> list[shapely.Polygon]:
         geoms = [polygon_of(rec["polygon_token"], layer) for rec in data[layer] if rec.get("polygon_token")]
         geoms = [g for g in geoms if g is not None]
         if box_geom is not None and geoms:
@@ -136,11 +159,10 @@ def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode:
     centerlines, lane_types = clip_typed(centerlines, lane_types, box)
 
     class_lines = {"divider": divider, "ped_crossing": ped, "boundary": boundary}
-    bounds = tuple(float(v) for v in box) if box is not None else geometry_bounds(*class_lines.values(), centerlines)
     return HDMap(
         class_lines=class_lines,
         lane_centerlines=centerlines,
-        bounds=bounds,
+        bounds=box if box is not None else geometry_bounds(*class_lines.values(), centerlines),
         city=path.stem,
         source=path,
         dataset="nuscenes",
@@ -149,11 +171,16 @@ def _build(data: dict[str, Any], path: Path, box: Box | None, ped_crossing_mode:
     )
 
 
-def _check_version(data: dict[str, Any], path: Path) -> None:
+def _check_kind_and_version(data: dict[str, Any], path: Path) -> None:
+    """Refuse an AV2 archive, a JSON that is no HD map at all, and map versions before 1.3."""
     if "lane_segments" in data and "node" not in data:
         raise HDMapError(
             f"{path.name} looks like an Argoverse 2 map archive, not a nuScenes map expansion; name it "
             "log_map_archive_*.json or pass its log directory"
+        )
+    if not any(name in data for name in REQUIRED_LAYERS):
+        raise HDMapError(
+            f"{path.name}: not an HD map (none of the nuScenes map-expansion layers {', '.join(REQUIRED_LAYERS)})"
         )
     raw = data.get("version", "1.0")  # the devkit treats a file without a version as 1.0
     try:
@@ -214,7 +241,16 @@ def _lane_centerlines(data: dict[str, Any], path: Path) -> tuple[list[np.ndarray
 _SIGN = {"L": 1.0, "R": -1.0, "S": 0.0}
 
 
-def discretize_arcline(path: dict[str, Any], resolution_m: float = ARCLINE_RESOLUTION_M) -> np.ndarray:
+class ArclinePath(TypedDict):
+    """One ``arcline_path_3`` entry of the nuScenes map expansion."""
+
+    start_pose: Sequence[float]
+    shape: str
+    radius: float
+    segment_length: Sequence[float]
+
+
+def discretize_arcline(path: ArclinePath, resolution_m: float = ARCLINE_RESOLUTION_M) -> np.ndarray:
     """(x, y) points along a nuScenes arc-line path, about every ``resolution_m`` metres (ends included).
 
     A path is ``start_pose`` (x, y, yaw in radians), ``shape`` (three letters L/S/R: turn left, go

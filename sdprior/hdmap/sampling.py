@@ -6,7 +6,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from ..errors import PoseError
+from ..grid import non_negative_float, positive_float
 from .model import HDMap
 
 
@@ -24,21 +24,19 @@ def sample_lane_poses(
     heading of the centre-line segment the pose lies on (driving direction). ``jitter_m`` > 0 adds
     isotropic Gaussian noise of that standard deviation (metres) to x and y, the yaw is kept.
     ``lane_types`` keeps only centre lines of those types (e.g. ``{"VEHICLE", "BUS"}``).
-    The result depends only on the map, the arguments and ``seed``.
+    The result depends only on the map, the arguments and ``seed``. Bad ``spacing_m`` / ``jitter_m``:
+    :class:`~sdprior.errors.ConfigError`.
     """
-    if not np.isfinite(spacing_m) or spacing_m <= 0:
-        raise PoseError(f"spacing_m must be a positive number of metres, got {spacing_m!r}")
-    if not np.isfinite(jitter_m) or jitter_m < 0:
-        raise PoseError(f"jitter_m must be >= 0 metres, got {jitter_m!r}")
+    spacing_m = positive_float("spacing_m", spacing_m)
+    jitter_m = non_negative_float("jitter_m", jitter_m)
     wanted = set(lane_types) if lane_types is not None else None
     rng = np.random.default_rng(seed)
     out = []
     for line, kind in zip(hdmap.lane_centerlines, hdmap.lane_types):
         if wanted is not None and kind not in wanted:
             continue
-        offset = rng.uniform(
-            0.0, spacing_m
-        )  # drawn for every kept lane, so later lanes do not depend on earlier lengths
+        # one draw for every kept lane, so later lanes do not depend on earlier lengths
+        offset = rng.uniform(0.0, spacing_m)
         poses = _poses_along(np.asarray(line, dtype=np.float64), offset, spacing_m)
         if len(poses):
             out.append(poses)

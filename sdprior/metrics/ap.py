@@ -16,7 +16,7 @@ a floating-point prediction raster, the mean class probability over the instance
 else 1.0.
 
 Matching, per sample and class: every polyline is resampled every ``step_m`` metres (default 0.25 m,
-plus its end point); the Chamfer distance between a prediction and a ground truth is the mean of the
+plus its end point: :func:`sdprior.geometry.resample_by_step`); the Chamfer distance between a prediction and a ground truth is the mean of the
 two directed mean nearest-point distances. For each threshold (default 0.5, 1.0, 1.5 m), predictions
 are taken by descending confidence; a prediction is a true positive when its nearest ground truth (by
 Chamfer distance, over all of the class's ground truths) is closer than the threshold and not already
@@ -39,60 +39,74 @@ them, matches by smallest Chamfer distance first regardless of confidence, uses 
 instance instead of a resampled skeleton, runs on CUDA only with P-MapNet's 600 × 800 canvas, and
 P-MapNet also requires a pixel IoU ≥ 0.1 for a match (not done here). Numbers are therefore comparable
 across runs of this module, not digit for digit with the papers.
+
+Accumulators over disjoint sample sets (e.g. the ranks of a distributed run) combine with
+:meth:`APAccumulator.merge`; the pooled ranking makes the merged figures those of one accumulator over
+all the samples.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TypeAlias, cast
 
 import numpy as np
+import numpy.typing as npt
 
-from ..errors import ShapeMismatchError
+from .. import settings
+from ..classes import CLASSES
+from ..errors import ConfigError, ShapeMismatchError
+from ..geometry import resample_by_step
+from ..grid import non_negative_int, positive_float
+from .defaults import (
+    DEFAULT_INTERPOLATION,
+    DEFAULT_MIN_PIXELS,
+    DEFAULT_SCORE_THRESHOLD,
+    DEFAULT_SPUR_PX,
+    DEFAULT_STEP_M,
+    DEFAULT_THRESHOLDS_M,
+    INTERPOLATIONS,
+)
 from .inputs import (
-    CLASSES,
-    Canvas,
-    MetricConfigError,
+    ArrayOrTensor,
+    Raster,
     as_batch,
     check_pair,
+    check_range,
     class_probabilities,
+    finite_float,
     gt_masks,
+    is_raster,
     pred_masks,
+    raster_grid,
     to_numpy,
 )
-from .vectorize import DEFAULT_MIN_PIXELS, DEFAULT_SPUR_PX, instance_pixel_paths, mask_to_pixel_paths
+from .vectorize import instance_pixel_paths, mask_to_pixel_paths
 
-#: Default Chamfer-distance thresholds, metres.
-DEFAULT_THRESHOLDS_M: tuple[float, ...] = (0.5, 1.0, 1.5)
-#: Default resampling step along polylines, metres.
-DEFAULT_STEP_M = 0.25
+#: An instance of a class: one (K, 2) polyline in ego metres (x forward, y left), or a list of its parts.
+Instance: TypeAlias = npt.ArrayLike | Sequence[npt.ArrayLike]
+#: One sample of vectors: C per-class lists of instances (class order), or class name (or index) → list.
+VectorSample: TypeAlias = Sequence[Sequence[Instance]] | Mapping[str | int, Sequence[Instance]]
+#: Vectors: one :data:`VectorSample` per sample.
+Vectors: TypeAlias = Sequence[VectorSample]
+#: A prediction or ground-truth side: a raster (N, C, H, W) or vectors.
+MapInput: TypeAlias = Raster | Vectors
+#: Confidences of predicted instances: per-instance floats nested like the vectors, or an (N, K) /
+#: (N, C, K) array (or tensor) indexed by instance id for instance-id rasters.
+Confidences: TypeAlias = ArrayOrTensor | Sequence[Mapping[str | int, npt.ArrayLike]]
+# per sample, per class: (resampled point sets of the instances, their confidences)
+_Sample = list[tuple[list[np.ndarray], np.ndarray]]
+
 #: Recall points of the "10point" interpolation (HDMapNet's SAMPLED_RECALLS).
 TEN_POINT_RECALLS = np.linspace(0.1, 1.0, 10)
-INTERPOLATIONS = ("all", "10point")
 
 # distance-matrix entries computed at once (float32): bounds memory to ~32 MB per block
 _BLOCK = 4_000_000
 
 
-def resample_polyline(line: Any, step_m: float = DEFAULT_STEP_M) -> np.ndarray:
-    """Points every ``step_m`` metres along a (K, 2) polyline, from its first point, plus its last point.
-
-    A single point (or a zero-length line) gives one point.
-    """
-    pts = np.asarray(to_numpy(line), dtype=np.float64).reshape(-1, 2)
-    if len(pts) < 2:
-        return pts.copy()
-    seg = np.hypot(*np.diff(pts, axis=0).T)
-    keep = np.concatenate([[True], seg > 0])
-    pts, seg = pts[keep], seg[seg > 0]
-    if seg.size == 0:
-        return pts[:1].copy()
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    t = np.arange(int(np.floor(s[-1] / step_m)) + 1) * step_m
-    if s[-1] - t[-1] > 1e-9:
-        t = np.append(t, s[-1])
-    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
+def _bad_interpolation(interpolation: object) -> ConfigError:
+    return ConfigError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
 
 
 def _pairwise(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -105,7 +119,9 @@ def _pairwise(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(dx, out=dx)
 
 
-def chamfer_matrix(pred: Sequence[np.ndarray], gt: Sequence[np.ndarray], max_distance: float = np.inf) -> np.ndarray:
+def chamfer_matrix(
+    pred: Sequence[npt.ArrayLike], gt: Sequence[npt.ArrayLike], max_distance: float = np.inf
+) -> np.ndarray:
     """Symmetric Chamfer distances (P, G), metres, between point sets (each (K, 2), K ≥ 1).
 
     Chamfer(a, b) = (mean_a min_b |a-b| + mean_b min_a |a-b|) / 2. Pairs whose bounding boxes are at
@@ -115,18 +131,18 @@ def chamfer_matrix(pred: Sequence[np.ndarray], gt: Sequence[np.ndarray], max_dis
     if not len(pred) or not len(gt):
         return out
     # float32 distances: twice as fast as float64, ~1e-5 m precision at 100 m, exact 0 for equal points
-    pred = [np.asarray(a, dtype=np.float32) for a in pred]
-    gt = [np.asarray(g, dtype=np.float32) for g in gt]
-    g_lo = np.array([g.min(axis=0) for g in gt])
-    g_hi = np.array([g.max(axis=0) for g in gt])
-    for i, a in enumerate(pred):
+    pred32 = [np.asarray(a, dtype=np.float32) for a in pred]
+    gt32 = [np.asarray(g, dtype=np.float32) for g in gt]
+    g_lo = np.array([g.min(axis=0) for g in gt32])
+    g_hi = np.array([g.max(axis=0) for g in gt32])
+    for i, a in enumerate(pred32):
         gap = np.maximum(0.0, np.maximum(g_lo - a.max(axis=0), a.min(axis=0) - g_hi))
         cand = np.flatnonzero(np.hypot(gap[:, 0], gap[:, 1]) < max_distance)
         if cand.size == 0:
             continue
-        lengths = np.array([len(gt[j]) for j in cand])
+        lengths = np.array([len(gt32[j]) for j in cand])
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        b = np.concatenate([gt[j] for j in cand])
+        b = np.concatenate([gt32[j] for j in cand])
         rows = max(1, _BLOCK // len(b))
         a_to_b = np.empty((len(a), cand.size), np.float32)
         b_min = np.full(len(b), np.inf, np.float32)
@@ -175,10 +191,10 @@ def precision_recall(confidence: np.ndarray, tp: np.ndarray, n_gt: int) -> tuple
     return tps / (last + 1.0), tps / float(n_gt)
 
 
-def ap_from_curve(precision: np.ndarray, recall: np.ndarray, interpolation: str = "all") -> float:
+def ap_from_curve(precision: np.ndarray, recall: np.ndarray, interpolation: str = DEFAULT_INTERPOLATION) -> float:
     """Area under a precision-recall curve ("all": VOC all-points; "10point": HDMapNet's sampled recalls)."""
     if interpolation not in INTERPOLATIONS:
-        raise MetricConfigError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
+        raise _bad_interpolation(interpolation)
     if recall.size == 0:
         return 0.0
     envelope = np.maximum.accumulate(precision[::-1])[::-1]  # best precision at this recall or beyond
@@ -207,8 +223,8 @@ class APResult:
         finite = self.ap[~np.isnan(self.ap)]
         return float(finite.mean()) if finite.size else float("nan")
 
-    def as_dict(self) -> dict[str, Any]:
-        """JSON-ready: ``ap`` (class → threshold label, e.g. "0.5" → value) and ``map``."""
+    def to_dict(self) -> dict[str, object]:
+        """JSON-ready: ``ap`` (class → threshold label, e.g. "0.5" → value) and ``map`` (NaN stays NaN)."""
         return {
             "ap": {
                 c: {f"{t:g}": float(self.ap[ci, ti]) for ti, t in enumerate(self.thresholds)}
@@ -218,21 +234,18 @@ class APResult:
         }
 
 
-def _is_raster(x: Any) -> bool:
-    return isinstance(x, np.ndarray) or (hasattr(x, "detach") and hasattr(x, "cpu"))
-
-
-def _instance_parts(instance: Any) -> list[np.ndarray]:
+def _instance_parts(instance: Instance) -> list[np.ndarray]:
     """An instance given as one (K, 2) polyline or a list of parts → list of (K, 2) float arrays."""
     try:
-        arr = np.asarray(to_numpy(instance), dtype=np.float64)
+        arr: np.ndarray | None = np.asarray(to_numpy(cast(ArrayOrTensor, instance)), dtype=np.float64)
     except ValueError:  # ragged: a list of parts of different lengths
         arr = None
     if arr is not None and arr.ndim == 1 and arr.shape == (2,):
         arr = arr[None]
-    parts = (
-        [arr] if arr is not None and arr.ndim == 2 else [np.asarray(to_numpy(p), dtype=np.float64) for p in instance]
-    )
+    if arr is not None and arr.ndim == 2:
+        parts = [arr]
+    else:
+        parts = [np.asarray(to_numpy(p), dtype=np.float64) for p in cast(Sequence[ArrayOrTensor], instance)]
     if not parts:
         raise ShapeMismatchError("an instance needs at least one (K, 2) polyline; got an empty one")
     for p in parts:
@@ -243,14 +256,14 @@ def _instance_parts(instance: Any) -> list[np.ndarray]:
     return parts
 
 
-def _confidences(values: Any, flat: bool = True) -> np.ndarray:
+def _confidences(values: ArrayOrTensor, flat: bool = True) -> np.ndarray:
     """Confidence scores as float64 (flattened unless ``flat`` is False); they must be finite."""
     try:
         conf = np.asarray(to_numpy(values), dtype=np.float64)
     except (TypeError, ValueError):
-        raise ShapeMismatchError(f"confidences must be numbers; got {values!r}"[:200]) from None
+        raise ShapeMismatchError(f"pred_confidence must hold numbers; got {values!r}"[:200]) from None
     if not np.isfinite(conf).all():
-        raise MetricConfigError("confidences must be finite numbers (no NaN or inf)")
+        raise ConfigError("pred_confidence must be finite numbers (no NaN or inf)")
     return conf.reshape(-1) if flat else conf
 
 
@@ -258,58 +271,100 @@ class APAccumulator:
     """Accumulates vectorised-AP matches over batches; ``compute()`` gives AP per class × threshold.
 
     ``range_m`` (X forward, Y lateral metres) and ``resolution`` (m/px, None = X / W) place raster
-    pixels in ego metres; ``threshold`` binarises 3-channel float predictions; ``logits`` says how to
-    read float scores for confidences (see :func:`sdprior.metrics.inputs.class_probabilities`).
+    pixels in ego metres; ``thresholds_m`` are the Chamfer thresholds (metres), ``step_m`` the
+    resampling step; ``threshold`` binarises C-channel float predictions; ``logits`` says how to read
+    float scores for confidences (see :func:`sdprior.metrics.inputs.class_probabilities`); ``spur_px``
+    and ``min_pixels`` tune skeleton tracing (:func:`sdprior.metrics.vectorize.trace_skeleton`).
+    Picklable; :meth:`merge` adds another accumulator's matches (its samples must be disjoint).
     """
 
     def __init__(
         self,
-        range_m: Sequence[float] = (120.0, 60.0),
+        range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
         resolution: float | None = None,
-        thresholds: Sequence[float] = DEFAULT_THRESHOLDS_M,
+        *,
+        thresholds_m: Sequence[float] = DEFAULT_THRESHOLDS_M,
         step_m: float = DEFAULT_STEP_M,
-        interpolation: str = "all",
-        threshold: float = 0.5,
+        interpolation: str = DEFAULT_INTERPOLATION,
+        threshold: float = DEFAULT_SCORE_THRESHOLD,
         logits: bool | None = None,
         classes: Sequence[str] = CLASSES,
         spur_px: int = DEFAULT_SPUR_PX,
         min_pixels: int = DEFAULT_MIN_PIXELS,
     ) -> None:
-        self.thresholds = tuple(float(t) for t in thresholds)
+        try:
+            self.thresholds = tuple(float(t) for t in thresholds_m)
+        except (TypeError, ValueError):
+            self.thresholds = ()
         if not self.thresholds or not all(np.isfinite(t) and t > 0 for t in self.thresholds):
-            raise MetricConfigError(f"Chamfer thresholds must be positive metres; got {thresholds!r}")
-        if not (np.isfinite(step_m) and step_m > 0):
-            raise MetricConfigError(f"step_m must be a positive number of metres; got {step_m!r}")
+            raise ConfigError(f"thresholds_m: Chamfer thresholds must be positive metres; got {thresholds_m!r}")
+        self.step_m = positive_float("step_m", step_m)
         if interpolation not in INTERPOLATIONS:
-            raise MetricConfigError(f"interpolation must be one of {', '.join(INTERPOLATIONS)}; got {interpolation!r}")
-        self.range_m = tuple(float(v) for v in range_m)
-        self.resolution = resolution
-        self.step_m = float(step_m)
+            raise _bad_interpolation(interpolation)
+        self.range_m, self.resolution = check_range(range_m, resolution)
         self.interpolation = interpolation
-        self.threshold = float(threshold)
+        self.threshold = finite_float("threshold", threshold)
         self.logits = logits
         self.classes = tuple(classes)
-        self.spur_px = spur_px
-        self.min_pixels = min_pixels
+        self.spur_px = non_negative_int("spur_px", spur_px)
+        self.min_pixels = non_negative_int("min_pixels", min_pixels)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every batch added so far."""
         n, t = len(self.classes), len(self.thresholds)
         self._n_gt = np.zeros(n, np.int64)
         self._conf: list[list[np.ndarray]] = [[] for _ in range(n)]
         self._tp: list[list[list[np.ndarray]]] = [[[] for _ in range(t)] for _ in range(n)]
         self.samples = 0
 
+    def _config(self) -> tuple[object, ...]:
+        return (
+            self.range_m,
+            self.resolution,
+            self.thresholds,
+            self.step_m,
+            self.interpolation,
+            self.threshold,
+            self.logits,
+            self.classes,
+            self.spur_px,
+            self.min_pixels,
+        )
+
+    def merge(self, other: APAccumulator) -> APAccumulator:
+        """Add ``other``'s matches (samples disjoint from this one's): the figures are then those of one
+        accumulator over both sample sets (predictions are ranked over all of them). ``other`` must have
+        the same configuration (:class:`~sdprior.errors.ConfigError` otherwise). Returns ``self``."""
+        if not isinstance(other, APAccumulator):
+            raise ConfigError(f"other must be an APAccumulator; got {type(other).__name__}")
+        if other._config() != self._config():
+            raise ConfigError(
+                "other: cannot merge AP accumulators of different configurations (range_m, resolution, "
+                "thresholds_m, step_m, interpolation, threshold, logits, classes, spur_px, min_pixels): "
+                f"{self._config()} vs {other._config()}"
+            )
+        self._n_gt += other._n_gt
+        for c in range(len(self.classes)):
+            self._conf[c].extend(other._conf[c])
+            for t in range(len(self.thresholds)):
+                self._tp[c][t].extend(other._tp[c][t])
+        self.samples += other.samples
+        return self
+
     # -- inputs → per-sample, per-class instances (resampled point sets) and confidences -------------
-    def _from_vectors(
-        self, data: Any, name: str, scores: Any = None
-    ) -> list[list[tuple[list[np.ndarray], np.ndarray]]]:
+    def _from_vectors(self, data: Vectors, name: str, scores: Confidences | None = None) -> list[_Sample]:
         samples = []
+        # vectors' confidences are nested like the vectors, floats in place of polylines
+        score_samples = None if scores is None else cast(Sequence[VectorSample], scores)
         for n, entry in enumerate(data):
             per_class = self._class_lists(entry, name)
-            score_class = self._class_lists(scores[n], f"{name} confidence") if scores is not None else None
+            score_class = None if score_samples is None else self._class_lists(score_samples[n], f"{name} confidence")
             sample = []
             for c, instances in enumerate(per_class):
                 points = [self._points(_instance_parts(inst)) for inst in instances]
                 if score_class is not None:
-                    conf = _confidences(score_class[c])
+                    conf = _confidences(cast(ArrayOrTensor, score_class[c]))
                     if conf.size != len(points):
                         raise ShapeMismatchError(
                             f"sample {n}, class {self.classes[c]}: {conf.size} confidences for {len(points)} polylines"
@@ -320,7 +375,7 @@ class APAccumulator:
             samples.append(sample)
         return samples
 
-    def _class_lists(self, entry: Any, name: str) -> list[Any]:
+    def _class_lists(self, entry: VectorSample, name: str) -> list[Sequence[Instance]]:
         if isinstance(entry, Mapping):
             unknown = set(entry) - set(self.classes) - set(range(len(self.classes)))
             if unknown:
@@ -328,36 +383,37 @@ class APAccumulator:
                     f"{name}: unknown classes {sorted(map(str, unknown))}; expected {', '.join(self.classes)}"
                 )
             return [entry.get(c, entry.get(i, [])) for i, c in enumerate(self.classes)]
-        entry = list(entry)
-        if len(entry) != len(self.classes):
+        lists = list(entry)
+        if len(lists) != len(self.classes):
             raise ShapeMismatchError(
-                f"{name}: each sample needs {len(self.classes)} class lists ({', '.join(self.classes)}); got {len(entry)}"
+                f"{name}: each sample needs {len(self.classes)} class lists ({', '.join(self.classes)}); got {len(lists)}"
             )
-        return entry
+        return lists
 
     def _points(self, parts: list[np.ndarray]) -> np.ndarray:
-        return np.concatenate([resample_polyline(p, self.step_m) for p in parts])
+        return np.concatenate([resample_by_step(p, self.step_m) for p in parts])
 
     def _from_raster(
-        self, arr: np.ndarray, is_pred: bool, instance_ids: bool, confidence: Any
-    ) -> list[list[tuple[list[np.ndarray], np.ndarray]]]:
+        self, arr: np.ndarray, is_pred: bool, instance_ids: bool, confidence: Confidences | None
+    ) -> list[_Sample]:
         n_cls = len(self.classes)
-        canvas = Canvas.make(self.range_m, self.resolution, arr.shape[2:])
+        grid = raster_grid(arr.shape[2:], self.range_m, self.resolution)
         probs = None
+        conf_table = None
         if instance_ids:
             if arr.shape[1] != n_cls or not np.issubdtype(arr.dtype, np.integer):
                 raise ShapeMismatchError(
                     f"instance-id rasters must be integer with {n_cls} channels; got {arr.dtype} with {arr.shape[1]}"
                 )
             masks = arr
-            conf_table = None if confidence is None else _confidences(confidence, flat=False)
+            conf_table = None if confidence is None else _confidences(cast(ArrayOrTensor, confidence), flat=False)
             if conf_table is not None and (conf_table.ndim not in (2, 3) or conf_table.shape[0] != arr.shape[0]):
                 raise ShapeMismatchError(
                     f"pred_confidence must be (N, K) or (N, C, K) with N = {arr.shape[0]}; got {conf_table.shape}"
                 )
         else:
             if confidence is not None:
-                raise MetricConfigError(
+                raise ConfigError(
                     "pred_confidence applies to vector or instance-id predictions; mask confidences come from float scores"
                 )
             if not is_pred and arr.shape[1] != n_cls:
@@ -373,11 +429,11 @@ class APAccumulator:
                 points, conf = [], []
                 if instance_ids:
                     for inst_id, parts in instance_pixel_paths(masks[n, c], self.spur_px, self.min_pixels).items():
-                        points.append(self._points([canvas.pixels_to_ego(p[:, 0], p[:, 1]) for p in parts]))
+                        points.append(self._points([grid.pixel_to_ego(p[:, 0], p[:, 1]) for p in parts]))
                         conf.append(self._id_confidence(conf_table, n, c, inst_id))
                 else:
                     for p in mask_to_pixel_paths(masks[n, c], self.spur_px, self.min_pixels):
-                        points.append(self._points([canvas.pixels_to_ego(p[:, 0], p[:, 1])]))
+                        points.append(self._points([grid.pixel_to_ego(p[:, 0], p[:, 1])]))
                         conf.append(1.0 if probs is None else float(probs[n, c, p[:, 0], p[:, 1]].mean()))
                 sample.append((points, np.asarray(conf, dtype=np.float64)))
             out.append(sample)
@@ -394,23 +450,23 @@ class APAccumulator:
             )
         return float(row[inst_id])
 
-    def _side(self, data: Any, is_pred: bool, instance_ids: bool, confidence: Any) -> list:
+    def _side(self, data: MapInput, is_pred: bool, instance_ids: bool, confidence: Confidences | None) -> list[_Sample]:
         name = "prediction" if is_pred else "ground truth"
-        if _is_raster(data):
+        if is_raster(data):
             return self._from_raster(as_batch(data, name), is_pred, instance_ids, confidence)
-        return self._from_vectors(data, name, confidence)
+        return self._from_vectors(cast(Vectors, data), name, confidence)
 
     # -- public ---------------------------------------------------------------------------------------
     def update(
         self,
-        pred: Any,
-        gt: Any,
-        pred_confidence: Any = None,
+        pred: MapInput,
+        gt: MapInput,
+        pred_confidence: Confidences | None = None,
         pred_instance_ids: bool = False,
         gt_instance_ids: bool = False,
     ) -> None:
         """Add a batch of predictions and ground truths (rasters or vectors, see the module docstring)."""
-        if _is_raster(pred) and _is_raster(gt):
+        if is_raster(pred) and is_raster(gt):
             p, g = as_batch(pred, "prediction"), as_batch(gt, "ground truth")
             check_pair(p, g, len(self.classes))
             pred, gt = p, g
@@ -449,10 +505,37 @@ class APAccumulator:
         return APResult(self.classes, self.thresholds, ap, self._n_gt.copy(), n_pred, curves)
 
 
-def average_precision(pred: Any, gt: Any, pred_confidence: Any = None, **kwargs: Any) -> APResult:
-    """One-shot :class:`APAccumulator`: ``kwargs`` go to its constructor, except ``pred_instance_ids``
-    and ``gt_instance_ids`` which go to :meth:`APAccumulator.update`."""
-    update_kw = {k: kwargs.pop(k) for k in ("pred_instance_ids", "gt_instance_ids") if k in kwargs}
-    acc = APAccumulator(**kwargs)
-    acc.update(pred, gt, pred_confidence=pred_confidence, **update_kw)
+def average_precision(
+    pred: MapInput,
+    gt: MapInput,
+    pred_confidence: Confidences | None = None,
+    *,
+    pred_instance_ids: bool = False,
+    gt_instance_ids: bool = False,
+    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
+    resolution: float | None = None,
+    thresholds_m: Sequence[float] = DEFAULT_THRESHOLDS_M,
+    step_m: float = DEFAULT_STEP_M,
+    interpolation: str = DEFAULT_INTERPOLATION,
+    threshold: float = DEFAULT_SCORE_THRESHOLD,
+    logits: bool | None = None,
+    classes: Sequence[str] = CLASSES,
+    spur_px: int = DEFAULT_SPUR_PX,
+    min_pixels: int = DEFAULT_MIN_PIXELS,
+) -> APResult:
+    """One-shot :class:`APAccumulator` (the keyword arguments are its constructor's and
+    :meth:`APAccumulator.update`'s)."""
+    acc = APAccumulator(
+        range_m,
+        resolution,
+        thresholds_m=thresholds_m,
+        step_m=step_m,
+        interpolation=interpolation,
+        threshold=threshold,
+        logits=logits,
+        classes=classes,
+        spur_px=spur_px,
+        min_pixels=min_pixels,
+    )
+    acc.update(pred, gt, pred_confidence, pred_instance_ids=pred_instance_ids, gt_instance_ids=gt_instance_ids)
     return acc.compute()

@@ -1,8 +1,8 @@
-"""Metric inputs: arrays or torch tensors in, binary masks / class scores / canvas geometry out.
+"""Metric inputs: arrays or torch tensors in, binary masks / class scores out.
 
-Rasters are (N, C, H, W) (a single (C, H, W) sample is accepted too) in the HDMapNet/P-MapNet layout:
-rows = lateral ego y, columns = forward ego x, pixel (i, j) centred at ego
-((j+0.5)·r - X/2, (i+0.5)·r - Y/2) metres for a patch of X × Y metres at r metres/pixel.
+Rasters are (N, C, H, W) (a single (C, H, W) sample is accepted too) in the HDMapNet/P-MapNet layout
+of :class:`sdprior.grid.EgoGrid`: rows = lateral ego y, columns = forward ego x (pixel centres:
+:meth:`~sdprior.grid.EgoGrid.pixel_to_ego`).
 
 How a prediction becomes one binary mask per class (``num_classes`` = 3: divider, ped_crossing, boundary):
 
@@ -15,38 +15,78 @@ How a prediction becomes one binary mask per class (``num_classes`` = 3: divider
 
 Ground truth must have ``num_classes`` channels; non-zero is positive.
 
-Torch tensors (any device) are accepted by duck typing: anything with ``.detach().cpu().numpy()``.
+Torch tensors (any device) are accepted by duck typing: anything with ``.detach().cpu().numpy()``
+(:class:`TensorLike`); torch is never imported.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Protocol, TypeAlias, TypeGuard, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
 
-from ..errors import MetricConfigError, ShapeMismatchError
+from ..classes import CLASSES, N_CLASSES
+from ..errors import ConfigError, ShapeMismatchError
+from ..grid import EgoGrid, positive_float
+from .defaults import DEFAULT_SCORE_THRESHOLD
 
-#: HDMapNet/P-MapNet map classes, in channel order.
-CLASSES: tuple[str, ...] = ("divider", "ped_crossing", "boundary")
+
+@runtime_checkable
+class TensorLike(Protocol):
+    """A tensor on any device (torch's ``Tensor``): its data is ``x.detach().cpu().numpy()``."""
+
+    def detach(self) -> TensorLike: ...
+
+    def cpu(self) -> TensorLike: ...
+
+    def numpy(self) -> np.ndarray: ...
 
 
-def to_numpy(x: Any) -> np.ndarray:
-    """``x`` as a numpy array; torch tensors (any device, with grad or not) are detached and copied to CPU.
+class HasShape(Protocol):
+    """Anything with a ``shape`` (arrays, memory maps, tensors, cache readers)."""
+
+    @property
+    def shape(self) -> tuple[int, ...]: ...
+
+
+class RasterSource(Protocol):
+    """An (N, C, H, W) raster set read by sample ranges: ``x.shape`` and ``x[start:stop]`` (numpy arrays
+    and memory maps, :class:`sdprior.metrics.io.CacheRasters`, tensors)."""
+
+    @property
+    def shape(self) -> tuple[int, ...]: ...
+
+    def __getitem__(self, index: slice, /) -> np.ndarray | TensorLike: ...
+
+
+#: A numpy array (or anything numpy converts) or a tensor.
+ArrayOrTensor: TypeAlias = npt.ArrayLike | TensorLike
+#: An (N, C, H, W) or (C, H, W) raster: a numpy array or a tensor.
+Raster: TypeAlias = np.ndarray | TensorLike
+
+
+def to_numpy(x: ArrayOrTensor) -> np.ndarray:
+    """``x`` as a numpy array; tensors (any device, with grad or not) are detached and copied to CPU.
 
     Duck-typed: any object with ``.detach().cpu().numpy()`` is treated as a tensor, so torch is never
     imported here.
     """
     if isinstance(x, np.ndarray):
         return x
-    if hasattr(x, "detach") and hasattr(x, "cpu"):
+    if isinstance(x, TensorLike):
         return np.asarray(x.detach().cpu().numpy())
     return np.asarray(x)
 
 
-def as_batch(x: Any, name: str) -> np.ndarray:
+def is_raster(x: object) -> TypeGuard[Raster]:
+    """True for a numpy array or a tensor (as opposed to nested lists of vectors)."""
+    return isinstance(x, (np.ndarray, TensorLike))
+
+
+def as_batch(x: Raster, name: str) -> np.ndarray:
     """``x`` as an (N, C, H, W) array; a (C, H, W) sample gets a batch axis of 1."""
     arr = to_numpy(x)
     if arr.ndim == 3:
@@ -56,7 +96,7 @@ def as_batch(x: Any, name: str) -> np.ndarray:
     return arr
 
 
-def check_pair(pred: np.ndarray, gt: np.ndarray, num_classes: int) -> None:
+def check_pair(pred: HasShape, gt: HasShape, num_classes: int = N_CLASSES) -> None:
     """Check that ``pred`` and ``gt`` (both (N, C, H, W)) agree in samples and canvas, and channel counts."""
     if gt.shape[1] != num_classes:
         raise ShapeMismatchError(
@@ -67,17 +107,17 @@ def check_pair(pred: np.ndarray, gt: np.ndarray, num_classes: int) -> None:
             f"prediction must have {num_classes} channels (masks/scores) or {num_classes + 1} "
             f"(background first, arg-max); got {pred.shape[1]}"
         )
-    if pred.shape[0] != gt.shape[0] or pred.shape[2:] != gt.shape[2:]:
+    if pred.shape[0] != gt.shape[0] or tuple(pred.shape[2:]) != tuple(gt.shape[2:]):
         raise ShapeMismatchError(
             f"prediction {_shape_text(pred)} and ground truth {_shape_text(gt)} differ in samples or canvas size"
         )
 
 
-def _shape_text(a: np.ndarray) -> str:
+def _shape_text(a: HasShape) -> str:
     return "(" + ", ".join(str(s) for s in a.shape) + ")"
 
 
-def pred_masks(pred: np.ndarray, num_classes: int, threshold: float = 0.5) -> np.ndarray:
+def pred_masks(pred: np.ndarray, num_classes: int, threshold: float = DEFAULT_SCORE_THRESHOLD) -> np.ndarray:
     """Binary (N, num_classes, H, W) masks of a prediction (see the module docstring for the rule)."""
     if pred.shape[1] == num_classes + 1:
         label = np.argmax(pred, axis=1)
@@ -122,61 +162,40 @@ def class_probabilities(pred: np.ndarray, num_classes: int, logits: bool | None 
     return p[:, 1:]
 
 
-@dataclass(frozen=True)
-class Canvas:
-    """An ego patch of ``range_x`` × ``range_y`` metres (forward × lateral) at ``resolution`` m/pixel."""
+def check_range(range_m: Sequence[float], resolution: float | None) -> tuple[tuple[float, float], float | None]:
+    """``range_m = (X, Y)`` metres as two positive floats and ``resolution`` (m/px) positive or None.
 
-    range_x: float
-    range_y: float
-    resolution: float
+    Raises :class:`~sdprior.errors.ConfigError` naming ``range_m`` / ``resolution``.
+    """
+    try:
+        x, y = range_m
+    except (TypeError, ValueError):
+        raise ConfigError(f"range_m must be two numbers (forward, lateral metres); got {range_m!r}") from None
+    checked = (positive_float("range_m", x), positive_float("range_m", y))
+    return checked, None if resolution is None else positive_float("resolution", resolution)
 
-    @classmethod
-    def make(
-        cls, range_m: Sequence[float], resolution: float | None, shape_hw: tuple[int, int] | None = None
-    ) -> Canvas:
-        """Validate ``range_m = (X, Y)`` metres and ``resolution``; with ``shape_hw`` check (or infer) it.
 
-        ``resolution=None`` infers it from ``shape_hw`` (X / W, which must equal Y / H).
-        """
-        try:
-            range_x, range_y = (float(v) for v in range_m)
-        except (TypeError, ValueError):
-            raise MetricConfigError(f"range_m must be two numbers (forward, lateral metres); got {range_m!r}") from None
-        if resolution is None:
-            if shape_hw is None:
-                raise MetricConfigError("resolution is needed when the raster shape is unknown")
-            resolution = range_x / shape_hw[1]
-        resolution = float(resolution)
-        if not all(math.isfinite(v) and v > 0 for v in (range_x, range_y, resolution)):
-            raise MetricConfigError(
-                f"range and resolution must be positive; got range_m={range_m!r}, resolution={resolution!r}"
-            )
-        canvas = cls(range_x, range_y, resolution)
-        if shape_hw is not None:
-            h, w = shape_hw
-            if not (
-                math.isclose(w * resolution, range_x, rel_tol=1e-6)
-                and math.isclose(h * resolution, range_y, rel_tol=1e-6)
-            ):
-                raise ShapeMismatchError(
-                    f"a {h}x{w} px raster at {resolution:g} m/px covers {w * resolution:g}x{h * resolution:g} m, "
-                    f"not the {range_x:g}x{range_y:g} m range given; check --range/--res"
-                )
-        return canvas
+def finite_float(name: str, value: object) -> float:
+    """``value`` as a finite number, else :class:`~sdprior.errors.ConfigError` naming ``name``."""
+    try:
+        number = math.nan if isinstance(value, bool) else float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        number = math.nan
+    if not math.isfinite(number):
+        raise ConfigError(f"{name} must be a finite number; got {value!r}")
+    return number
 
-    @property
-    def shape(self) -> tuple[int, int]:
-        """(H, W) pixels."""
-        return int(round(self.range_y / self.resolution)), int(round(self.range_x / self.resolution))
 
-    def column_x(self, width: int | None = None) -> np.ndarray:
-        """Ego x (metres, forward) of each column's pixel centre."""
-        w = self.shape[1] if width is None else width
-        return (np.arange(w) + 0.5) * self.resolution - self.range_x / 2
-
-    def pixels_to_ego(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
-        """(K, 2) ego metres (x forward, y left) of pixel centres (row i, column j)."""
-        r = self.resolution
-        x = (np.asarray(cols, dtype=np.float64) + 0.5) * r - self.range_x / 2
-        y = (np.asarray(rows, dtype=np.float64) + 0.5) * r - self.range_y / 2
-        return np.stack([x, y], axis=-1)
+def raster_grid(shape_hw: Sequence[int], range_m: Sequence[float], resolution: float | None) -> EgoGrid:
+    """:meth:`EgoGrid.from_shape <sdprior.grid.EgoGrid.from_shape>` of a raster of ``shape_hw = (H, W)``
+    pixels covering ``range_m = (X, Y)`` metres at ``resolution`` (None: X / W), where a raster that
+    does not cover the range is a :class:`~sdprior.errors.ShapeMismatchError` (not a bad range)."""
+    h, w = (int(v) for v in shape_hw[-2:])
+    x, y = (float(v) for v in range_m)
+    r = x / max(w, 1) if resolution is None else float(resolution)
+    if not (math.isclose(w * r, x, rel_tol=1e-6) and math.isclose(h * r, y, rel_tol=1e-6)):
+        raise ShapeMismatchError(
+            f"a {h}x{w} px raster at {r:g} m/px covers {w * r:g}x{h * r:g} m, not the {x:g}x{y:g} m range "
+            "given; check the range and resolution"
+        )
+    return EgoGrid.from_shape((h, w), range_m, resolution)

@@ -12,24 +12,21 @@ polylines (first point repeated last). Spurs (a branch from a junction to an end
 ``spur_px`` pixels, typical thinning noise) are removed before the final trace, and polylines of fewer
 than ``min_pixels`` pixels are dropped.
 
-Pixel (row i, column j) becomes the ego point ((j+0.5)·r - X/2, (i+0.5)·r - Y/2) metres (x forward,
-y left), see :class:`sdprior.metrics.inputs.Canvas`.
+Pixel (row i, column j) becomes the ego point of its centre (x forward, y left, metres), see
+:meth:`sdprior.grid.EgoGrid.pixel_to_ego`. OpenCV is imported on first use (``import sdprior`` does not
+load it).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
-import cv2
 import numpy as np
 
-from .inputs import Canvas, to_numpy
-
-#: Default: spurs of at most this many pixels are pruned.
-DEFAULT_SPUR_PX = 5
-#: Default: polylines of fewer pixels are dropped.
-DEFAULT_MIN_PIXELS = 3
+from .. import settings
+from ..errors import ShapeMismatchError
+from .defaults import DEFAULT_MIN_PIXELS, DEFAULT_SPUR_PX
+from .inputs import ArrayOrTensor, raster_grid, to_numpy
 
 # Neighbour k (bit k of a neighbourhood code): N, NE, E, SE, S, SW, W, NW (Zhang-Suen's P2..P9).
 _OFFSETS = np.array([(-1, 0), (-1, 1), (0, 1), (1, 1), (1, 0), (1, -1), (0, -1), (-1, -1)])
@@ -65,14 +62,18 @@ _ZS_FIRST, _ZS_SECOND, _EDGES, _POPCOUNT, _LOWBIT = _tables()
 
 def _codes(img01: np.ndarray) -> np.ndarray:
     """8-neighbourhood code of every pixel of a 0/1 uint8 image (outside the image counts as 0)."""
+    import cv2
+
     return cv2.filter2D(img01, cv2.CV_8U, _KERNEL, borderType=cv2.BORDER_CONSTANT)
 
 
-def thin(mask: Any) -> np.ndarray:
+def thin(mask: ArrayOrTensor) -> np.ndarray:
     """Zhang-Suen skeleton (bool, same shape) of a 2-D binary mask; non-zero is foreground."""
+    import cv2
+
     m = to_numpy(mask)
     if m.ndim != 2:
-        raise ValueError(f"thin expects a 2-D mask; got shape {m.shape}")
+        raise ShapeMismatchError(f"thin expects a 2-D mask; got shape {m.shape}")
     out = np.zeros(m.shape, dtype=bool)
     rows = np.flatnonzero(m.any(axis=1))
     if rows.size == 0:
@@ -85,7 +86,7 @@ def thin(mask: Any) -> np.ndarray:
         changed = False
         for table in (_ZS_FIRST, _ZS_SECOND):
             delete = cv2.LUT(_codes(img), table)
-            delete &= img
+            np.bitwise_and(delete, img, out=delete)
             if cv2.countNonZero(delete):
                 img ^= delete
                 changed = True
@@ -97,6 +98,8 @@ def thin(mask: Any) -> np.ndarray:
 
 def _walk_all(skel: np.ndarray) -> tuple[list[list[int]], bytes, int]:
     """Trace a padded 0/1 skeleton into flat-index paths; also return degrees and the row stride."""
+    import cv2
+
     stride = skel.shape[1]
     edges = (cv2.LUT(_codes(skel), _EDGES) * skel).ravel()
     degree_arr = _POPCOUNT[edges]
@@ -135,7 +138,7 @@ def _walk_all(skel: np.ndarray) -> tuple[list[list[int]], bytes, int]:
 
 
 def trace_skeleton(
-    skeleton: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
+    skeleton: ArrayOrTensor, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
 ) -> list[np.ndarray]:
     """Polylines of a 1-pixel skeleton (2-D, non-zero = on), as (K, 2) int arrays of (row, column).
 
@@ -174,15 +177,15 @@ def trace_skeleton(
 
 
 def mask_to_pixel_paths(
-    mask: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
+    mask: ArrayOrTensor, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
 ) -> list[np.ndarray]:
     """Thin a 2-D binary mask and trace it: (K, 2) int (row, column) polylines."""
     return trace_skeleton(thin(mask), spur_px=spur_px, min_pixels=min_pixels)
 
 
 def mask_to_polylines(
-    mask: Any,
-    range_m: Sequence[float] = (120.0, 60.0),
+    mask: ArrayOrTensor,
+    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
     resolution: float | None = None,
     spur_px: int = DEFAULT_SPUR_PX,
     min_pixels: int = DEFAULT_MIN_PIXELS,
@@ -192,12 +195,12 @@ def mask_to_polylines(
     ``range_m`` = (X forward, Y lateral) metres of the patch; ``resolution`` m/px (None: X / W).
     """
     m = to_numpy(mask)
-    canvas = Canvas.make(range_m, resolution, m.shape)
-    return [canvas.pixels_to_ego(p[:, 0], p[:, 1]) for p in mask_to_pixel_paths(m, spur_px, min_pixels)]
+    grid = raster_grid(m.shape, range_m, resolution)
+    return [grid.pixel_to_ego(p[:, 0], p[:, 1]) for p in mask_to_pixel_paths(m, spur_px, min_pixels)]
 
 
 def instance_pixel_paths(
-    ids: Any, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
+    ids: ArrayOrTensor, spur_px: int = DEFAULT_SPUR_PX, min_pixels: int = DEFAULT_MIN_PIXELS
 ) -> dict[int, list[np.ndarray]]:
     """Instance-id mask (2-D int, 0 = background) → id → the (row, column) polylines of that instance.
 
@@ -222,12 +225,16 @@ def instance_pixel_paths(
 
 
 def instance_mask_to_polylines(
-    ids: Any, range_m: Sequence[float] = (120.0, 60.0), resolution: float | None = None, **kwargs: Any
+    ids: ArrayOrTensor,
+    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
+    resolution: float | None = None,
+    spur_px: int = DEFAULT_SPUR_PX,
+    min_pixels: int = DEFAULT_MIN_PIXELS,
 ) -> dict[int, list[np.ndarray]]:
     """Instance-id mask → id → list of polyline parts (each (K, 2) float64, ego metres)."""
     a = to_numpy(ids)
-    canvas = Canvas.make(range_m, resolution, a.shape)
+    grid = raster_grid(a.shape, range_m, resolution)
     return {
-        k: [canvas.pixels_to_ego(p[:, 0], p[:, 1]) for p in parts]
-        for k, parts in instance_pixel_paths(a, **kwargs).items()
+        k: [grid.pixel_to_ego(p[:, 0], p[:, 1]) for p in parts]
+        for k, parts in instance_pixel_paths(a, spur_px, min_pixels).items()
     }

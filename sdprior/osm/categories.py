@@ -77,21 +77,21 @@ def resolve_categories(
     """Sorted highway values selected by a preset and adjustments.
 
     ``include``/``exclude`` take highway values or category names (``road``, ``link``, ``special``,
-    ``service``); unknown names raise :class:`CategoryError`.
+    ``service``); an unknown preset or name raises :class:`CategoryError` naming the parameter.
     """
     if preset not in PRESETS:
         raise CategoryError(f"unknown preset {preset!r}; known presets: {', '.join(PRESETS)}")
     selected = set(PRESETS[preset])
     if include_service:
         selected |= set(SERVICE)
-    selected |= _expand(include, "--include")
-    selected -= _expand(exclude, "--exclude")
+    selected |= _expand(include, "include")
+    selected -= _expand(exclude, "exclude")
     if not selected:
-        raise CategoryError("the category selection is empty (check --exclude)")
+        raise CategoryError("the category selection is empty (check exclude)")
     return tuple(sorted(selected))
 
 
-def _expand(names: Iterable[str], option: str) -> set[str]:
+def _expand(names: Iterable[str], parameter: str) -> set[str]:
     out: set[str] = set()
     for raw in names:
         name = raw.strip()
@@ -106,5 +106,5 @@ def _expand(names: Iterable[str], option: str) -> set[str]:
 
             close = difflib.get_close_matches(name, list(CATEGORY_OF) + list(CATEGORIES), n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise CategoryError(f"{option}: unknown highway category {name!r}{hint}")
+            raise CategoryError(f"{parameter}: unknown highway category {name!r}{hint}")
     return out

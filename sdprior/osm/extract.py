@@ -1,9 +1,12 @@
-"""The extract job: OSM (or an extracted vector file) -> city-frame SD-map store (GeoParquet).
+"""The extract job: OSM (or an extracted vector file) -> city-frame SD map, and its store (GeoParquet).
 
 Steps: read the selected highway ways (pyosmium, or geopandas for vector files), drop area=yes ways
 and underground ways (tunnel=yes/building_passage or layer < 0) unless ``keep_tunnels``, project to the
 city frame through pyproj, keep the ways that intersect the city extent grown by ``margin_m`` and clip
-them to that box (cities without a known extent are not clipped), one row per way, write atomically.
+them to that box (cities without a known extent are not clipped), one row per way.
+
+:func:`extract` does that and writes nothing; :func:`sdprior.store.write_sdmap_store` writes the result;
+:func:`extract_store` is both, with the default store path and a writability check before the work.
 """
 
 from __future__ import annotations
@@ -15,21 +18,24 @@ import warnings
 from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import geopandas as gpd
 import numpy as np
-import pandas as pd
 import shapely
 
 from .. import __version__
 from ..atomicio import check_writable
 from ..cities import City, get_city
 from ..errors import EmptyResultError, InputFileError
+from ..grid import non_negative_float
 from ..settings import DEFAULT_MARGIN_M, DEFAULT_PRESET, default_store_path
-from ..store import file_sha256, write_store
+from ..store import SDMap, file_sha256, write_sdmap_store
 from .categories import category_of, resolve_categories
 from .osm_reader import OSM_SUFFIXES, RawWays, is_osm_file, read_osm_ways
 from .vector_reader import VECTOR_SUFFIXES, is_vector_file, read_vector_ways
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 UNDERGROUND_TUNNEL_VALUES = ("yes", "building_passage")
 
@@ -71,10 +77,111 @@ def config_tag(preset: str, categories: Iterable[str], frame: str, keep_tunnels:
     return hashlib.sha256(blob).hexdigest()[:8]
 
 
+class _Job:
+    """A checked extraction request: city, frame, highway values, source file (validated in this order)."""
+
+    def __init__(
+        self,
+        city: str | City,
+        osm: str | Path | None,
+        preset: str,
+        include_service: bool,
+        include: Iterable[str],
+        exclude: Iterable[str],
+        margin_m: float,
+        frame: str | None,
+        keep_tunnels: bool,
+        cities_file: str | Path | None,
+    ) -> None:
+        self.city = get_city(city, cities_file) if isinstance(city, str) else city
+        self.frame = frame or self.city.default_frame
+        self.proj = self.city.proj_string(self.frame)  # validates the frame
+        self.include, self.exclude = tuple(include), tuple(exclude)
+        self.categories = resolve_categories(preset, include_service, self.include, self.exclude)
+        non_negative_float("margin_m", margin_m)  # metres; the value is recorded as given
+        self.source = _resolve_source(self.city, osm)
+        self.preset, self.include_service, self.keep_tunnels = preset, include_service, keep_tunnels
+        self.margin_m = margin_m
+
+    def default_path(self) -> Path:
+        """``<data dir>/sdmaps/<city>.parquet``, with a configuration hash unless every option is the default."""
+        default = (
+            self.preset,
+            self.include_service,
+            self.include,
+            self.exclude,
+            self.frame,
+            self.keep_tunnels,
+            self.margin_m,
+        ) == (DEFAULT_PRESET, False, (), (), self.city.default_frame, False, DEFAULT_MARGIN_M)
+        if default:
+            return default_store_path(self.city.name)
+        tag = config_tag(self.preset, self.categories, self.frame, self.keep_tunnels, self.margin_m)
+        return default_store_path(f"{self.city.name}-{tag}")
+
+    def run(self) -> SDMap:
+        """Read, select, project and clip: the SD map (nothing written)."""
+        import geopandas as gpd
+
+        city, frame, source = self.city, self.frame, self.source
+        raw = read_osm_ways(source, self.categories) if is_osm_file(source) else read_vector_ways(source)
+        table, dropped = _select(raw, self.categories, self.keep_tunnels)
+        if len(table) == 0:
+            reasons = ", ".join(
+                f"{n} {why.replace('_', ' ')}"
+                for why, n in (dropped | {"missing_nodes": raw.skipped_missing_nodes}).items()
+                if n
+            )
+            raise EmptyResultError(
+                f"{source.name}: no highway way of the selected categories ({self.preset}) is left"
+                + (f" (dropped: {reasons})" if reasons else " in the file")
+            )
+        geoms = _to_city(table.pop("_geometry").to_numpy(), city, frame)
+        clip = city.bounds(self.margin_m)
+        if clip is not None:
+            geoms = shapely.clip_by_rect(geoms, *clip)
+            inside = ~shapely.is_empty(geoms)
+            dropped["outside_extent"] = int((~inside).sum())
+            table, geoms = table[inside].reset_index(drop=True), geoms[inside]
+        if len(table) == 0:
+            raise EmptyResultError(
+                f"{source.name}: none of its {sum(dropped.values())} selected ways lies inside {city.name} "
+                f"(extent + {self.margin_m:g} m margin); is this the right city or file?"
+            )
+        table["length_m"] = shapely.length(geoms)
+        gdf = gpd.GeoDataFrame(table, geometry=geoms, crs=city.crs(frame))
+        metadata = {
+            "city": city.name,
+            "dataset": city.dataset,
+            "frame": frame,
+            "crs": self.proj,
+            "origin": [city.origin_lat, city.origin_lon],
+            "source": source.name,
+            "source_sha256": file_sha256(source),
+            "source_has_tags": raw.has_tags,
+            "preset": self.preset,
+            "categories": list(self.categories),
+            "include_service": self.include_service,
+            "keep_tunnels": self.keep_tunnels,
+            "margin_m": self.margin_m,
+            "clip_bounds": list(clip) if clip else None,
+            "ways_read": len(raw),
+            "dropped": dropped | {"missing_nodes": raw.skipped_missing_nodes},
+            "tool": f"sdprior {__version__}",
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        }
+        if raw.skipped_missing_nodes:
+            warnings.warn(
+                f"{source.name}: {raw.skipped_missing_nodes} ways skipped (node locations missing from the file)",
+                stacklevel=3,
+            )
+        return SDMap.from_gdf(gdf, metadata)
+
+
 def extract(
     city: str | City,
     osm: str | Path | None = None,
-    out: str | Path | None = None,
+    *,
     preset: str = DEFAULT_PRESET,
     include_service: bool = False,
     include: Iterable[str] = (),
@@ -83,100 +190,50 @@ def extract(
     frame: str | None = None,
     keep_tunnels: bool = False,
     cities_file: str | Path | None = None,
-    write: bool = True,
-) -> gpd.GeoDataFrame:
-    """Extract the SD map of ``city`` and write it as a GeoParquet store; return the GeoDataFrame.
+) -> SDMap:
+    """The SD map of ``city`` from an OSM or vector file, in the city frame; writes nothing.
 
     ``osm``: .osm.pbf/.osm/.osm.bz2/.osm.gz (pyosmium) or .shp/.geojson/.gpkg/.parquet (geopandas);
-    ``None`` uses the embedded extract (boston-seaport only). ``margin_m``: metres added around the
-    city extent before clipping. ``frame``: map frame (default: the city's). ``out``: store path
-    (default: :func:`sdprior.settings.default_store_path`, with a configuration hash for non-default
-    settings). The frame's CRS is set on the result, whose ``attrs["sdprior"]`` holds the metadata.
+    ``None`` uses the embedded extract (boston-seaport only). ``preset``/``include_service``/``include``/
+    ``exclude`` select highway values (:func:`~sdprior.osm.categories.resolve_categories`). ``margin_m``:
+    metres added around the city extent before clipping. ``frame``: map frame (default: the city's).
+    ``keep_tunnels``: keep underground ways. The result's ``metadata`` is what the store records;
+    :func:`sdprior.store.write_sdmap_store` writes it.
     """
-    city_obj = get_city(city, cities_file) if isinstance(city, str) else city
-    frame = frame or city_obj.default_frame
-    proj = city_obj.proj_string(frame)  # validates the frame
-    categories = resolve_categories(preset, include_service, include, exclude)
-    if margin_m < 0 or not np.isfinite(margin_m):
-        raise InputFileError(f"--margin must be a non-negative number of metres (got {margin_m})")
-    source = _resolve_source(city_obj, osm)
-    if out is None:
-        default = (preset, include_service, tuple(include), tuple(exclude), frame, keep_tunnels, margin_m) == (
-            DEFAULT_PRESET,
-            False,
-            (),
-            (),
-            city_obj.default_frame,
-            False,
-            DEFAULT_MARGIN_M,
-        )
-        name = (
-            city_obj.name
-            if default
-            else f"{city_obj.name}-{config_tag(preset, categories, frame, keep_tunnels, margin_m)}"
-        )
-        out = default_store_path(name)
-    out = Path(out)
-    if write:
-        check_writable(out)
+    job = _Job(city, osm, preset, include_service, include, exclude, margin_m, frame, keep_tunnels, cities_file)
+    return job.run()
 
-    raw = read_osm_ways(source, categories) if is_osm_file(source) else read_vector_ways(source)
-    table, dropped = _select(raw, categories, keep_tunnels)
-    if len(table) == 0:
-        reasons = ", ".join(
-            f"{n} {why.replace('_', ' ')}"
-            for why, n in (dropped | {"missing_nodes": raw.skipped_missing_nodes}).items()
-            if n
-        )
-        raise EmptyResultError(
-            f"{source.name}: no highway way of the selected categories ({preset}) is left"
-            + (f" (dropped: {reasons})" if reasons else " in the file")
-        )
-    geoms = _to_city(table.pop("_geometry").to_numpy(), city_obj, frame)
-    clip = city_obj.bounds(margin_m)
-    if clip is not None:
-        geoms = shapely.clip_by_rect(geoms, *clip)
-        inside = ~shapely.is_empty(geoms)
-        dropped["outside_extent"] = int((~inside).sum())
-        table, geoms = table[inside].reset_index(drop=True), geoms[inside]
-    if len(table) == 0:
-        raise EmptyResultError(
-            f"{source.name}: none of its {sum(dropped.values())} selected ways lies inside {city_obj.name} "
-            f"(extent + {margin_m:g} m margin); is this the right city or file?"
-        )
-    table["length_m"] = shapely.length(geoms)
-    gdf = gpd.GeoDataFrame(table, geometry=geoms, crs=city_obj.crs(frame))
-    metadata = {
-        "city": city_obj.name,
-        "dataset": city_obj.dataset,
-        "frame": frame,
-        "crs": proj,
-        "origin": [city_obj.origin_lat, city_obj.origin_lon],
-        "source": source.name,
-        "source_sha256": file_sha256(source),
-        "source_has_tags": raw.has_tags,
-        "preset": preset,
-        "categories": list(categories),
-        "include_service": include_service,
-        "keep_tunnels": keep_tunnels,
-        "margin_m": margin_m,
-        "clip_bounds": list(clip) if clip else None,
-        "ways_read": len(raw),
-        "dropped": dropped | {"missing_nodes": raw.skipped_missing_nodes},
-        "tool": f"sdprior {__version__}",
-        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-    }
-    if raw.skipped_missing_nodes:
-        warnings.warn(f"{source.name}: {raw.skipped_missing_nodes} ways skipped (node locations missing from the file)")
-    gdf.attrs["sdprior"] = metadata
-    gdf.attrs["path"] = str(out)
-    if write:
-        write_store(gdf, out, metadata)
-    return gdf
+
+def extract_store(
+    city: str | City,
+    osm: str | Path | None = None,
+    out: str | Path | None = None,
+    *,
+    preset: str = DEFAULT_PRESET,
+    include_service: bool = False,
+    include: Iterable[str] = (),
+    exclude: Iterable[str] = (),
+    margin_m: float = DEFAULT_MARGIN_M,
+    frame: str | None = None,
+    keep_tunnels: bool = False,
+    cities_file: str | Path | None = None,
+) -> SDMap:
+    """:func:`extract` then :func:`~sdprior.store.write_sdmap_store` to ``out``; returns the written map.
+
+    ``out`` defaults to :func:`sdprior.settings.default_store_path` of the city, with a configuration
+    hash for non-default options. The arguments and the output's writability are checked before the
+    (possibly long) extraction; the file is written atomically.
+    """
+    job = _Job(city, osm, preset, include_service, include, exclude, margin_m, frame, keep_tunnels, cities_file)
+    target = job.default_path() if out is None else Path(out)
+    check_writable(target)
+    return write_sdmap_store(job.run(), target)
 
 
 def _select(raw: RawWays, categories: Iterable[str], keep_tunnels: bool) -> tuple[pd.DataFrame, dict[str, int]]:
     """Tag table of the kept ways (geometry in column ``_geometry``) and counts of dropped ways."""
+    import pandas as pd
+
     t = raw.tags
     table = pd.DataFrame(
         {
@@ -246,7 +303,7 @@ def default_store(city: str | City, cities_file: str | Path | None = None) -> Pa
     if path.is_file():
         return path
     if embedded_osm_path(city_obj.name) is not None:
-        extract(city=city_obj, out=path)
+        extract_store(city_obj, out=path)
         return path
     raise InputFileError(
         f"no SD-map store for {city_obj.name!r} (looked for {path}); build it with "

@@ -10,16 +10,18 @@ from __future__ import annotations
 import os
 import sys
 import tempfile
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
-import osmium
 import shapely
-from tqdm import tqdm
 
-from ..errors import FrameError, InputFileError
+from ..errors import FrameError, InputFileError, first_line
+
+if TYPE_CHECKING:
+    import osmium
 
 OSM_SUFFIXES = (".osm.pbf", ".pbf", ".osm", ".osm.bz2", ".osm.gz", ".osm.xml")
 
@@ -69,8 +71,12 @@ def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
     nodes are missing from the file are skipped and counted; nodes with out-of-range coordinates raise
     :class:`FrameError`; unreadable files raise :class:`InputFileError`.
     """
+    import osmium
+    from tqdm import tqdm
+
     path = Path(path)
     index_spec, index_file = _index_spec(path)
+    tag_filter: osmium.filter.KeyFilter | osmium.filter.TagFilter
     if highways is None:
         tag_filter = osmium.filter.KeyFilter("highway")
     else:
@@ -82,12 +88,12 @@ def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
     try:
         processor = (
             osmium.FileProcessor(str(path), osmium.osm.NODE | osmium.osm.WAY)
-            .with_locations(osmium.index.create_map(index_spec))
+            .with_locations(index_spec)
             .with_filter(osmium.filter.EntityFilter(osmium.osm.WAY))
             .with_filter(tag_filter)
         )
         with tqdm(desc=f"reading {path.name}", unit=" ways", disable=not show_progress) as bar:
-            for way in processor:
+            for way in cast("Iterator[osmium.osm.Way]", iter(processor)):  # the entity filter passes ways only
                 bar.update()
                 try:
                     # WKBFactory returns hex text; shapely decodes raw bytes about 4x faster than hex
@@ -104,7 +110,7 @@ def read_osm_ways(path: str | Path, highways: Iterable[str] | None) -> RawWays:
                 for key in WAY_TAGS:
                     out.tags[key].append(tags.get(key))
     except RuntimeError as exc:
-        raise InputFileError(f"cannot read {path.name}: {_first_line(exc)} (truncated or not an OSM file?)") from None
+        raise InputFileError(f"cannot read {path.name}: {first_line(exc)} (truncated or not an OSM file?)") from None
     finally:
         if index_file is not None:
             index_file.unlink(missing_ok=True)
@@ -121,8 +127,3 @@ def _raise_if_out_of_range(way: osmium.osm.Way, path: Path) -> None:
                 f"{path.name}: way {way.id} has node {node.ref} with coordinates out of range "
                 f"(longitude must be in [-180, 180], latitude in [-90, 90])"
             )
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__

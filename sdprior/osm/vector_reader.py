@@ -15,15 +15,16 @@ Files without a CRS are taken as WGS84 longitude/latitude (GeoJSON always is).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
-import geopandas as gpd
 import numpy as np
-import pandas as pd
 import shapely
 
-from ..errors import FrameError, InputFileError
+from ..errors import FrameError, InputFileError, first_line
 from .osm_reader import WAY_TAGS, RawWays
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 VECTOR_SUFFIXES = (".shp", ".geojson", ".json", ".gpkg", ".parquet", ".geoparquet")
 
@@ -37,6 +38,8 @@ def is_vector_file(path: Path) -> bool:
 
 def read_vector_ways(path: str | Path) -> RawWays:
     """Line features of a vector file as WGS84 geometries plus normalised tag columns."""
+    import geopandas as gpd
+
     path = Path(path)
     try:
         if path.suffix.lower() in (".parquet", ".geoparquet"):
@@ -44,8 +47,7 @@ def read_vector_ways(path: str | Path) -> RawWays:
         else:
             gdf = gpd.read_file(path)
     except Exception as exc:  # pyogrio/pyarrow raise many error types for corrupt files
-        text = str(exc).strip().splitlines()
-        raise InputFileError(f"cannot read {path.name}: {text[0] if text else type(exc).__name__}") from None
+        raise InputFileError(f"cannot read {path.name}: {first_line(exc)}") from None
     if gdf.crs is None:
         gdf = gdf.set_crs("EPSG:4326")
     elif not gdf.crs.equals("EPSG:4326"):
@@ -78,13 +80,15 @@ def _check_lonlat_range(geoms: np.ndarray, path: Path) -> None:
 
 
 def _osm_ids(column: pd.Series | None, n: int) -> list[int | None]:
+    import pandas as pd
+
     if column is None:
         return [None] * n
     numeric = pd.to_numeric(column, errors="coerce")
     return [int(v) if pd.notna(v) else None for v in numeric]
 
 
-def _normalise(key: str, value: Any) -> str | None:
+def _normalise(key: str, value: object) -> str | None:
     if value is None or (isinstance(value, float) and np.isnan(value)):
         return None
     if key == "oneway":

@@ -4,27 +4,31 @@
 - :class:`~sdprior.poses.av2.AV2Log`, :func:`~sdprior.poses.av2.iter_av2_logs`: Argoverse 2 logs.
 - :func:`~sdprior.poses.generic.read_pose_file`: CSV (``x,y,yaw_deg[,city][,sample_id]``) or ``.npy``.
 
-Every reader can return a :class:`~sdprior.poses.poseset.PoseSet` (poses, city per row, sample ids).
-Names are imported lazily, so ``import sdprior.poses`` stays cheap.
+Both dataset readers follow :class:`~sdprior.poses.poseset.PoseSource` and return a
+:class:`~sdprior.poses.poseset.PoseSet` (poses, city per row, sample ids). Importing this package loads
+only numpy: the readers import pyarrow, ijson and tqdm when they first read.
 """
 
 from __future__ import annotations
 
-from .._lazy import lazy_exports
+from .av2 import AV2Log, find_av2_log_dirs, iter_av2_logs
+from .check import as_poses, as_sample_indices
+from .generic import read_pose_file
+from .nuscenes import NuScenesPoses
+from .poseset import PoseSet, PoseSource, as_pose_set
+from .quaternion import quaternion_from_yaw, yaw_deg_from_quaternion
 
-_EXPORTS = {
-    "PoseSet": "sdprior.poses.poseset",
-    "as_pose_set": "sdprior.poses.poseset",
-    "NuScenesPoses": "sdprior.poses.nuscenes",
-    "AV2Log": "sdprior.poses.av2",
-    "iter_av2_logs": "sdprior.poses.av2",
-    "find_av2_log_dirs": "sdprior.poses.av2",
-    "read_pose_file": "sdprior.poses.generic",
-    "yaw_deg_from_quaternion": "sdprior.poses.quaternion",
-    "quaternion_from_yaw": "sdprior.poses.quaternion",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
+__all__ = [
+    "AV2Log",
+    "NuScenesPoses",
+    "PoseSet",
+    "PoseSource",
+    "as_pose_set",
+    "as_poses",
+    "as_sample_indices",
+    "find_av2_log_dirs",
+    "iter_av2_logs",
+    "quaternion_from_yaw",
+    "read_pose_file",
+    "yaw_deg_from_quaternion",
+]

@@ -2,32 +2,34 @@
 
 A log directory ``<root>/<split>/<log_id>/`` holds ``city_SE3_egovehicle.feather`` (timestamp_ns,
 qw, qx, qy, qz, tx_m, ty_m, tz_m: the ego vehicle -> city rigid transform) and
-``map/log_map_archive_<log_id>____<CITY>_city_<n>.json``, whose name tells the city code (ATX, DTW,
-MIA, PAO, PIT, WDC). Poses are city-frame x east, y north (metres) and the yaw of the ego x axis
-(degrees counter-clockwise from east); timestamps are int64 nanoseconds, sorted.
+``map/log_map_archive_<log_id>____<CITY>_city_<n>.json``, whose name tells the city code (an Argoverse 2
+city of the registry, :mod:`sdprior.cities`; parsed by :func:`sdprior.hdmap.av2.find_archive`). Poses
+are city-frame x east, y north (metres) and the yaw of the ego x axis (degrees counter-clockwise from
+east); timestamps are int64 nanoseconds, sorted. Optional lidar sweeps ``sensors/lidar/<ns>.feather``
+give the 10 Hz sample times (:meth:`AV2Log.sweep_timestamps`).
 """
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterator, Sequence
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import DatasetError
+from ..errors import DatasetError, HDMapError, first_line
 from .poseset import PoseSet
 from .quaternion import quaternion_norms, yaw_deg_from_quaternion
 
 POSES_FILE = "city_SE3_egovehicle.feather"
 POSE_COLUMNS = ("timestamp_ns", "qw", "qx", "qy", "qz", "tx_m", "ty_m", "tz_m")
-AV2_CITY_CODES = ("ATX", "DTW", "MIA", "PAO", "PIT", "WDC")
-_ARCHIVE_RE = re.compile(r"^log_map_archive_(?P<log>.+)____(?P<city>[A-Za-z]+)_city_(?P<n>\d+)\.json$")
 
 
 class AV2Log:
     """One Argoverse 2 log: its id, city code, pose timestamps (ns) and poses (N, 3), read lazily.
+
+    A :class:`~sdprior.poses.poseset.PoseSource` keyed by timestamp (int ns): one sample per pose row;
+    :meth:`sweep_timestamps` gives the lidar sweep times to sample at instead.
 
     ``pose_at``/``poses_at`` look poses up by timestamp: exact match by default; with
     ``tolerance_ns > 0`` the nearest pose within that many nanoseconds (ties: the earlier one).
@@ -41,7 +43,12 @@ class AV2Log:
         self.poses_file = self.log_dir / POSES_FILE
         if not self.poses_file.is_file():
             raise DatasetError(f"{self.log_dir} is not an Argoverse 2 log directory: it has no {POSES_FILE}")
-        self.map_archive, self.city = _find_map_archive(self.log_dir)
+        from ..hdmap.av2 import find_archive
+
+        try:
+            self.map_archive, self.city = find_archive(self.log_dir)
+        except HDMapError as exc:
+            raise DatasetError(f"log {self.log_id}: {first_line(exc)}") from None
 
     @property
     def log_id(self) -> str:
@@ -59,9 +66,7 @@ class AV2Log:
         try:
             table = feather.read_table(self.poses_file)
         except (pa.ArrowException, OSError) as exc:
-            raise DatasetError(
-                f"{self.poses_file} is not a readable feather file: {str(exc).splitlines()[0]}"
-            ) from None
+            raise DatasetError(f"{self.poses_file} is not a readable feather file: {first_line(exc)}") from None
         missing = [c for c in POSE_COLUMNS if c not in table.column_names]
         if missing:
             raise DatasetError(f"{self.poses_file.name} of log {self.log_id} lacks column(s) {', '.join(missing)}")
@@ -96,6 +101,19 @@ class AV2Log:
 
     def __len__(self) -> int:
         return len(self.timestamps)
+
+    def sweep_timestamps(self) -> np.ndarray:
+        """Lidar sweep times, int64 nanoseconds, sorted (N,): ``sensors/lidar/<timestamp_ns>.feather``.
+
+        Logs without ``sensors/lidar/`` sweeps give every pose timestamp (:attr:`timestamps`).
+        """
+        lidar_dir = self.log_dir / "sensors" / "lidar"
+        sweeps = sorted(int(p.stem) for p in lidar_dir.glob("*.feather") if p.stem.isdigit())
+        return np.asarray(sweeps, dtype=np.int64) if sweeps else self.timestamps
+
+    def sample_ids(self) -> list[str]:
+        """Id of every pose row, ``<log_id>_<timestamp_ns>``, in timestamp order."""
+        return [f"{self.log_id}_{int(t)}" for t in self.timestamps]
 
     def indices_at(self, timestamps_ns: Sequence[int] | np.ndarray, tolerance_ns: int = 0) -> np.ndarray:
         """Row of each timestamp (see the class docstring); :class:`DatasetError` naming the nearest otherwise."""
@@ -135,8 +153,8 @@ class AV2Log:
             rows = np.arange(len(self))
         else:
             rows = self.indices_at(timestamps_ns, tolerance_ns)
-        ts = self.timestamps[rows]
-        return PoseSet(self.poses[rows], [self.city] * len(rows), [f"{self.log_id}_{int(t)}" for t in ts])
+        ids = [f"{self.log_id}_{int(t)}" for t in self.timestamps[rows]]
+        return PoseSet(self.poses[rows], [self.city] * len(rows), ids)
 
 
 def _signed_duration(ns: int) -> str:
@@ -146,30 +164,6 @@ def _signed_duration(ns: int) -> str:
     if abs(ns) < 1_000_000_000:
         return f"{ns / 1e6:+.3f} ms"
     return f"{ns / 1e9:+.3f} s"
-
-
-def _find_map_archive(log_dir: Path) -> tuple[Path, str]:
-    """The log's map archive and the city code in its name."""
-    map_dir = log_dir / "map"
-    found = sorted(map_dir.glob("log_map_archive_*.json")) if map_dir.is_dir() else []
-    matches = [(p, _ARCHIVE_RE.match(p.name)) for p in found]
-    matches = [(p, m) for p, m in matches if m]
-    if not matches:
-        raise DatasetError(
-            f"log {log_dir.name}: no map archive map/log_map_archive_<log>____<CITY>_city_<n>.json "
-            "(needed for the city code)"
-        )
-    if len(matches) > 1:
-        raise DatasetError(
-            f"log {log_dir.name}: several map archives ({', '.join(p.name for p, _ in matches)}); keep one"
-        )
-    path, match = matches[0]
-    city = match.group("city").upper()
-    if city not in AV2_CITY_CODES:
-        raise DatasetError(
-            f"log {log_dir.name}: unknown city code {city!r} in {path.name}; known: {', '.join(AV2_CITY_CODES)}"
-        )
-    return path, city
 
 
 def is_av2_log_dir(path: str | Path) -> bool:

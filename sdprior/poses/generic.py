@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputFileError, PoseError
+from ..errors import InputFileError, PoseError, first_line
+from .check import as_poses
 from .poseset import PoseSet, default_sample_ids
 
 POSE_COLUMNS = ("x", "y", "yaw_deg")
@@ -109,7 +110,7 @@ def read_pose_npy(path: str | Path) -> PoseSet:
     try:
         array = np.load(path, allow_pickle=False)
     except ValueError as exc:
-        raise PoseError(f"{name}: not a numeric .npy array ({str(exc).splitlines()[0]})") from None
+        raise PoseError(f"{name}: not a numeric .npy array ({first_line(exc)})") from None
     except (OSError, EOFError) as exc:
         raise PoseError(f"{name}: unreadable .npy file ({exc or 'truncated'})") from None
     if not isinstance(array, np.ndarray):
@@ -120,9 +121,5 @@ def read_pose_npy(path: str | Path) -> PoseSet:
         )
     if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
         raise PoseError(f"{name}: expected a float or integer array; got dtype {array.dtype}")
-    poses = array.astype(np.float64)
-    bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
-    if bad.size:
-        more = f" (and {bad.size - 1} more)" if bad.size > 1 else ""
-        raise PoseError(f"{name}: row {bad[0]} is not finite: {poses[bad[0]].tolist()}{more}")
+    poses = as_poses(array, name)
     return PoseSet(poses, [None] * len(poses), default_sample_ids(len(poses)))

@@ -18,17 +18,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
-import ijson
 import numpy as np
-from tqdm import tqdm
 
-from ..errors import DatasetError, OutputError
+from ..errors import DatasetError, OutputError, first_line
 from .poseset import PoseSet
 from .quaternion import quaternion_norms, yaw_deg_from_quaternion
 
@@ -63,7 +60,8 @@ class _Index:
 class NuScenesPoses:
     """Poses and locations of the samples of one nuScenes version (see the module docstring).
 
-    ``version=None`` picks the only version directory under ``dataroot`` (one holding sample.json).
+    A :class:`~sdprior.poses.poseset.PoseSource` keyed by sample token. ``version=None`` picks the only
+    version directory under ``dataroot`` (one holding sample.json).
     """
 
     def __init__(
@@ -156,6 +154,19 @@ class NuScenesPoses:
             )
         return rows_array
 
+    def sample_ids(self) -> list[str]:
+        """Every sample token, in scene order (the :class:`~sdprior.poses.poseset.PoseSource` name of
+        :meth:`sample_tokens`)."""
+        return self.sample_tokens()
+
+    def poses_at(self, tokens: Sequence[str]) -> np.ndarray:
+        """Poses (N, 3) float64 (x, y metres, yaw degrees) of samples, in the given order."""
+        return self._index.poses[self._rows_of(tokens)].copy()
+
+    def pose_at(self, token: str) -> np.ndarray:
+        """The pose (3,) of one sample."""
+        return self.poses_at([token])[0]
+
     def pose(self, token: str) -> tuple[np.ndarray, str]:
         """(pose (3,) = x, y metres, yaw degrees, location) of one sample."""
         poses, locations = self.poses([token])
@@ -179,7 +190,7 @@ class NuScenesPoses:
         """A :class:`PoseSet` of the given samples (default: all, in scene order); ids are the tokens."""
         tokens = self.sample_tokens() if tokens is None else list(tokens)
         poses, locations = self.poses(tokens)
-        return PoseSet(poses, locations, list(tokens))
+        return PoseSet(poses, list[str | None](locations), list(tokens))
 
     def _unknown_token_message(self, token: str) -> str:
         return (
@@ -206,6 +217,9 @@ def _detect_version(dataroot: Path) -> str:
 
 def _rows(table_dir: Path, name: str, fields: Sequence[str]) -> Iterator[tuple]:
     """Stream the rows of ``<name>.json`` (a JSON list of objects) as tuples of ``fields``."""
+    import ijson
+    from tqdm import tqdm
+
     path = table_dir / f"{name}.json"
     try:
         size = path.stat().st_size
@@ -229,7 +243,7 @@ def _rows(table_dir: Path, name: str, fields: Sequence[str]) -> Iterator[tuple]:
                     raise DatasetError(f"{path}: row {i} lacks field(s) {', '.join(missing)}") from None
     except ijson.JSONError as exc:
         raise DatasetError(
-            f"{path} is not valid JSON: {str(exc).splitlines()[0] if str(exc) else 'truncated'}"
+            f"{path} is not valid JSON: {first_line(exc) if str(exc).strip() else 'truncated'}"
         ) from None
     except OSError as exc:
         raise DatasetError(f"cannot read {path}: {exc.strerror or exc}") from None
@@ -252,7 +266,7 @@ def _build_index(table_dir: Path, channel: str) -> _Index:
     scene_pos = {token: i for i, (token, _, _) in enumerate(scene_rows)}
     locations = sorted(set(log_location.values()))
     scene_location = []
-    for token, name, log_token in scene_rows:
+    for _token, name, log_token in scene_rows:
         if log_token not in log_location:
             raise DatasetError(f"{table_dir}/scene.json: scene {name} refers to log {log_token}, which log.json lacks")
         scene_location.append(locations.index(log_location[log_token]))
@@ -277,7 +291,8 @@ def _build_index(table_dir: Path, channel: str) -> _Index:
 
     wanted = set(key_pose.values())
     ego_row: dict[str, int] = {}
-    xy, quats = [], []
+    xy: list[list[float]] = []
+    quats: list[list[float]] = []
     for token, translation, rotation in _rows(table_dir, "ego_pose", ("token", "translation", "rotation")):
         if token in wanted:
             ego_row[token] = len(xy)
@@ -334,10 +349,15 @@ def _token_hint(tokens: np.ndarray, token: str) -> str:
     if len(starting) > 1:
         return f"; {len(starting)} tokens start with {token!r} (give more characters)"
     neighbours = ordered[max(at - 1, 0) : at + 1].tolist()
-    best = max(neighbours, key=lambda t: len(os.path.commonprefix([t, token])), default="")
-    if len(os.path.commonprefix([best, token])) >= 6:
+    best = max(neighbours, key=lambda t: _common_prefix_len(t, token), default="")
+    if _common_prefix_len(best, token) >= 6:
         return f"; closest token: {best}"
     return ""
+
+
+def _common_prefix_len(a: str, b: str) -> int:
+    """Number of leading characters ``a`` and ``b`` share."""
+    return next((i for i, (x, y) in enumerate(zip(a, b)) if x != y), min(len(a), len(b)))
 
 
 # -- index cache -------------------------------------------------------------------------------------
@@ -372,6 +392,6 @@ def _save_cached(path: Path, index: _Index) -> None:
 
     try:
         with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
-            np.savez(fh, **index.arrays())
+            np.savez(fh, **index.arrays())  # type: ignore[arg-type]  # numpy's stub types **kwds like allow_pickle
     except (OutputError, OSError):  # the cache only saves time: a read-only data dir is fine
         pass

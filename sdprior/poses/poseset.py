@@ -1,14 +1,19 @@
-"""A set of ego poses with the city and sample id of each row, as every pose reader returns it."""
+"""A set of ego poses with the city and sample id of each row, and the protocol every pose reader follows."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Protocol, TypeVar, runtime_checkable
 
 import numpy as np
+import numpy.typing as npt
 
 from ..errors import PoseError
+from .check import as_poses
+
+#: the key a reader names its samples by (nuScenes: sample token ``str``; Argoverse 2: timestamp ``int`` ns)
+KeyT_contra = TypeVar("KeyT_contra", contravariant=True)
 
 
 def default_sample_ids(n: int, prefix: str = "pose") -> list[str]:
@@ -30,12 +35,7 @@ class PoseSet:
     sample_ids: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        poses = np.asarray(self.poses, dtype=np.float64)
-        if poses.ndim != 2 or poses.shape[1] != 3:
-            raise PoseError(f"poses must have shape (N, 3) (x, y in metres, yaw in degrees); got shape {poses.shape}")
-        bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
-        if bad.size:
-            raise PoseError(f"pose row {bad[0]} is not finite: {poses[bad[0]].tolist()}")
+        poses = as_poses(self.poses)
         n = len(poses)
         self.poses = poses
         self.cities = list(self.cities) if len(self.cities) else [None] * n
@@ -68,13 +68,31 @@ class PoseSet:
         return f"PoseSet({len(self)} poses, {cities})"
 
 
+@runtime_checkable
+class PoseSource(Protocol[KeyT_contra]):
+    """A dataset reader's samples: :class:`~sdprior.poses.nuscenes.NuScenesPoses` (keys: sample tokens) and
+    :class:`~sdprior.poses.av2.AV2Log` (keys: timestamps, int ns) both follow it.
+
+    ``len(source)`` samples, named ``source.sample_ids()`` in the reader's order; ``poses_at(keys)`` their
+    (N, 3) city-frame poses (x, y metres, yaw degrees); ``pose_set(keys)`` a :class:`PoseSet` with the
+    city and id of each row (``None``: every sample). Unknown keys raise :class:`~sdprior.errors.DatasetError`.
+    """
+
+    def __len__(self) -> int: ...
+
+    def sample_ids(self) -> list[str]: ...
+
+    def poses_at(self, keys: Sequence[KeyT_contra], /) -> np.ndarray: ...
+
+    def pose_set(self, keys: Sequence[KeyT_contra] | None = None, /) -> PoseSet: ...
+
+
 def as_pose_set(
-    poses: Any, cities: Sequence[str | None] | None = None, sample_ids: Sequence[str] | None = None
+    poses: PoseSet | npt.ArrayLike,
+    cities: Sequence[str | None] | None = None,
+    sample_ids: Sequence[str] | None = None,
 ) -> PoseSet:
     """A :class:`PoseSet` from an (N, 3) or (3,) array-like (CPU torch tensors work via ``np.asarray``)."""
     if isinstance(poses, PoseSet):
         return poses
-    array = np.asarray(poses, dtype=np.float64)
-    if array.shape == (3,):
-        array = array[None, :]
-    return PoseSet(array, list(cities or []), list(sample_ids or []))
+    return PoseSet(as_poses(poses), list(cities or []), list(sample_ids or []))

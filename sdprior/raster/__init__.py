@@ -1,35 +1,36 @@
 """Ego-frame rasterisation of SD-map priors and HD-map ground truth.
 
-Modules (imported lazily, so ``import sdprior.raster`` does no work):
-
 - :mod:`~sdprior.raster.sd`: :func:`rasterize` (SD-map priors: skeleton, category, direction, distance).
-- :mod:`~sdprior.raster.hd`: :func:`rasterize_hdmap` (HD ground truth: divider, ped_crossing, boundary).
+- :mod:`~sdprior.raster.hd`: :func:`rasterize_hdmap` -> :class:`HDRaster` (HD ground truth: divider,
+  ped_crossing, boundary; optional instance ids and direction masks).
 - :mod:`~sdprior.raster.png`: :func:`save_raster_png` (a labelled picture of rasters).
-- :mod:`~sdprior.raster.grid` (patch geometry), :mod:`~sdprior.raster.poses` (pose validation, noise,
-  city -> ego), :mod:`~sdprior.raster.lineset` (pieces + spatial index, cached per map),
-  :mod:`~sdprior.raster.engine` (batch drawing shared by SD and HD).
+- :mod:`~sdprior.raster.maps` (what the rasterisers read from a map: :class:`SDMapLike`,
+  :class:`HDMapLike`; the per-map segment-index cache), :mod:`~sdprior.raster.poses` (city -> ego,
+  far-pose warnings), :mod:`~sdprior.raster.engine` (batch drawing shared by SD and HD),
+  :mod:`~sdprior.raster.options` (plain keywords vs. spec / grid / noise objects).
 
-Layout (HDMapNet/P-MapNet): arrays (N, C, H, W), H = lateral range / resolution (row grows to the ego's
-left), W = forward range / resolution (column grows forward), ego at the centre.
+Layout (HDMapNet/P-MapNet) is that of :class:`sdprior.grid.EgoGrid`: arrays (N, C, H, W),
+H = lateral range / resolution (row grows to the ego's left), W = forward range / resolution (column
+grows forward), ego at the centre. Importing this package loads numpy and shapely only (OpenCV and
+geopandas are imported by the functions that use them).
 """
 
 from __future__ import annotations
 
-from .._lazy import lazy_exports
+from ..settings import CHANNEL_MODES
+from .hd import HDRaster, rasterize_hdmap
+from .maps import HDMapLike, SDMapLike
+from .png import save_raster_png
+from .poses import FarPoseWarning
+from .sd import rasterize
 
-_EXPORTS = {
-    "rasterize": "sdprior.raster.sd",
-    "CHANNEL_MODES": "sdprior.raster.sd",
-    "rasterize_hdmap": "sdprior.raster.hd",
-    "HDRaster": "sdprior.raster.hd",
-    "HD_CLASSES": "sdprior.raster.hd",
-    "save_raster_png": "sdprior.raster.png",
-    "PatchGrid": "sdprior.raster.grid",
-    "RasterConfigError": "sdprior.raster.grid",
-    "FarPoseWarning": "sdprior.raster.poses",
-}
-
-__all__ = sorted(_EXPORTS)
-
-
-__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
+__all__ = [
+    "CHANNEL_MODES",
+    "FarPoseWarning",
+    "HDMapLike",
+    "HDRaster",
+    "SDMapLike",
+    "rasterize",
+    "rasterize_hdmap",
+    "save_raster_png",
+]

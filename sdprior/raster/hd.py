@@ -6,28 +6,33 @@ pixel-aligned by construction.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
-from ..errors import HDMapError
+from .. import settings
+from ..classes import CLASSES, N_CLASSES
+from ..errors import ConfigError, HDMapError
+from ..geometry import SegmentIndex
+from ..grid import EgoGrid, RasterSpec, positive_int
+from ..poses.check import as_poses
 from . import engine
-from .grid import PatchGrid, positive_int
-from .lineset import LineSet, cached_lineset
-from .poses import as_poses, far_pose_mask, warn_far
-
-#: HD ground-truth classes in channel order
-HD_CLASSES = ("divider", "ped_crossing", "boundary")
+from .maps import HDMapLike, cached_index
+from .options import check_agrees, check_thickness_m, resolve_grid
+from .poses import far_pose_mask, warn_far
 
 
 @dataclass(frozen=True)
 class HDRaster:
-    """HD rasters with extras, returned by :func:`rasterize_hdmap` when ``instances`` or ``directions``.
+    """HD ground-truth rasters of N poses, as :func:`rasterize_hdmap` returns them.
 
-    ``semantic``: (N, 3, H, W) uint8 0/1 in :data:`HD_CLASSES` order. ``instances``: (N, 3, H, W) int32
-    instance ids or ``None``. ``directions``: (N, n_direction_classes + 1, H, W) uint8 or ``None``.
+    ``semantic``: (N, 3, H, W) uint8 0/1 in :data:`sdprior.classes.CLASSES` order. ``instances``:
+    (N, 3, H, W) int32 instance ids, or ``None`` when not asked for. ``directions``:
+    (N, n_direction_classes + 1, H, W) uint8, or ``None`` when not asked for.
     """
 
     semantic: np.ndarray
@@ -35,108 +40,151 @@ class HDRaster:
     directions: np.ndarray | None = None
 
 
-def hd_lineset(hdmap: Any) -> LineSet:
-    """The line set of an HD map (label = class index in :data:`HD_CLASSES`), built once per map object.
+def hd_index(hdmap: HDMapLike) -> SegmentIndex:
+    """The segment index of an HD map (label = class index in ``CLASSES``), built once per map object.
 
     ``line`` numbers the polylines class by class (all dividers, then crossings, then boundaries).
     """
     class_lines = getattr(hdmap, "class_lines", None)
-    if not isinstance(class_lines, dict):
+    if not isinstance(class_lines, Mapping):
         raise HDMapError("the HD map has no class_lines dict (divider, ped_crossing, boundary -> polylines)")
-    token = (id(class_lines), tuple(len(class_lines.get(name, ())) for name in HD_CLASSES))
+    token = (id(class_lines), tuple(len(class_lines.get(name, ())) for name in CLASSES))
 
-    def build() -> LineSet:
+    def build() -> SegmentIndex:
         lines: list[np.ndarray] = []
         labels: list[int] = []
-        for label, name in enumerate(HD_CLASSES):
+        for label, name in enumerate(CLASSES):
             for polyline in class_lines.get(name, ()):
                 array = np.asarray(polyline, dtype=np.float64)
                 if array.ndim != 2 or array.shape[1] < 2:
                     raise HDMapError(f"HD map {name} polylines must be (K, 2) arrays; got shape {array.shape}")
                 lines.append(array[:, :2])
                 labels.append(label)
-        return LineSet.build(lines, labels)
+        return SegmentIndex.build(lines, labels)
 
-    return cached_lineset(hdmap, token, build)
+    return cached_index(hdmap, token, build)
 
 
 def rasterize_hdmap(
-    hdmap: Any,
-    poses: Any,
-    range_m: Sequence[float] = (120, 60),
-    resolution: float = 0.3,
-    thickness_px: int = 5,
+    hdmap: HDMapLike | str | os.PathLike[str],
+    poses: npt.ArrayLike,
+    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
+    resolution: float = settings.DEFAULT_RESOLUTION_M,
+    thickness_px: int = settings.DEFAULT_THICKNESS_PX,
     thickness_m: float | None = None,
     instances: bool = False,
     directions: bool = False,
-    n_direction_classes: int = 36,
-) -> np.ndarray | HDRaster:
-    """Rasterise an HD map's ground-truth classes into one ego patch per pose.
+    n_direction_classes: int = settings.N_DIRECTION_CLASSES,
+    *,
+    grid: EgoGrid | None = None,
+    spec: RasterSpec | None = None,
+) -> HDRaster:
+    """Rasterise an HD map's ground-truth classes into one ego patch per pose; always an :class:`HDRaster`.
 
-    ``hdmap``: any object with ``class_lines`` = {"divider", "ped_crossing", "boundary": list of (K, 2)
-    city-frame polylines in metres; closed outlines repeat their first point} (a missing class counts as
-    empty) and optionally ``bounds`` (xmin, ymin, xmax, ymax). ``poses``, ``range_m``, ``resolution``,
-    ``thickness_px`` / ``thickness_m`` and the (N, C, H, W) layout are those of
-    :func:`sdprior.raster.sd.rasterize`.
+    ``hdmap``: an :class:`~sdprior.hdmap.HDMap` (any :class:`~sdprior.raster.maps.HDMapLike`), or an HD
+    map source :func:`sdprior.load_hdmap` reads (nuScenes map-expansion JSON, AV2 log directory).
+    ``poses``, ``range_m``, ``resolution``, ``thickness_px`` / ``thickness_m`` and the (N, C, H, W)
+    layout are those of :func:`sdprior.rasterize`. Instead of the plain keywords, ``grid`` (an
+    :class:`~sdprior.grid.EgoGrid`) or ``spec`` (a :class:`~sdprior.grid.RasterSpec`: its grid,
+    thickness and direction classes; its SD channel mode is not used) may be given; contradicting
+    values raise :class:`~sdprior.errors.ConfigError`.
 
-    Returns the (N, 3, H, W) uint8 0/1 semantic raster (channels :data:`HD_CLASSES`) alone, or, when
-    ``instances`` or ``directions`` is set, an :class:`HDRaster` with:
+    The result holds:
 
-    - ``instances``: (N, 3, H, W) int32; 0 background, 1..k numbering the polylines of each class that
-      reach the patch, in map order (where two instances overlap the later one wins).
-    - ``directions``: (N, n_direction_classes + 1, H, W) uint8, HDMapNet-style: channel 0 is background
-      (1 where no class is drawn); channel k + 1 is 1 where a segment of any class has ego-frame heading
-      class k (class k centred on k·360/n degrees CCW from forward). Both the segment's heading and the
-      opposite heading are marked, so a line pixel is lit in two direction channels.
+    - ``semantic``: (N, 3, H, W) uint8 0/1, channels :data:`sdprior.classes.CLASSES`.
+    - ``instances`` (when ``instances``): (N, 3, H, W) int32; 0 background, 1..k numbering the
+      polylines of each class that reach the patch, in map order (where two overlap the later one wins).
+    - ``directions`` (when ``directions``): (N, n_direction_classes + 1, H, W) uint8, HDMapNet-style:
+      channel 0 is background (1 where no class is drawn); channel k + 1 is 1 where a segment of any class
+      has ego-frame heading class k (class k centred on k·360/n degrees CCW from forward). Both the
+      segment's heading and the opposite heading are marked, so a line pixel is lit in two channels.
 
     Poses outside ``hdmap.bounds`` (else the lines' bounds) grown by the patch half-diagonal trigger one
     :class:`~sdprior.raster.poses.FarPoseWarning`; their rasters are empty.
     """
-    grid = PatchGrid.make(range_m, resolution)
-    thickness = grid.thickness(thickness_px, thickness_m)
+    grid, thickness, n_direction_classes = _patch(
+        grid, spec, range_m, resolution, thickness_px, thickness_m, n_direction_classes
+    )
     if directions:
         n_direction_classes = positive_int("n_direction_classes", n_direction_classes)
-    poses = as_poses(poses)
-    lineset = hd_lineset(hdmap)
-    bounds = getattr(hdmap, "bounds", None)
-    bounds = tuple(float(v) for v in bounds) if bounds is not None else lineset.bounds
-    far = np.zeros(len(poses), dtype=bool)
+    pose_array = as_poses(poses)
+    if isinstance(hdmap, (str, os.PathLike)):
+        from ..hdmap import load_hdmap
+
+        hdmap = load_hdmap(Path(hdmap))
+    index = hd_index(hdmap)
+    raw_bounds = getattr(hdmap, "bounds", None)
+    bounds = tuple(float(v) for v in raw_bounds) if raw_bounds is not None else index.bounds
+    far = np.zeros(len(pose_array), dtype=bool)
     if bounds is not None:
         grow = grid.half_diagonal
         far_box = (bounds[0] - grow, bounds[1] - grow, bounds[2] + grow, bounds[3] + grow)
-        far = far_pose_mask(poses, far_box)
+        far = far_pose_mask(pose_array, far_box)
         if far.any():
             warn_far(far, "the HD map", far_box)
     near = np.flatnonzero(~far)
-    drawn = poses[near]
+    drawn = pose_array[near]
 
-    n, n_classes = len(poses), len(HD_CLASSES)
+    n, n_classes = len(pose_array), N_CLASSES
     height, width = grid.shape
-    selection = engine.select(lineset, drawn, grid, thickness)
+    selection = engine.select(index, drawn, grid, thickness)
     rows = near[selection.sample]
-    labels = lineset.label[selection.piece]
+    plane = rows * n_classes + index.label[selection.piece]
     semantic = np.zeros((n, n_classes, height, width), dtype=np.uint8)
-    engine.draw(semantic.reshape(n * n_classes, height, width), rows * n_classes + labels, selection.pixels, thickness)
-    if not (instances or directions):
-        return semantic
+    engine.draw(semantic.reshape(n * n_classes, height, width), plane, selection.pixels, thickness)
 
-    instance_mask = None
+    instance_ids = None
     if instances:
-        instance_mask = np.zeros((n, n_classes, height, width), dtype=np.int32)
-        plane = rows * n_classes + labels
-        ids = _instance_ids(plane, lineset.line[selection.piece])
-        engine.draw(instance_mask.reshape(n * n_classes, height, width), plane, selection.pixels, thickness, ids)
+        instance_ids = np.zeros((n, n_classes, height, width), dtype=np.int32)
+        ids = _instance_ids(plane, index.line[selection.piece])
+        engine.draw(instance_ids.reshape(n * n_classes, height, width), plane, selection.pixels, thickness, ids)
 
     direction_mask = None
     if directions:
         n_dir = int(n_direction_classes) + 1
         direction_mask = np.zeros((n, n_dir, height, width), dtype=np.uint8)
-        sample, classes, pixels = engine.both_direction_planes(lineset, selection, drawn, n_dir - 1)
+        sample, classes, pixels = engine.both_direction_planes(index, selection, drawn, n_dir - 1)
         engine.draw(
             direction_mask.reshape(n * n_dir, height, width), near[sample] * n_dir + classes + 1, pixels, thickness
         )
         direction_mask[:, 0] = semantic.max(axis=1) == 0
-    return HDRaster(semantic, instance_mask, direction_mask)
+    return HDRaster(semantic, instance_ids, direction_mask)
+
+
+def _patch(
+    grid: EgoGrid | None,
+    spec: RasterSpec | None,
+    range_m: Sequence[float],
+    resolution: float,
+    thickness_px: int,
+    thickness_m: float | None,
+    n_direction_classes: int,
+) -> tuple[EgoGrid, int, int]:
+    """(grid, thickness in pixels, direction classes) from ``spec``, ``grid`` or the plain keywords."""
+    if spec is None:
+        chosen = resolve_grid(grid, range_m, resolution)
+        return chosen, chosen.thickness(thickness_px, thickness_m), n_direction_classes
+    if not isinstance(spec, RasterSpec):
+        raise ConfigError(f"spec must be a RasterSpec; got {type(spec).__name__}")
+    if grid is not None and grid != spec.grid:
+        raise ConfigError(f"grid {grid} conflicts with the grid of the spec given ({spec.grid}); give one of them")
+    check_agrees(
+        "spec",
+        {
+            "range_m": range_m,
+            "resolution": resolution,
+            "thickness_px": thickness_px,
+            "n_direction_classes": n_direction_classes,
+        },
+        {
+            "range_m": spec.grid.range_m,
+            "resolution": spec.grid.resolution,
+            "thickness_px": spec.thickness_px,
+            "n_direction_classes": spec.n_direction_classes,
+        },
+    )
+    check_thickness_m("spec", spec.grid, thickness_m, spec.thickness_px)
+    return spec.grid, spec.thickness_px, spec.n_direction_classes
 
 
 def _instance_ids(plane: np.ndarray, line: np.ndarray) -> np.ndarray:

@@ -11,14 +11,17 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-import cv2
 import numpy as np
+import numpy.typing as npt
 
+from .. import settings
 from ..atomicio import atomic_path
-from ..errors import OutputError
-from .grid import PatchGrid, RasterConfigError
+from ..classes import CLASSES
+from ..errors import ConfigError, OutputError
+from ..grid import EgoGrid
+from ..osm.categories import CATEGORIES
+from .options import resolve_grid
 
 # BGR colours
 _BASE_PALETTE = [(235, 235, 235), (255, 200, 0), (80, 220, 80), (200, 120, 255), (0, 200, 255), (255, 100, 100)]
@@ -26,7 +29,7 @@ _OVERLAY_PALETTE = [(0, 140, 255), (255, 60, 255), (60, 60, 255), (120, 255, 120
 _EGO_COLOUR = (0, 255, 255)
 _BACKGROUND = (40, 40, 40)
 _TEXT = (255, 255, 255)
-_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX (cv2 is imported where it draws)
 _MAX_SAMPLES = 8
 
 # ego vehicle drawn at the centre: length x width, metres (a typical car)
@@ -35,15 +38,17 @@ _EGO_SIZE_M = (4.6, 1.9)
 
 def save_raster_png(
     path: str | Path,
-    rasters: Any,
-    poses: Any = None,
-    range_m: Sequence[float] = (120, 60),
-    resolution: float = 0.3,
+    rasters: npt.ArrayLike,
+    poses: npt.ArrayLike | None = None,
+    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
+    resolution: float = settings.DEFAULT_RESOLUTION_M,
     channel_names: Sequence[str] | None = None,
-    overlay: Any = None,
+    overlay: npt.ArrayLike | None = None,
     overlay_names: Sequence[str] | None = None,
     title: str | None = None,
     max_samples: int = _MAX_SAMPLES,
+    *,
+    grid: EgoGrid | None = None,
 ) -> Path:
     """Write a PNG of ``rasters`` (N, C, H, W) (or (C, H, W), (H, W)) to ``path`` atomically.
 
@@ -53,18 +58,21 @@ def save_raster_png(
     an HD direction mask without its background channel, ``directions[:, 1:]``); float
     rasters (distance mode) are drawn as a heat map, bright = near a line. ``overlay`` (same N, H, W) is
     drawn over the base rasters in its own colours. ``poses`` (N, 3) label each sample; ``range_m`` and
-    ``resolution`` size the scale bar and the ego box. Returns the path written.
+    ``resolution`` (or ``grid``, an :class:`~sdprior.grid.EgoGrid`) size the scale bar and the ego box.
+    Returns the path written.
     """
-    grid = PatchGrid.make(range_m, resolution)
+    import cv2
+
+    grid = resolve_grid(grid, range_m, resolution)
     base = _as_nchw(rasters, "rasters")
     if base.shape[2:] != grid.shape:
-        raise RasterConfigError(
-            f"rasters of {base.shape[2]}x{base.shape[3]} px do not match range_m={tuple(range_m)} at {resolution} m "
-            f"({grid.height}x{grid.width} px)"
+        raise ConfigError(
+            f"rasters of {base.shape[2]}x{base.shape[3]} px do not match range_m={grid.range_m} at resolution "
+            f"{grid.resolution:g} m ({grid.height}x{grid.width} px)"
         )
     top = _as_nchw(overlay, "overlay") if overlay is not None else None
     if top is not None and (top.shape[0] != base.shape[0] or top.shape[2:] != base.shape[2:]):
-        raise RasterConfigError(f"overlay shape {top.shape} does not match rasters shape {base.shape}")
+        raise ConfigError(f"overlay shape {top.shape} does not match rasters shape {base.shape}")
     n = min(len(base), max(1, int(max_samples)), _MAX_SAMPLES)
     pose_array = None if poses is None else np.asarray(poses, dtype=float).reshape(-1, 3)
 
@@ -104,42 +112,46 @@ def save_raster_png(
     return path
 
 
-def _as_nchw(array: Any, name: str) -> np.ndarray:
+def _as_nchw(array: npt.ArrayLike, name: str) -> np.ndarray:
     array = np.asarray(array)
     if array.ndim == 2:
         array = array[None, None]
     elif array.ndim == 3:
         array = array[None]
     if array.ndim != 4 or array.shape[0] == 0:
-        raise RasterConfigError(f"{name} must be (N, C, H, W), (C, H, W) or (H, W); got shape {array.shape}")
+        raise ConfigError(f"{name} must be (N, C, H, W), (C, H, W) or (H, W); got shape {array.shape}")
     return array
 
 
 def _default_names(channels: int, names: Sequence[str] | None, overlay: bool = False) -> list[str]:
     if names is not None:
         if len(names) != channels:
-            raise RasterConfigError(f"{len(names)} channel names given for {channels} channels")
+            raise ConfigError(f"{len(names)} channel names given for {channels} channels")
         return list(names)
     if channels == 1:
         return ["HD map" if overlay else "SD road centre line"]
-    if channels == 3:
-        return ["divider", "ped_crossing", "boundary"]
-    if channels == 4:
-        return ["road", "link", "special", "service"]
+    if channels == len(CLASSES):
+        return list(CLASSES)
+    if channels == len(CATEGORIES):
+        return list(CATEGORIES)
     return [f"channel {c}" for c in range(channels)]
 
 
 def _palette(channels: int, overlay: bool) -> list[tuple[int, int, int]]:
+    import cv2
+
     fixed = _OVERLAY_PALETTE if overlay else _BASE_PALETTE
     if channels <= len(fixed):
         return fixed[:channels]
     # many channels (direction classes): hue wheel, class k -> hue k/channels of the circle
     hsv = np.array([[[int(180 * c / channels), 255, 255] for c in range(channels)]], dtype=np.uint8)
-    return [tuple(int(v) for v in bgr) for bgr in cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0]]
+    return [(int(b), int(g), int(r)) for b, g, r in cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0]]
 
 
 def _colourise(raster: np.ndarray, overlay: bool) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 3) colour image and (H, W) bool lit mask of one (C, H, W) sample."""
+    import cv2
+
     if np.issubdtype(raster.dtype, np.floating):
         values = raster[0].astype(np.float64)
         top = float(values.max()) or 1.0
@@ -164,6 +176,8 @@ def render_sample(base: np.ndarray, top: np.ndarray | None = None, scale: int = 
 
     Rows are flipped so that the ego's left (+y) is up and forward (+x) is to the right.
     """
+    import cv2
+
     image, lit = _colourise(base, overlay=False)
     canvas = np.where(lit[..., None], image, np.array(_BACKGROUND, dtype=np.uint8)).astype(np.uint8)
     if top is not None:
@@ -174,12 +188,15 @@ def render_sample(base: np.ndarray, top: np.ndarray | None = None, scale: int = 
     return cv2.resize(np.ascontiguousarray(canvas), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
-def _decorate(tile: np.ndarray, grid: PatchGrid, scale: int, label: str) -> np.ndarray:
+def _decorate(tile: np.ndarray, grid: EgoGrid, scale: int, label: str) -> np.ndarray:
     """Ego box, heading arrow, scale bar and axis labels on a display tile; a label strip above it."""
+    import cv2
+
     tile = tile.copy()
     px_per_m = scale / grid.resolution
     h, w = tile.shape[:2]
-    cx, cy = w / 2, h / 2
+    column, row = grid.ego_to_pixel((0.0, 0.0)) * scale  # the ego position on the (unflipped) raster
+    cx, cy = column, h - row  # display rows are flipped: left (+y) is up
     half_l, half_w = _EGO_SIZE_M[0] / 2 * px_per_m, _EGO_SIZE_M[1] / 2 * px_per_m
     box = np.array([[cx - half_l, cy - half_w], [cx + half_l, cy + half_w]])
     cv2.rectangle(tile, tuple(int(v) for v in box[0]), tuple(int(v) for v in box[1]), _EGO_COLOUR, -1)
@@ -213,6 +230,8 @@ def _nice_length(target_m: float) -> float:
 
 
 def _text_strip(text: str, width: int, height: int, size: float) -> np.ndarray:
+    import cv2
+
     strip = np.full((height, width, 3), 20, dtype=np.uint8)
     cv2.putText(strip, text, (8, height - 9), _FONT, size, _TEXT, 1, cv2.LINE_AA)
     return strip
@@ -232,6 +251,8 @@ def _grid(tiles: list[np.ndarray], columns: int, gap: int = 6) -> np.ndarray:
 def _legend(
     base: np.ndarray, base_names: list[str], top: np.ndarray | None, top_names: list[str] | None, width: int
 ) -> np.ndarray:
+    import cv2
+
     entries: list[tuple[tuple[int, int, int], str]] = []
     if np.issubdtype(base.dtype, np.floating):
         entries.append(

@@ -1,7 +1,8 @@
-"""Ego poses for rasterisation: validation, seeded misalignment noise, city -> ego transform.
+"""Ego poses for rasterisation: city -> ego transform, far-pose warnings, seeded poses along lines.
 
 A pose is (x, y, yaw_deg): city-frame position in metres (x east, y north) and heading in degrees
-counter-clockwise from east. Poses are (N, 3) float64 arrays.
+counter-clockwise from east. Poses are (N, 3) float64 arrays, checked by
+:func:`sdprior.poses.check.as_poses`; misalignment noise is :class:`sdprior.grid.PoseNoise`.
 """
 
 from __future__ import annotations
@@ -11,50 +12,10 @@ import warnings
 import numpy as np
 
 from ..errors import PoseError
-from ..poses.check import as_poses, as_sample_indices  # noqa: F401  (one pose check for every module)
 
 
 class FarPoseWarning(UserWarning):
     """Some poses lie outside the area an SD/HD map covers; their rasters are empty."""
-
-
-def pose_noise(n: int, noise_xy_m: float, noise_yaw_deg: float, seed: int, sample_indices: np.ndarray) -> np.ndarray:
-    """Seeded misalignment noise, (n, 3): ego-frame offset dx, dy (metres) and yaw offset (degrees).
-
-    Sample ``i`` draws three standard normals from ``np.random.default_rng([seed, i])`` (so its noise
-    depends only on the seed and its global index, never on the batch it is in) and scales them by
-    ``noise_xy_m`` (dx, dy: an isotropic 2-D Gaussian) and ``noise_yaw_deg``.
-    """
-    for name, value in (("noise_xy_m", noise_xy_m), ("noise_yaw_deg", noise_yaw_deg)):
-        try:
-            ok = bool(np.isfinite(value) and value >= 0)
-        except TypeError:
-            ok = False
-        if not ok:
-            raise PoseError(f"{name} must be a non-negative standard deviation; got {value!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise PoseError(f"seed must be a non-negative integer; got {seed!r}")
-    noise = np.zeros((n, 3))
-    if noise_xy_m == 0 and noise_yaw_deg == 0:
-        return noise
-    for row, index in enumerate(sample_indices.tolist()):
-        noise[row] = np.random.default_rng([int(seed), index]).standard_normal(3)
-    return noise * np.array([noise_xy_m, noise_xy_m, noise_yaw_deg])
-
-
-def apply_noise(poses: np.ndarray, noise: np.ndarray) -> np.ndarray:
-    """Poses moved by ego-frame offsets ``noise[:, :2]`` (metres) and turned by ``noise[:, 2]`` degrees.
-
-    The offset is applied in each pose's own ego frame (forward, left), so the perturbation is the same
-    whatever the city frame's orientation; its distribution is isotropic either way.
-    """
-    yaw = np.radians(poses[:, 2])
-    cos, sin = np.cos(yaw), np.sin(yaw)
-    out = poses.copy()
-    out[:, 0] += cos * noise[:, 0] - sin * noise[:, 1]
-    out[:, 1] += sin * noise[:, 0] + cos * noise[:, 1]
-    out[:, 2] += noise[:, 2]
-    return out
 
 
 def city_to_ego(points: np.ndarray, poses: np.ndarray) -> np.ndarray:

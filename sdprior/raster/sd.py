@@ -3,63 +3,79 @@
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
-from typing import Any
 
-import cv2
 import numpy as np
+import numpy.typing as npt
 
+from .. import settings
+from ..errors import ConfigError
+from ..geometry import SegmentIndex
+from ..grid import EgoGrid, PoseNoise, RasterSpec
 from ..osm.categories import CATEGORIES
-from ..settings import CHANNEL_MODES  # re-exported as sdprior.raster.CHANNEL_MODES
+from ..poses.check import as_poses, as_sample_indices
 from . import engine
-from .grid import PatchGrid, RasterConfigError, positive_float, positive_int
-from .lineset import LineSet, cached_lineset
-from .poses import apply_noise, as_poses, as_sample_indices, far_pose_mask, pose_noise, warn_far
+from .maps import SDMapLike, cached_index
+from .options import resolve_noise, resolve_spec
+from .poses import far_pose_mask, warn_far
 
 
-def sd_lineset(sdmap: Any) -> LineSet:
-    """The line set (pieces + spatial index) of an SD map, built once per map object.
+def sd_index(sdmap: SDMapLike) -> SegmentIndex:
+    """The segment index of an SD map (label = category index in ``CATEGORIES``), built once per map object.
 
-    ``sdmap`` is an :class:`sdprior.store.SDMap` or any object with ``lines`` (list of (K, 2) city-frame
-    arrays) and, optionally, ``line_category`` (per line; unknown categories count as ``special``).
+    ``sdmap`` is an :class:`sdprior.store.SDMap` or any :class:`~sdprior.raster.maps.SDMapLike`.
     """
-    gdf = getattr(sdmap, "gdf", None)
-    token = (id(gdf), len(gdf) if gdf is not None else len(sdmap.lines), getattr(sdmap, "sha256", None))
+    lines = sdmap.lines
+    token = (len(lines), getattr(sdmap, "sha256", None))  # maps are values: a cheap check suffices
 
-    def build() -> LineSet:
-        lines = sdmap.lines
+    def build() -> SegmentIndex:
         categories = getattr(sdmap, "line_category", None)
         if categories is None:
             labels = np.zeros(len(lines), dtype=np.int64)
         else:
-            index = {name: i for i, name in enumerate(CATEGORIES)}
-            labels = np.array([index.get(c, index["special"]) for c in categories], dtype=np.int64)
-        return LineSet.build(lines, labels)
+            number = {name: i for i, name in enumerate(CATEGORIES)}
+            labels = np.array([number.get(c, number["special"]) for c in categories], dtype=np.int64)
+        return SegmentIndex.build(lines, labels)
 
-    return cached_lineset(sdmap, token, build)
+    return cached_index(sdmap, token, build)
 
 
 def rasterize(
-    sdmap: Any,
-    poses: Any,
-    range_m: Sequence[float] = (120, 60),
-    resolution: float = 0.3,
-    thickness_px: int = 5,
+    sdmap: SDMapLike | str | os.PathLike[str],
+    poses: npt.ArrayLike,
+    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
+    resolution: float = settings.DEFAULT_RESOLUTION_M,
+    thickness_px: int = settings.DEFAULT_THICKNESS_PX,
     thickness_m: float | None = None,
-    channels: str = "skeleton",
+    channels: str = settings.DEFAULT_CHANNELS,
     noise_xy_m: float = 0.0,
     noise_yaw_deg: float = 0.0,
     seed: int = 0,
-    sample_indices: Any = None,
-    n_direction_classes: int = 36,
-    max_distance_m: float = 10.0,
+    sample_indices: npt.ArrayLike | None = None,
+    n_direction_classes: int = settings.N_DIRECTION_CLASSES,
+    max_distance_m: float = settings.DEFAULT_MAX_DISTANCE_M,
+    *,
+    spec: RasterSpec | None = None,
+    noise: PoseNoise | None = None,
 ) -> np.ndarray:
     """Rasterise ``sdmap``'s centre lines into one ego patch per pose.
 
+    ``sdmap``: an :class:`~sdprior.store.SDMap` (any :class:`~sdprior.raster.maps.SDMapLike`), or the
+    path of a store written by ``sdprior extract`` (opened on each call: open it once with
+    :func:`sdprior.load_sdmap` for repeated calls, so that its index is built once).
     ``poses``: (N, 3) city-frame x, y (metres) and yaw (degrees CCW from east), or one (3,) pose.
-    ``range_m=(X, Y)``: patch length forward and width sideways (metres); ``resolution`` metres/pixel.
-    Returns (N, C, H, W), H = Y/resolution rows (row grows to the ego's left, +y), W = X/resolution
-    columns (column grows forward, +x); pixel (i, j) is centred at ego ((j+0.5)·r - X/2, (i+0.5)·r - Y/2).
+
+    The raster is described by ``spec`` (a :class:`~sdprior.grid.RasterSpec`) or, equivalently, by the
+    plain keywords ``range_m=(X, Y)`` (patch length forward and width sideways, metres),
+    ``resolution`` (metres/pixel), ``thickness_px`` / ``thickness_m``, ``channels``,
+    ``n_direction_classes`` and ``max_distance_m`` (defaults: :mod:`sdprior.settings`). Likewise the
+    noise is ``noise`` (a :class:`~sdprior.grid.PoseNoise`) or ``noise_xy_m`` / ``noise_yaw_deg`` /
+    ``seed``. A plain keyword that contradicts the object given raises
+    :class:`~sdprior.errors.ConfigError`.
+
+    Returns (N, C, H, W) on the :class:`~sdprior.grid.EgoGrid` layout: H = Y/resolution rows (row grows
+    to the ego's left, +y), W = X/resolution columns (column grows forward, +x), ego at the centre.
 
     ``channels``:
 
@@ -81,73 +97,78 @@ def rasterize(
     P-MapNet, the thickness is OpenCV's: an odd thickness t covers about t + 1 pixels across, and the round
     joints OpenCV draws at piece ends are centred on whole pixels (up to one pixel of bulge there).
 
-    Misalignment augmentation (simulates GPS error and OSM misregistration): when ``noise_xy_m`` or
-    ``noise_yaw_deg`` is non-zero each pose is perturbed before drawing by an ego-frame offset drawn from
-    an isotropic 2-D Gaussian of standard deviation ``noise_xy_m`` metres and a yaw offset of standard
-    deviation ``noise_yaw_deg`` degrees. Row r's noise comes from ``np.random.default_rng([seed,
-    sample_indices[r]])``, so a sample's noise depends only on (seed, its global index), not on the batch;
-    ``sample_indices`` defaults to ``arange(N)``.
+    Misalignment augmentation (simulates GPS error and OSM misregistration): when the noise is non-zero
+    each pose is perturbed before drawing by an ego-frame offset drawn from an isotropic 2-D Gaussian of
+    standard deviation ``xy_m`` metres and a yaw offset of standard deviation ``yaw_deg`` degrees. Row
+    r's noise comes from ``np.random.default_rng([seed, sample_indices[r]])``, so a sample's noise
+    depends only on (seed, its global index), not on the batch; ``sample_indices`` defaults to
+    ``arange(N)``.
 
-    The map's spatial index is built on first use and cached on the map object. Poses outside
+    The map's segment index is built on first use and cached with the map object. Poses outside
     ``sdmap.clip_bounds`` (when the store records it), else outside the lines' bounds grown by the patch
     half-diagonal, trigger one :class:`~sdprior.raster.poses.FarPoseWarning` per call; their rasters are
     empty (distance mode: ``max_distance_m`` everywhere). Invalid poses raise
-    :class:`~sdprior.errors.PoseError`, invalid settings :class:`~sdprior.raster.grid.RasterConfigError`.
+    :class:`~sdprior.errors.PoseError`, invalid settings :class:`~sdprior.errors.ConfigError`.
     """
-    grid = PatchGrid.make(range_m, resolution)
-    thickness = grid.thickness(thickness_px, thickness_m)
-    if channels not in CHANNEL_MODES:
-        raise RasterConfigError(f"unknown channels mode {channels!r}; use one of: {', '.join(CHANNEL_MODES)}")
-    if channels == "direction":
-        n_direction_classes = positive_int("n_direction_classes", n_direction_classes)
-    if channels == "distance":
-        max_distance_m = positive_float("max_distance_m", max_distance_m)
-    poses = as_poses(poses)
-    indices = as_sample_indices(sample_indices, len(poses))
-    lineset = sd_lineset(sdmap)
+    spec = resolve_spec(
+        spec, range_m, resolution, thickness_px, thickness_m, channels, n_direction_classes, max_distance_m
+    )
+    noise = resolve_noise(noise, noise_xy_m, noise_yaw_deg, seed)
+    pose_array = as_poses(poses)
+    indices = as_sample_indices(sample_indices, len(pose_array))
+    if isinstance(sdmap, (str, os.PathLike)):
+        from ..store import load_sdmap
+
+        sdmap = load_sdmap(sdmap)
+    elif not hasattr(sdmap, "lines"):
+        raise ConfigError(f"sdmap must be an SDMap (anything with .lines) or a store path; got {type(sdmap).__name__}")
+    index = sd_index(sdmap)
+    grid = spec.grid
 
     far_box = getattr(sdmap, "clip_bounds", None)
     what = "the SD map's clip box"
-    if far_box is None and lineset.bounds is not None:
-        grow = grid.half_diagonal + (max_distance_m if channels == "distance" else 0.0)
-        xmin, ymin, xmax, ymax = lineset.bounds
+    if far_box is None and index.bounds is not None:
+        grow = grid.half_diagonal + (spec.max_distance_m if spec.channels == "distance" else 0.0)
+        xmin, ymin, xmax, ymax = index.bounds
         far_box, what = (xmin - grow, ymin - grow, xmax + grow, ymax + grow), "the SD map's lines"
-    far = far_pose_mask(poses, far_box)
-    if far.any():
+    far = far_pose_mask(pose_array, far_box)
+    if far_box is not None and far.any():
         warn_far(far, what, far_box)
-    drawn = apply_noise(poses, pose_noise(len(poses), noise_xy_m, noise_yaw_deg, seed, indices))
+    drawn = noise.apply(pose_array, indices)
     near = np.flatnonzero(~far)
-    if len(near) < len(poses):
+    if len(near) < len(pose_array):
         drawn = drawn[near]
 
     height, width = grid.shape
-    n = len(poses)
-    if channels == "distance":
-        return _distance(lineset, drawn, near, n, grid, max_distance_m)
-    n_planes = {"skeleton": 1, "category": len(CATEGORIES), "direction": int(n_direction_classes)}[channels]
+    n = len(pose_array)
+    if spec.channels == "distance":
+        return _distance(index, drawn, near, n, grid, spec.max_distance_m)
+    n_planes = spec.n_channels
     out = np.zeros((n, n_planes, height, width), dtype=np.uint8)
-    selection = engine.select(lineset, drawn, grid, thickness)
+    selection = engine.select(index, drawn, grid, spec.thickness_px)
     rows = near[selection.sample]
-    if channels == "skeleton":
+    if spec.channels == "skeleton":
         plane, pixels = rows, selection.pixels
-    elif channels == "category":
-        plane, pixels = rows * n_planes + lineset.label[selection.piece], selection.pixels
+    elif spec.channels == "category":
+        plane, pixels = rows * n_planes + index.label[selection.piece], selection.pixels
     else:
-        sample, classes, pixels = engine.both_direction_planes(lineset, selection, drawn, n_planes)
+        sample, classes, pixels = engine.both_direction_planes(index, selection, drawn, n_planes)
         plane = near[sample] * n_planes + classes
-    engine.draw(out.reshape(n * n_planes, height, width), plane, pixels, thickness)
+    engine.draw(out.reshape(n * n_planes, height, width), plane, pixels, spec.thickness_px)
     return out
 
 
 def _distance(
-    lineset: LineSet, drawn: np.ndarray, near: np.ndarray, n: int, grid: PatchGrid, max_distance_m: float
+    index: SegmentIndex, drawn: np.ndarray, near: np.ndarray, n: int, grid: EgoGrid, max_distance_m: float
 ) -> np.ndarray:
     """(n, 1, H, W) float32 truncated distance (metres) to the nearest line; rows ``near`` are drawn."""
+    import cv2
+
     height, width = grid.shape
     pad = int(math.ceil(max_distance_m / grid.resolution)) + 1
     out = np.full((n, 1, height, width), max_distance_m, dtype=np.float32)
     skeleton = np.zeros((len(drawn), height + 2 * pad, width + 2 * pad), dtype=np.uint8)
-    selection = engine.select(lineset, drawn, grid, 1, pad_px=pad)
+    selection = engine.select(index, drawn, grid, 1, pad_px=pad)
     engine.draw(skeleton, selection.sample, selection.pixels, 1)
     for k in np.unique(selection.sample).tolist():
         # distanceTransform measures the distance to the nearest zero pixel: the skeleton must be 0

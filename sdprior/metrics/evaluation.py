@@ -1,0 +1,232 @@
+"""The evaluation loop: IoU / mIoU (also by forward-distance band) and vectorised AP of predicted map
+rasters, as ``sdprior eval-rasters`` and a model's validation both run it.
+
+:class:`Evaluator` holds one :class:`~sdprior.metrics.IoUAccumulator` and one
+:class:`~sdprior.metrics.APAccumulator` on an :class:`~sdprior.grid.EgoGrid`; :func:`evaluate` feeds
+it an (N, C, H, W) raster set batch by batch. The result is the JSON object that
+``sdprior eval-rasters --json`` prints::
+
+    from sdprior.grid import EgoGrid
+    from sdprior.metrics import Evaluator, evaluate, load_rasters
+
+    result = evaluate(load_rasters("pred.npy", "pred"), load_rasters("gt.npy"), EgoGrid.make((120, 60), 0.3))
+
+    evaluator = Evaluator(EgoGrid.make((120, 60), 0.3))   # e.g. one per rank of a distributed run
+    for pred, gt in batches:                              # arrays or tensors, any device
+        evaluator.update(pred, gt)
+    # torch.distributed.all_gather_object(gathered, evaluator); then on rank 0:
+    merged = functools.reduce(Evaluator.merge, gathered[1:], gathered[0])
+    merged.result()["miou"]
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, TypedDict
+
+import numpy as np
+
+from ..errors import ConfigError, ShapeMismatchError
+from ..grid import EgoGrid, positive_int
+from .ap import APAccumulator
+from .defaults import (
+    DEFAULT_BANDS_M,
+    DEFAULT_BATCH_SIZE,
+    DEFAULT_INTERPOLATION,
+    DEFAULT_SCORE_THRESHOLD,
+    DEFAULT_STEP_M,
+    DEFAULT_THRESHOLDS_M,
+)
+from .inputs import Raster, RasterSource, as_batch, check_pair, to_numpy
+from .iou import IoUAccumulator
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
+
+#: Progress callback of :func:`evaluate`: called with (samples done, samples in all) after each batch.
+ProgressCallback = Callable[[int, int], None]
+
+
+class EvaluatorOptions(TypedDict, total=False):
+    """The keyword arguments of :class:`Evaluator` (also accepted by :func:`evaluate`)."""
+
+    bands_m: Sequence[float] | None
+    thresholds_m: Sequence[float]
+    step_m: float
+    threshold: float
+    interpolation: str
+    ap: bool
+    pred_instance_ids: bool
+    gt_instance_ids: bool
+
+
+class Evaluator:
+    """IoU / mIoU / IoU by band and (optionally) vectorised AP over batches of rasters on ``grid``.
+
+    ``bands_m``: forward-distance band edges (metres of |x_ego|; None: no bands); ``thresholds_m``:
+    Chamfer thresholds of AP (metres); ``step_m``: polyline resampling step of AP (metres);
+    ``threshold``: score threshold of C-channel float predictions (0.0 for logits);
+    ``interpolation``: ``"all"`` or ``"10point"``; ``ap=False`` skips AP; ``pred_instance_ids`` /
+    ``gt_instance_ids``: the rasters hold instance ids (0 = background). Bad values raise
+    :class:`~sdprior.errors.ConfigError` naming the parameter.
+
+    Picklable (it holds numpy arrays and lists only), so the evaluators of the ranks of a distributed
+    run can be gathered (``torch.distributed.all_gather_object``) and combined with :meth:`merge`.
+    """
+
+    def __init__(
+        self,
+        grid: EgoGrid,
+        *,
+        bands_m: Sequence[float] | None = DEFAULT_BANDS_M,
+        thresholds_m: Sequence[float] = DEFAULT_THRESHOLDS_M,
+        step_m: float = DEFAULT_STEP_M,
+        threshold: float = DEFAULT_SCORE_THRESHOLD,
+        interpolation: str = DEFAULT_INTERPOLATION,
+        ap: bool = True,
+        pred_instance_ids: bool = False,
+        gt_instance_ids: bool = False,
+    ) -> None:
+        if not isinstance(grid, EgoGrid):
+            raise ConfigError(f"grid must be an EgoGrid; got {type(grid).__name__}")
+        self.grid = grid
+        self.pred_instance_ids = bool(pred_instance_ids)
+        self.gt_instance_ids = bool(gt_instance_ids)
+        self.iou = IoUAccumulator(grid.range_m, grid.resolution, bands_m=bands_m, threshold=threshold)
+        # built even without AP: it validates (and keeps) the AP settings the result reports
+        ap_accumulator = APAccumulator(
+            grid.range_m,
+            grid.resolution,
+            thresholds_m=thresholds_m,
+            step_m=step_m,
+            interpolation=interpolation,
+            threshold=threshold,
+        )
+        self.thresholds_m = ap_accumulator.thresholds
+        self.step_m = ap_accumulator.step_m
+        self.interpolation = ap_accumulator.interpolation
+        self.ap: APAccumulator | None = ap_accumulator if ap else None
+
+    @property
+    def samples(self) -> int:
+        """Samples added so far."""
+        return self.iou.samples
+
+    def update(self, pred: Raster, gt: Raster) -> None:
+        """Add a batch: ``pred`` (N, C or C+1, H, W) masks, scores or instance ids, ``gt`` (N, C, H, W);
+        numpy arrays or tensors (any device). Rasters must be of this evaluator's grid."""
+        p = as_batch(pred, "prediction")
+        g = as_batch(gt, "ground truth")
+        check_pair(p, g, len(self.iou.classes))
+        self._check_shape(g.shape[2:])
+        self.iou.update(p, g)  # instance ids count as masks (non-zero)
+        if self.ap is not None:
+            self.ap.update(p, g, pred_instance_ids=self.pred_instance_ids, gt_instance_ids=self.gt_instance_ids)
+
+    def _check_shape(self, shape_hw: Sequence[int]) -> None:
+        h, w = (int(v) for v in shape_hw)
+        if (h, w) != self.grid.shape:
+            raise ShapeMismatchError(
+                f"a {h}x{w} px raster does not fit the evaluator's {self.grid.range_x:g}x{self.grid.range_y:g} m "
+                f"grid at {self.grid.resolution:g} m/px ({self.grid.height}x{self.grid.width} px); check range and "
+                "resolution"
+            )
+
+    def reset(self) -> None:
+        """Forget every batch added so far."""
+        self.iou.reset()
+        if self.ap is not None:
+            self.ap.reset()
+
+    def _config(self) -> tuple[object, ...]:
+        return self.grid, self.pred_instance_ids, self.gt_instance_ids, self.ap is not None
+
+    def merge(self, other: Evaluator) -> Evaluator:
+        """Add ``other``'s state (samples disjoint from this one's): the result is then that of one
+        evaluator over both sample sets. ``other`` must have the same grid and options
+        (:class:`~sdprior.errors.ConfigError` otherwise). Returns ``self``."""
+        if not isinstance(other, Evaluator):
+            raise ConfigError(f"other must be an Evaluator; got {type(other).__name__}")
+        if other._config() != self._config():
+            raise ConfigError(
+                "other: cannot merge evaluators of different grids or options (grid, pred_instance_ids, "
+                f"gt_instance_ids, ap): {self._config()} vs {other._config()}"
+            )
+        self.iou.merge(other.iou)
+        if self.ap is not None and other.ap is not None:
+            self.ap.merge(other.ap)
+        return self
+
+    def result(self) -> dict[str, Any]:
+        """The metrics so far as the JSON object ``sdprior eval-rasters --json`` prints (NaN → None).
+
+        Keys: ``samples``; ``iou`` (class → IoU), ``miou``, ``iou_by_band`` (band label, e.g. ``"0-30"``
+        → class → IoU and ``"mean"``); ``ap`` (class → threshold label, e.g. ``"0.5"`` → AP; None
+        without AP) and ``map`` (None without AP); ``config``: ``range_m`` [X, Y], ``resolution_m``,
+        ``canvas_px`` [H, W], ``thresholds_m``, ``step_m``, ``interpolation``.
+        """
+        result: dict[str, object] = {"samples": self.samples, **self.iou.compute().to_dict(), "ap": None, "map": None}
+        if self.ap is not None:
+            result.update(self.ap.compute().to_dict())
+        result["config"] = {
+            "range_m": list(self.grid.range_m),
+            "resolution_m": self.grid.resolution,
+            "canvas_px": list(self.grid.shape),
+            "thresholds_m": list(self.thresholds_m),
+            "step_m": self.step_m,
+            "interpolation": self.interpolation,
+        }
+        return _json_safe(result)
+
+
+def _json_safe(obj: object) -> Any:
+    """NaN floats → None, recursively through dicts and lists."""
+    if isinstance(obj, float):
+        return None if math.isnan(obj) else obj
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def evaluate(
+    pred: RasterSource,
+    gt: RasterSource,
+    grid: EgoGrid,
+    *,
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: bool | ProgressCallback | None = None,
+    **evaluator_options: Unpack[EvaluatorOptions],
+) -> dict[str, Any]:
+    """Metrics of ``pred`` vs ``gt`` on ``grid``: :meth:`Evaluator.result` after feeding an
+    :class:`Evaluator` (built with ``evaluator_options``) ``batch_size`` samples at a time.
+
+    ``pred`` and ``gt`` are (N, C, H, W) raster sets read by sample slices: numpy arrays, memory maps,
+    :func:`~sdprior.metrics.load_rasters` results, tensors. ``progress``: None or False, silent; True,
+    a tqdm bar on stderr; a callable, called with (samples done, samples in all) after each batch.
+    """
+    batch_size = positive_int("batch_size", batch_size)
+    evaluator = Evaluator(grid, **evaluator_options)
+    check_pair(pred, gt, len(evaluator.iou.classes))
+    evaluator._check_shape(gt.shape[2:])
+    total = int(gt.shape[0])
+    bar = None
+    if progress is True:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="evaluating", unit=" samples")
+    try:
+        for start in range(0, total, batch_size):
+            stop = min(start + batch_size, total)
+            # plain ndarrays (memory-map slices lose their subclass), tensors copied to the CPU
+            evaluator.update(np.asarray(to_numpy(pred[start:stop])), np.asarray(to_numpy(gt[start:stop])))
+            if bar is not None:
+                bar.update(stop - start)
+            elif callable(progress):
+                progress(stop, total)
+    finally:
+        if bar is not None:
+            bar.close()
+    return evaluator.result()
