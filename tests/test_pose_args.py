@@ -7,7 +7,7 @@ import csv
 
 import numpy as np
 import pytest
-from conftest import AV2_LOG, NUSCENES_ROOT
+from conftest import AV2_LOG, NUSCENES_ROOT, one_line_message
 
 from cli.pose_args import add_pose_arguments, parse_pose, poses_from_args
 from sdprior.errors import DatasetError, PoseError, SdpriorError
@@ -34,7 +34,7 @@ def test_inline_poses_including_negative_numbers():
 def test_bad_pose_syntax(text):
     with pytest.raises(PoseError, match="expected X,Y,YAW") as info:
         parse([f"--pose={text}"])
-    assert "\n" not in str(info.value)
+    one_line_message(info)
     with pytest.raises(PoseError):
         parse_pose(text)
 
@@ -89,7 +89,7 @@ def test_av2_timestamps_and_all_timestamps():
 def test_misuse_is_a_one_line_sdprior_error(argv, message):
     with pytest.raises(SdpriorError, match=message) as info:
         parse(argv)
-    assert "\n" not in str(info.value)
+    one_line_message(info)
 
 
 def test_sources_are_mutually_exclusive_and_required(capsys):

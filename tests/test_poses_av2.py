@@ -11,6 +11,7 @@ import pytest
 from conftest import AV2_LOG
 
 from sdprior.errors import DatasetError
+from sdprior.poses import PoseSource
 from sdprior.poses.av2 import AV2Log, find_av2_log_dirs, iter_av2_logs
 
 LOG_ID = "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
@@ -123,6 +124,35 @@ def test_pose_set(log):
     np.testing.assert_array_equal(chosen.poses, log.poses[[3, 1]])
 
 
+def test_the_log_is_a_pose_source_keyed_by_timestamp(log):
+    assert isinstance(log, PoseSource)
+    ids = log.sample_ids()
+    assert len(ids) == len(log) == 2637 and ids[7] == f"{LOG_ID}_{log.timestamps[7]}"
+    assert log.pose_set().sample_ids == ids
+    np.testing.assert_array_equal(log.poses_at(log.timestamps[[4, 0]]), log.poses[[4, 0]])
+
+
+def test_sweep_timestamps_fall_back_to_every_pose(log):
+    assert not (AV2_LOG / "sensors" / "lidar").exists()  # the fixture has no sweeps
+    np.testing.assert_array_equal(log.sweep_timestamps(), log.timestamps)
+
+
+def test_sweep_timestamps_are_the_lidar_file_names(log_copy):
+    lidar = log_copy / "sensors" / "lidar"
+    lidar.mkdir(parents=True)
+    ts = AV2Log(log_copy).timestamps
+    sweeps = [int(ts[900]) + 7, int(ts[10]), int(ts[500]) - 3]
+    for t in sweeps:
+        (lidar / f"{t}.feather").write_bytes(b"")
+    (lidar / "notes.feather").write_bytes(b"")  # not a timestamp: ignored
+    (lidar / f"{int(ts[20])}.txt").write_text("x")  # not a sweep file: ignored
+    got = AV2Log(log_copy).sweep_timestamps()
+    assert got.dtype == np.int64 and got.tolist() == sorted(sweeps)
+    log = AV2Log(log_copy)
+    samples = log.pose_set(got, tolerance_ns=50_000_000)  # sweeps are matched to the nearest pose
+    np.testing.assert_array_equal(samples.poses, log.poses[[10, 500, 900]])
+
+
 def test_finding_logs_under_a_root():
     fixtures_av2 = AV2_LOG.parents[1]
     assert find_av2_log_dirs(fixtures_av2) == [AV2_LOG]  # <root>/<split>/<log>
@@ -147,15 +177,20 @@ def test_errors(tmp_path, log_copy):
         iter_av2_logs(tmp_path / "missing")
     archive = next((log_copy / "map").glob("log_map_archive_*.json"))
     shutil.copy(archive, archive.with_name(f"log_map_archive_{LOG_ID}____PIT_city_1.json"))
-    with pytest.raises(DatasetError, match="several map archives"):
+    with pytest.raises(DatasetError, match=f"^log {LOG_ID}: .*several map archives") as info:
         AV2Log(log_copy)
+    assert "\n" not in str(info.value)
     for extra in (log_copy / "map").glob("log_map_archive_*.json"):
         extra.unlink()
-    with pytest.raises(DatasetError, match="no map archive"):
+    with pytest.raises(DatasetError, match=f"^log {LOG_ID}: .*no map archive"):
         AV2Log(log_copy)
     shutil.copy(AV2_LOG / "map" / archive.name, log_copy / "map" / archive.name.replace("PIT", "XYZ"))
     with pytest.raises(DatasetError, match="unknown city code 'XYZ'"):
         AV2Log(log_copy)
+    (log_copy / "map" / archive.name.replace("PIT", "XYZ")).rename(
+        log_copy / "map" / archive.name.replace("PIT", "pit")
+    )
+    assert AV2Log(log_copy).city == "PIT"  # the registry spells the code
     (log_copy / "city_SE3_egovehicle.feather").unlink()
     with pytest.raises(
         DatasetError, match="is not an Argoverse 2 log directory: it has no city_SE3_egovehicle.feather"
@@ -171,4 +206,4 @@ def test_broken_feather(log_copy):
         len(AV2Log(log_copy))
     path.write_bytes(b"not a feather file")
     with pytest.raises(DatasetError, match="not a readable feather file"):
-        AV2Log(log_copy).poses
+        _ = AV2Log(log_copy).poses

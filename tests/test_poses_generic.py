@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from sdprior.errors import InputFileError, PoseError, SdpriorError
+from sdprior.poses.check import as_poses, as_sample_indices
 from sdprior.poses.generic import read_pose_file
 from sdprior.poses.poseset import PoseSet, as_pose_set
 
@@ -124,3 +125,19 @@ def test_pose_set_validation():
         PoseSet(np.zeros((2, 3)), ["PIT"], ["a", "b"])
     both = PoseSet.concatenate([as_pose_set([1, 2, 3], ["PIT"], ["a"]), as_pose_set([[4, 5, 6]], None, ["b"])])
     assert both.cities == ["PIT", None] and both.sample_ids == ["a", "b"] and both.unique_cities() == ["PIT"]
+
+
+def test_the_one_pose_check():
+    assert as_poses([1, 2, 3]).shape == (1, 3) and as_poses(np.zeros((0, 3))).shape == (0, 3)
+    assert as_poses(np.ones((2, 3), dtype=np.int32)).dtype == np.float64
+    with pytest.raises(PoseError, match=r"poses must have shape \(N, 3\).*got shape \(2, 4\)"):
+        as_poses(np.zeros((2, 4)))
+    with pytest.raises(PoseError, match="poses must be numbers"):
+        as_poses([["a", "b", "c"]])
+    with pytest.raises(PoseError, match=r"^pose row 1 is not finite: \[0.0, inf, 0.0\]$"):
+        as_poses([[0, 0, 0], [0, np.inf, 0]])
+    with pytest.raises(PoseError, match=r"^p.npy: row 0 is not finite"):
+        as_poses([[np.nan, 0, 0]], "p.npy")
+    np.testing.assert_array_equal(as_sample_indices(None, 3), [0, 1, 2])
+    with pytest.raises(PoseError, match="non-negative integers"):
+        as_sample_indices([0, -1], 2)

@@ -18,6 +18,7 @@ import pytest
 from conftest import BOSTON_SHP, NUSCENES_ROOT
 
 from sdprior.errors import DatasetError, SdpriorError
+from sdprior.poses import PoseSource
 from sdprior.poses import nuscenes as nuscenes_module
 from sdprior.poses.nuscenes import NuScenesPoses
 
@@ -76,6 +77,19 @@ def test_fixture_poses_equal_the_generators():
     pose, location = reader.pose(rows[0]["sample_id"])
     assert pose.shape == (3,) and location == "boston-seaport"
     assert reader.location(rows[-1]["sample_id"]) == "boston-seaport"
+
+
+def test_the_reader_is_a_pose_source_keyed_by_token():
+    reader = NuScenesPoses(NUSCENES_ROOT, VERSION)
+    assert isinstance(reader, PoseSource)
+    ids = reader.sample_ids()
+    assert ids == reader.sample_tokens() == reader.pose_set().sample_ids and len(ids) == len(reader) == 70
+    chosen = [ids[5], ids[0]]
+    np.testing.assert_array_equal(reader.poses_at(chosen), reader.poses(chosen)[0])
+    np.testing.assert_array_equal(reader.pose_at(ids[3]), reader.pose(ids[3])[0])
+    np.testing.assert_array_equal(reader.pose_set(chosen).poses, reader.poses_at(chosen))
+    with pytest.raises(DatasetError, match="unknown sample token"):
+        reader.poses_at(["nope"])
 
 
 def test_decoy_rows_are_not_picked():
@@ -155,7 +169,8 @@ def test_generator_reproduces_the_committed_fixture(tmp_path):
             json.loads((tmp_path / VERSION / path.name).read_text()), json.loads(path.read_text()), path.name
         )
     assert sorted(p.name for p in (tmp_path / VERSION).glob("*.json")) == sorted(p.name for p in TABLES.glob("*.json"))
-    regenerated = list(csv.DictReader(open(tmp_path / "fixture_poses.csv", newline="")))
+    with open(tmp_path / "fixture_poses.csv", newline="") as fh:
+        regenerated = list(csv.DictReader(fh))
     assert [r["sample_id"] for r in regenerated] == [r["sample_id"] for r in expected_poses()]
     assert sum(p.stat().st_size for p in TABLES.glob("*.json")) < 1_000_000
     for row in table("map"):  # the devkit's loader wants the map mask file to exist
