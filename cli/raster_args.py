@@ -34,17 +34,24 @@ def parse_range(text: str) -> tuple[float, float]:
     return length, width
 
 
-def add_patch_arguments(parser: argparse.ArgumentParser) -> None:
-    """--range, --res, --thickness / --thickness-m."""
-    group = parser.add_argument_group("patch")
-    default_range = f"{DEFAULT_RANGE_M[0]:g}x{DEFAULT_RANGE_M[1]:g}"
-    group.add_argument(
+def add_range_argument(parser: argparse.ArgumentParser | argparse._ArgumentGroup, help: str) -> None:
+    """--range XxY (``range_m``, default :data:`~sdprior.settings.DEFAULT_RANGE_M`); ``{default}`` in
+    ``help`` stands for the default, written as on the command line."""
+    parser.add_argument(
         "--range",
         dest="range_m",
         type=parse_range,
         default=DEFAULT_RANGE_M,
         metavar="XxY",
-        help=f"patch length forward x width sideways, metres (default {default_range}; paper: 60x30, 120x60, 240x60)",
+        help=help.format(default=f"{DEFAULT_RANGE_M[0]:g}x{DEFAULT_RANGE_M[1]:g}"),
+    )
+
+
+def add_patch_arguments(parser: argparse.ArgumentParser) -> None:
+    """--range, --res, --thickness / --thickness-m."""
+    group = parser.add_argument_group("patch")
+    add_range_argument(
+        group, "patch length forward x width sideways, metres (default {default}; paper: 60x30, 120x60, 240x60)"
     )
     group.add_argument(
         "--res",

@@ -30,8 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         if info.name.startswith("_"):
             continue
-        module = importlib.import_module(f"{commands.__name__}.{info.name}")
-        module.register(subparsers)
+        commands.add_command(subparsers, importlib.import_module(f"{commands.__name__}.{info.name}"))
     return parser
 
 

@@ -29,24 +29,18 @@ MAX_PATCH_PIXELS = 1 << 28
 
 def positive_int(name: str, value: object) -> int:
     """``value`` as a positive whole number, else :class:`ConfigError` naming ``name``."""
-    try:
-        ok = not isinstance(value, bool) and int(value) == value and int(value) >= 1  # type: ignore[call-overload]
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok:
+    number = _int(value)
+    if number is None or number < 1:
         raise ConfigError(f"{name} must be a positive integer; got {value!r}")
-    return int(value)  # type: ignore[call-overload]
+    return number
 
 
 def non_negative_int(name: str, value: object) -> int:
     """``value`` as a whole number >= 0, else :class:`ConfigError` naming ``name``."""
-    try:
-        ok = not isinstance(value, bool) and int(value) == value and int(value) >= 0  # type: ignore[call-overload]
-    except (TypeError, ValueError, OverflowError):
-        ok = False
-    if not ok:
+    number = _int(value)
+    if number is None or number < 0:
         raise ConfigError(f"{name} must be a non-negative integer; got {value!r}")
-    return int(value)  # type: ignore[call-overload]
+    return number
 
 
 def positive_float(name: str, value: object) -> float:
@@ -63,6 +57,17 @@ def non_negative_float(name: str, value: object) -> float:
     if not (math.isfinite(number) and number >= 0):
         raise ConfigError(f"{name} must be a non-negative number; got {value!r}")
     return number
+
+
+def _int(value: object) -> int | None:
+    """``value`` as an int when it is a whole number (not a bool), else None."""
+    if isinstance(value, bool):
+        return None
+    try:
+        number = int(value)  # type: ignore[call-overload]
+    except (TypeError, ValueError, OverflowError):
+        return None
+    return number if number == value else None
 
 
 def _float(value: object) -> float:

@@ -23,6 +23,22 @@ BOSTON_SHP = FIXTURES / "osm" / "boston-seaport.shp"
 AV2_SD = FIXTURES / "av2_sd"
 AV2_LOG = FIXTURES / "av2" / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 NUSCENES_ROOT = FIXTURES / "nuscenes"
+BOSTON_MAP = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
+
+#: the keys of an alignment report (``AlignmentReport.to_dict()``, ``sdprior align --json``)
+ALIGN_REPORT_KEYS = {
+    "fit",
+    "reference",
+    "transform",
+    "icp",
+    "stats",
+    "histogram",
+    "grid",
+    "settings",
+    "hdmap",
+    "sdmap",
+    "seconds",
+}
 
 
 @pytest.fixture(autouse=True)
@@ -40,6 +56,14 @@ def boston_store(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("stores") / "boston-seaport.parquet"
     write_sdmap_store(extract(city="boston-seaport", osm=BOSTON_PBF), out)
     return out
+
+
+@pytest.fixture(scope="session")
+def nuscenes_samples():
+    """Every sample of the nuScenes fixture (Boston Seaport), in scene order: a PoseSet."""
+    from sdprior.poses.nuscenes import NuScenesPoses
+
+    return NuScenesPoses(NUSCENES_ROOT).pose_set()
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 import shapely
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT, assert_no_leftovers
+from conftest import ALIGN_REPORT_KEYS, AV2_LOG, AV2_SD, BOSTON_MAP, assert_no_leftovers
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -148,7 +148,7 @@ def test_trimmed_fit_ignores_outliers(av2_hd):
 
 def test_road_centres_follow_the_osm_ways_of_the_synthetic_map(boston_sdmap):
     # the synthetic nuScenes map puts lanes either side of the OSM ways: its road centres are the ways
-    hd = load_hdmap(NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json")
+    hd = load_hdmap(BOSTON_MAP)
     report = align(boston_sdmap, hd)
     before = report.stats["before"]
     assert before["road_centre"]["median_m"] < 0.1
@@ -273,19 +273,7 @@ def test_maps_of_different_cities_are_refused(av2_hd):
 def test_pit_report_and_corrected_store(av2_hd, pit_sdmap, tmp_path):
     report = align(pit_sdmap, av2_hd, fit="rigid", reference="road_centre")
     data = report.to_dict()
-    assert set(data) == {
-        "fit",
-        "reference",
-        "transform",
-        "icp",
-        "stats",
-        "histogram",
-        "grid",
-        "settings",
-        "hdmap",
-        "sdmap",
-        "seconds",
-    }
+    assert set(data) == ALIGN_REPORT_KEYS
     assert data["transform"] == report.transform.to_dict()
     assert set(data["stats"]) == {"before", "after"}
     assert sum(data["histogram"]["before"]) == data["stats"]["before"]["road_centre"]["count"]

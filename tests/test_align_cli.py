@@ -6,7 +6,7 @@ import json
 
 import cv2
 import pytest
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT, assert_no_leftovers, assert_one_line_error, run_cli
+from conftest import ALIGN_REPORT_KEYS, AV2_LOG, AV2_SD, BOSTON_MAP, assert_no_leftovers, assert_one_line_error, run_cli
 
 from sdprior.store import load_sdmap
 
@@ -24,19 +24,7 @@ def test_json_report_keys_and_pit_figures(pit_store, capsys):
     code, out, err = run_cli(capsys, "align", "--sdmap", pit_store, "--hdmap", AV2_LOG, "--fit", "rigid", "--json")
     assert code == 0, err
     report = json.loads(out)
-    assert set(report) == {
-        "fit",
-        "reference",
-        "transform",
-        "icp",
-        "stats",
-        "histogram",
-        "grid",
-        "settings",
-        "hdmap",
-        "sdmap",
-        "seconds",
-    }
+    assert set(report) == ALIGN_REPORT_KEYS
     assert set(report["transform"]) == {"tx_m", "ty_m", "rotation_deg", "scale", "pivot", "matrix"}
     assert set(report["icp"]) == {"iterations", "converged", "inliers", "last_step_m"}
     for phase in ("before", "after"):
@@ -115,7 +103,7 @@ def test_option_errors(pit_store, tmp_path, capsys, extra, fragments):
 def test_input_errors(pit_store, tmp_path, capsys):
     status, _, err = run_cli(capsys, "align", "--sdmap", pit_store, "--hdmap", tmp_path / "missing.json")
     assert_one_line_error(status, err, "HD map not found")
-    boston = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
+    boston = BOSTON_MAP
     status, _, err = run_cli(capsys, "align", "--sdmap", pit_store, "--hdmap", boston)
     assert_one_line_error(status, err, "'PIT' but the HD map is of 'boston-seaport'")
     status, _, err = run_cli(capsys, "align", "--sdmap", tmp_path / "none.parquet", "--hdmap", AV2_LOG)

@@ -10,20 +10,21 @@ import time
 
 import numpy as np
 import pytest
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT, REPO, assert_no_leftovers, assert_one_line_error, run_cli
+from conftest import (
+    AV2_LOG,
+    AV2_SD,
+    BOSTON_MAP,
+    NUSCENES_ROOT,
+    REPO,
+    assert_no_leftovers,
+    assert_one_line_error,
+    run_cli,
+)
 
 from sdprior.cache import CacheConfig, CacheDataset, build_cache, verify_cache
 from sdprior.cache.layout import FORMAT_VERSION
 from sdprior.errors import CacheError, ConfigError
-from sdprior.poses.nuscenes import NuScenesPoses
 from sdprior.raster.sd import rasterize
-
-BOSTON_MAP = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
-
-
-@pytest.fixture(scope="module")
-def samples():
-    return NuScenesPoses(NUSCENES_ROOT).pose_set()
 
 
 @pytest.fixture(scope="module")
@@ -53,30 +54,32 @@ def assert_same_cache(a, b):
         assert np.array_equal(left[name], right[name]), name
 
 
-def test_cache_holds_the_rasters_of_every_sample(tmp_path, samples, boston_store, boston_sdmap):
+def test_cache_holds_the_rasters_of_every_sample(tmp_path, nuscenes_samples, boston_store, boston_sdmap):
     config = CacheConfig.make(chunk_size=16, noise_xy_m=0.5, noise_yaw_deg=1.0, seed=3)
-    summary = build_cache(tmp_path / "c", samples, stores(boston_store), config, progress=False)
+    summary = build_cache(tmp_path / "c", nuscenes_samples, stores(boston_store), config, progress=False)
     assert summary == {
-        "chunks": -(-len(samples) // 16),
-        "built": -(-len(samples) // 16),
+        "chunks": -(-len(nuscenes_samples) // 16),
+        "built": -(-len(nuscenes_samples) // 16),
         "skipped": 0,
         "shard": "0/1",
-        "samples": len(samples),
+        "samples": len(nuscenes_samples),
     }
     ds = CacheDataset(tmp_path / "c")
-    assert len(ds) == len(samples) and ds.arrays == ["sd"]
+    assert len(ds) == len(nuscenes_samples) and ds.arrays == ["sd"]
     stacked = np.stack([ds[i]["sd"] for i in range(len(ds))])
-    direct = rasterize(boston_sdmap, samples.poses, noise_xy_m=0.5, noise_yaw_deg=1.0, seed=3)
+    direct = rasterize(boston_sdmap, nuscenes_samples.poses, noise_xy_m=0.5, noise_yaw_deg=1.0, seed=3)
     assert stacked.any() and np.array_equal(stacked, direct)
-    assert not np.array_equal(stacked, rasterize(boston_sdmap, samples.poses))  # the noise was applied
+    assert not np.array_equal(stacked, rasterize(boston_sdmap, nuscenes_samples.poses))  # the noise was applied
     item = ds[7]
-    assert item["sample_id"] == samples.sample_ids[7] and item["city"] == "boston-seaport" and item["index"] == 7
-    assert np.array_equal(item["pose"], samples.poses[7])  # the true pose, not the noisy one
+    assert (
+        item["sample_id"] == nuscenes_samples.sample_ids[7] and item["city"] == "boston-seaport" and item["index"] == 7
+    )
+    assert np.array_equal(item["pose"], nuscenes_samples.poses[7])  # the true pose, not the noisy one
 
 
-def test_manifest_stores_spec_and_noise_as_they_are(tmp_path, samples, boston_store):
+def test_manifest_stores_spec_and_noise_as_they_are(tmp_path, nuscenes_samples, boston_store):
     config = CacheConfig.make(range_m=(60, 30), resolution=0.15, thickness_m=0.6, noise_xy_m=0.25, seed=9)
-    build_cache(tmp_path / "c", samples, stores(boston_store), config, progress=False)
+    build_cache(tmp_path / "c", nuscenes_samples, stores(boston_store), config, progress=False)
     manifest = json.loads((tmp_path / "c" / "manifest.json").read_text())
     assert manifest["format_version"] == FORMAT_VERSION
     assert manifest["config"]["spec"] == config.spec.to_dict()
@@ -102,71 +105,79 @@ def test_cache_config_defaults_come_from_settings():
             CacheConfig.make(**bad)
 
 
-def test_rebuild_with_same_config_reuses_everything(tmp_path, samples, boston_store):
-    build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig.make(chunk_size=32), progress=False)
-    again = build_cache(tmp_path / "c", samples, stores(boston_store), CacheConfig.make(chunk_size=32), progress=False)
+def test_rebuild_with_same_config_reuses_everything(tmp_path, nuscenes_samples, boston_store):
+    build_cache(tmp_path / "c", nuscenes_samples, stores(boston_store), CacheConfig.make(chunk_size=32), progress=False)
+    again = build_cache(
+        tmp_path / "c", nuscenes_samples, stores(boston_store), CacheConfig.make(chunk_size=32), progress=False
+    )
     assert again["built"] == 0 and again["skipped"] == again["chunks"] == 3
 
 
-def test_another_configuration_is_never_silently_reused(tmp_path, samples, boston_store):
+def test_another_configuration_is_never_silently_reused(tmp_path, nuscenes_samples, boston_store):
     out = tmp_path / "c"
-    build_cache(out, samples, stores(boston_store), CacheConfig.make(chunk_size=32), progress=False)
+    build_cache(out, nuscenes_samples, stores(boston_store), CacheConfig.make(chunk_size=32), progress=False)
     with pytest.raises(
         CacheError,
         match=r"another configuration \(config\.spec\.resolution, arrays\.sd\.shape, arrays\.sd\.stored_shape differ\)",
     ):
         build_cache(
-            out, samples, stores(boston_store), CacheConfig.make(chunk_size=32, resolution=0.15), progress=False
+            out,
+            nuscenes_samples,
+            stores(boston_store),
+            CacheConfig.make(chunk_size=32, resolution=0.15),
+            progress=False,
         )
     with pytest.raises(CacheError, match=r"\(config\.noise\.seed differ\)"):
-        build_cache(out, samples, stores(boston_store), CacheConfig.make(chunk_size=32, seed=1), progress=False)
+        build_cache(
+            out, nuscenes_samples, stores(boston_store), CacheConfig.make(chunk_size=32, seed=1), progress=False
+        )
     with pytest.raises(
         CacheError, match=r"\(config\.instances, hd_sha256, samples_sha256, arrays\.gt, arrays\.instances differ\)"
     ):
         build_cache(
             out,
-            samples,
+            nuscenes_samples,
             stores(boston_store),
             CacheConfig.make(chunk_size=32, instances=True),
-            hd_sources=[BOSTON_MAP] * len(samples),
+            hd_sources=[BOSTON_MAP] * len(nuscenes_samples),
             progress=False,
         )
 
 
-def test_library_errors_name_the_parameter(tmp_path, samples, boston_store):
+def test_library_errors_name_the_parameter(tmp_path, nuscenes_samples, boston_store):
     out = tmp_path / "c"
     with pytest.raises(ConfigError, match="workers"):
-        build_cache(out, samples, stores(boston_store), workers=0, progress=False)
+        build_cache(out, nuscenes_samples, stores(boston_store), workers=0, progress=False)
     with pytest.raises(ConfigError, match="shard"):
-        build_cache(out, samples, stores(boston_store), shard=(3, 3), progress=False)
+        build_cache(out, nuscenes_samples, stores(boston_store), shard=(3, 3), progress=False)
     with pytest.raises(ConfigError, match="hdmap"):
-        build_cache(out, samples, stores(boston_store), CacheConfig.make(directions=True), progress=False)
+        build_cache(out, nuscenes_samples, stores(boston_store), CacheConfig.make(directions=True), progress=False)
     assert not out.exists()
 
 
-def test_shards_build_one_cache_together(tmp_path, samples, boston_store):
+def test_shards_build_one_cache_together(tmp_path, nuscenes_samples, boston_store):
     config = CacheConfig.make(range_m=(60, 30), chunk_size=8, instances=True, directions=True)
-    hd = [BOSTON_MAP] * len(samples)
+    hd = [BOSTON_MAP] * len(nuscenes_samples)
     for i in range(3):
         summary = build_cache(
-            tmp_path / "sharded", samples, stores(boston_store), config, hd, shard=(i, 3), progress=False
+            tmp_path / "sharded", nuscenes_samples, stores(boston_store), config, hd, shard=(i, 3), progress=False
         )
         assert summary["built"] == len(range(i, summary["chunks"], 3)) and summary["shard"] == f"{i}/3"
         if i == 0:
             with pytest.raises(CacheError, match="incomplete"):
                 CacheDataset(tmp_path / "sharded")
-    build_cache(tmp_path / "whole", samples, stores(boston_store), config, hd, progress=False)
+    build_cache(tmp_path / "whole", nuscenes_samples, stores(boston_store), config, hd, progress=False)
     assert CacheDataset(tmp_path / "whole").arrays == ["sd", "gt", "instances", "directions"]
     assert_same_cache(tmp_path / "sharded", tmp_path / "whole")
     report = verify_cache(tmp_path / "sharded", progress=False)
     assert report == {"chunks": 9, "ok": 9, "missing": [], "corrupt": []}
 
 
-def test_two_workers_give_the_same_cache_with_every_target(tmp_path, samples, boston_store):
+def test_two_workers_give_the_same_cache_with_every_target(tmp_path, nuscenes_samples, boston_store):
     config = CacheConfig.make(range_m=(60, 30), chunk_size=8, instances=True, directions=True)
-    hd = [BOSTON_MAP] * len(samples)
-    build_cache(tmp_path / "w2", samples, stores(boston_store), config, hd, workers=2, progress=False)
-    build_cache(tmp_path / "w1", samples, stores(boston_store), config, hd, progress=False)
+    hd = [BOSTON_MAP] * len(nuscenes_samples)
+    build_cache(tmp_path / "w2", nuscenes_samples, stores(boston_store), config, hd, workers=2, progress=False)
+    build_cache(tmp_path / "w1", nuscenes_samples, stores(boston_store), config, hd, progress=False)
     assert CacheDataset(tmp_path / "w2").arrays == ["sd", "gt", "instances", "directions"]
     assert_same_cache(tmp_path / "w2", tmp_path / "w1")
 
@@ -199,10 +210,12 @@ def test_resume_after_a_killed_build(tmp_path, boston_store, capsys):
     assert verify_cache(out, progress=False)["ok"] == 70
 
 
-def test_verify_finds_corrupt_and_missing_chunks(tmp_path, samples, boston_store, capsys):
+def test_verify_finds_corrupt_and_missing_chunks(tmp_path, nuscenes_samples, boston_store, capsys):
     out = tmp_path / "c"
     config = CacheConfig.make(range_m=(60, 30), chunk_size=16, instances=True, directions=True)
-    build_cache(out, samples, stores(boston_store), config, [BOSTON_MAP] * len(samples), progress=False)
+    build_cache(
+        out, nuscenes_samples, stores(boston_store), config, [BOSTON_MAP] * len(nuscenes_samples), progress=False
+    )
     status, printed, _ = run_cli(capsys, "cache", "verify", out)
     assert status == 0 and printed.strip() == f"{out}: all 5 chunks OK"
     for name, chunk in (("sd", 1), ("directions", 3)):
@@ -221,7 +234,9 @@ def test_verify_finds_corrupt_and_missing_chunks(tmp_path, samples, boston_store
     ]
     status, printed, _ = run_cli(capsys, "cache", "verify", out)
     assert status == 1 and "1 of 5 chunks OK, 1 missing, 3 corrupt" in printed
-    again = build_cache(out, samples, stores(boston_store), config, [BOSTON_MAP] * len(samples), progress=False)
+    again = build_cache(
+        out, nuscenes_samples, stores(boston_store), config, [BOSTON_MAP] * len(nuscenes_samples), progress=False
+    )
     assert again["built"] == 2  # the missing record and the missing file; sha256 damage needs verify
     status, _, err = run_cli(capsys, "cache", "verify")
     assert_one_line_error(status, err, "usage: sdprior cache verify CACHE_DIR")
@@ -301,7 +316,7 @@ def test_av2_root_uses_lidar_sweeps_and_each_logs_own_map(tmp_path, pit_store, c
     assert status == 0 and np.array_equal(CacheDataset(tmp_path / "s").poses, ds.poses[::5])
 
 
-def test_nuscenes_cache_with_ground_truth(tmp_path, samples, boston_store, capsys):
+def test_nuscenes_cache_with_ground_truth(tmp_path, nuscenes_samples, boston_store, capsys):
     from sdprior.hdmap import load_hdmap
     from sdprior.raster.hd import rasterize_hdmap
 
@@ -323,7 +338,7 @@ def test_nuscenes_cache_with_ground_truth(tmp_path, samples, boston_store, capsy
     assert status == 0
     ds = CacheDataset(out)
     assert ds.arrays == ["sd", "gt"]
-    expected = rasterize_hdmap(load_hdmap(BOSTON_MAP), samples.poses).semantic
+    expected = rasterize_hdmap(load_hdmap(BOSTON_MAP), nuscenes_samples.poses).semantic
     assert expected.any() and np.array_equal(np.stack([ds[i]["gt"] for i in range(len(ds))]), expected)
     assert set(CacheDataset(out, arrays=["gt"])[0]) == {"gt", "pose", "index", "sample_id", "city"}
     with pytest.raises(CacheError, match="no array depth"):
@@ -372,38 +387,38 @@ def test_cache_items_collate_without_a_city_and_are_writable(tmp_path, boston_st
     assert not view["sd"].flags.writeable and np.array_equal(view["sd"], item["sd"])
 
 
-def test_malformed_records_and_manifests_are_reported_not_crashed(tmp_path, samples, boston_store):
+def test_malformed_records_and_manifests_are_reported_not_crashed(tmp_path, nuscenes_samples, boston_store):
     out = tmp_path / "c"
     config = CacheConfig.make(chunk_size=32)
-    build_cache(out, samples, stores(boston_store), config, progress=False)
+    build_cache(out, nuscenes_samples, stores(boston_store), config, progress=False)
     (out / "chunks" / "00001.json").write_text("[1, 2]")
     report = verify_cache(out, progress=False)
     assert [c["chunk"] for c in report["corrupt"]] == [1] and "malformed" in report["corrupt"][0]["problem"]
     with pytest.raises(CacheError, match="incomplete"):
         CacheDataset(out)
-    again = build_cache(out, samples, stores(boston_store), config, progress=False)
+    again = build_cache(out, nuscenes_samples, stores(boston_store), config, progress=False)
     assert again["built"] == 1 and verify_cache(out, progress=False)["ok"] == again["chunks"]
     manifest = out / "manifest.json"
     manifest.write_text(json.dumps({"format": "sdprior-cache", "format_version": FORMAT_VERSION}))
     with pytest.raises(CacheError, match="lacks n_chunks"):
         verify_cache(out, progress=False)
     with pytest.raises(CacheError, match="unreadable manifest"):
-        build_cache(out, samples, stores(boston_store), config, progress=False)
+        build_cache(out, nuscenes_samples, stores(boston_store), config, progress=False)
     manifest.write_text("{")
     with pytest.raises(CacheError, match="unreadable manifest"):
         CacheDataset(out)
 
 
-def test_out_is_a_file_or_a_directory_another_shard_just_started(tmp_path, samples, boston_store):
+def test_out_is_a_file_or_a_directory_another_shard_just_started(tmp_path, nuscenes_samples, boston_store):
     afile = tmp_path / "cache.npy"
     afile.write_bytes(b"x")
     with pytest.raises(CacheError, match="is a file"):
-        build_cache(afile, samples, stores(boston_store), progress=False)
+        build_cache(afile, nuscenes_samples, stores(boston_store), progress=False)
     starting = tmp_path / "starting"
     (starting / "chunks").mkdir(parents=True)  # what a shard that started a moment earlier has made so far
     (starting / ".index.parquet.tmp").write_bytes(b"")
     config = CacheConfig.make(chunk_size=32)
-    summary = build_cache(starting, samples, stores(boston_store), config, shard=(1, 2), progress=False)
+    summary = build_cache(starting, nuscenes_samples, stores(boston_store), config, shard=(1, 2), progress=False)
     assert summary["built"] == 1 and (starting / "manifest.json").is_file()
     assert (starting / "chunks" / "00001.json").is_file() and not (starting / "chunks" / "00000.json").exists()
 

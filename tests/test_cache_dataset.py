@@ -9,41 +9,41 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import NUSCENES_ROOT, REPO, assert_one_line_error, one_line_message, run_cli
+from conftest import BOSTON_MAP, REPO, assert_one_line_error, one_line_message, run_cli
 
 from sdprior.cache import CacheConfig, CacheDataset, build_cache, read_manifest
 from sdprior.errors import CacheError
 from sdprior.grid import EgoGrid, PoseNoise, RasterSpec
-from sdprior.poses.nuscenes import NuScenesPoses
 
-BOSTON_MAP = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
 CONFIG = CacheConfig.make(range_m=(60, 30), resolution=0.15, chunk_size=16, noise_xy_m=0.5, seed=4, directions=True)
 
 
 @pytest.fixture(scope="module")
-def samples():
-    return NuScenesPoses(NUSCENES_ROOT).pose_set()
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory, samples, boston_store):
+def cache(tmp_path_factory, nuscenes_samples, boston_store):
     out = tmp_path_factory.mktemp("dataset") / "cache"
-    build_cache(out, samples, {"boston-seaport": boston_store}, CONFIG, [BOSTON_MAP] * len(samples), progress=False)
+    build_cache(
+        out,
+        nuscenes_samples,
+        {"boston-seaport": boston_store},
+        CONFIG,
+        [BOSTON_MAP] * len(nuscenes_samples),
+        progress=False,
+    )
     return out
 
 
-def test_items(cache, samples):
+def test_items(cache, nuscenes_samples):
     ds = CacheDataset(cache)
     item = ds[33]
     assert set(item) == {"sd", "gt", "directions", "pose", "index", "sample_id", "city"}
     assert item["sd"].shape == (1, 200, 400) and item["sd"].dtype == np.uint8
     assert item["gt"].shape == (3, 200, 400) and item["gt"].dtype == np.uint8
     assert item["directions"].shape == (37, 200, 400) and item["directions"].dtype == np.uint8
-    assert item["pose"].dtype == np.float64 and np.array_equal(item["pose"], samples.poses[33])
+    assert item["pose"].dtype == np.float64 and np.array_equal(item["pose"], nuscenes_samples.poses[33])
     assert item["index"] == 33 and type(item["index"]) is int
-    assert item["sample_id"] == samples.sample_ids[33] and item["city"] == "boston-seaport"
-    assert len(ds) == len(samples) == 70 and np.array_equal(ds.poses, samples.poses)
-    assert ds.sample_ids == samples.sample_ids and ds.cities == ["boston-seaport"] * 70
+    assert item["sample_id"] == nuscenes_samples.sample_ids[33] and item["city"] == "boston-seaport"
+    assert len(ds) == len(nuscenes_samples) == 70 and np.array_equal(ds.poses, nuscenes_samples.poses)
+    assert ds.sample_ids == nuscenes_samples.sample_ids and ds.cities == ["boston-seaport"] * 70
 
 
 def test_accessors(cache, boston_store):
@@ -124,7 +124,7 @@ def test_pickles_for_dataloader_workers(cache):
     assert all(np.array_equal(first[k], again[k]) for k in ("sd", "gt", "directions"))
 
 
-def test_an_old_format_cache_says_to_rebuild(tmp_path, cache, samples, boston_store, capsys):
+def test_an_old_format_cache_says_to_rebuild(tmp_path, cache, nuscenes_samples, boston_store, capsys):
     import shutil
 
     old = tmp_path / "old"
@@ -135,7 +135,9 @@ def test_an_old_format_cache_says_to_rebuild(tmp_path, cache, samples, boston_st
     for attempt in (
         lambda: CacheDataset(old),
         lambda: read_manifest(old),
-        lambda: build_cache(old, samples, {"boston-seaport": boston_store}, CONFIG, [BOSTON_MAP] * 70, progress=False),
+        lambda: build_cache(
+            old, nuscenes_samples, {"boston-seaport": boston_store}, CONFIG, [BOSTON_MAP] * 70, progress=False
+        ),
     ):
         with pytest.raises(CacheError) as excinfo:
             attempt()

@@ -6,37 +6,39 @@ import json
 
 import numpy as np
 import pytest
-from conftest import NUSCENES_ROOT, assert_one_line_error, run_cli
+from conftest import BOSTON_MAP, NUSCENES_ROOT, assert_one_line_error, run_cli
 from hypothesis import given
 from hypothesis import strategies as st
 
 from sdprior.cache import CacheConfig, CacheDataset, build_cache, verify_cache
 from sdprior.cache.build import MAX_INSTANCES, instance_ids_uint16
 from sdprior.errors import CacheError
-from sdprior.poses.nuscenes import NuScenesPoses
 
-BOSTON_MAP = NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json"
 CONFIG = CacheConfig.make(range_m=(60, 30), resolution=0.3, chunk_size=16, instances=True, directions=True)
 
 
 @pytest.fixture(scope="module")
-def samples():
-    return NuScenesPoses(NUSCENES_ROOT).pose_set()
-
-
-@pytest.fixture(scope="module")
-def cache(tmp_path_factory, samples, boston_store):
+def cache(tmp_path_factory, nuscenes_samples, boston_store):
     out = tmp_path_factory.mktemp("targets") / "cache"
-    build_cache(out, samples, {"boston-seaport": boston_store}, CONFIG, [BOSTON_MAP] * len(samples), progress=False)
+    build_cache(
+        out,
+        nuscenes_samples,
+        {"boston-seaport": boston_store},
+        CONFIG,
+        [BOSTON_MAP] * len(nuscenes_samples),
+        progress=False,
+    )
     return out
 
 
 @pytest.fixture(scope="module")
-def expected(samples):
+def expected(nuscenes_samples):
     from sdprior.hdmap import load_hdmap
     from sdprior.raster.hd import rasterize_hdmap
 
-    return rasterize_hdmap(load_hdmap(BOSTON_MAP), samples.poses, instances=True, directions=True, spec=CONFIG.spec)
+    return rasterize_hdmap(
+        load_hdmap(BOSTON_MAP), nuscenes_samples.poses, instances=True, directions=True, spec=CONFIG.spec
+    )
 
 
 def stacked(ds, name):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import AV2_LOG, AV2_SD, NUSCENES_ROOT, assert_no_leftovers, assert_one_line_error, run_cli
+from conftest import AV2_LOG, AV2_SD, BOSTON_MAP, NUSCENES_ROOT, assert_no_leftovers, assert_one_line_error, run_cli
 
 from sdprior.classes import CLASSES
 from sdprior.hdmap import load_hdmap
@@ -133,7 +133,7 @@ def test_gt_of_a_nuscenes_sample_with_overlay_png(tmp_path, capsys):
     )
     assert status == 0
     gt = np.load(out)
-    hdmap = load_hdmap(NUSCENES_ROOT / "maps" / "expansion" / "boston-seaport.json")
+    hdmap = load_hdmap(BOSTON_MAP)
     pose, _ = NuScenesPoses(NUSCENES_ROOT).pose(TOKEN)
     assert gt.shape == (1, 3, 200, 400) and np.array_equal(gt, rasterize_hdmap(hdmap, pose).semantic)
     assert gt[0, 2].any()  # road boundaries around the ego

@@ -47,18 +47,16 @@ from sdprior.align import (
 from sdprior.atomicio import check_writable
 from sdprior.errors import ConfigError
 
+HELP = "measure (and optionally correct) the offset between an SD-map store and an HD map"
+DESCRIPTION = (
+    "Sample the SD store's centre lines every --spacing metres on the HD map's roads and report their "
+    "distances to the HD lane centre lines and to the carriageway centres estimated from them (median, "
+    "p90, histogram, per region). With --fit, a robust ICP fits a translation, rigid or similarity "
+    "transform onto --reference and reports its parameters and the residuals after it."
+)
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "align",
-        help="measure (and optionally correct) the offset between an SD-map store and an HD map",
-        description=(
-            "Sample the SD store's centre lines every --spacing metres on the HD map's roads and report their "
-            "distances to the HD lane centre lines and to the carriageway centres estimated from them (median, "
-            "p90, histogram, per region). With --fit, a robust ICP fits a translation, rigid or similarity "
-            "transform onto --reference and reports its parameters and the residuals after it."
-        ),
-    )
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sdmap", required=True, type=Path, metavar="STORE", help="SD-map store (GeoParquet)")
     parser.add_argument(
         "--hdmap",
@@ -122,7 +120,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--apply", type=Path, metavar="OUT", help="write the corrected SD store here (needs --fit)")
     parser.add_argument("--png", type=Path, metavar="FILE", help="draw SD over HD before/after the fit into this PNG")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

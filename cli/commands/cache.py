@@ -27,13 +27,12 @@ def _shard(text: str) -> tuple[int, int]:
     return i, n
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "cache",
-        help="build (or verify) a training cache of SD priors and HD ground truth",
-        description=__doc__.split("\n\n", 1)[1] if __doc__ else None,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+HELP = "build (or verify) a training cache of SD priors and HD ground truth"
+DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
+FORMATTER_CLASS = argparse.RawDescriptionHelpFormatter
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", nargs="?", choices=["verify"], help="'verify' checks every chunk of CACHE_DIR")
     parser.add_argument("cache_dir", nargs="?", metavar="CACHE_DIR", help="(verify) the cache to check")
     raster_args.add_sdmap_arguments(parser, multiple=True)
@@ -88,7 +87,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--shard", type=_shard, default=(0, 1), metavar="i/n", help="build only chunks c with c %% n == i"
     )
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -5,16 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 
+HELP = "list cities and their map frames"
+DESCRIPTION = "List the nuScenes maps, Argoverse 2 cities and user-defined cities."
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "cities",
-        help="list cities and their map frames",
-        description="List the nuScenes maps, Argoverse 2 cities and user-defined cities.",
-    )
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
     parser.add_argument("--json", action="store_true", help="print a JSON list instead of a table")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -20,21 +20,9 @@ from typing import Any
 
 from sdprior.classes import CLASSES
 from sdprior.errors import InputFileError
-from sdprior.metrics import (
-    DEFAULT_BANDS_M,
-    DEFAULT_BATCH_SIZE,
-    DEFAULT_INTERPOLATION,
-    DEFAULT_SCORE_THRESHOLD,
-    DEFAULT_STEP_M,
-    DEFAULT_THRESHOLDS_M,
-    INTERPOLATIONS,
-    evaluate,
-    load_rasters,
-    raster_grid,
-)
-from sdprior.settings import DEFAULT_RANGE_M
+from sdprior.metrics import defaults, evaluate, load_rasters, raster_grid
 
-from ..raster_args import parse_range
+from ..raster_args import add_range_argument
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -51,26 +39,20 @@ def _listed(values: tuple[float, ...]) -> str:
     return ",".join(f"{v:g}" for v in values)
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "eval-rasters",
-        help="IoU, mIoU (by distance band) and Chamfer AP of predicted map rasters",
-        description="Evaluate predicted HD-map rasters against ground truth: per-class IoU and mIoU "
-        "(pooled over samples, also by forward-distance band) and vectorised AP with Chamfer-distance "
-        "matching. Classes: " + ", ".join(CLASSES) + ".",
-    )
+HELP = "IoU, mIoU (by distance band) and Chamfer AP of predicted map rasters"
+DESCRIPTION = (
+    "Evaluate predicted HD-map rasters against ground truth: per-class IoU and mIoU "
+    "(pooled over samples, also by forward-distance band) and vectorised AP with Chamfer-distance "
+    "matching. Classes: " + ", ".join(CLASSES) + "."
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "pred", metavar="PRED", help=".npy (N, 3, H, W) masks/scores or (N, 4, H, W) scores with background first"
     )
     parser.add_argument("gt", metavar="GT", help=".npy (N, 3, H, W) ground-truth masks (or a cache directory)")
-    parser.add_argument(
-        "--range",
-        dest="range_m",
-        type=parse_range,
-        default=DEFAULT_RANGE_M,
-        metavar="XxY",
-        help=f"patch size, forward x lateral metres (default {DEFAULT_RANGE_M[0]:g}x{DEFAULT_RANGE_M[1]:g})",
-    )
+    add_range_argument(parser, "patch size, forward x lateral metres (default {default})")
     parser.add_argument(
         "--res",
         type=float,
@@ -81,35 +63,37 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--bands",
         type=_floats,
-        default=DEFAULT_BANDS_M,
+        default=defaults.DEFAULT_BANDS_M,
         metavar="EDGES",
-        help=f"forward-distance band edges, metres of |x| (default {_listed(DEFAULT_BANDS_M)})",
+        help=f"forward-distance band edges, metres of |x| (default {_listed(defaults.DEFAULT_BANDS_M)})",
     )
     parser.add_argument(
         "--thresholds",
         type=_floats,
-        default=DEFAULT_THRESHOLDS_M,
+        default=defaults.DEFAULT_THRESHOLDS_M,
         metavar="M,M,...",
-        help=f"Chamfer-distance thresholds of AP, metres (default {_listed(DEFAULT_THRESHOLDS_M)})",
+        help=f"Chamfer-distance thresholds of AP, metres (default {_listed(defaults.DEFAULT_THRESHOLDS_M)})",
     )
     parser.add_argument(
         "--threshold",
         type=float,
-        default=DEFAULT_SCORE_THRESHOLD,
-        help=f"score threshold of 3-channel float predictions (default {DEFAULT_SCORE_THRESHOLD:g}; 0 for logits)",
+        default=defaults.DEFAULT_SCORE_THRESHOLD,
+        help="score threshold of 3-channel float predictions "
+        f"(default {defaults.DEFAULT_SCORE_THRESHOLD:g}; 0 for logits)",
     )
     parser.add_argument(
         "--step",
         type=float,
-        default=DEFAULT_STEP_M,
+        default=defaults.DEFAULT_STEP_M,
         metavar="M",
-        help=f"polyline resampling step for AP, metres (default {DEFAULT_STEP_M:g})",
+        help=f"polyline resampling step for AP, metres (default {defaults.DEFAULT_STEP_M:g})",
     )
     parser.add_argument(
         "--interp",
-        choices=INTERPOLATIONS,
-        default=DEFAULT_INTERPOLATION,
-        help=f"AP interpolation: all-points (VOC) or HDMapNet's 10 recall points (default {DEFAULT_INTERPOLATION})",
+        choices=defaults.INTERPOLATIONS,
+        default=defaults.DEFAULT_INTERPOLATION,
+        help="AP interpolation: all-points (VOC) or HDMapNet's 10 recall points "
+        f"(default {defaults.DEFAULT_INTERPOLATION})",
     )
     parser.add_argument("--pred-instance-ids", action="store_true", help="PRED holds instance ids (0 = background)")
     parser.add_argument("--gt-instance-ids", action="store_true", help="GT holds instance ids (0 = background)")
@@ -119,12 +103,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--batch",
         type=int,
-        default=DEFAULT_BATCH_SIZE,
-        help=f"samples evaluated at once (default {DEFAULT_BATCH_SIZE})",
+        default=defaults.DEFAULT_BATCH_SIZE,
+        help=f"samples evaluated at once (default {defaults.DEFAULT_BATCH_SIZE})",
     )
     parser.add_argument("--no-ap", action="store_true", help="skip the (slower) vectorised AP")
     parser.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
-    parser.set_defaults(func=run)
 
 
 def _pct(value: float | None) -> str:

@@ -13,15 +13,15 @@ def _csv(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "extract",
-        help="extract a city's SD map from OSM into a GeoParquet store",
-        description=(
-            "Read highway ways from an OSM file (.osm.pbf, .osm, .osm.bz2, .osm.gz) or an extracted vector "
-            "file (.shp, .geojson, .gpkg, .parquet), project them to the city frame, clip to the city extent "
-            f"plus a margin and write a GeoParquet store (default under {data_dir()}/sdmaps/)."
-        ),
+HELP = "extract a city's SD map from OSM into a GeoParquet store"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    # read when the parser is built: SDPRIOR_DATA_DIR may change between calls
+    parser.description = (
+        "Read highway ways from an OSM file (.osm.pbf, .osm, .osm.bz2, .osm.gz) or an extracted vector "
+        "file (.shp, .geojson, .gpkg, .parquet), project them to the city frame, clip to the city extent "
+        f"plus a margin and write a GeoParquet store (default under {data_dir()}/sdmaps/)."
     )
     parser.add_argument("--city", required=True, help="city name or alias (see 'sdprior cities')")
     parser.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
@@ -48,7 +48,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--frame", choices=FRAMES, help="map frame (default: the city's)")
     parser.add_argument("--out", metavar="FILE", help="output store (.parquet)")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

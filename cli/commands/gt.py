@@ -11,16 +11,14 @@ from sdprior.settings import N_DIRECTION_CLASSES
 
 from .. import pose_args, raster_args
 
+HELP = "rasterise HD-map ground truth around ego poses"
+DESCRIPTION = (
+    "Rasterise an HD map (nuScenes map expansion JSON or Argoverse 2 log directory) into ego patches "
+    f"(N, {len(CLASSES)}, H, W), channels {', '.join(CLASSES)}, in the layout of 'sdprior rasterize'."
+)
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "gt",
-        help="rasterise HD-map ground truth around ego poses",
-        description=(
-            "Rasterise an HD map (nuScenes map expansion JSON or Argoverse 2 log directory) into ego patches "
-            f"(N, {len(CLASSES)}, H, W), channels {', '.join(CLASSES)}, in the layout of 'sdprior rasterize'."
-        ),
-    )
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--hdmap",
         metavar="SRC",
@@ -41,7 +39,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     out.add_argument(
         "--png", metavar="FILE.png", help="picture of the ground truth; with --sdmap/--city, drawn over the SD prior"
     )
-    parser.set_defaults(func=run)
 
 
 def _hd_source(args: argparse.Namespace, cities: list[str]) -> Path:

@@ -5,16 +5,13 @@ from __future__ import annotations
 import argparse
 import json
 
+HELP = "summarise an SD-map store"
+DESCRIPTION = "Way count and km per highway value and category, bounds and metadata."
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "info",
-        help="summarise an SD-map store",
-        description="Way count and km per highway value and category, bounds and metadata.",
-    )
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("store", metavar="STORE", help="GeoParquet store written by 'sdprior extract'")
     parser.add_argument("--json", action="store_true", help="print a JSON object")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

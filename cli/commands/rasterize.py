@@ -6,16 +6,14 @@ import argparse
 
 from .. import pose_args, raster_args
 
+HELP = "rasterise the SD prior around ego poses"
+DESCRIPTION = (
+    "Rasterise SD-map centre lines into ego patches (N, C, H, W): H = width/res rows (row grows to "
+    "the ego's left), W = length/res columns (column grows forward), as HDMapNet/P-MapNet lay them out."
+)
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "rasterize",
-        help="rasterise the SD prior around ego poses",
-        description=(
-            "Rasterise SD-map centre lines into ego patches (N, C, H, W): H = width/res rows (row grows to "
-            "the ego's left), W = length/res columns (column grows forward), as HDMapNet/P-MapNet lay them out."
-        ),
-    )
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     raster_args.add_sdmap_arguments(parser)
     pose_args.add_pose_arguments(parser)
     raster_args.add_patch_arguments(parser)
@@ -23,7 +21,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     out = parser.add_argument_group("output")
     out.add_argument("--out", metavar="FILE.npy", help="write the (N, C, H, W) array here")
     out.add_argument("--png", metavar="FILE.png", help="write a picture of the rasters (first 8 samples)")
-    parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:

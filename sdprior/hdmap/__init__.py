@@ -11,24 +11,22 @@ lie: :func:`map_expansion_path` (a nuScenes location's file), :func:`find_archiv
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ..classes import CLASSES
 from ..errors import ConfigError, HDMapError
-from .av2 import (
-    ARCHIVE_GLOB,
-    BOUNDARY_TOL_M,
-    DEDUPE_TOL_M,
-    find_archive,
-    parse_archive_name,
-    read_av2_map,
-)
+from .av2 import ARCHIVE_GLOB, AV2MapOptions, find_archive, parse_archive_name, read_av2_map
 from .geometry import Box
 from .model import HDMap
 from .nuscenes import map_expansion_dir, map_expansion_path, read_nuscenes_map
 from .sampling import sample_lane_poses
 
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
+
 __all__ = [
     "CLASSES",
+    "AV2MapOptions",
     "Box",
     "HDMap",
     "find_archive",
@@ -46,15 +44,14 @@ def load_hdmap(
     src: str | Path,
     box: Box | None = None,
     ped_crossing_mode: str = "outline",
-    include_unmarked: bool = False,
-    dedupe_tol_m: float = DEDUPE_TOL_M,
-    boundary_tol_m: float = BOUNDARY_TOL_M,
+    **av2_options: Unpack[AV2MapOptions],
 ) -> HDMap:
     """Read an HD map; the format is told from ``src`` (file name, directory layout).
 
     ``box`` (xmin, ymin, xmax, ymax, city-frame metres) restricts the geometry to a query box;
-    ``ped_crossing_mode`` is ``"outline"`` or ``"edges"``. ``include_unmarked``, ``dedupe_tol_m`` and
-    ``boundary_tol_m`` tune the Argoverse 2 dividers (see :func:`~sdprior.hdmap.av2.read_av2_map`).
+    ``ped_crossing_mode`` is ``"outline"`` or ``"edges"``. ``av2_options`` (``include_unmarked``,
+    ``dedupe_tol_m``, ``boundary_tol_m``: :class:`~sdprior.hdmap.av2.AV2MapOptions`) tune the Argoverse 2
+    dividers; a nuScenes map refuses them.
     """
     path = Path(src)
     expansion = map_expansion_dir(path)
@@ -62,23 +59,12 @@ def load_hdmap(
         names = ", ".join(sorted(p.name for p in expansion.glob("*.json"))) or "none"
         raise HDMapError(f"{path} is a nuScenes dataroot: pass one map file of {expansion} ({names})")
     if path.is_dir() or path.match(ARCHIVE_GLOB):
-        return read_av2_map(
-            path,
-            box=box,
-            ped_crossing_mode=ped_crossing_mode,
-            include_unmarked=include_unmarked,
-            dedupe_tol_m=dedupe_tol_m,
-            boundary_tol_m=boundary_tol_m,
-        )
+        return read_av2_map(path, box=box, ped_crossing_mode=ped_crossing_mode, **av2_options)
     if path.suffix.lower() == ".json":
-        av2_only = {
-            "include_unmarked": bool(include_unmarked),
-            "dedupe_tol_m": dedupe_tol_m != DEDUPE_TOL_M,
-            "boundary_tol_m": boundary_tol_m != BOUNDARY_TOL_M,
-        }
-        given = [name for name, changed in av2_only.items() if changed]
-        if given:
-            raise ConfigError(f"{', '.join(given)}: Argoverse 2 map option(s), not for the nuScenes map {path.name}")
+        if av2_options:
+            raise ConfigError(
+                f"{', '.join(av2_options)}: Argoverse 2 map option(s), not for the nuScenes map {path.name}"
+            )
         return read_nuscenes_map(path, box=box, ped_crossing_mode=ped_crossing_mode)
     if not path.exists():
         raise HDMapError(f"HD map not found: {path}")

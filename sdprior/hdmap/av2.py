@@ -39,7 +39,7 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 import shapely
@@ -108,6 +108,16 @@ def find_archive(src: str | Path) -> tuple[Path, str]:
             names = ", ".join(p.name for p in found)
             raise HDMapError(f"{folder}: several map archives ({len(found)}: {names}); keep or pass the one to use")
     raise HDMapError(f"{src}: no map archive map/{ARCHIVE_NAME} (not an Argoverse 2 log directory?)")
+
+
+class AV2MapOptions(TypedDict, total=False):
+    """The Argoverse 2 divider options of :func:`read_av2_map`, also taken by :func:`sdprior.hdmap.load_hdmap`:
+    ``include_unmarked`` [False], ``dedupe_tol_m`` [:data:`DEDUPE_TOL_M`], ``boundary_tol_m``
+    [:data:`BOUNDARY_TOL_M`] (metres)."""
+
+    include_unmarked: bool
+    dedupe_tol_m: float
+    boundary_tol_m: float
 
 
 def read_av2_map(

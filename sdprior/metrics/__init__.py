@@ -18,7 +18,7 @@ that ``sdprior eval-rasters`` runs::
 """
 
 from ..classes import CLASSES
-from .ap import APAccumulator, APResult, average_precision, chamfer_matrix, match_greedy
+from .ap import APAccumulator, APOptions, APResult, average_precision, chamfer_matrix, match_greedy
 from .defaults import (
     DEFAULT_BANDS_M,
     DEFAULT_BATCH_SIZE,
@@ -44,6 +44,7 @@ __all__ = [
     "DEFAULT_THRESHOLDS_M",
     "INTERPOLATIONS",
     "APAccumulator",
+    "APOptions",
     "APResult",
     "ArrayOrTensor",
     "CacheRasters",

@@ -49,7 +49,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TypeAlias, cast
+from typing import TYPE_CHECKING, TypeAlias, TypedDict, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -82,7 +82,11 @@ from .inputs import (
     raster_grid,
     to_numpy,
 )
+from .merging import check_mergeable
 from .vectorize import instance_pixel_paths, mask_to_pixel_paths
+
+if TYPE_CHECKING:
+    from typing_extensions import Unpack
 
 #: An instance of a class: one (K, 2) polyline in ego metres (x forward, y left), or a list of its parts.
 Instance: TypeAlias = npt.ArrayLike | Sequence[npt.ArrayLike]
@@ -267,6 +271,21 @@ def _confidences(values: ArrayOrTensor, flat: bool = True) -> np.ndarray:
     return conf.reshape(-1) if flat else conf
 
 
+class APOptions(TypedDict, total=False):
+    """The keyword arguments of :class:`APAccumulator` (also accepted by :func:`average_precision`)."""
+
+    range_m: Sequence[float]
+    resolution: float | None
+    thresholds_m: Sequence[float]
+    step_m: float
+    interpolation: str
+    threshold: float
+    logits: bool | None
+    classes: Sequence[str]
+    spur_px: int
+    min_pixels: int
+
+
 class APAccumulator:
     """Accumulates vectorised-AP matches over batches; ``compute()`` gives AP per class × threshold.
 
@@ -336,14 +355,12 @@ class APAccumulator:
         """Add ``other``'s matches (samples disjoint from this one's): the figures are then those of one
         accumulator over both sample sets (predictions are ranked over all of them). ``other`` must have
         the same configuration (:class:`~sdprior.errors.ConfigError` otherwise). Returns ``self``."""
-        if not isinstance(other, APAccumulator):
-            raise ConfigError(f"other must be an APAccumulator; got {type(other).__name__}")
-        if other._config() != self._config():
-            raise ConfigError(
-                "other: cannot merge AP accumulators of different configurations (range_m, resolution, "
-                "thresholds_m, step_m, interpolation, threshold, logits, classes, spur_px, min_pixels): "
-                f"{self._config()} vs {other._config()}"
-            )
+        check_mergeable(
+            self,
+            other,
+            "AP accumulators of different configurations",
+            "range_m, resolution, thresholds_m, step_m, interpolation, threshold, logits, classes, spur_px, min_pixels",
+        )
         self._n_gt += other._n_gt
         for c in range(len(self.classes)):
             self._conf[c].extend(other._conf[c])
@@ -512,30 +529,10 @@ def average_precision(
     *,
     pred_instance_ids: bool = False,
     gt_instance_ids: bool = False,
-    range_m: Sequence[float] = settings.DEFAULT_RANGE_M,
-    resolution: float | None = None,
-    thresholds_m: Sequence[float] = DEFAULT_THRESHOLDS_M,
-    step_m: float = DEFAULT_STEP_M,
-    interpolation: str = DEFAULT_INTERPOLATION,
-    threshold: float = DEFAULT_SCORE_THRESHOLD,
-    logits: bool | None = None,
-    classes: Sequence[str] = CLASSES,
-    spur_px: int = DEFAULT_SPUR_PX,
-    min_pixels: int = DEFAULT_MIN_PIXELS,
+    **options: Unpack[APOptions],
 ) -> APResult:
-    """One-shot :class:`APAccumulator` (the keyword arguments are its constructor's and
-    :meth:`APAccumulator.update`'s)."""
-    acc = APAccumulator(
-        range_m,
-        resolution,
-        thresholds_m=thresholds_m,
-        step_m=step_m,
-        interpolation=interpolation,
-        threshold=threshold,
-        logits=logits,
-        classes=classes,
-        spur_px=spur_px,
-        min_pixels=min_pixels,
-    )
+    """One-shot :class:`APAccumulator`: ``options`` are its constructor's keywords (:class:`APOptions`),
+    the others :meth:`APAccumulator.update`'s."""
+    acc = APAccumulator(**options)
     acc.update(pred, gt, pred_confidence, pred_instance_ids=pred_instance_ids, gt_instance_ids=gt_instance_ids)
     return acc.compute()

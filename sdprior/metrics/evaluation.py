@@ -29,17 +29,11 @@ import numpy as np
 
 from ..errors import ConfigError, ShapeMismatchError
 from ..grid import EgoGrid, positive_int
+from . import defaults
 from .ap import APAccumulator
-from .defaults import (
-    DEFAULT_BANDS_M,
-    DEFAULT_BATCH_SIZE,
-    DEFAULT_INTERPOLATION,
-    DEFAULT_SCORE_THRESHOLD,
-    DEFAULT_STEP_M,
-    DEFAULT_THRESHOLDS_M,
-)
 from .inputs import Raster, RasterSource, as_batch, check_pair, to_numpy
 from .iou import IoUAccumulator
+from .merging import check_mergeable
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack
@@ -79,11 +73,11 @@ class Evaluator:
         self,
         grid: EgoGrid,
         *,
-        bands_m: Sequence[float] | None = DEFAULT_BANDS_M,
-        thresholds_m: Sequence[float] = DEFAULT_THRESHOLDS_M,
-        step_m: float = DEFAULT_STEP_M,
-        threshold: float = DEFAULT_SCORE_THRESHOLD,
-        interpolation: str = DEFAULT_INTERPOLATION,
+        bands_m: Sequence[float] | None = defaults.DEFAULT_BANDS_M,
+        thresholds_m: Sequence[float] = defaults.DEFAULT_THRESHOLDS_M,
+        step_m: float = defaults.DEFAULT_STEP_M,
+        threshold: float = defaults.DEFAULT_SCORE_THRESHOLD,
+        interpolation: str = defaults.DEFAULT_INTERPOLATION,
         ap: bool = True,
         pred_instance_ids: bool = False,
         gt_instance_ids: bool = False,
@@ -146,13 +140,9 @@ class Evaluator:
         """Add ``other``'s state (samples disjoint from this one's): the result is then that of one
         evaluator over both sample sets. ``other`` must have the same grid and options
         (:class:`~sdprior.errors.ConfigError` otherwise). Returns ``self``."""
-        if not isinstance(other, Evaluator):
-            raise ConfigError(f"other must be an Evaluator; got {type(other).__name__}")
-        if other._config() != self._config():
-            raise ConfigError(
-                "other: cannot merge evaluators of different grids or options (grid, pred_instance_ids, "
-                f"gt_instance_ids, ap): {self._config()} vs {other._config()}"
-            )
+        check_mergeable(
+            self, other, "evaluators of different grids or options", "grid, pred_instance_ids, gt_instance_ids, ap"
+        )
         self.iou.merge(other.iou)
         if self.ap is not None and other.ap is not None:
             self.ap.merge(other.ap)
@@ -196,7 +186,7 @@ def evaluate(
     gt: RasterSource,
     grid: EgoGrid,
     *,
-    batch_size: int = DEFAULT_BATCH_SIZE,
+    batch_size: int = defaults.DEFAULT_BATCH_SIZE,
     progress: bool | ProgressCallback | None = None,
     **evaluator_options: Unpack[EvaluatorOptions],
 ) -> dict[str, Any]:

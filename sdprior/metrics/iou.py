@@ -29,6 +29,7 @@ from ..errors import ConfigError, ShapeMismatchError
 from ..grid import EgoGrid
 from .defaults import DEFAULT_BANDS_M, DEFAULT_SCORE_THRESHOLD
 from .inputs import Raster, as_batch, check_pair, check_range, finite_float, gt_masks, pred_masks, raster_grid
+from .merging import check_mergeable
 
 
 def _nan_div(num: np.ndarray, den: np.ndarray) -> np.ndarray:
@@ -201,13 +202,12 @@ class IoUAccumulator:
         """Add ``other``'s counts (samples disjoint from this one's): the figures are then those of one
         accumulator over both sample sets. ``other`` must have the same configuration
         (:class:`~sdprior.errors.ConfigError` otherwise) and grid. Returns ``self``."""
-        if not isinstance(other, IoUAccumulator):
-            raise ConfigError(f"other must be an IoUAccumulator; got {type(other).__name__}")
-        if other._config() != self._config():
-            raise ConfigError(
-                "other: cannot merge IoU accumulators of different configurations "
-                f"(range_m, resolution, bands_m, threshold, classes): {self._config()} vs {other._config()}"
-            )
+        check_mergeable(
+            self,
+            other,
+            "IoU accumulators of different configurations",
+            "range_m, resolution, bands_m, threshold, classes",
+        )
         if other._grid is None or other._inter is None or other._union is None:
             return self
         self._check_grid(other._grid)

@@ -7,7 +7,7 @@ by the functions that read or project.
 from __future__ import annotations
 
 from .categories import CATEGORIES, CATEGORY_OF, PRESETS, category_of, resolve_categories
-from .extract import default_store, embedded_osm_path, extract, extract_store
+from .extract import ExtractOptions, default_store, embedded_osm_path, extract, extract_store
 from .osm_reader import OSM_SUFFIXES, RawWays, is_osm_file, read_osm_ways
 from .vector_reader import VECTOR_SUFFIXES, is_vector_file, read_vector_ways
 
@@ -17,6 +17,7 @@ __all__ = [
     "OSM_SUFFIXES",
     "PRESETS",
     "VECTOR_SUFFIXES",
+    "ExtractOptions",
     "RawWays",
     "category_of",
     "default_store",

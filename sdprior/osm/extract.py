@@ -18,7 +18,7 @@ import warnings
 from collections.abc import Iterable
 from importlib import resources
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 import shapely
@@ -36,6 +36,7 @@ from .vector_reader import VECTOR_SUFFIXES, is_vector_file, read_vector_ways
 
 if TYPE_CHECKING:
     import pandas as pd
+    from typing_extensions import Unpack
 
 UNDERGROUND_TUNNEL_VALUES = ("yes", "building_passage")
 
@@ -83,15 +84,16 @@ class _Job:
     def __init__(
         self,
         city: str | City,
-        osm: str | Path | None,
-        preset: str,
-        include_service: bool,
-        include: Iterable[str],
-        exclude: Iterable[str],
-        margin_m: float,
-        frame: str | None,
-        keep_tunnels: bool,
-        cities_file: str | Path | None,
+        osm: str | Path | None = None,
+        *,
+        preset: str = DEFAULT_PRESET,
+        include_service: bool = False,
+        include: Iterable[str] = (),
+        exclude: Iterable[str] = (),
+        margin_m: float = DEFAULT_MARGIN_M,
+        frame: str | None = None,
+        keep_tunnels: bool = False,
+        cities_file: str | Path | None = None,
     ) -> None:
         self.city = get_city(city, cities_file) if isinstance(city, str) else city
         self.frame = frame or self.city.default_frame
@@ -178,45 +180,42 @@ class _Job:
         return SDMap.from_gdf(gdf, metadata)
 
 
-def extract(
-    city: str | City,
-    osm: str | Path | None = None,
-    *,
-    preset: str = DEFAULT_PRESET,
-    include_service: bool = False,
-    include: Iterable[str] = (),
-    exclude: Iterable[str] = (),
-    margin_m: float = DEFAULT_MARGIN_M,
-    frame: str | None = None,
-    keep_tunnels: bool = False,
-    cities_file: str | Path | None = None,
-) -> SDMap:
+class ExtractOptions(TypedDict, total=False):
+    """The keyword arguments of :func:`extract` and :func:`extract_store` (defaults in brackets).
+
+    ``preset`` [:data:`~sdprior.settings.DEFAULT_PRESET`], ``include_service`` [False], ``include`` [()],
+    ``exclude`` [()]: the highway values kept (:func:`~sdprior.osm.categories.resolve_categories`);
+    ``margin_m`` [:data:`~sdprior.settings.DEFAULT_MARGIN_M`]: metres added around the city extent
+    before clipping; ``frame`` [None: the city's]: map frame; ``keep_tunnels`` [False]: keep underground
+    ways; ``cities_file`` [None]: TOML or JSON file of user-defined cities.
+    """
+
+    preset: str
+    include_service: bool
+    include: Iterable[str]
+    exclude: Iterable[str]
+    margin_m: float
+    frame: str | None
+    keep_tunnels: bool
+    cities_file: str | Path | None
+
+
+def extract(city: str | City, osm: str | Path | None = None, **options: Unpack[ExtractOptions]) -> SDMap:
     """The SD map of ``city`` from an OSM or vector file, in the city frame; writes nothing.
 
     ``osm``: .osm.pbf/.osm/.osm.bz2/.osm.gz (pyosmium) or .shp/.geojson/.gpkg/.parquet (geopandas);
-    ``None`` uses the embedded extract (boston-seaport only). ``preset``/``include_service``/``include``/
-    ``exclude`` select highway values (:func:`~sdprior.osm.categories.resolve_categories`). ``margin_m``:
-    metres added around the city extent before clipping. ``frame``: map frame (default: the city's).
-    ``keep_tunnels``: keep underground ways. The result's ``metadata`` is what the store records;
+    ``None`` uses the embedded extract (boston-seaport only). ``options``: :class:`ExtractOptions`
+    (highway values, margin, frame, tunnels). The result's ``metadata`` is what the store records;
     :func:`sdprior.store.write_sdmap_store` writes it.
     """
-    job = _Job(city, osm, preset, include_service, include, exclude, margin_m, frame, keep_tunnels, cities_file)
-    return job.run()
+    return _Job(city, osm, **options).run()
 
 
 def extract_store(
     city: str | City,
     osm: str | Path | None = None,
     out: str | Path | None = None,
-    *,
-    preset: str = DEFAULT_PRESET,
-    include_service: bool = False,
-    include: Iterable[str] = (),
-    exclude: Iterable[str] = (),
-    margin_m: float = DEFAULT_MARGIN_M,
-    frame: str | None = None,
-    keep_tunnels: bool = False,
-    cities_file: str | Path | None = None,
+    **options: Unpack[ExtractOptions],
 ) -> SDMap:
     """:func:`extract` then :func:`~sdprior.store.write_sdmap_store` to ``out``; returns the written map.
 
@@ -224,7 +223,7 @@ def extract_store(
     hash for non-default options. The arguments and the output's writability are checked before the
     (possibly long) extraction; the file is written atomically.
     """
-    job = _Job(city, osm, preset, include_service, include, exclude, margin_m, frame, keep_tunnels, cities_file)
+    job = _Job(city, osm, **options)
     target = job.default_path() if out is None else Path(out)
     check_writable(target)
     return write_sdmap_store(job.run(), target)
