@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import argparse
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -121,17 +121,62 @@ def add_sdmap_arguments(parser: argparse.ArgumentParser, multiple: bool = False)
     group.add_argument("--cities", metavar="FILE", help="TOML or JSON file of user-defined cities")
 
 
-def check_outputs(npy: Sequence[str | None] = (), png: Sequence[str | None] = ()) -> None:
-    """Before any work: each output can be written and has the extension of what will be in it."""
-    from sdprior.atomicio import check_writable
+#: name endings of the outputs: .npy arrays, .png pictures
+NPY = (".npy",)
+PNG = (".png",)
 
-    for paths, suffix in ((npy, ".npy"), (png, ".png")):
-        for path in paths:
-            if not path:
-                continue
-            if Path(path).suffix.lower() != suffix:
-                raise ConfigError(f"{path}: this output is a {suffix} file; name it *{suffix}")
-            check_writable(path)
+# the input files a command may read, as (flag, attribute): an output must be none of them
+_INPUTS = (("--sdmap", "sdmap"), ("--poses", "poses"), ("--hdmap", "hdmap"), ("--cities", "cities"))
+
+
+def check_outputs(args: argparse.Namespace, outputs: Mapping[str, tuple[str | None, Sequence[str]]]) -> None:
+    """Before any work (:func:`sdprior.atomicio.check_outputs`): each output (flag -> (path or ``None``,
+    its name endings)) has the extension of what will be in it, is no other output nor an input file of
+    the command (--sdmap, --poses, --hdmap, --cities), and can be written; stale temporaries of killed
+    runs are removed."""
+    from sdprior.atomicio import check_outputs as check
+
+    inputs: dict[str, str | None] = {}
+    for flag, name in _INPUTS:
+        value = getattr(args, name, None)
+        for k, path in enumerate(value if isinstance(value, list) else [value]):
+            inputs[flag if k == 0 else f"{flag} #{k + 1}"] = path
+    check(outputs, inputs)
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """--quiet (no progress bar) and --force (skip the memory and disk checks)."""
+    group = parser.add_argument_group("run")
+    group.add_argument(
+        "--quiet", action="store_true", help="no progress bar (there is none either when stderr is not a terminal)"
+    )
+    group.add_argument(
+        "--force",
+        action="store_true",
+        help="run even when the estimated memory or disk space the job needs exceeds what is free "
+        "(checked before it starts, with the estimate in the message)",
+    )
+
+
+def progress_from_args(args: argparse.Namespace) -> bool | None:
+    """tqdm bar on stderr: never with --quiet, else when stderr is a terminal (``None``)."""
+    return False if getattr(args, "quiet", False) else None
+
+
+def check_job_size(
+    args: argparse.Namespace, what: str, memory_bytes: float, npy_outputs: Mapping[str | None, float]
+) -> None:
+    """Refuse a job whose working memory (``memory_bytes``) or ``.npy`` outputs (path -> bytes; ``None``
+    paths ignored) exceed the available memory or free disk, unless --force."""
+    from sdprior.atomicio import check_disk, check_memory
+
+    if getattr(args, "force", False):
+        return
+    check_memory(memory_bytes, what, "use a smaller --range or a coarser --res, or --force to run it anyway")
+    check_disk(
+        {path: size for path, size in npy_outputs.items() if path},
+        "write them elsewhere, use fewer poses, a smaller --range or a coarser --res, or --force to run it anyway",
+    )
 
 
 def spec_from_args(args: argparse.Namespace) -> RasterSpec:

@@ -30,6 +30,7 @@ import numpy.typing as npt
 
 from .errors import CityError, FrameError, first_line
 from .frames import FRAMES, frame_crs, frame_proj_string, transformer_to_city
+from .settings import COVERAGE_RADIUS_M
 
 if TYPE_CHECKING:
     import pyproj
@@ -92,6 +93,18 @@ class City:
         if self.extent is None:
             return None
         return (-margin_m, -margin_m, self.extent[0] + margin_m, self.extent[1] + margin_m)
+
+    def coverage_bounds(self, margin_m: float = 0.0) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax), city frame: the box an extraction source must overlap.
+
+        The extent grown by ``margin_m`` (as :meth:`bounds`), or, for a city without a known extent, the
+        square of half-side :data:`~sdprior.settings.COVERAGE_RADIUS_M` around the origin.
+        """
+        box = self.bounds(margin_m)
+        if box is not None:
+            return box
+        r = COVERAGE_RADIUS_M
+        return (-r, -r, r, r)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly description (used by ``sdprior cities --json`` and store metadata)."""

@@ -14,6 +14,11 @@ from pathlib import Path
 #: centred on the map edge (half-diagonal of 240 x 60 m is 123.7 m), with room to spare.
 DEFAULT_MARGIN_M = 250.0
 
+#: Cities without a known extent (the Argoverse 2 cities, user cities without ``extent``): an extraction
+#: source must have data within this distance (metres, east or north) of the city origin, else it does not
+#: cover the city and the extraction fails. The ways are not clipped to this box.
+COVERAGE_RADIUS_M = 50_000.0
+
 #: Default category preset of ``sdprior extract``.
 DEFAULT_PRESET = "pmapnet"
 

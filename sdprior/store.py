@@ -7,8 +7,10 @@ metadata ``sdprior`` holds a JSON object: city, dataset, frame and its PROJ defi
 name and sha256, preset and categories, margin, clip box, tool version and creation time.
 
 :class:`SDMap` is the in-memory value (a frozen dataclass: geometries, attribute table, metadata, CRS);
-:func:`load_sdmap` reads a store with pyarrow and shapely only, :func:`write_sdmap_store` writes one
-atomically. geopandas is imported only where a GeoDataFrame is asked for (:attr:`SDMap.gdf`, writing).
+:func:`load_sdmap` reads a store with pyarrow and shapely only and refuses, with a message saying what
+it is and how to make a store, any file that is not one (other Parquet or GeoParquet files, non-line
+geometries, missing ``sdprior`` metadata or columns); :func:`write_sdmap_store` writes one atomically.
+geopandas is imported only where a GeoDataFrame is asked for (:attr:`SDMap.gdf`, writing).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 import numpy.typing as npt
 import shapely
 
-from .atomicio import atomic_path
+from .atomicio import AtomicOutputs
 from .errors import ConfigError, InputFileError, first_line
 
 if TYPE_CHECKING:
@@ -290,59 +292,152 @@ def _with_defaults(attributes: pa.Table) -> pa.Table:
 
 # -- reading and writing ---------------------------------------------------------------------------
 
+#: how a user makes a store (the end of every "not a store" message)
+_MAKE_ONE = "an SD-map store is the GeoParquet file 'sdprior extract --city NAME --osm FILE' writes"
+
+#: columns every store has (``write_sdmap_store`` of any :class:`SDMap` writes them)
+REQUIRED_COLUMNS = ("highway", "category")
+
+#: GeoParquet geometry types a store may hold (its ways)
+LINE_TYPES = ("LineString", "MultiLineString", "LineString Z", "MultiLineString Z")
+
+
+def _not_a_store(path: Path, what: str, source: bool = False) -> InputFileError:
+    """The error for a file that is not a store; ``source``: it can be extracted from (lines, an OSM file)."""
+    from .osm.osm_reader import is_osm_file
+
+    if source or is_osm_file(path) or path.suffix.lower() in (".geojson", ".shp", ".gpkg"):
+        hint = f"make one from it with 'sdprior extract --city NAME --osm {path}'"
+    else:
+        hint = _MAKE_ONE
+    return InputFileError(f"{path}: {what}, not an SD-map store; {hint}")
+
+
+def _check_store_schema(path: Path, schema_meta: dict[bytes, bytes], names: Sequence[str]) -> dict[str, Any]:
+    """The ``sdprior`` metadata of a store's schema, after checking it is a store: GeoParquet ``geo``
+    metadata, the ``sdprior`` object, the :data:`REQUIRED_COLUMNS`, line geometries (where declared)."""
+    try:
+        geo = json.loads(schema_meta[b"geo"]) if b"geo" in schema_meta else None
+        column = geo["columns"][geo["primary_column"]] if geo is not None else None
+    except (ValueError, KeyError, TypeError):
+        raise _not_a_store(path, "a Parquet file with corrupt GeoParquet 'geo' metadata") from None
+    if column is None:
+        raise _not_a_store(
+            path, f"a Parquet table ({', '.join(names[:5])}{', ...' if len(names) > 5 else ''}) without geometry"
+        )
+    types = [str(t) for t in column.get("geometry_types") or []]
+    kind = f"a GeoParquet file of {'/'.join(types)} geometries" if types else "a GeoParquet file"
+    bad_types = [t for t in types if t not in LINE_TYPES]
+    if bad_types:
+        raise _not_a_store(path, f"{kind} (a store holds lines)")
+    if METADATA_KEY not in schema_meta:
+        raise _not_a_store(path, f"{kind} without sdprior metadata", source=True)
+    try:
+        metadata = json.loads(schema_meta[METADATA_KEY])
+    except ValueError:
+        metadata = None
+    if not isinstance(metadata, dict):
+        raise _not_a_store(path, f"{kind} whose sdprior metadata is corrupt")
+    missing = [c for c in REQUIRED_COLUMNS if c not in names]
+    if missing:
+        raise _not_a_store(path, f"{kind} without the column(s) {', '.join(missing)}")
+    return metadata
+
+
+def _check_path(path: Path) -> None:
+    if path.is_dir():
+        raise InputFileError(f"{path}: is a directory, not an SD-map store; {_MAKE_ONE}")
+    if not path.is_file():
+        raise InputFileError(f"SD-map store not found: {path}")
+
+
+def _unreadable(path: Path, exc: BaseException) -> InputFileError:
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+            fh.seek(max(0, path.stat().st_size - 4))
+            tail = fh.read(4)
+    except OSError:
+        head = tail = b""
+    if head != b"PAR1":
+        return _not_a_store(path, "not a Parquet file")
+    what = "a truncated Parquet file" if tail != b"PAR1" else f"a corrupt Parquet file ({first_line(exc)})"
+    return InputFileError(f"{path}: {what}; if it was a store, extract it again ({_MAKE_ONE})")
+
 
 def read_store_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The ``sdprior`` metadata object of a store (empty dict for foreign GeoParquet files)."""
-    import pyarrow.parquet as pq
+    """The ``sdprior`` metadata object of a store, read from its schema only (cheap).
 
-    try:
-        meta = pq.read_schema(path).metadata or {}
-    except (OSError, ValueError) as exc:
-        raise InputFileError(f"{path}: not a readable GeoParquet store ({first_line(exc)})") from None
-    raw = meta.get(METADATA_KEY)
-    return json.loads(raw) if raw else {}
-
-
-def load_sdmap(path: str | os.PathLike[str]) -> SDMap:
-    """Open an SD-map store (GeoParquet) written by ``sdprior extract`` (or any GeoParquet of lines).
-
-    WKB-encoded stores are decoded with pyarrow + shapely (no geopandas); other GeoParquet encodings go
-    through geopandas. Stores without ``category``/``highway`` columns get ``road``/null ones.
+    Raises :class:`InputFileError` for a missing file and for anything that is not an SD-map store (not
+    Parquet, no geometry, no ``sdprior`` metadata, missing columns, non-line geometry types).
     """
     import pyarrow.parquet as pq
 
     path = Path(path)
-    if not path.is_file():
-        raise InputFileError(f"SD-map store not found: {path}")
+    _check_path(path)
+    try:
+        schema = pq.read_schema(path)
+    except Exception as exc:  # pyarrow raises several types for foreign or corrupt files
+        raise _unreadable(path, exc) from None
+    return _check_store_schema(path, schema.metadata or {}, schema.names)
+
+
+def load_sdmap(path: str | os.PathLike[str]) -> SDMap:
+    """Open an SD-map store (GeoParquet) written by ``sdprior extract`` or :func:`write_sdmap_store`.
+
+    WKB-encoded stores are decoded with pyarrow + shapely (no geopandas); other GeoParquet encodings go
+    through geopandas. Anything else (another Parquet or GeoParquet file, points, a corrupt file) raises
+    :class:`InputFileError` saying what it is and how to make a store.
+    """
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    _check_path(path)
     try:
         with pq.ParquetFile(path) as parquet:  # not pq.read_table: its dataset layer imports pandas
+            schema = parquet.schema_arrow
+            metadata = _check_store_schema(path, schema.metadata or {}, schema.names)
             table = parquet.read()
-        schema_meta = table.schema.metadata or {}
-        geo = json.loads(schema_meta[b"geo"]) if b"geo" in schema_meta else None
-        if geo is None:
-            raise ValueError("no GeoParquet 'geo' metadata: not a GeoParquet file")
-        name = geo["primary_column"]
-        column = geo["columns"][name]
-        if column.get("encoding", "WKB").upper() == "WKB":
-            geometry = np.asarray(shapely.from_wkb(_column_array(table.column(name))), dtype=object)
-            crs = column.get("crs", _GEOPARQUET_DEFAULT_CRS)
-            crs_text = json.dumps(crs) if isinstance(crs, dict) else crs
-            attributes = table.drop_columns([name])
-        else:  # geoarrow-native encodings: let geopandas decode them
-            return _load_with_geopandas(path, schema_meta)
     except InputFileError:
         raise
-    except Exception as exc:  # pyarrow/shapely raise many types for foreign or corrupt files
-        raise InputFileError(f"{path}: not a readable GeoParquet store ({first_line(exc)})") from None
-    metadata = json.loads(schema_meta[METADATA_KEY]) if METADATA_KEY in schema_meta else {}
+    except Exception as exc:  # pyarrow raises many types for foreign or corrupt files
+        raise _unreadable(path, exc) from None
+    schema_meta = table.schema.metadata or {}
+    geo = json.loads(schema_meta[b"geo"])
+    name = geo["primary_column"]
+    column = geo["columns"][name]
+    if column.get("encoding", "WKB").upper() != "WKB":  # geoarrow-native encodings: let geopandas decode them
+        return _load_with_geopandas(path, metadata)
+    try:
+        geometry = np.asarray(shapely.from_wkb(_column_array(table.column(name))), dtype=object)
+    except Exception as exc:  # shapely.errors.GEOSException and friends for corrupt WKB
+        raise _not_a_store(path, f"a GeoParquet file with unreadable geometries ({first_line(exc)})") from None
+    _check_lines(path, geometry)
+    crs = column.get("crs", _GEOPARQUET_DEFAULT_CRS)
+    crs_text = json.dumps(crs) if isinstance(crs, dict) else crs
+    attributes = table.drop_columns([name])
     return SDMap(geometry, _with_defaults(attributes), metadata, crs_text, path, file_sha256(path))
 
 
-def _load_with_geopandas(path: Path, schema_meta: dict[bytes, bytes]) -> SDMap:
+def _check_lines(path: Path, geometry: np.ndarray) -> None:
+    """Every geometry is a (Multi)LineString (GeoParquet files need not declare their types)."""
+    kinds = shapely.get_type_id(geometry)
+    bad = ~np.isin(kinds, (1, 5))
+    if bad.any():
+        names = sorted({"null" if g is None else g.geom_type for g in geometry[bad]})
+        raise _not_a_store(
+            path, f"a GeoParquet file with {int(bad.sum())} {'/'.join(names)} geometries (a store holds lines)"
+        )
+
+
+def _load_with_geopandas(path: Path, metadata: dict[str, Any]) -> SDMap:
     import geopandas as gpd
 
-    gdf = gpd.read_parquet(path)
-    metadata = json.loads(schema_meta[METADATA_KEY]) if METADATA_KEY in schema_meta else {}
+    try:
+        gdf = gpd.read_parquet(path)
+    except Exception as exc:  # geopandas/pyarrow raise many types for corrupt files
+        raise _unreadable(path, exc) from None
+    _check_lines(path, np.asarray(gdf.geometry.values, dtype=object))
     return SDMap.from_gdf(gdf, metadata, path, file_sha256(path))
 
 
@@ -351,15 +446,17 @@ def write_sdmap_store(sdmap: SDMap, path: str | os.PathLike[str]) -> SDMap:
 
     geopandas writes the GeoParquet ``geo`` metadata; pyarrow then adds ``sdmap.metadata`` under the
     ``sdprior`` key of the same schema (geopandas' writer has no hook for extra file metadata, hence
-    the second, cheap pass).
+    the second, cheap pass). The file is staged by :class:`~sdprior.atomicio.AtomicOutputs`, which also
+    removes what a killed earlier write of ``path`` left beside it.
     """
     import pyarrow.parquet as pq
 
     path = Path(path)
     metadata = dict(sdmap.metadata)
     gdf = sdmap.gdf.copy(deep=False)
-    gdf.attrs = {"sdprior": metadata, "path": str(path)}
-    with atomic_path(path, suffix=".parquet") as tmp:
+    gdf.attrs = {"sdprior": metadata}
+    with AtomicOutputs([path]) as staged:
+        tmp = staged[path]
         gdf.to_parquet(tmp, index=False)
         table = pq.read_table(tmp)
         merged = dict(table.schema.metadata or {})

@@ -319,3 +319,31 @@ def test_png(av2_hd, pit_sdmap, tmp_path):
     assert _near_colour(right, _SD_BEFORE).sum() < 100  # the after panel shows the moved lines only
     assert sorted(p.name for p in tmp_path.iterdir()) == ["align.png", "one.png"]
     assert_no_leftovers(tmp_path)
+
+
+def test_sample_count_predicts_the_sampled_points(pit_sdmap):
+    from sdprior.align.core import sample_count
+    from sdprior.geometry import sample_polylines
+
+    for spacing in (0.7, 5.0, 50.0):
+        assert sample_count(pit_sdmap.lines, spacing) == len(sample_polylines(pit_sdmap.lines, spacing)[0])
+
+
+def test_a_spacing_too_fine_for_the_memory_is_refused_unless_forced(pit_sdmap, av2_hd, monkeypatch):
+    from sdprior.align.core import BYTES_PER_SD_POINT, sample_count
+
+    points = sample_count(pit_sdmap.lines, 2.0)
+    monkeypatch.setattr("sdprior.atomicio.available_memory_bytes", lambda: points * BYTES_PER_SD_POINT)
+    align(pit_sdmap, av2_hd, spacing_m=4.0)
+    with pytest.raises(ConfigError, match=r"spacing_m=2 m \([\d,]+ points\) needs about .* of memory .* force") as info:
+        align(pit_sdmap, av2_hd, spacing_m=2.0)
+    assert "\n" not in str(info.value)
+    assert align(pit_sdmap, av2_hd, spacing_m=2.0, force=True).stats["before"]["lanes"]["count"] > 0
+
+
+def test_progress_bar_of_the_steps(pit_sdmap, av2_hd, capsys):
+    align(pit_sdmap, av2_hd, fit="translation", spacing_m=2.0)
+    assert capsys.readouterr().err == ""  # progress=False by default
+    align(pit_sdmap, av2_hd, fit="translation", spacing_m=2.0, progress=True)
+    err = capsys.readouterr().err
+    assert "align: measuring the fit" in err and "6/6" in err

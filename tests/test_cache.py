@@ -170,7 +170,7 @@ def test_shards_build_one_cache_together(tmp_path, nuscenes_samples, boston_stor
     assert CacheDataset(tmp_path / "whole").arrays == ["sd", "gt", "instances", "directions"]
     assert_same_cache(tmp_path / "sharded", tmp_path / "whole")
     report = verify_cache(tmp_path / "sharded", progress=False)
-    assert report == {"chunks": 9, "ok": 9, "missing": [], "corrupt": []}
+    assert report == {"chunks": 9, "ok": 9, "missing": [], "corrupt": [], "problems": []}
 
 
 def test_two_workers_give_the_same_cache_with_every_target(tmp_path, nuscenes_samples, boston_store):
@@ -204,20 +204,23 @@ def test_resume_after_a_killed_build(tmp_path, boston_store, capsys):
     assert finished.returncode == 0, finished.stderr
     assert f"already done {done_before}" in finished.stdout
     assert_no_leftovers(out / "chunks")  # no temporary left behind
+    assert_no_leftovers(out)  # nor the lock file
     clean = tmp_path / "clean"
     assert run_cli(capsys, "cache", *options, "--out", clean)[0] == 0
     assert_same_cache(out, clean)
     assert verify_cache(out, progress=False)["ok"] == 70
 
 
-def test_verify_finds_corrupt_and_missing_chunks(tmp_path, nuscenes_samples, boston_store, capsys):
+def test_verify_finds_corrupt_and_missing_chunks_and_a_rerun_rebuilds_exactly_them(
+    tmp_path, nuscenes_samples, boston_store, capsys
+):
     out = tmp_path / "c"
     config = CacheConfig.make(range_m=(60, 30), chunk_size=16, instances=True, directions=True)
-    build_cache(
-        out, nuscenes_samples, stores(boston_store), config, [BOSTON_MAP] * len(nuscenes_samples), progress=False
-    )
+    hd = [BOSTON_MAP] * len(nuscenes_samples)
+    build_cache(out, nuscenes_samples, stores(boston_store), config, hd, progress=False)
     status, printed, _ = run_cli(capsys, "cache", "verify", out)
     assert status == 0 and printed.strip() == f"{out}: all 5 chunks OK"
+    clean = {p.name: p.read_bytes() for p in (out / "chunks").iterdir()}
     for name, chunk in (("sd", 1), ("directions", 3)):
         path = out / "chunks" / f"{name}-{chunk:05d}.npy"
         data = bytearray(path.read_bytes())
@@ -226,18 +229,27 @@ def test_verify_finds_corrupt_and_missing_chunks(tmp_path, nuscenes_samples, bos
     (out / "chunks" / "instances-00004.npy").unlink()
     (out / "chunks" / "00002.json").unlink()
     report = verify_cache(out, progress=False)
-    assert report["missing"] == [2] and report["ok"] == 1
+    assert report["missing"] == [2] and report["ok"] == 1 and report["problems"] == []
     assert [(c["chunk"], c["array"], c["problem"]) for c in report["corrupt"]] == [
         (1, "sd", "sha256 mismatch"),
         (3, "directions", "sha256 mismatch"),
         (4, "instances", "array file missing"),
     ]
+    status, printed, err = run_cli(capsys, "cache", "verify", out)
+    lines = err.splitlines()
+    assert status == 1 and json.loads(printed)["missing"] == [2]
+    assert lines[:4] == [
+        f"sdprior: {out}: chunk 1: sd: sha256 mismatch",
+        f"sdprior: {out}: chunk 2: completion record missing (not built, or interrupted)",
+        f"sdprior: {out}: chunk 3: directions: sha256 mismatch",
+        f"sdprior: {out}: chunk 4: instances: array file missing",
+    ]
+    assert len(lines) == 5 and "1 of 5 chunks OK, 1 missing, 3 corrupt; rerun the build command" in lines[4]
+    again = build_cache(out, nuscenes_samples, stores(boston_store), config, hd, progress=False)
+    assert (again["built"], again["skipped"]) == (4, 1)  # exactly the four bad chunks
+    assert {p.name: p.read_bytes() for p in (out / "chunks").iterdir()} == clean
     status, printed, _ = run_cli(capsys, "cache", "verify", out)
-    assert status == 1 and "1 of 5 chunks OK, 1 missing, 3 corrupt" in printed
-    again = build_cache(
-        out, nuscenes_samples, stores(boston_store), config, [BOSTON_MAP] * len(nuscenes_samples), progress=False
-    )
-    assert again["built"] == 2  # the missing record and the missing file; sha256 damage needs verify
+    assert status == 0 and printed.strip() == f"{out}: all 5 chunks OK"
     status, _, err = run_cli(capsys, "cache", "verify")
     assert_one_line_error(status, err, "usage: sdprior cache verify CACHE_DIR")
 
@@ -267,9 +279,8 @@ def test_cli_errors_are_one_line_and_name_flags(tmp_path, boston_store, capsys):
         status, _, err = run_cli(capsys, *argv)
         assert_one_line_error(status, err, fragment)
     assert not any(tmp_path.iterdir())
-    with pytest.raises(SystemExit):  # argparse's own usage error
-        run_cli(capsys, *base, "--out", tmp_path / "g", "--shard", "2/2")
-    assert "need 0 <= i < n" in capsys.readouterr().err
+    status, _, err = run_cli(capsys, *base, "--out", tmp_path / "g", "--shard", "2/2")
+    assert_one_line_error(status, err, "--shard must be i/n with 0 <= i < n; got 2/2")
 
 
 def test_not_a_cache(tmp_path, capsys):

@@ -7,11 +7,13 @@ import json
 import numpy as np
 import pyproj
 import pytest
+from conftest import run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sdprior.cities import BUILTIN_CITIES, get_city, load_registry, read_cities_file
 from sdprior.errors import CityError, FrameError
+from sdprior.settings import COVERAGE_RADIUS_M
 
 WGS84_A = 6378137.0
 WGS84_F = 1 / 298.257223563
@@ -173,6 +175,26 @@ def test_invalid_user_cities(tmp_path, body, message):
 def test_out_of_range_coordinates():
     with pytest.raises(FrameError, match="out of range"):
         get_city("boston-seaport").to_city(200.0, 42.0)
+
+
+def test_coverage_box_is_the_extent_plus_margin_or_the_radius():
+    assert get_city("boston").coverage_bounds(250) == (-250, -250, 2979.5 + 250, 2118.1 + 250)
+    assert get_city("PIT").coverage_bounds(250) == (
+        -COVERAGE_RADIUS_M,
+        -COVERAGE_RADIUS_M,
+        COVERAGE_RADIUS_M,
+        COVERAGE_RADIUS_M,
+    )
+
+
+def test_cities_command(capsys, tmp_path):
+    status, out, _ = run_cli(capsys, "cities", "--json")
+    cities = {c["name"]: c for c in json.loads(out)}
+    assert status == 0 and set(cities) >= {"boston-seaport", "PIT"}
+    assert cities["PIT"]["default_frame"] == "utm-offset" and cities["PIT"]["utm_zone"] == 17
+    status, out, _ = run_cli(capsys, "cities")
+    assert status == 0 and out.splitlines()[0].startswith("name") and "boston-seaport" in out
+    assert "unknown (no clip)" in out.splitlines()[-1]  # the AV2 cities have no extent
 
 
 def test_to_dict_describes_the_city():

@@ -187,10 +187,8 @@ def test_gt_unknown_timestamp(capsys):
 
 @pytest.mark.parametrize("bad", ["120by60", "-5x3"])
 def test_bad_range(capsys, bad):
-    with pytest.raises(SystemExit) as exc:
-        run_cli(capsys, "rasterize", "--city", "boston-seaport", "--pose", "1,2,3", "--range", bad)
-    err = capsys.readouterr().err
-    assert exc.value.code == 2 and "argument --range" in err and "Traceback" not in err
+    status, _, err = run_cli(capsys, "rasterize", "--city", "boston-seaport", "--pose", "1,2,3", "--range", bad)
+    assert_one_line_error(status, err, "argument --range")
 
 
 def test_rasterize_samples_of_several_cities_with_their_default_stores(tmp_path, capsys, boston_sdmap):

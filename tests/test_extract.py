@@ -5,18 +5,32 @@
 
 from __future__ import annotations
 
+import json
+import math
+import os
+import subprocess
+import sys
+
 import geopandas as gpd
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import shapely
-from conftest import AV2_SD, BOSTON_PBF, BOSTON_SHP
+from conftest import AV2_SD, BOSTON_PBF, BOSTON_SHP, REPO, one_line_message, run_cli
 from test_cities import enu_reference
 
 from sdprior.cities import get_city
 from sdprior.errors import ConfigError, EmptyResultError, InputFileError
-from sdprior.osm.extract import default_store, embedded_osm_path, extract, extract_store
-from sdprior.settings import default_store_path
+from sdprior.osm.categories import CATEGORY_OF
+from sdprior.osm.extract import (
+    data_dir_stores,
+    default_store,
+    describe_options,
+    embedded_osm_path,
+    extract,
+    extract_store,
+)
+from sdprior.settings import COVERAGE_RADIUS_M, default_store_path
 from sdprior.store import SDMap, load_sdmap, read_store_metadata, write_sdmap_store
 
 
@@ -197,14 +211,66 @@ def test_frame_option_changes_coordinates(boston_sdmap):
     assert sdmap.metadata["frame"] == "devkit-spherical"
 
 
-def test_default_output_goes_to_the_data_dir():
+def test_default_output_goes_to_the_data_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("SDPRIOR_DATA_DIR", str(tmp_path))  # its own: the session's stays default-only
     default = default_store_path("boston-seaport")
-    default.unlink(missing_ok=True)
     written = extract_store("boston-seaport")
     assert written.path == default and default.is_file() and written.sha256 == load_sdmap(default).sha256
     other = extract_store("boston-seaport", include_service=True)
     assert other.path != default and other.path.parent == default.parent
     assert other.path.name.startswith("boston-seaport-") and len(load_sdmap(other.path)) == 766
+    assert data_dir_stores("boston") == (default, [other.path])
+    assert describe_options(other.metadata, "boston-seaport") == "--include-service"
+    # the default selection, however spelled, is the default store
+    assert extract_store("boston-seaport", include=["residential"], preset="pmapnet").path == default
+    assert sorted(p.name for p in default.parent.iterdir()) == sorted([default.name, other.path.name])
+
+
+def test_describe_options_names_the_flags_of_non_default_extractions():
+    meta = extract("boston-seaport", preset="osm-roads", exclude=["special"], include=["service"], margin_m=0).metadata
+    assert (
+        describe_options(meta, "boston-seaport")
+        == "--preset osm-roads --include service --exclude "
+        + ",".join(sorted(h for h, c in CATEGORY_OF.items() if c == "special"))
+        + " --margin 0"
+    )
+    assert describe_options({"frame": "devkit-spherical", "keep_tunnels": True}, "boston") == (
+        "--frame devkit-spherical --keep-tunnels"
+    )
+    assert describe_options({}, None) == "default options"
+
+
+def test_a_source_outside_the_city_is_an_error_naming_its_box_and_distance(tmp_path):
+    """No misplaced store: the Boston extract is 714 km from Pittsburgh, 15 142 km from Singapore."""
+    with pytest.raises(InputFileError) as info:
+        extract("PIT", osm=BOSTON_PBF)
+    message = one_line_message(info)
+    assert message.startswith("boston-seaport.osm.pbf does not cover PIT: its 372 ways lie in lat 42.3372..42.3567")
+    assert "lon -71.0574..-71.0249, 714 km from the area within 50 km of PIT's origin" in message
+    with pytest.raises(InputFileError, match="15142 km from singapore-onenorth's extent [+] 250 m margin"):
+        extract_store("singapore-onenorth", osm=BOSTON_PBF, out=tmp_path / "s.parquet")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_coverage_is_the_extent_plus_margin_or_the_radius_around_the_origin(tmp_path):
+    """A city box just beside the data fails; grown by the margin to touch it, it clips what it reaches."""
+    city = get_city("boston-seaport")
+    # a user city whose extent ends 1 km south of Boston's origin (the data starts ~100 m north of it)
+    lat = city.origin_lat - math.degrees(2000.0 / 6371000.0)
+    cities = tmp_path / "c.toml"
+    cities.write_text(
+        f'[[city]]\nname = "south"\norigin = [{lat}, {city.origin_lon}]\nextent = [3000, 1000]\n'
+        f'[[city]]\nname = "far-south"\norigin = [{lat - 0.47}, {city.origin_lon}]\n'
+        f'[[city]]\nname = "near-south"\norigin = [{lat - 0.40}, {city.origin_lon}]\n'
+    )
+    with pytest.raises(InputFileError, match=r"does not cover south: .*, 1\.[01] km from south's extent [+] 0 m"):
+        extract("south", osm=BOSTON_PBF, cities_file=cities, margin_m=0)
+    assert 0 < len(extract("south", osm=BOSTON_PBF, cities_file=cities, margin_m=1100)) < 372  # partly: clipped
+    # no extent: data within COVERAGE_RADIUS_M (50 km) of the origin, about 0.45 degrees of latitude
+    assert COVERAGE_RADIUS_M == 50_000
+    with pytest.raises(InputFileError, match="far-south has no known extent"):
+        extract("far-south", osm=BOSTON_PBF, cities_file=cities)
+    assert len(extract("near-south", osm=BOSTON_PBF, cities_file=cities)) == 372  # not clipped
 
 
 def test_default_store_builds_boston_on_first_use():
@@ -234,6 +300,22 @@ def test_embedded_data_is_found():
     assert embedded_osm_path("singapore-onenorth") is None
 
 
+def test_a_source_around_the_city_with_no_way_inside_it(tmp_path):
+    """Its box overlaps the city's, so it passes the coverage test; the clip then leaves nothing."""
+    osm = tmp_path / "two.osm"
+    nodes = [(1, 42.30, -71.10), (2, 42.301, -71.101), (3, 42.40, -71.00), (4, 42.401, -71.001)]
+    osm.write_text(
+        '<?xml version="1.0"?><osm version="0.6">'
+        + "".join(f'<node id="{i}" version="1" lat="{lat}" lon="{lon}"/>' for i, lat, lon in nodes)
+        + '<way id="5" version="1"><nd ref="1"/><nd ref="2"/><tag k="highway" v="primary"/></way>'
+        '<way id="6" version="1"><nd ref="3"/><nd ref="4"/><tag k="highway" v="primary"/></way></osm>'
+    )
+    cities = tmp_path / "c.toml"
+    cities.write_text('[[city]]\nname = "middle"\norigin = [42.35, -71.05]\nextent = [1000, 1000]\n')
+    with pytest.raises(EmptyResultError, match="two.osm: none of its 2 selected ways lies inside middle"):
+        extract("middle", osm=osm, cities_file=cities)
+
+
 def test_big_layer_values_and_the_reason_when_nothing_is_left(tmp_path):
     osm = tmp_path / "t.osm"
     osm.write_text(
@@ -248,3 +330,59 @@ def test_big_layer_values_and_the_reason_when_nothing_is_left(tmp_path):
     only_tunnel.write_text(osm.read_text().replace('<tag k="layer" v="500"/>', '<tag k="layer" v="-2"/>'))
     with pytest.raises(EmptyResultError, match="dropped: .*2 underground"):
         extract("boston-seaport", osm=only_tunnel)
+
+
+def test_console_script_end_to_end(tmp_path):
+    """The `sdprior` command in its own process: where it wrote and how to use it, then `info`."""
+    exe = [sys.executable, "-m", "cli.sdprior"]
+    env = {**os.environ, "SDPRIOR_DATA_DIR": str(tmp_path / "data")}
+    store = tmp_path / "b.parquet"
+    ok = subprocess.run(
+        exe + ["extract", "--city", "boston", "--out", str(store)], capture_output=True, text=True, cwd=REPO, env=env
+    )
+    assert ok.returncode == 0 and ok.stderr == "", ok.stderr
+    assert ok.stdout.splitlines() == [
+        f"boston-seaport: 372 ways, 34.47 km (pmapnet; frame topocentric) from boston-seaport.osm.pbf -> {store}",
+        f"use it with --sdmap {store} (--city boston-seaport uses the default-options store in "
+        f"{tmp_path / 'data' / 'sdmaps'}, built from the embedded data on first use)",
+    ]
+    info = subprocess.run(exe + ["info", str(store), "--json"], capture_output=True, text=True, cwd=REPO)
+    summary = json.loads(info.stdout)
+    assert info.returncode == 0 and summary["ways"] == 372 and summary["km"] == pytest.approx(34.471, abs=5e-4)
+    text = subprocess.run(exe + ["info", str(store)], capture_output=True, text=True, cwd=REPO)
+    assert text.returncode == 0 and text.stdout.startswith(f"{store}: 372 ways, 34.47 km\n")
+    assert "    secondary         182" in text.stdout and "  extracted with default options\n" in text.stdout
+
+
+def test_extract_says_which_flag_finds_the_store(capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("SDPRIOR_DATA_DIR", str(tmp_path / "data"))
+    stores = tmp_path / "data" / "sdmaps"
+    pit = ["extract", "--city", "PIT", "--osm", AV2_SD / "PIT.geojson"]
+    status, out, err = run_cli(capsys, *pit, "--include-service")
+    (service,) = stores.iterdir()
+    assert status == 0 and err == "" and out.splitlines()[1] == f"use it with --city PIT (or --sdmap {service})"
+    status, out, _ = run_cli(capsys, *pit, "--margin", "10")
+    (margin,) = set(stores.iterdir()) - {service}
+    assert out.splitlines()[1] == (
+        f"use it with --sdmap {margin} (--city PIT refuses to choose: there are several stores of PIT in {stores} "
+        "and no default-options one)"
+    )
+    status, out, _ = run_cli(capsys, *pit)
+    assert out.splitlines()[1] == f"use it with --city PIT (or --sdmap {stores / 'PIT.parquet'})"
+    status, out, _ = run_cli(capsys, *pit, "--keep-tunnels", "--out", tmp_path / "t.parquet")
+    assert (
+        out.splitlines()[1]
+        == f"use it with --sdmap {tmp_path / 't.parquet'} (--city PIT uses {stores / 'PIT.parquet'})"
+    )
+    status, out, err = run_cli(capsys, "info", margin)
+    assert status == 0 and "  extracted with --margin 10\n" in out
+    status, out, err = run_cli(
+        capsys, "rasterize", "--city", "PIT", "--pose", "1470,211.5,19.2", "--out", tmp_path / "r.npy"
+    )
+    listed = ", ".join(
+        f"{p.name} ({'--margin 10' if p == margin else '--include-service'})" for p in sorted([margin, service])
+    )
+    assert status == 0 and err == (
+        f"sdprior: warning: city PIT: using its default-options store {stores / 'PIT.parquet'}; the same directory "
+        f"also has 2 stores of PIT extracted with other options ({listed}): pass --sdmap STORE to use one of them\n"
+    )

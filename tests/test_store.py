@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 import weakref
+from pathlib import Path
 
 import geopandas as gpd
 import numpy as np
@@ -15,7 +16,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import shapely
-from conftest import REPO
+from conftest import REPO, one_line_message
 from geopandas.testing import assert_geodataframe_equal
 
 from sdprior.errors import ConfigError, InputFileError
@@ -87,13 +88,52 @@ def test_loaded_gdf_equals_geopandas_reading(boston_store):
     assert_geodataframe_equal(ours, theirs)
 
 
-def test_foreign_geoparquet_without_category_or_highway(tmp_path):
+def test_a_map_without_category_or_highway_gets_them_and_round_trips(tmp_path):
     gdf = gpd.GeoDataFrame({"kind": ["x", "y"]}, geometry=[shapely.LineString([(0, 0), (1, 0)])] * 2, crs="EPSG:3857")
-    gdf.to_parquet(tmp_path / "f.parquet")
-    sdmap = load_sdmap(tmp_path / "f.parquet")
-    assert sdmap.metadata == {} and sdmap.city is None
+    written = write_sdmap_store(SDMap.from_gdf(gdf, {"city": "x"}), tmp_path / "f.parquet")
+    sdmap = load_sdmap(written.path)
+    assert sdmap.metadata == {"city": "x"} and sdmap.city == "x"
     assert list(sdmap.line_category) == ["road", "road"] and list(sdmap.line_highway) == [None, None]
     assert sdmap.to_dict()["by_highway"] == {"(none)": {"ways": 2, "km": 0.002}}
+
+
+def test_a_foreign_geoparquet_is_not_a_store(tmp_path):
+    """GeoParquet files sdprior did not write are refused by name, with the command that makes a store."""
+    lines = tmp_path / "lines.parquet"
+    gpd.GeoDataFrame({"kind": ["x"]}, geometry=[shapely.LineString([(0, 0), (1, 0)])], crs="EPSG:4326").to_parquet(
+        lines
+    )
+    for read in (load_sdmap, read_store_metadata):
+        with pytest.raises(
+            InputFileError, match="GeoParquet file of LineString geometries without sdprior metadata"
+        ) as info:
+            read(lines)
+        assert f"'sdprior extract --city NAME --osm {lines}'" in one_line_message(info)
+    points = tmp_path / "points.parquet"
+    gpd.GeoDataFrame({"a": [1]}, geometry=[shapely.Point(0, 0)], crs="EPSG:4326").to_parquet(points)
+    with pytest.raises(InputFileError, match="GeoParquet file of Point geometries .a store holds lines., not an SD"):
+        load_sdmap(points)
+
+
+def test_a_store_with_undeclared_non_line_geometries_or_missing_columns_is_refused(tmp_path):
+    path = tmp_path / "s.parquet"
+    write_sdmap_store(SDMap.from_lines([[[0.0, 0.0], [1.0, 0.0]]], city="x"), path)
+    table = pq.read_table(path)
+    meta = dict(table.schema.metadata)
+    geo = json.loads(meta[b"geo"])
+    geo["columns"]["geometry"]["geometry_types"] = []  # GeoParquet allows "unknown"
+    points = table.set_column(
+        table.column_names.index("geometry"), "geometry", pa.array([shapely.to_wkb(shapely.Point(1, 2))])
+    )
+    pq.write_table(points.replace_schema_metadata(meta | {b"geo": json.dumps(geo).encode()}), path)
+    with pytest.raises(InputFileError, match="with 1 Point geometries"):
+        load_sdmap(path)
+    pq.write_table(table.drop_columns(["category"]).replace_schema_metadata(meta), path)
+    with pytest.raises(InputFileError, match="without the column.s. category, not an SD-map store"):
+        read_store_metadata(path)
+    pq.write_table(table.replace_schema_metadata(meta | {b"sdprior": b"[1, 2"}), path)
+    with pytest.raises(InputFileError, match="sdprior metadata is corrupt"):
+        load_sdmap(path)
 
 
 def test_transformed_moves_geometry_and_lengths(boston_sdmap):
@@ -131,11 +171,42 @@ def test_loading_a_store_imports_neither_geopandas_nor_pandas(boston_store):
 def test_not_a_store(tmp_path):
     bad = tmp_path / "bad.parquet"
     bad.write_bytes(b"not parquet at all")
-    with pytest.raises(InputFileError, match="not a readable GeoParquet"):
+    with pytest.raises(InputFileError, match="bad.parquet: not a Parquet file, not an SD-map store"):
         load_sdmap(bad)
     with pytest.raises(InputFileError, match="not found"):
         load_sdmap(tmp_path / "missing.parquet")
+    with pytest.raises(InputFileError, match="is a directory, not an SD-map store"):
+        read_store_metadata(tmp_path)
     plain = tmp_path / "plain.parquet"
     pq.write_table(pa.table({"x": [1, 2]}), plain)
-    with pytest.raises(InputFileError, match="no GeoParquet 'geo' metadata"):
+    with pytest.raises(InputFileError, match=r"a Parquet table \(x\) without geometry, not an SD-map store") as info:
         load_sdmap(plain)
+    assert "sdprior extract --city NAME --osm FILE" in one_line_message(info)
+
+
+def test_a_truncated_store(tmp_path, boston_store):
+    cut = tmp_path / "cut.parquet"
+    cut.write_bytes(boston_store.read_bytes()[:5000])
+    with pytest.raises(InputFileError, match="cut.parquet: a truncated Parquet file; if it was a store, extract it"):
+        load_sdmap(cut)
+
+
+def test_a_rewrite_removes_what_killed_writes_left_but_not_what_live_ones_hold(tmp_path):
+    import fcntl
+
+    target = tmp_path / "s.parquet"
+
+    def staging(name: str) -> Path:  # what a write of `target` killed half-way leaves (AtomicOutputs)
+        directory = tmp_path / f".s.parquet.{name}.partial"
+        directory.mkdir()
+        (directory / ".lock").write_bytes(b"")
+        (directory / "s.parquet").write_bytes(b"half a store")
+        return directory
+
+    killed, live = staging("k1ll3d"), staging("l1v3")
+    with open(live / ".lock", "rb") as held:
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)  # its writer is still running
+        write_sdmap_store(SDMap.from_lines([[[0.0, 0.0], [1.0, 0.0]]], city="x"), target)
+        assert sorted(p.name for p in tmp_path.iterdir()) == [live.name, "s.parquet"] and not killed.exists()
+    write_sdmap_store(load_sdmap(target), target)  # that writer has gone: what it left is removed now
+    assert [p.name for p in tmp_path.iterdir()] == ["s.parquet"] and load_sdmap(target).city == "x"

@@ -7,6 +7,8 @@ Each module defines::
     FORMATTER_CLASS       (optional) the argparse help formatter of its parser
     add_arguments(parser) adds its options to its ``argparse.ArgumentParser``
     run(args)             runs it on the parsed arguments and returns the exit status
+    PARAMETER_FLAGS       (optional) library parameter -> flag entries of its own, added to (or
+                          replacing those of) :data:`cli.sdprior.PARAMETER_FLAGS` in its messages
 
 :mod:`cli.sdprior` discovers the modules here and adds each with :func:`add_command`, so a new
 command is a new file.
@@ -28,5 +30,5 @@ def add_command(subparsers: argparse._SubParsersAction, module: ModuleType) -> a
         formatter_class=getattr(module, "FORMATTER_CLASS", argparse.HelpFormatter),
     )
     module.add_arguments(parser)
-    parser.set_defaults(func=module.run)
+    parser.set_defaults(func=module.run, parameter_flags=dict(getattr(module, "PARAMETER_FLAGS", {})))
     return parser

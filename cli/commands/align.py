@@ -44,7 +44,6 @@ from sdprior.align import (
     REFERENCES,
     ROBUST_KINDS,
 )
-from sdprior.atomicio import check_writable
 from sdprior.errors import ConfigError
 
 HELP = "measure (and optionally correct) the offset between an SD-map store and an HD map"
@@ -117,21 +116,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="M",
         help=f"ICP ignores pairs farther apart than this (default {DEFAULT_MAX_DISTANCE_M:g})",
     )
-    parser.add_argument("--apply", type=Path, metavar="OUT", help="write the corrected SD store here (needs --fit)")
-    parser.add_argument("--png", type=Path, metavar="FILE", help="draw SD over HD before/after the fit into this PNG")
+    parser.add_argument(
+        "--apply", type=Path, metavar="OUT.parquet", help="write the corrected SD store here (needs --fit)"
+    )
+    parser.add_argument(
+        "--png", type=Path, metavar="FILE.png", help="draw SD over HD before/after the fit into this PNG"
+    )
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress bar (there is none either when stderr is not a terminal)"
+    )
+    parser.add_argument(
+        "--force",
+        action="store_true",
+        help="run even when the SD points of --spacing would need more memory than is available "
+        "(checked before it starts, with the estimate in the message)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from sdprior.align import align, render_alignment_png, write_aligned_store
+    from sdprior.atomicio import AtomicOutputs, check_outputs
     from sdprior.hdmap import load_hdmap
+    from sdprior.osm.extract import STORE_SUFFIXES
     from sdprior.store import load_sdmap
 
     if args.apply is not None and args.fit == "none":
         raise ConfigError("--apply needs a fit: add --fit translation, rigid or similarity")
-    for out in (args.apply, args.png):
-        if out is not None:
-            check_writable(out)
+    check_outputs(
+        {"--apply": (args.apply, STORE_SUFFIXES), "--png": (args.png, (".png",))},
+        {"--sdmap": args.sdmap, "--hdmap": args.hdmap},
+    )
     sdmap = load_sdmap(args.sdmap)
     hdmap = load_hdmap(args.hdmap)
     report = align(
@@ -146,11 +161,14 @@ def run(args: argparse.Namespace) -> int:
         margin_m=args.margin,
         reach_m=args.reach,
         max_distance_m=args.max_distance,
+        force=args.force,
+        progress=False if args.quiet else None,
     )
-    if args.apply is not None:
-        write_aligned_store(sdmap, report, args.apply)
-    if args.png is not None:
-        render_alignment_png(report, hdmap, args.png)
+    with AtomicOutputs([args.apply, args.png]) as staged:  # both or neither
+        if args.apply is not None:
+            write_aligned_store(sdmap, report, staged[args.apply])
+        if args.png is not None:
+            render_alignment_png(report, hdmap, staged[args.png])
     if args.json:
         json.dump(report.to_dict(), sys.stdout, indent=2)
         sys.stdout.write("\n")

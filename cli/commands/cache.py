@@ -3,38 +3,60 @@
 Build:  sdprior cache (--sdmap STORE... | --city NAME...) (--dataroot D [--version V] | --av2-root DIR |
         --poses FILE | --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto [--instances] [--directions]]
         [--range ...] [--res ...] [--channels ...] [--workers N] [--shard i/n]
-Verify: sdprior cache verify CACHE_DIR
+Verify: sdprior cache verify CACHE_DIR [--repair [--workers N]]
+
+A cache belongs to one configuration: a build of another into the same CACHE_DIR is refused at once.
+Builds of the same configuration (the same command twice, or --shard i/n jobs of a cluster) share the
+work chunk by chunk. Rerunning a build verifies every chunk (size, sha256, dtype, shape) and rebuilds
+exactly the missing or damaged ones; 'verify' reports them (one stderr line per bad chunk, exit 1),
+'verify --repair' rebuilds them from the stores, maps and samples the cache records.
+
+Before it writes anything a build checks that its stores and HD maps are of the samples' cities and
+cover them, and refuses jobs over --max-samples, over the free disk (or --max-disk-gb) or over the
+available memory (or --max-memory-gb), with the estimate in the message.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 from sdprior.cache.config import DEFAULT_CHUNK_SIZE
+from sdprior.cache.resources import DEFAULT_MAX_SAMPLES
 from sdprior.errors import ConfigError
 
 from .. import raster_args
-
-
-def _shard(text: str) -> tuple[int, int]:
-    try:
-        i, n = (int(p) for p in text.split("/"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected i/n, e.g. 0/4 (got {text!r})") from None
-    if not (n >= 1 and 0 <= i < n):
-        raise argparse.ArgumentTypeError(f"need 0 <= i < n (got {text!r})")
-    return i, n
-
 
 HELP = "build (or verify) a training cache of SD priors and HD ground truth"
 DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
 FORMATTER_CLASS = argparse.RawDescriptionHelpFormatter
 
+#: build options that 'cache verify' does not take (dest -> flag)
+_BUILD_ONLY = {
+    "out": "--out",
+    "sdmap": "--sdmap",
+    "city": "--city",
+    "dataroot": "--dataroot",
+    "av2_root": "--av2-root",
+    "poses": "--poses",
+    "lane_poses": "--lane-poses",
+    "hdmap": "--hdmap",
+}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("action", nargs="?", choices=["verify"], help="'verify' checks every chunk of CACHE_DIR")
     parser.add_argument("cache_dir", nargs="?", metavar="CACHE_DIR", help="(verify) the cache to check")
+    parser.add_argument(
+        "--repair",
+        nargs="?",
+        const=True,
+        default=False,
+        metavar="CACHE_DIR",
+        help="(verify) rebuild the missing and damaged chunks from the stores, HD maps and samples the cache "
+        "records ('verify --repair CACHE_DIR' or 'verify CACHE_DIR --repair')",
+    )
     raster_args.add_sdmap_arguments(parser, multiple=True)
     source = parser.add_argument_group("samples").add_mutually_exclusive_group()
     source.add_argument("--dataroot", metavar="DIR", help="nuScenes dataroot: every sample of --version")
@@ -63,7 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--hdmap",
         metavar="SRC",
         help="also cache HD ground truth: a nuScenes map-expansion JSON or AV2 log dir, or 'auto' "
-        "(nuScenes: <dataroot>/maps/expansion/<location>.json; AV2: each log's own map)",
+        "(nuScenes: <dataroot>/maps/expansion/<location>.json; AV2: each log's own map); it must be of "
+        "the samples' city and cover them",
     )
     hd.add_argument(
         "--instances", action="store_true", help="also cache (3, H, W) instance ids per sample (uint16; needs --hdmap)"
@@ -73,7 +96,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="also cache (37, H, W) HDMapNet direction masks per sample (bit-packed on disk; needs --hdmap)",
     )
-    parser.add_argument("--out", metavar="CACHE_DIR", help="cache directory to create or resume")
+    parser.add_argument("--out", metavar="CACHE_DIR", help="cache directory to create, resume or repair")
     raster_args.add_patch_arguments(parser)
     raster_args.add_sd_raster_arguments(parser)
     parser.add_argument(
@@ -85,17 +108,47 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--workers", type=int, default=1, metavar="N", help="parallel worker processes (default 1)")
     parser.add_argument(
-        "--shard", type=_shard, default=(0, 1), metavar="i/n", help="build only chunks c with c %% n == i"
+        "--shard",
+        default="0/1",
+        metavar="i/n",
+        help="build only chunks c with c %% n == i (shards of one configuration may run at once)",
+    )
+    limits = parser.add_argument_group("resource limits (checked before anything is written)")
+    limits.add_argument(
+        "--max-samples",
+        type=int,
+        default=DEFAULT_MAX_SAMPLES,
+        metavar="N",
+        help=f"refuse a job of more samples (default {DEFAULT_MAX_SAMPLES:,}); raise it if you mean it",
+    )
+    limits.add_argument(
+        "--max-disk-gb",
+        type=float,
+        metavar="GB",
+        help="allow the cache this much disk (default: the free space of the --out filesystem, less 5%% "
+        "and 256 MB); give it to build beyond what the free space looks like",
+    )
+    limits.add_argument(
+        "--max-memory-gb",
+        type=float,
+        metavar="GB",
+        help="allow the workers this much memory (default: the memory available now)",
     )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.action == "verify":
         return _verify(args)
-    from sdprior.cache import CacheConfig, build_cache, select_samples
+    from sdprior.cache import CacheConfig, build_cache, check_cache_target, check_shard, select_samples
 
+    if args.cache_dir:
+        raise ConfigError(f"unexpected {args.cache_dir!r}: the cache directory of a build is --out CACHE_DIR")
+    if args.repair:
+        raise ConfigError("--repair goes with 'sdprior cache verify CACHE_DIR'")
     if not args.out:
         raise ConfigError("give --out CACHE_DIR")
+    shard = check_shard(args.shard)
+    check_cache_target(args.out)  # before reading any dataset
     config = CacheConfig.make(
         range_m=args.range_m,
         resolution=args.resolution,
@@ -118,11 +171,21 @@ def run(args: argparse.Namespace) -> int:
         lane_spacing_m=args.lane_poses,
         hdmap=args.hdmap,
         seed=args.seed,
+        max_samples=args.max_samples,
     )
     samples = raster_args.canonical_cities(selected.samples, args.cities)
     stores = raster_args.stores_from_args(args, samples.unique_cities())
     summary = build_cache(
-        args.out, samples, stores, config, hd_sources=selected.hd_sources, workers=args.workers, shard=args.shard
+        args.out,
+        samples,
+        stores,
+        config,
+        hd_sources=selected.hd_sources,
+        workers=args.workers,
+        shard=shard,
+        max_samples=args.max_samples,
+        max_disk_gb=args.max_disk_gb,
+        max_memory_gb=args.max_memory_gb,
     )
     print(
         f"{args.out}: {summary['samples']} samples in {summary['chunks']} chunks; shard {summary['shard']}: "
@@ -132,17 +195,47 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    from sdprior.cache import verify_cache
+    from sdprior.cache import repair_cache, verify_cache
 
+    if isinstance(args.repair, str):  # 'verify --repair CACHE_DIR'
+        if args.cache_dir:
+            raise ConfigError(f"give one cache directory, not {args.repair!r} and {args.cache_dir!r}")
+        args.cache_dir, args.repair = args.repair, True
     if not args.cache_dir:
         raise ConfigError("usage: sdprior cache verify CACHE_DIR")
-    report = verify_cache(args.cache_dir)
-    if report["missing"] or report["corrupt"]:
-        print(json.dumps(report, indent=2))
-        print(
-            f"{args.cache_dir}: {report['ok']} of {report['chunks']} chunks OK, {len(report['missing'])} missing, "
-            f"{len({c['chunk'] for c in report['corrupt']})} corrupt; rerun the build command to repair"
+    given = [flag for dest, flag in _BUILD_ONLY.items() if getattr(args, dest, None)]
+    if given:
+        raise ConfigError(
+            f"'cache verify' takes CACHE_DIR (and --repair, --workers), not {', '.join(given)}; "
+            "to resume or repair a build, rerun the build command"
         )
-        return 1
-    print(f"{args.cache_dir}: all {report['chunks']} chunks OK")
-    return 0
+    if args.repair:
+        summary = repair_cache(
+            args.cache_dir, workers=args.workers, max_disk_gb=args.max_disk_gb, max_memory_gb=args.max_memory_gb
+        )
+        print(f"{args.cache_dir}: rebuilt {summary['built']} of {summary['chunks']} chunks")
+    report = verify_cache(args.cache_dir)
+    n_bad = len({c["chunk"] for c in report["corrupt"]})
+    if not (report["missing"] or report["corrupt"] or report["problems"]):
+        print(f"{args.cache_dir}: all {report['chunks']} chunks OK")
+        return 0
+    print(json.dumps(report, indent=2))
+    for problem in report["problems"]:
+        print(f"sdprior: {args.cache_dir}: {problem}", file=sys.stderr)
+    by_chunk: dict[int, list[str]] = {
+        c: ["completion record missing (not built, or interrupted)"] for c in report["missing"]
+    }
+    for item in report["corrupt"]:
+        by_chunk.setdefault(item["chunk"], []).append(
+            f"{item['array']}: {item['problem']}" if item["array"] else item["problem"]
+        )
+    for chunk in sorted(by_chunk):
+        print(f"sdprior: {args.cache_dir}: chunk {chunk}: {'; '.join(by_chunk[chunk])}", file=sys.stderr)
+    index = f", {'; '.join(report['problems'])}" if report["problems"] else ""
+    print(
+        f"sdprior: {args.cache_dir}: {report['ok']} of {report['chunks']} chunks OK, {len(report['missing'])} missing, "
+        f"{n_bad} corrupt{index}; rerun the build command (or 'sdprior cache verify --repair {args.cache_dir}') "
+        "to rebuild exactly these",
+        file=sys.stderr,
+    )
+    return 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from sdprior.frames import FRAMES
 from sdprior.osm.categories import PRESETS
@@ -41,13 +42,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--margin",
-        type=float,
-        default=DEFAULT_MARGIN_M,
+        default=DEFAULT_MARGIN_M,  # checked by the library (margin_m), so a bad value is one line naming --margin
         metavar="M",
         help=f"metres added around the city extent before clipping (default {DEFAULT_MARGIN_M:g})",
     )
-    parser.add_argument("--frame", choices=FRAMES, help="map frame (default: the city's)")
-    parser.add_argument("--out", metavar="FILE", help="output store (.parquet)")
+    parser.add_argument(
+        "--frame", metavar="F", help=f"map frame: {', '.join(FRAMES)}, those the city has (default: the city's)"
+    )
+    parser.add_argument(
+        "--out", metavar="FILE.parquet", help="output store (default: in the data directory, where --city finds it)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,4 +77,32 @@ def run(args: argparse.Namespace) -> int:
         f"({meta['preset']}{', +service' if meta['include_service'] else ''}; frame {meta['frame']}) "
         f"from {meta['source']} -> {sdmap.path}"
     )
+    print(_how_to_use(sdmap.path, meta["city"], args.cities))
     return 0
+
+
+def _how_to_use(path: Path | None, city: str, cities_file: str | None) -> str:
+    """Which flag finds the store just written: --city when the routing rule picks it, else --sdmap."""
+    from sdprior.errors import ConfigError
+    from sdprior.routing import store_choice
+
+    try:
+        chosen, _ = store_choice(city, cities_file)
+    except ConfigError:
+        return (
+            f"use it with --sdmap {path} (--city {city} refuses to choose: there are several stores of {city} "
+            f"in {data_dir() / 'sdmaps'} and no default-options one)"
+        )
+    if chosen is not None and path is not None and chosen.resolve() == path.resolve():
+        return f"use it with --city {city} (or --sdmap {path})"
+    if chosen is None:
+        from sdprior.osm.extract import embedded_osm_path
+
+        where = data_dir() / "sdmaps"
+        if embedded_osm_path(city) is not None:
+            return (
+                f"use it with --sdmap {path} (--city {city} uses the default-options store in {where}, "
+                "built from the embedded data on first use)"
+            )
+        return f"use it with --sdmap {path} (--city {city} looks for stores in {where} only: extract without --out)"
+    return f"use it with --sdmap {path} (--city {city} uses {chosen})"

@@ -28,7 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pose_args.add_pose_arguments(parser)
     raster_args.add_patch_arguments(parser)
     raster_args.add_sdmap_arguments(parser)
-    out = parser.add_argument_group("output")
+    out = parser.add_argument_group("output", "written together, or not at all when the command fails")
     out.add_argument("--out", metavar="FILE.npy", help=f"write the (N, {len(CLASSES)}, H, W) uint8 array here")
     out.add_argument("--instances", metavar="FILE.npy", help=f"also write (N, {len(CLASSES)}, H, W) int32 instance ids")
     out.add_argument(
@@ -39,6 +39,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument(
         "--png", metavar="FILE.png", help="picture of the ground truth; with --sdmap/--city, drawn over the SD prior"
     )
+    raster_args.add_run_arguments(parser)
 
 
 def _hd_source(args: argparse.Namespace, cities: list[str]) -> Path:
@@ -62,39 +63,76 @@ def _hd_source(args: argparse.Namespace, cities: list[str]) -> Path:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sdprior.atomicio import save_npy_atomic
+    from sdprior.atomicio import AtomicOutputs, close_npy, npy_bytes, open_npy
     from sdprior.hdmap import load_hdmap
-    from sdprior.raster import rasterize, rasterize_hdmap, save_raster_png
+    from sdprior.raster import rasterize, save_raster_png
+    from sdprior.raster.stream import PREVIEW_SAMPLES, hd_sample_bytes, stream_hd_rasters, working_bytes
 
-    raster_args.check_outputs(npy=[args.out, args.instances, args.directions], png=[args.png])
+    npy = raster_args.NPY
+    raster_args.check_outputs(
+        args,
+        {
+            "--out": (args.out, npy),
+            "--instances": (args.instances, npy),
+            "--directions": (args.directions, npy),
+            "--png": (args.png, raster_args.PNG),
+        },
+    )
     spec = raster_args.spec_from_args(args)  # gt has no --channels: the SD overlay is a skeleton
     poses = raster_args.canonical_cities(pose_args.required_poses(args), args.cities)
     hdmap = load_hdmap(_hd_source(args, poses.unique_cities()))
     known = set(poses.unique_cities())
     if hdmap.city and known and known != {hdmap.city}:
         raise ConfigError(f"the samples are in {', '.join(sorted(known))} but the HD map is of {hdmap.city!r}")
-    result = rasterize_hdmap(
-        hdmap, poses.poses, instances=bool(args.instances), directions=bool(args.directions), spec=spec
+    n, (height, width) = len(poses), spec.grid.shape
+    shapes = {
+        args.out: ((n, len(CLASSES), height, width), np.uint8),
+        args.instances: ((n, len(CLASSES), height, width), np.int32),
+        args.directions: ((n, spec.n_direction_classes + 1, height, width), np.uint8),
+    }
+    sample = hd_sample_bytes(spec.grid, bool(args.instances), bool(args.directions), spec.n_direction_classes)
+    raster_args.check_job_size(
+        args,
+        f"rasterising ground truth of {height} x {width} px samples",
+        working_bytes(len(poses), sample, bool(args.png)),
+        {path: npy_bytes(shape, dtype) for path, (shape, dtype) in shapes.items() if path},
     )
-    gt = result.semantic
     sd = None
-    if args.png and (args.sdmap or args.city):  # everything is computed before any output is written
+    if args.png and (args.sdmap or args.city):  # before anything is written: the overlay's store may be wrong
         stores = raster_args.stores_from_args(args, poses.unique_cities() or ([hdmap.city] if hdmap.city else []))
-        sd = rasterize(next(iter(stores.values())), poses.poses, spec=spec)
-    for target, array in ((args.out, gt), (args.instances, result.instances), (args.directions, result.directions)):
-        if target and array is not None:
-            save_npy_atomic(target, array)
-    if args.png:
-        title = f"HD ground truth{' over SD prior' if sd is not None else ''}, {hdmap.city or ''}"
-        if sd is not None:
-            save_raster_png(
-                args.png, sd, poses.poses, grid=spec.grid, overlay=gt, overlay_names=list(CLASSES), title=title
-            )
-        else:
-            save_raster_png(args.png, gt, poses.poses, grid=spec.grid, title=title)
-    per_class = ", ".join(f"{name} {100 * float(np.mean(gt[:, c])):.2f}%" for c, name in enumerate(CLASSES))
+        sd = rasterize(next(iter(stores.values())), poses.poses[:PREVIEW_SAMPLES], spec=spec)
+    with AtomicOutputs([args.out, args.instances, args.directions, args.png]) as staged:
+        arrays = {path: open_npy(staged[path], shape, dtype) for path, (shape, dtype) in shapes.items() if path}
+        result = stream_hd_rasters(
+            hdmap,
+            poses.poses,
+            spec,
+            semantic=arrays.get(args.out),
+            instances=arrays.get(args.instances),
+            directions=arrays.get(args.directions),
+            progress=raster_args.progress_from_args(args),
+        )
+        for path, array in arrays.items():
+            close_npy(staged[path], array)
+        del arrays  # the memory maps close before the rename
+        if args.png:
+            title = f"HD ground truth{' over SD prior' if sd is not None else ''}, {hdmap.city or ''}"
+            first = poses.poses[:PREVIEW_SAMPLES]
+            if sd is not None:
+                save_raster_png(
+                    staged[args.png],
+                    sd,
+                    first,
+                    grid=spec.grid,
+                    overlay=result.preview,
+                    overlay_names=list(CLASSES),
+                    title=title,
+                )
+            else:
+                save_raster_png(staged[args.png], result.preview, first, grid=spec.grid, title=title)
+    per_class = ", ".join(f"{name} {100 * share:.2f}%" for name, share in zip(CLASSES, result.class_share))
     print(
-        f"{len(poses)} sample(s): ground truth {tuple(gt.shape)} uint8 ({per_class} of pixels)"
+        f"{n} sample(s): ground truth {(n, len(CLASSES), height, width)} uint8 ({per_class} of pixels)"
         + (f" -> {args.out}" if args.out else "")
         + (f", {args.png}" if args.png else "")
     )

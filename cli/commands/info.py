@@ -14,6 +14,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print a JSON object")
 
 
+def _options(meta: dict[str, object]) -> str:
+    """The extract flags the store was made with (the city's frame is the default where it is known)."""
+    from sdprior.errors import CityError
+    from sdprior.osm.extract import describe_options
+
+    try:
+        return describe_options(meta, str(meta.get("city")))
+    except CityError:  # a user city whose cities file is not at hand
+        return describe_options({k: v for k, v in meta.items() if k != "frame"})
+
+
 def run(args: argparse.Namespace) -> int:
     from sdprior.store import load_sdmap
 
@@ -32,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
             f"  source {meta.get('source')} sha256 {meta.get('source_sha256', '')[:16]}..., preset {preset}, "
             f"margin {meta.get('margin_m')} m, {meta.get('tool')}, created {meta.get('created')}"
         )
+        print(f"  extracted with {_options(meta)}")
     if summary["bounds"]:
         print("  bounds (m): " + ", ".join(f"{v:.1f}" for v in summary["bounds"]))
     for title, key in (("category", "by_category"), ("highway", "by_highway")):

@@ -18,42 +18,52 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pose_args.add_pose_arguments(parser)
     raster_args.add_patch_arguments(parser)
     raster_args.add_sd_raster_arguments(parser)
-    out = parser.add_argument_group("output")
+    out = parser.add_argument_group("output", "written together, or not at all when the command fails")
     out.add_argument("--out", metavar="FILE.npy", help="write the (N, C, H, W) array here")
     out.add_argument("--png", metavar="FILE.png", help="write a picture of the rasters (first 8 samples)")
+    raster_args.add_run_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from sdprior.atomicio import save_npy_atomic
-    from sdprior.raster import rasterize, save_raster_png
+    from sdprior.atomicio import AtomicOutputs, close_npy, npy_bytes, open_npy
+    from sdprior.raster import save_raster_png
+    from sdprior.raster.stream import PREVIEW_SAMPLES, sd_sample_bytes, stream_sd_rasters, working_bytes
     from sdprior.routing import rows_by_store
 
-    raster_args.check_outputs(npy=[args.out], png=[args.png])
+    raster_args.check_outputs(args, {"--out": (args.out, raster_args.NPY), "--png": (args.png, raster_args.PNG)})
     spec, noise = raster_args.spec_from_args(args), raster_args.noise_from_args(args)
     poses = raster_args.canonical_cities(pose_args.required_poses(args), args.cities)
     stores = raster_args.stores_from_args(args, poses.unique_cities())
     groups = rows_by_store(stores, poses.cities)
-    rasters = np.zeros((len(poses), spec.n_channels, *spec.grid.shape), dtype=spec.dtype)
-    for store, rows in groups.items():  # one store per city: samples may span several cities
-        rasters[rows] = rasterize(store, poses.poses[rows], sample_indices=rows, spec=spec, noise=noise)
+    shape = (len(poses), spec.n_channels, *spec.grid.shape)
+    sample = sd_sample_bytes(spec)
+    raster_args.check_job_size(
+        args,
+        f"rasterising {spec.n_channels} x {spec.grid.height} x {spec.grid.width} px samples",
+        working_bytes(len(poses), sample, bool(args.png)),
+        {args.out: npy_bytes(shape, spec.dtype)},
+    )
     city = ", ".join(sorted(str(c) for c in stores))
-    if args.out:
-        save_npy_atomic(args.out, rasters)
-    if args.png:
-        names = poses.sample_ids[:8]
-        save_raster_png(
-            args.png,
-            rasters,
-            poses.poses,
-            grid=spec.grid,
-            title=f"SD prior, {city}: " + ", ".join(n[:12] for n in names),
+    with AtomicOutputs([args.out, args.png]) as staged:
+        array = open_npy(staged[args.out], shape, spec.dtype) if args.out else None
+        result = stream_sd_rasters(
+            groups, poses.poses, spec, noise, out=array, progress=raster_args.progress_from_args(args)
         )
-    lit = float(np.mean(rasters > 0)) if rasters.dtype == np.uint8 else float(np.mean(rasters == 0))
+        if array is not None:
+            close_npy(staged[args.out], array)
+            del array  # the memory map closes before the rename
+        if args.png:
+            names = poses.sample_ids[:PREVIEW_SAMPLES]
+            save_raster_png(
+                staged[args.png],
+                result.preview,
+                poses.poses[:PREVIEW_SAMPLES],
+                grid=spec.grid,
+                title=f"SD prior, {city}: " + ", ".join(n[:12] for n in names),
+            )
     print(
-        f"{len(poses)} sample(s), {city}: array {tuple(rasters.shape)} {rasters.dtype} "
-        f"({spec.channels}), {100 * lit:.2f}% of pixels on a road"
+        f"{len(poses)} sample(s), {city}: array {shape} {spec.dtype} "
+        f"({spec.channels}), {100 * result.lit:.2f}% of pixels on a road"
         + (f" -> {args.out}" if args.out else "")
         + (f", {args.png}" if args.png else "")
     )

@@ -17,13 +17,16 @@ after it.
 
 from __future__ import annotations
 
+import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import shapely
 
+from ..atomicio import check_memory
 from ..errors import CityError, ConfigError, EmptyResultError
 from ..geometry import sample_polylines
 from ..grid import non_negative_float, positive_float, positive_int
@@ -151,13 +154,18 @@ def align(
     reach_m: float = DEFAULT_REACH_M,
     max_distance_m: float = DEFAULT_MAX_DISTANCE_M,
     grid_cells: int = DEFAULT_GRID_CELLS,
+    *,
+    force: bool = False,
+    progress: bool | None = False,
 ) -> AlignmentReport:
     """Distances between ``sdmap``'s centre lines and ``hdmap`` before (and after) a ``fit``.
 
     Both maps must be in the same city frame (metres). ``fit`` is one of ``none``, ``translation``,
     ``rigid``, ``similarity``; ``reference`` (``lanes`` or ``road_centre``) is what the fit pulls
     the SD points onto. See the module docstring for the statistics. Bad argument values:
-    :class:`~sdprior.errors.ConfigError` naming the parameter.
+    :class:`~sdprior.errors.ConfigError` naming the parameter; so is a ``spacing_m`` whose SD points
+    (:func:`sampling_bytes`) would not fit in the available memory, unless ``force``. ``progress``: a
+    tqdm bar of the steps on stderr (``None``: when stderr is a terminal).
     """
     started = time.perf_counter()
     check_fit_options(kind=fit, robust=robust, trim=trim, huber_m=huber_m, max_distance_m=max_distance_m)
@@ -168,50 +176,64 @@ def align(
     reach_m = non_negative_float("reach_m", reach_m)
     grid_cells = positive_int("grid_cells", grid_cells)
     check_same_city(sdmap.city, hdmap.city)
+    sd_lines = list(sdmap.lines)
+    if not force:
+        points = sample_count(sd_lines, spacing_m)
+        check_memory(
+            sampling_bytes(points),
+            f"sampling the SD lines every spacing_m={spacing_m:g} m ({points:,} points)",
+            "use a larger spacing_m, or force to run it anyway",
+        )
     lanes = carriageway_lanes(hdmap)
     if not lanes:
         raise EmptyResultError(f"the HD map {hdmap.source} has no lane centre lines to align with")
-    region = hd_region(hdmap, margin_m, reach_m)
-    sd_lines = list(sdmap.lines)
-    pts, _ = sample_polylines(sd_lines, spacing_m)
-    inside = shapely.contains_xy(region, pts[:, 0], pts[:, 1]) if len(pts) else np.zeros(0, dtype=bool)
-    pts = pts[inside]
-    if len(pts) < 3:
-        raise EmptyResultError(
-            f"no SD line lies on the HD map's roads (bounds {', '.join(f'{v:.0f}' for v in hdmap.bounds)}); "
-            "are both maps of the same city and frame?"
-        )
-    lane_index = line_index(lanes)
-    centre_index = line_index(road_centre_lines(hdmap))
-    target = lane_index if reference == "lanes" else centre_index
-    lane_pts, _ = sample_polylines(lanes, 1.0)
-    pivot = (float(pts[:, 0].mean()), float(pts[:, 1].mean()))
+    with _Steps(progress, 6 if fit != "none" else 4) as steps:
+        steps.next("region")
+        region = hd_region(hdmap, margin_m, reach_m)
+        steps.next("sampling SD lines")
+        pts, _ = sample_polylines(sd_lines, spacing_m)
+        inside = shapely.contains_xy(region, pts[:, 0], pts[:, 1]) if len(pts) else np.zeros(0, dtype=bool)
+        pts = pts[inside]
+        if len(pts) < 3:
+            raise EmptyResultError(
+                f"no SD line lies on the HD map's roads (bounds {', '.join(f'{v:.0f}' for v in hdmap.bounds)}); "
+                "are both maps of the same city and frame?"
+            )
+        steps.next("indexing HD lines")
+        lane_index = line_index(lanes)
+        centre_index = line_index(road_centre_lines(hdmap))
+        target = lane_index if reference == "lanes" else centre_index
+        lane_pts, _ = sample_polylines(lanes, 1.0)
+        pivot = (float(pts[:, 0].mean()), float(pts[:, 1].mean()))
 
-    def measure(transform: Similarity2D) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-        moved = transform.apply(pts)
-        d = {"lanes": lane_index.distance(moved), "road_centre": centre_index.distance(moved)}
-        sd_index = line_index([transform.apply(line) for line in sd_lines])
-        d["hd_to_sd"] = sd_index.distance(lane_pts)
-        return {k: distance_stats(v) for k, v in d.items()}, d
+        def measure(transform: Similarity2D) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+            moved = transform.apply(pts)
+            d = {"lanes": lane_index.distance(moved), "road_centre": centre_index.distance(moved)}
+            sd_index = line_index([transform.apply(line) for line in sd_lines])
+            d["hd_to_sd"] = sd_index.distance(lane_pts)
+            return {k: distance_stats(v) for k, v in d.items()}, d
 
-    identity = Similarity2D(pivot=pivot)
-    stats_before, d_before = measure(identity)
-    stats = {"before": stats_before}
-    columns = {"before": d_before[reference]}
-    transform, icp_info = identity, {"iterations": 0, "converged": True, "inliers": 0, "last_step_m": 0.0}
-    if fit != "none":
-        result = fit_icp(
-            pts, target, fit, robust=robust, trim=trim, huber_m=huber_m, max_distance_m=max_distance_m, pivot=pivot
-        )
-        transform = result.transform
-        icp_info = {
-            "iterations": result.iterations,
-            "converged": result.converged,
-            "inliers": result.inliers,
-            "last_step_m": result.last_step_m,
-        }
-        stats["after"], d_after = measure(transform)
-        columns["after"] = d_after[reference]
+        identity = Similarity2D(pivot=pivot)
+        steps.next("measuring")
+        stats_before, d_before = measure(identity)
+        stats = {"before": stats_before}
+        columns = {"before": d_before[reference]}
+        transform, icp_info = identity, {"iterations": 0, "converged": True, "inliers": 0, "last_step_m": 0.0}
+        if fit != "none":
+            steps.next(f"fitting ({fit})")
+            result = fit_icp(
+                pts, target, fit, robust=robust, trim=trim, huber_m=huber_m, max_distance_m=max_distance_m, pivot=pivot
+            )
+            transform = result.transform
+            icp_info = {
+                "iterations": result.iterations,
+                "converged": result.converged,
+                "inliers": result.inliers,
+                "last_step_m": result.last_step_m,
+            }
+            steps.next("measuring the fit")
+            stats["after"], d_after = measure(transform)
+            columns["after"] = d_after[reference]
     return AlignmentReport(
         fit=fit,
         reference=reference,
@@ -240,6 +262,56 @@ def align(
         sd_lines=sd_lines,
         sd_points=pts,
     )
+
+
+#: memory per sampled SD point while :func:`align` samples and filters them (bytes; measured about 48)
+BYTES_PER_SD_POINT = 64
+
+
+def sample_count(lines: Sequence[np.ndarray], spacing_m: float) -> int:
+    """How many points :func:`~sdprior.geometry.sample_polylines` gives ``lines`` every ``spacing_m``
+    metres (``ceil(L / spacing) + 1`` per line of length L), without making them."""
+    total = 0.0
+    for line in lines:
+        array = np.asarray(line, dtype=np.float64)
+        if len(array) >= 2:
+            length = float(np.hypot(*np.diff(array[:, :2], axis=0).T).sum())
+            if length > 0:
+                total += math.ceil(length / spacing_m) + 1
+    return int(total)
+
+
+def sampling_bytes(points: int) -> int:
+    """Memory (bytes) :func:`align` needs for ``points`` sampled SD points."""
+    return int(points) * BYTES_PER_SD_POINT
+
+
+class _Steps:
+    """A tqdm bar of :func:`align`'s steps, named as they start (nothing when ``progress`` is False)."""
+
+    def __init__(self, progress: bool | None, total: int) -> None:
+        self.bar: Any = None
+        self.started = False
+        if progress is not False:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="align", unit=" steps", disable=None if progress is None else False)
+
+    def __enter__(self) -> _Steps:
+        return self
+
+    def next(self, name: str) -> None:
+        if self.bar is not None:
+            self.bar.set_description(f"align: {name}", refresh=not self.started)
+            if self.started:
+                self.bar.update(1)  # the previous step is done; shows this one's name
+            self.started = True
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            if exc[0] is None:
+                self.bar.update(self.bar.total - self.bar.n)
+            self.bar.close()
 
 
 def check_same_city(sd_city: str | None, hd_city: str | None) -> None:

@@ -1,4 +1,10 @@
-"""Build and verify training caches (see :mod:`sdprior.cache` for the layout).
+"""Build training caches (see :mod:`sdprior.cache` for the layout; :mod:`.verify` checks them).
+
+A build checks everything it can before it writes anything (sample count, stores and HD maps of the
+samples' cities and covering them, disk and memory), then takes the directory's locks (see
+:mod:`.lock`): one configuration owns a cache; writers of that configuration share its chunks. Every
+existing chunk is verified in full (sizes, sha256, stored dtype and shape, configuration digest), so a
+rerun rebuilds exactly the chunks that are missing or damaged.
 
 Heavy dependencies (pyarrow, OpenCV, tqdm, the map readers) are imported inside the functions that use
 them, so importing :mod:`sdprior.cache` stays cheap.
@@ -6,10 +12,13 @@ them, so importing :mod:`sdprior.cache` stays cheap.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
+import json
 import multiprocessing
 import os
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -18,32 +27,39 @@ from typing import TYPE_CHECKING, Any, TypedDict
 import numpy as np
 
 from .. import __version__
-from ..atomicio import atomic_path, write_bytes_atomic, write_json_atomic
+from ..atomicio import atomic_path, check_writable, write_bytes_atomic, write_json_atomic
 from ..classes import CLASSES
-from ..errors import CacheError, ConfigError, InputFileError
+from ..errors import CacheError, ConfigError, InputFileError, first_line
 from ..grid import positive_int
 from ..poses.poseset import PoseSet
 from .config import CacheConfig
 from .layout import (
+    CHUNKS_DIR,
+    ENCODING,
     FORMAT,
     FORMAT_VERSION,
+    INDEX_NAME,
+    MANIFEST_NAME,
     ArrayInfo,
-    array_infos,
     check_format_version,
     chunk_array_path,
-    chunk_done,
     chunk_record_path,
+    configuration_digest,
+    expected_arrays,
+    fingerprint,
+    make_record,
+    manifest_problem,
     read_manifest,
-    read_record,
+    samples_digest,
 )
+from .lock import CacheLock, remove_temporaries
+from .resources import DEFAULT_MAX_SAMPLES, MEMORY_FACTOR, check_disk, check_memory, check_sample_count, format_bytes
 from .samples import CacheSamples
+from .verify import check_chunk, index_problem
 
 if TYPE_CHECKING:
     from ..hdmap.model import HDMap
     from ..store import SDMap
-
-#: how each array is stored (absent: raw)
-ENCODING = {"directions": "packbits"}
 
 #: instance ids are stored as uint16: at most this many instances of one class in one patch
 MAX_INSTANCES = int(np.iinfo(np.uint16).max)
@@ -51,30 +67,18 @@ MAX_INSTANCES = int(np.iinfo(np.uint16).max)
 #: HD targets are drawn this many samples at a time (direction masks are 37 planes per sample)
 HD_BATCH = 64
 
+#: bytes of an .npy header (np.save pads it to 64-byte blocks; 128 for every cache array)
+NPY_HEADER_BYTES = 128
+
 
 class BuildSummary(TypedDict):
     """What :func:`build_cache` did."""
 
     chunks: int  # chunks of the whole cache
     built: int  # chunks of this shard built now
-    skipped: int  # chunks of this shard already complete
+    skipped: int  # chunks of this shard found complete and intact (some maybe built by another writer)
     shard: str  # "i/n"
     samples: int
-
-
-class ChunkProblem(TypedDict):
-    chunk: int
-    array: str | None
-    problem: str
-
-
-class VerifyReport(TypedDict):
-    """What :func:`verify_cache` found."""
-
-    chunks: int
-    ok: int
-    missing: list[int]
-    corrupt: list[ChunkProblem]
 
 
 def hd_source_digest(source: str | Path) -> str:
@@ -88,15 +92,6 @@ def hd_source_digest(source: str | Path) -> str:
     if not path.is_file():
         raise InputFileError(f"HD map not found: {source}")
     return file_sha256(path)
-
-
-def samples_digest(samples: PoseSet, hd_sources: Sequence[str | None]) -> str:
-    """sha256 over poses, sample ids, cities and HD sources: identifies the sample list of a cache."""
-    import json
-
-    digest = hashlib.sha256(np.ascontiguousarray(samples.poses).tobytes())
-    digest.update(json.dumps([samples.sample_ids, samples.cities, list(hd_sources)]).encode("utf-8"))
-    return digest.hexdigest()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -137,7 +132,13 @@ class _Job:
     hd_sources: list[str | None]
     stores: dict[str, str]
     config: CacheConfig
-    arrays: dict[str, ArrayInfo] = field(default_factory=dict)  # set once the probe has run
+    arrays: dict[str, ArrayInfo] = field(default_factory=dict)
+    config_sha256: str = ""  # set once the manifest is known
+    locked: bool = True  # whether the cache directory has locks (False on filesystems without)
+
+    def count(self, chunk: int) -> int:
+        size = self.config.chunk_size
+        return min(size, len(self.poses) - chunk * size)
 
 
 def _sd_rasters(sdmap: SDMap, poses: np.ndarray, indices: np.ndarray, config: CacheConfig) -> np.ndarray:
@@ -181,7 +182,16 @@ def instance_ids_uint16(instances: np.ndarray, sample_ids: Sequence[str]) -> np.
 
 
 def _render(job: _Job, lo: int, hi: int, encode: bool = True) -> dict[str, np.ndarray]:
-    """Arrays of samples ``lo..hi-1``: stored form (``encode``) or as :class:`CacheDataset` returns them."""
+    """Arrays of samples ``lo..hi-1``: stored form (``encode``) or as :class:`CacheDataset` returns them.
+    Far-pose warnings are silenced: the build warned once, before it started."""
+    from ..raster.poses import FarPoseWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FarPoseWarning)
+        return _render_quietly(job, lo, hi, encode)
+
+
+def _render_quietly(job: _Job, lo: int, hi: int, encode: bool) -> dict[str, np.ndarray]:
     config = job.config
     groups: dict[tuple[str, str | None], list[int]] = {}
     for i in range(lo, hi):
@@ -226,28 +236,69 @@ def _npy_bytes(array: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-def _build_one(job: _Job, chunk: int) -> int:
-    """Render chunk ``chunk``, write its arrays atomically, then its completion record."""
-    size = job.config.chunk_size
-    lo, hi = chunk * size, min((chunk + 1) * size, len(job.poses))
-    arrays = _render(job, lo, hi)
-    record: dict[str, Any] = {"chunk": chunk, "count": hi - lo, "arrays": {}}
+def _chunk_good(job: _Job, chunk: int) -> bool:
+    """The full check of :func:`~sdprior.cache.verify.check_chunk` (hashes every array file)."""
+    missing, problems = check_chunk(Path(job.out), chunk, job.arrays, job.count(chunk), job.config_sha256)
+    return not missing and not problems
+
+
+def _build_one(job: _Job, chunk: int) -> None:
+    """Render chunk ``chunk`` and write it: old record removed first, arrays atomically, record last.
+    The caller holds the chunk's lock."""
+    out = Path(job.out)
+    chunk_record_path(out, chunk).unlink(missing_ok=True)  # a damaged chunk never looks complete meanwhile
+    remove_temporaries(out / CHUNKS_DIR, {chunk})  # what a killed writer of this chunk left
+    lo = chunk * job.config.chunk_size
+    arrays = _render(job, lo, lo + job.count(chunk))
+    entries: dict[str, Any] = {}
     for name, info in job.arrays.items():
         array = arrays[name]
         if array.shape[1:] != info.stored_shape or str(array.dtype) != info.stored_dtype:  # never expected
-            raise CacheError(f"chunk {chunk}: array {name} came out {array.shape} {array.dtype}, not as the probe")
+            raise CacheError(f"chunk {chunk}: array {name} came out {array.shape} {array.dtype}, not as planned")
         data = _npy_bytes(array)
-        write_bytes_atomic(chunk_array_path(Path(job.out), name, chunk), data)
-        record["arrays"][name] = {"sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data)}
-    write_json_atomic(chunk_record_path(Path(job.out), chunk), record)
-    return chunk
+        write_bytes_atomic(chunk_array_path(out, name, chunk), data)
+        entries[name] = {
+            "sha256": hashlib.sha256(data).hexdigest(),
+            "bytes": len(data),
+            "dtype": info.stored_dtype,
+            "shape": [len(array), *info.stored_shape],
+            "encoding": info.encoding,
+        }
+    write_json_atomic(chunk_record_path(out, chunk), make_record(chunk, len(arrays["sd"]), job.config_sha256, entries))
+
+
+def _ensure_chunk(job: _Job, lock: CacheLock, chunk: int, wait: bool) -> str:
+    """Make chunk ``chunk`` complete under its lock: ``"ok"`` (it was), ``"built"``, or ``"busy"``
+    (another writer holds it; only when not ``wait``)."""
+    if wait:
+        lock.wait_chunk(chunk)
+    elif not lock.try_chunk(chunk):
+        return "busy"
+    try:
+        if _chunk_good(job, chunk):
+            return "ok"
+        _build_one(job, chunk)
+        return "built"
+    finally:
+        lock.release_chunk(chunk)
+
+
+def _check_only(job: _Job, lock: CacheLock, chunk: int) -> str:
+    """``"ok"``, ``"bad"`` (to build) or ``"busy"`` (another writer holds it) for chunk ``chunk``."""
+    if not lock.try_chunk(chunk):
+        return "busy"
+    try:
+        return "ok" if _chunk_good(job, chunk) else "bad"
+    finally:
+        lock.release_chunk(chunk)
 
 
 _WORKER_JOB: _Job | None = None
+_WORKER_LOCK: CacheLock | None = None
 
 
 def _init_worker(job: _Job) -> None:
-    global _WORKER_JOB
+    global _WORKER_JOB, _WORKER_LOCK
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     import cv2
 
@@ -257,11 +308,12 @@ def _init_worker(job: _Job) -> None:
     for source in {s for s in job.hd_sources if s is not None}:
         _hdmap(source)
     _WORKER_JOB = job
+    _WORKER_LOCK = CacheLock.attach(job.out, job.locked)
 
 
-def _worker_build(chunk: int) -> int:
-    assert _WORKER_JOB is not None
-    return _build_one(_WORKER_JOB, chunk)
+def _worker_build(chunk: int) -> tuple[int, str]:
+    assert _WORKER_JOB is not None and _WORKER_LOCK is not None
+    return chunk, _ensure_chunk(_WORKER_JOB, _WORKER_LOCK, chunk, wait=False)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -270,26 +322,6 @@ def _worker_build(chunk: int) -> int:
 def _bar_disabled(progress: bool | None) -> bool | None:
     """tqdm's ``disable``: ``None`` (auto) hides the bar when stderr is not a terminal."""
     return None if progress is None else not progress
-
-
-def _remove_stale_temporaries(out: Path, chunks: Iterable[int]) -> None:
-    """Delete temporary files a killed build left for ``chunks`` (only this shard's, never another's)."""
-    wanted = {f"{c:05d}" for c in chunks}
-    for tmp in (out / "chunks").glob(".*"):
-        stem = tmp.name[1:].split(".", 1)[0]  # ".sd-00012.npy.abc123.npy" -> "sd-00012"
-        if stem.rsplit("-", 1)[-1] in wanted or stem in wanted:
-            tmp.unlink(missing_ok=True)
-
-
-def _fingerprint(manifest: Mapping[str, Any]) -> dict[str, Any]:
-    """The parts of a manifest that must match for a cache to be reused (paths may differ)."""
-    return {
-        "config": manifest["config"],
-        "store_sha256": {city: s["sha256"] for city, s in manifest["stores"].items()},
-        "hd_sha256": sorted(manifest["hd_sources"].values()),
-        "samples_sha256": manifest["samples_sha256"],
-        "arrays": manifest["arrays"],
-    }
 
 
 def _differences(old: object, new: object, prefix: str = "") -> list[str]:
@@ -302,6 +334,19 @@ def _differences(old: object, new: object, prefix: str = "") -> list[str]:
     return [] if old == new else [prefix.rstrip(".")]
 
 
+def check_cache_target(out: str | Path) -> Path:
+    """Before any work: ``out`` can become (or already is) a cache directory. :class:`CacheError` for a
+    file or a directory holding anything but a cache; :class:`~sdprior.errors.OutputError` when it
+    cannot be created. Writes nothing."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise CacheError(f"{out} is a file; the cache is a directory (give a new or empty --out)")
+    if out.is_dir() and not (out / MANIFEST_NAME).exists() and not all(_cache_entry(p) for p in out.iterdir()):
+        raise CacheError(f"{out} exists and is not an sdprior cache; choose an empty or new directory")
+    check_writable(out / MANIFEST_NAME)
+    return out
+
+
 def build_cache(
     out: str | Path,
     samples: PoseSet | CacheSamples,
@@ -311,8 +356,11 @@ def build_cache(
     workers: int = 1,
     shard: tuple[int, int] = (0, 1),
     progress: bool | None = None,
+    max_samples: int | None = DEFAULT_MAX_SAMPLES,
+    max_disk_gb: float | None = None,
+    max_memory_gb: float | None = None,
 ) -> BuildSummary:
-    """Rasterise every sample into the cache directory ``out``; resumable (rerun to finish it).
+    """Rasterise every sample into the cache directory ``out``; resumable and self-repairing (rerun it).
 
     ``samples``: a :class:`PoseSet`, or :class:`CacheSamples` (then its HD sources are used unless
     ``hd_sources`` is given). ``stores`` maps a city name to its SD-map store (a single store may serve
@@ -321,23 +369,34 @@ def build_cache(
     targets: ``gt``, and ``instances`` / ``directions`` when ``config`` asks for them; ``None``: SD
     priors only. ``workers`` processes render chunks in parallel. ``shard=(i, n)``: build only chunks
     ``c`` with ``c % n == i`` (a cluster job array builds one cache together).
+
+    Before anything is written (:class:`CacheError` / :class:`ConfigError`, nothing created): the
+    samples' stores and HD maps must be of their city and cover them; more than ``max_samples``
+    samples (``None``: no limit) are refused, and so is a job whose estimated disk use exceeds
+    ``max_disk_gb`` (default: the free space of ``out``'s filesystem, less a margin) or whose memory
+    exceeds ``max_memory_gb`` (default: the available memory).
+
+    A cache belongs to one configuration: a build of another (spec, noise, chunk size, targets, stores,
+    HD maps or samples) is refused at once, even while the first is running. Concurrent builds of the
+    same configuration (the same command twice, or shards) share the work chunk by chunk and each
+    returns once all of its chunks are complete. Existing chunks are verified in full; missing or
+    damaged ones are rebuilt.
     """
     config = CacheConfig() if config is None else config
     if isinstance(samples, CacheSamples):
         hd_sources = samples.hd_sources if hd_sources is None else hd_sources
         samples = samples.samples
-    out = Path(out)
     workers = positive_int("workers", workers)
-    i_shard, n_shard = _check_shard(shard)
-    if out.exists() and not out.is_dir():
-        raise CacheError(f"{out} is a file; the cache is a directory (give a new or empty --out)")
+    i_shard, n_shard = check_shard(shard)
+    out = check_cache_target(out)
     if len(samples) == 0:
         raise CacheError("no samples to cache")
+    check_sample_count(len(samples), max_samples)
     store_paths = _resolve_stores(samples, stores)
     with_hd = hd_sources is not None
     hd_list: list[str | None] = [None] * len(samples)
     if hd_sources is not None:
-        hd_list = [str(s) if s is not None else None for s in hd_sources]
+        hd_list = [str(Path(s).absolute()) if s is not None else None for s in hd_sources]
     if len(hd_list) != len(samples):
         raise CacheError(f"{len(hd_list)} HD map sources for {len(samples)} samples")
     if with_hd and None in hd_list:
@@ -345,12 +404,20 @@ def build_cache(
         raise CacheError(f"sample {missing!r} has no HD map source")
     if not with_hd and (config.instances or config.directions):
         raise ConfigError("instance and direction targets are drawn from an HD map; give an HD map source (hdmap)")
+
+    arrays = expected_arrays(config, with_hd)
+    n_chunks = -(-len(samples) // config.chunk_size)
+    mine = list(iter_chunk_ids(n_chunks, (i_shard, n_shard)))
+    _check_resources(out, arrays, len(samples), config, mine, workers, max_disk_gb, max_memory_gb)
     hd_digests = {src: hd_source_digest(src) for src in sorted({s for s in hd_list if s is not None})}
+    _check_coverage(samples, hd_list, store_paths, config)
 
     job = _Job(str(out), samples.poses, list(samples.sample_ids), list(samples.cities), hd_list, store_paths, config)
     probe = _render(job, 0, 1, encode=False)
-    job.arrays = {name: ArrayInfo.of(a[0], ENCODING.get(name, "raw")) for name, a in probe.items()}
-    n_chunks = -(-len(samples) // config.chunk_size)
+    probed = {name: ArrayInfo.of(a[0], ENCODING.get(name, "raw")) for name, a in probe.items()}
+    if probed != arrays:  # never expected: the renderers and expected_arrays disagree
+        raise CacheError(f"the first sample's arrays {probed} are not the planned {arrays}")
+    job.arrays = arrays
     manifest = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -361,55 +428,161 @@ def build_cache(
         },
         "hd_sources": hd_digests,
         "samples": len(samples),
-        "samples_sha256": samples_digest(samples, hd_list),
+        "samples_sha256": samples_digest(
+            samples.poses, samples.sample_ids, samples.cities, [hd_digests[s] if s else None for s in hd_list]
+        ),
         "chunk_size": config.chunk_size,
         "n_chunks": n_chunks,
-        "arrays": {name: info.to_dict() for name, info in job.arrays.items()},
+        "arrays": {name: info.to_dict() for name, info in arrays.items()},
     }
-    _check_or_write_manifest(out, manifest, samples, hd_list, config.chunk_size)
+    manifest = json.loads(json.dumps(manifest))  # as it reads back (lists, not tuples)
+    job.config_sha256 = configuration_digest(manifest)
 
-    mine = list(iter_chunk_ids(n_chunks, (i_shard, n_shard)))
-    todo = [c for c in mine if not chunk_done(out, c, job.arrays)]
-    _remove_stale_temporaries(out, todo)
-    _run(job, todo, len(mine), workers, f"caching {out.name}", progress)
+    existed = out.exists()
+    lock = CacheLock.acquire(out)
+    job.locked = lock.locked
+    written = False
+    try:
+        try:
+            _check_or_write_manifest(out, manifest, samples, hd_list)
+            written = True
+        finally:
+            lock.release_manifest()
+        built, ok = _run(job, lock, mine, workers, f"caching {out.name}", progress)
+    finally:
+        last = lock.close()
+        if last and not existed and not written:  # refused before the cache began: leave nothing
+            for directory in (out / CHUNKS_DIR, out):
+                with contextlib.suppress(OSError):
+                    directory.rmdir()
     return {
         "chunks": n_chunks,
-        "built": len(todo),
-        "skipped": len(mine) - len(todo),
+        "built": built,
+        "skipped": ok,
         "shard": f"{i_shard}/{n_shard}",
         "samples": len(samples),
     }
 
 
-def _check_shard(shard: tuple[int, int]) -> tuple[int, int]:
+def check_shard(shard: object) -> tuple[int, int]:
+    """``(i, n)`` or ``"i/n"`` with 0 <= i < n, else :class:`ConfigError` naming ``shard``."""
+    if isinstance(shard, str):
+        parts: object = shard.split("/")
+    else:
+        parts = shard
     try:
-        i_shard, n_shard = (int(v) for v in shard)
+        i_shard, n_shard = (int(v) for v in parts)  # type: ignore[attr-defined]
     except (TypeError, ValueError):
-        raise ConfigError(f"shard must be (i, n) with 0 <= i < n; got {shard!r}") from None
+        raise ConfigError(f"shard must be i/n with 0 <= i < n, e.g. 0/4; got {shard!r}") from None
     if not (n_shard >= 1 and 0 <= i_shard < n_shard):
         raise ConfigError(f"shard must be i/n with 0 <= i < n; got {i_shard}/{n_shard}")
     return i_shard, n_shard
 
 
-def _run(job: _Job, todo: list[int], total: int, workers: int, desc: str, progress: bool | None) -> None:
-    """Build the chunks ``todo`` in this process or in ``workers`` spawned processes, with a progress bar."""
+def _check_resources(
+    out: Path,
+    arrays: Mapping[str, ArrayInfo],
+    n_samples: int,
+    config: CacheConfig,
+    mine: Sequence[int],
+    workers: int,
+    max_disk_gb: float | None,
+    max_memory_gb: float | None,
+) -> None:
+    """Disk for the chunks of ``mine`` not yet written (existing files of the right size count as
+    written) and memory for ``workers`` chunks at a time, against the limits."""
+    stored = {
+        name: int(np.prod(info.stored_shape)) * np.dtype(info.stored_dtype).itemsize for name, info in arrays.items()
+    }
+    per_sample = sum(stored.values())
+    size = config.chunk_size
+    remaining, needed = 0, 0
+    for chunk in mine:
+        count = min(size, n_samples - chunk * size)
+        missing = [
+            name
+            for name in arrays
+            if not _has_size(chunk_array_path(out, name, chunk), NPY_HEADER_BYTES + count * stored[name])
+        ]
+        if missing:
+            remaining += count
+            needed += sum(NPY_HEADER_BYTES + count * stored[name] for name in missing)
+    if remaining:
+        check_disk(out, needed, f"{remaining:,} samples x {format_bytes(per_sample)}", max_disk_gb)
+    raw = sum(int(np.prod(info.shape)) * np.dtype(info.dtype).itemsize for name, info in arrays.items() if name != "sd")
+    at_once = max(1, min(workers, len(mine)))
+    per_chunk = MEMORY_FACTOR * min(size, n_samples) * per_sample + 2 * min(size, HD_BATCH) * raw
+    check_memory(
+        int(at_once * per_chunk),
+        f"{at_once} {'processes' if at_once > 1 else 'process'} x chunks of {min(size, n_samples):,} samples x {format_bytes(per_sample)}",
+        max_memory_gb,
+    )
+
+
+def _has_size(path: Path, size: int) -> bool:
+    try:
+        return path.stat().st_size == size
+    except OSError:
+        return False
+
+
+def _check_coverage(
+    samples: PoseSet, hd_list: Sequence[str | None], stores: Mapping[str, str], config: CacheConfig
+) -> None:
+    from .coverage import check_hd_coverage, check_sd_coverage
+
+    keys = [_store_key(stores, city) for city in samples.cities]
+    check_sd_coverage(samples.poses, keys, stores, _sdmap, config.spec)
+    check_hd_coverage(samples.poses, samples.cities, samples.sample_ids, hd_list, _hdmap, config.spec)
+
+
+def _run(
+    job: _Job, lock: CacheLock, mine: list[int], workers: int, desc: str, progress: bool | None
+) -> tuple[int, int]:
+    """Make every chunk of ``mine`` complete: in this process or in ``workers`` spawned processes, each
+    under its lock; chunks another writer holds are waited for at the end. Returns (built, ok)."""
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=total - len(todo), desc=desc, unit=" chunks", disable=_bar_disabled(progress))
+    counts = {"built": 0, "ok": 0}
+    bar = tqdm(total=len(mine), desc=desc, unit=" chunks", disable=_bar_disabled(progress))
+    busy: list[int] = []
+
+    def done(chunk: int, outcome: str) -> None:
+        if outcome == "busy":
+            busy.append(chunk)
+        else:
+            counts[outcome] += 1
+            bar.update()
+
     try:
+        todo = mine
+        if workers > 1 and len(mine) > 1:  # check here, in threads (hashing frees the GIL); draw in workers
+            from concurrent.futures import ThreadPoolExecutor
+
+            with ThreadPoolExecutor(workers) as threads:
+                found = list(threads.map(lambda chunk: _check_only(job, lock, chunk), mine))
+            todo = []
+            for chunk, outcome in zip(mine, found):
+                if outcome == "bad":
+                    todo.append(chunk)
+                else:
+                    done(chunk, outcome)
         if workers <= 1 or len(todo) <= 1:
             for chunk in todo:
-                _build_one(job, chunk)
-                bar.update()
+                done(chunk, _ensure_chunk(job, lock, chunk, wait=False))
         else:
             # spawn, not fork: OpenCV's thread pool deadlocks in a forked child once the parent has used
             # it. Each worker loads its stores / HD maps once, in its initializer.
             context = multiprocessing.get_context("spawn")
             with context.Pool(min(workers, len(todo)), initializer=_init_worker, initargs=(job,)) as pool:
-                for _ in pool.imap_unordered(_worker_build, todo):
-                    bar.update()
+                for chunk, outcome in pool.imap_unordered(_worker_build, todo):
+                    done(chunk, outcome)
+        waiting, busy[:] = list(busy), []
+        for chunk in waiting:  # held by another writer: wait for it, then check (and build if it died)
+            done(chunk, _ensure_chunk(job, lock, chunk, wait=True))
     finally:
         bar.close()
+    return counts["built"], counts["ok"]
 
 
 def _resolve_stores(samples: PoseSet, stores: Mapping[str | None, str | Path]) -> dict[str, str]:
@@ -439,34 +612,42 @@ def _resolve_stores(samples: PoseSet, stores: Mapping[str | None, str | Path]) -
     return resolved
 
 
-def _check_or_write_manifest(
-    out: Path, manifest: dict[str, Any], samples: PoseSet, hd_sources: list[str | None], chunk_size: int
-) -> None:
-    import json
+def _unreadable(out: Path, why: str) -> CacheError:
+    return CacheError(f"{out} holds an unreadable manifest ({why}); remove the directory or use another --out")
 
-    path = out / "manifest.json"
+
+def _check_or_write_manifest(
+    out: Path, manifest: dict[str, Any], samples: PoseSet, hd_sources: list[str | None]
+) -> None:
+    """Under the manifest lock: an existing manifest must be of this configuration (then a missing or
+    damaged index is rewritten, and paths that moved are updated); else write index and manifest."""
+    remove_temporaries(out)  # of index / manifest writes a killed writer left (only we write them now)
+    path = out / MANIFEST_NAME
     if path.exists():
         try:
             existing = json.loads(path.read_text())
-            version = existing["format_version"]
-        except (OSError, ValueError, KeyError, TypeError):
-            raise CacheError(f"{out} holds an unreadable manifest; remove the directory or use another --out") from None
-        check_format_version(out, version)
+        except (OSError, ValueError) as exc:
+            raise _unreadable(out, type(exc).__name__) from None
+        if not isinstance(existing, dict) or existing.get("format") != FORMAT:
+            raise CacheError(f"{out} is not an sdprior cache (its manifest.json is not a cache manifest)")
+        check_format_version(out, existing.get("format_version"))
         try:
-            old = _fingerprint(existing)
-        except (KeyError, TypeError, AttributeError):
-            raise CacheError(f"{out} holds an unreadable manifest; remove the directory or use another --out") from None
-        differ = _differences(old, _fingerprint(manifest))
+            old = fingerprint(existing)
+        except (KeyError, TypeError, AttributeError) as exc:
+            raise _unreadable(out, f"no {exc}" if isinstance(exc, KeyError) else type(exc).__name__) from None
+        differ = _differences(old, fingerprint(manifest))
         if differ:
             raise CacheError(
-                f"{out} was built with another configuration ({', '.join(differ)} differ); use another --out or delete it"
+                f"{out} holds a cache of another configuration ({', '.join(differ)} differ); "
+                "use another --out or delete it"
             )
-        if (out / "index.parquet").is_file():
+        problem = manifest_problem(existing)
+        if problem:
+            raise _unreadable(out, problem)
+        if existing == manifest and index_problem(out, manifest) is None:
             return
-    elif out.exists() and not all(_cache_entry(p) for p in out.iterdir()):
-        raise CacheError(f"{out} exists and is not an sdprior cache; choose an empty or new directory")
-    (out / "chunks").mkdir(parents=True, exist_ok=True)
-    _write_index(out, samples, hd_sources, chunk_size)
+    (out / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
+    _write_index(out, samples, hd_sources, manifest["chunk_size"])
     write_json_atomic(path, manifest)
 
 
@@ -490,56 +671,61 @@ def _write_index(out: Path, samples: PoseSet, hd_sources: list[str | None], chun
             "offset": pa.array(rows % chunk_size),
         }
     )
-    with atomic_path(out / "index.parquet", suffix=".parquet") as tmp:
+    with atomic_path(out / INDEX_NAME, suffix=".parquet") as tmp:
         pq.write_table(index, tmp)
 
 
 def _cache_entry(path: Path) -> bool:
     """True for what a cache directory may hold before its manifest exists (another shard starting)."""
-    return path.name in ("chunks", "index.parquet") or path.name.startswith(".")
+    return path.name in (CHUNKS_DIR, INDEX_NAME) or path.name.startswith(".")
 
 
-def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport:
-    """Check every chunk: completion record, array files, sha256, stored shape and dtype.
+def repair_cache(
+    path: str | Path,
+    workers: int = 1,
+    progress: bool | None = None,
+    max_disk_gb: float | None = None,
+    max_memory_gb: float | None = None,
+) -> BuildSummary:
+    """Rebuild the missing and damaged chunks of a cache from what its manifest and index record (the
+    stores, HD maps, samples and configuration it was built with): :func:`build_cache` with those.
+    :class:`CacheError` when the manifest or index is unreadable or a recorded map is gone or changed."""
+    import pyarrow.parquet as pq
 
-    Returns ``{"chunks": n, "ok": k, "missing": [...], "corrupt": [{"chunk", "array", "problem"}...]}``.
-    """
-    from tqdm import tqdm
-
-    from ..store import file_sha256
-
-    out = Path(path)
-    manifest = read_manifest(out)
-    infos = array_infos(manifest)
-    missing: list[int] = []
-    corrupt: list[ChunkProblem] = []
-    n_chunks, chunk_size, total = manifest["n_chunks"], manifest["chunk_size"], manifest["samples"]
-    for chunk in tqdm(range(n_chunks), desc=f"verifying {out.name}", unit=" chunks", disable=_bar_disabled(progress)):
-        if not chunk_record_path(out, chunk).is_file():
-            missing.append(chunk)
-            continue
-        record = read_record(out, chunk)
-        if record is None:
-            corrupt.append({"chunk": chunk, "array": None, "problem": "malformed completion record"})
-            continue
-        expected_count = min(chunk_size, total - chunk * chunk_size)
-        for name, info in infos.items():
-            entry = record["arrays"].get(name)
-            array_path = chunk_array_path(out, name, chunk)
-            problem = None
-            if entry is None or not array_path.is_file():
-                problem = "array file missing"
-            elif file_sha256(array_path) != entry["sha256"]:
-                problem = "sha256 mismatch"
-            else:
-                array = np.load(array_path, mmap_mode="r")
-                want = (expected_count, *info.stored_shape)
-                if array.shape != want or str(array.dtype) != info.stored_dtype:
-                    problem = f"shape/dtype {array.shape} {array.dtype} != {want} {info.stored_dtype}"
-            if problem:
-                corrupt.append({"chunk": chunk, "array": name, "problem": problem})
-    bad = len({c["chunk"] for c in corrupt})
-    return {"chunks": n_chunks, "ok": n_chunks - len(missing) - bad, "missing": missing, "corrupt": corrupt}
+    root = Path(path)
+    manifest = read_manifest(root)
+    problem = index_problem(root, manifest)
+    if problem:
+        raise CacheError(f"{root}: {problem}; rerun the build command to rewrite it")
+    index = pq.read_table(root / INDEX_NAME)
+    samples = PoseSet(
+        np.column_stack([index.column(c).to_numpy() for c in ("x", "y", "yaw_deg")]),
+        index.column("city").to_pylist(),
+        index.column("sample_id").to_pylist(),
+    )
+    hd = index.column("hd_source").to_pylist()
+    stores = {(None if city == "unknown" else city): info["path"] for city, info in manifest["stores"].items()}
+    try:
+        return build_cache(
+            root,
+            samples,
+            stores,
+            CacheConfig.from_dict(manifest["config"]),
+            hd_sources=hd if manifest["hd_sources"] else None,
+            workers=workers,
+            progress=progress,
+            max_samples=None,
+            max_disk_gb=max_disk_gb,
+            max_memory_gb=max_memory_gb,
+        )
+    except CacheError as exc:
+        if "another configuration" in str(exc):
+            raise CacheError(
+                f"{root}: a store or HD map it records has changed since it was built; rerun the build command"
+            ) from None
+        raise
+    except InputFileError as exc:
+        raise InputFileError(f"{root}: cannot repair: {first_line(exc)}") from None
 
 
 def iter_chunk_ids(n_chunks: int, shard: tuple[int, int]) -> Iterable[int]:

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import CacheError
 from ..grid import EgoGrid, PoseNoise, RasterSpec
 from .config import CacheConfig
-from .layout import ArrayInfo, array_infos, chunk_array_path, chunk_done, read_manifest
+from .layout import ArrayInfo, array_infos, chunk_array_path, chunk_done, configuration_digest, read_manifest
 
 #: a sample as ``ds[i]`` returns it before ``transforms``: arrays, ``pose``, ``index``, ``sample_id``, ``city``
 Sample = dict[str, Any]
@@ -42,7 +42,8 @@ class CacheDataset:
 
     Implements ``__len__``/``__getitem__``, so it can be handed to ``torch.utils.data.DataLoader``
     directly. Chunks are opened by memory map on first use in each process, so reading sample i is O(1)
-    and worker processes share the page cache. ``check_complete`` refuses a cache with unfinished chunks.
+    and worker processes share the page cache. ``check_complete`` refuses a cache with unfinished chunks
+    (or chunks of another configuration); it checks sizes, not hashes (``sdprior cache verify`` does).
     """
 
     def __init__(
@@ -78,7 +79,8 @@ class CacheDataset:
         self.cities: list[str] = [c or "" for c in index.column("city").to_pylist()]
         if check_complete:
             n_chunks = self.manifest["n_chunks"]
-            missing = [c for c in range(n_chunks) if not chunk_done(self.path, c, self._infos)]
+            digest = configuration_digest(self.manifest)
+            missing = [c for c in range(n_chunks) if not chunk_done(self.path, c, self._infos, digest)]
             if missing:
                 raise CacheError(
                     f"{self.path}: cache incomplete ({len(missing)} of {n_chunks} chunks missing, "

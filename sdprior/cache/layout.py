@@ -7,19 +7,25 @@ worker. See :mod:`sdprior.cache` for the directory layout.
 
 from __future__ import annotations
 
+import hashlib
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ..errors import CacheError
+from ..errors import CacheError, SdpriorError
+
+if TYPE_CHECKING:
+    from .config import CacheConfig
 
 FORMAT = "sdprior-cache"
-#: 2: config = {spec, noise, chunk_size, instances, directions}; arrays record their encoding
-FORMAT_VERSION = 2
+#: 2: config = {spec, noise, chunk_size, instances, directions}; arrays record their encoding.
+#: 3: completion records carry the configuration digest and each array's stored dtype/shape/encoding;
+#: the index holds absolute HD-source paths and the sample digest uses the HD maps' content hashes
+FORMAT_VERSION = 3
 
 #: array encodings: ``raw`` (stored as returned) and ``packbits`` (0/1 planes packed 8 to a byte along
 #: the plane axis with ``np.packbits``, big-endian bit order; unpacked on read)
@@ -29,7 +35,13 @@ ENCODINGS = ("raw", "packbits")
 ARRAY_ORDER = ("sd", "gt", "instances", "directions")
 
 #: what a manifest must hold
-MANIFEST_KEYS = ("n_chunks", "chunk_size", "samples", "arrays", "config", "stores")
+MANIFEST_KEYS = ("n_chunks", "chunk_size", "samples", "arrays", "config", "stores", "hd_sources", "samples_sha256")
+
+#: how each array is stored (absent: raw)
+ENCODING = {"directions": "packbits"}
+
+#: the lock file and the files of a cache directory
+MANIFEST_NAME, INDEX_NAME, CHUNKS_DIR = "manifest.json", "index.parquet", "chunks"
 
 
 @dataclass(frozen=True)
@@ -86,6 +98,55 @@ class ArrayInfo:
         return cls(str(data["dtype"]), tuple(int(v) for v in data["shape"]), str(data.get("encoding", "raw")))
 
 
+def expected_arrays(config: CacheConfig, with_hd: bool) -> dict[str, ArrayInfo]:
+    """The arrays a cache of ``config`` holds, per sample as :class:`CacheDataset` returns them: ``sd``
+    (C, H, W) of the spec's dtype, and with an HD map ``gt`` (3, H, W) uint8, ``instances`` (3, H, W)
+    uint16 and ``directions`` (n_direction_classes + 1, H, W) uint8 as configured."""
+    from ..classes import N_CLASSES
+
+    spec = config.spec
+    height, width = spec.grid.shape
+    arrays = {"sd": ArrayInfo(str(spec.dtype), (spec.n_channels, height, width))}
+    if with_hd:
+        shapes = {
+            "gt": ("uint8", N_CLASSES),
+            "instances": ("uint16", N_CLASSES),
+            "directions": ("uint8", spec.n_direction_classes + 1),
+        }
+        for name in config.hd_targets:
+            dtype, planes = shapes[name]
+            arrays[name] = ArrayInfo(dtype, (planes, height, width), ENCODING.get(name, "raw"))
+    return arrays
+
+
+def fingerprint(manifest: Mapping[str, Any]) -> dict[str, Any]:
+    """The parts of a manifest that must match for a cache to be reused or shared (paths may differ)."""
+    return {
+        "config": manifest["config"],
+        "store_sha256": {city: s["sha256"] for city, s in manifest["stores"].items()},
+        "hd_sha256": sorted(set(manifest["hd_sources"].values())),
+        "samples_sha256": manifest["samples_sha256"],
+        "arrays": manifest["arrays"],
+    }
+
+
+def configuration_digest(manifest: Mapping[str, Any]) -> str:
+    """sha256 of :func:`fingerprint`: written into every completion record, so a chunk of another
+    configuration (or of another sample list, store or HD map) is told apart from one of this cache."""
+    text = json.dumps(fingerprint(manifest), sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def samples_digest(
+    poses: np.ndarray, sample_ids: Sequence[str], cities: Sequence[str | None], hd_digests: Sequence[str | None]
+) -> str:
+    """sha256 over poses, sample ids, cities and each sample's HD-map content hash (not its path, so a
+    moved dataset is the same cache): identifies the sample list of a cache."""
+    digest = hashlib.sha256(np.ascontiguousarray(poses, dtype=np.float64).tobytes())
+    digest.update(json.dumps([list(sample_ids), list(cities), list(hd_digests)]).encode("utf-8"))
+    return digest.hexdigest()
+
+
 _BYTE_LOW_BITS = np.uint64(0x0101010101010101)  # bit 0 of each byte of a 64-bit word
 
 
@@ -125,30 +186,74 @@ def unpack_planes(packed: np.ndarray, count: int) -> np.ndarray:
 
 def chunk_array_path(root: Path, name: str, chunk: int) -> Path:
     """``chunks/<name>-<chunk>.npy``: the samples of ``chunk`` of array ``name``."""
-    return root / "chunks" / f"{name}-{chunk:05d}.npy"
+    return root / CHUNKS_DIR / f"{name}-{chunk:05d}.npy"
 
 
 def chunk_record_path(root: Path, chunk: int) -> Path:
     """``chunks/<chunk>.json``: the completion record of ``chunk`` (written last)."""
-    return root / "chunks" / f"{chunk:05d}.json"
+    return root / CHUNKS_DIR / f"{chunk:05d}.json"
+
+
+def chunk_count(manifest: Mapping[str, Any], chunk: int) -> int:
+    """Samples in chunk ``chunk`` (the last one may hold fewer than ``chunk_size``)."""
+    size = int(manifest["chunk_size"])
+    return min(size, int(manifest["samples"]) - chunk * size)
 
 
 def read_manifest(path: str | Path) -> dict[str, Any]:
-    """The manifest of a cache directory (:class:`CacheError` if it is not a cache of this format)."""
-    manifest_path = Path(path) / "manifest.json"
+    """The manifest of a cache directory, checked to be whole and consistent with its own configuration
+    (:class:`CacheError`, one line, if it is missing, unreadable, of another format or damaged)."""
+    manifest_path = Path(path) / MANIFEST_NAME
+    if Path(path).is_file():
+        raise CacheError(f"{path} is a file, not an sdprior cache (a cache is a directory)")
     try:
         manifest = json.loads(manifest_path.read_text())
     except FileNotFoundError:
+        if not Path(path).exists():
+            raise CacheError(f"{path} does not exist (no sdprior cache there)") from None
         raise CacheError(f"{path} is not an sdprior cache (no manifest.json)") from None
     except (OSError, ValueError) as exc:
-        raise CacheError(f"{manifest_path}: unreadable manifest ({exc})") from None
+        raise CacheError(f"{manifest_path}: unreadable manifest ({type(exc).__name__}); the cache is damaged") from None
     if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
-        raise CacheError(f"{path} is not an sdprior cache")
+        raise CacheError(f"{path} is not an sdprior cache (manifest.json is not a cache manifest)")
     check_format_version(path, manifest.get("format_version"))
     missing = [k for k in MANIFEST_KEYS if k not in manifest]
     if missing:
         raise CacheError(f"{manifest_path}: manifest lacks {', '.join(missing)}; the cache is damaged")
+    problem = manifest_problem(manifest)
+    if problem:
+        raise CacheError(f"{manifest_path}: {problem}; the cache is damaged (delete it and rebuild)")
     return manifest
+
+
+def manifest_problem(manifest: Mapping[str, Any]) -> str | None:
+    """Why a manifest disagrees with itself (its arrays, chunk count or chunk size with its
+    configuration), or ``None``."""
+    from .config import CacheConfig
+
+    try:
+        config = CacheConfig.from_dict(manifest["config"])
+        arrays = array_infos(manifest)
+        stores = manifest["stores"]
+        samples, chunk_size, n_chunks = manifest["samples"], manifest["chunk_size"], manifest["n_chunks"]
+        hd_sources = manifest["hd_sources"]
+        if not (isinstance(stores, dict) and stores and all(isinstance(s.get("sha256"), str) for s in stores.values())):
+            return "its stores are malformed"
+        if not isinstance(hd_sources, dict):
+            return "its hd_sources are malformed"
+    except (SdpriorError, KeyError, TypeError, ValueError, AttributeError) as exc:
+        return f"malformed configuration ({type(exc).__name__}: {exc})".splitlines()[0]
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (samples, chunk_size, n_chunks)):
+        return "samples, chunk_size and n_chunks must be integers"
+    if chunk_size != config.chunk_size:
+        return f"chunk_size {chunk_size} differs from its configuration's {config.chunk_size}"
+    if samples < 1 or n_chunks != -(-samples // chunk_size):
+        return f"{n_chunks} chunks cannot hold {samples} samples of {chunk_size}"
+    expected = expected_arrays(config, with_hd=bool(hd_sources))
+    if arrays != expected:
+        differ = sorted(set(arrays) ^ set(expected) | {n for n in arrays if n in expected and arrays[n] != expected[n]})
+        return f"its arrays ({', '.join(differ)}) disagree with its configuration"
+    return None
 
 
 def check_format_version(path: str | Path, version: object) -> None:
@@ -170,28 +275,44 @@ def array_infos(manifest: Mapping[str, Any]) -> dict[str, ArrayInfo]:
     return {name: ArrayInfo.from_dict(manifest["arrays"][name]) for name in names}
 
 
+def make_record(chunk: int, count: int, config_sha256: str, arrays: Mapping[str, Any]) -> dict[str, Any]:
+    """A chunk's completion record: ``arrays`` maps each name to ``{"sha256", "bytes", "dtype",
+    "shape", "encoding"}`` of its file (stored dtype and per-sample shape)."""
+    return {"chunk": chunk, "count": count, "config_sha256": config_sha256, "arrays": dict(arrays)}
+
+
 def read_record(root: Path, chunk: int) -> dict[str, Any] | None:
     """A chunk's completion record, or ``None`` when it is missing or malformed."""
     try:
         record = json.loads(chunk_record_path(root, chunk).read_text())
     except (OSError, ValueError):
         return None
-    arrays = record.get("arrays") if isinstance(record, dict) else None
-    if not isinstance(arrays, dict) or not arrays:
+    if not isinstance(record, dict) or record.get("chunk") != chunk:
+        return None
+    arrays = record.get("arrays")
+    if not isinstance(arrays, dict) or not arrays or not isinstance(record.get("count"), int):
+        return None
+    if not isinstance(record.get("config_sha256"), str):
         return None
     if not all(
-        isinstance(i, dict) and isinstance(i.get("bytes"), int) and isinstance(i.get("sha256"), str)
+        isinstance(i, dict)
+        and isinstance(i.get("bytes"), int)
+        and isinstance(i.get("sha256"), str)
+        and isinstance(i.get("dtype"), str)
+        and isinstance(i.get("shape"), list)
+        and isinstance(i.get("encoding"), str)
         for i in arrays.values()
     ):
         return None
     return record
 
 
-def chunk_done(root: Path, chunk: int, names: Iterable[str] | None = None) -> bool:
-    """Cheap completeness check: record present and well-formed, listing ``names`` (default: what it
-    lists), and each array file of the recorded size."""
+def chunk_done(root: Path, chunk: int, names: Iterable[str] | None = None, config_sha256: str | None = None) -> bool:
+    """Cheap completeness check (no hashing; :func:`sdprior.cache.verify_cache` does the full one):
+    record present and well-formed, of the configuration ``config_sha256`` (when given), listing
+    ``names`` (default: what it lists), and each array file of the recorded size."""
     record = read_record(root, chunk)
-    if record is None:
+    if record is None or (config_sha256 is not None and record["config_sha256"] != config_sha256):
         return False
     arrays: dict[str, Any] = record["arrays"]
     if names is not None and not set(names) <= set(arrays):

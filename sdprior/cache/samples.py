@@ -11,6 +11,7 @@ import numpy as np
 from ..errors import ConfigError
 from ..grid import positive_float, positive_int
 from ..poses.poseset import PoseSet
+from .resources import DEFAULT_MAX_SAMPLES, check_sample_count
 
 #: ``hdmap=AUTO``: each sample's own map (nuScenes: its location's map expansion; AV2: its log's map)
 AUTO = "auto"
@@ -80,15 +81,25 @@ def pose_file_samples(pose_file: str | Path, hdmap: str | Path | None = None) ->
     return CacheSamples(samples, _same_map(samples, hdmap))
 
 
-def lane_samples(hdmap: str | Path, lane_spacing_m: float, seed: int = 0) -> CacheSamples:
+def lane_samples(
+    hdmap: str | Path, lane_spacing_m: float, seed: int = 0, max_samples: int | None = DEFAULT_MAX_SAMPLES
+) -> CacheSamples:
     """Poses every ``lane_spacing_m`` metres along the lane centre lines of ``hdmap`` (lane heading; start
-    offsets drawn from ``seed``), ids ``lane000000``...; their HD targets come from that same map."""
+    offsets drawn from ``seed``), ids ``lane000000``...; their HD targets come from that same map.
+
+    More than ``max_samples`` poses (estimated from the lanes' length, before any is made; ``None``: no
+    limit) are refused with :class:`ConfigError`."""
     from ..hdmap import load_hdmap, sample_lane_poses
 
     lane_spacing_m = positive_float("lane_spacing_m", lane_spacing_m)
     if hdmap == AUTO:
         raise ConfigError("lane_spacing_m needs hdmap: the HD map whose lanes to sample ('auto' names no map)")
     loaded = load_hdmap(hdmap)
+    length = sum(float(np.hypot(*np.diff(np.asarray(line), axis=0).T).sum()) for line in loaded.lane_centerlines)
+    estimate = int(length / lane_spacing_m) + len(loaded.lane_centerlines)
+    check_sample_count(
+        estimate, max_samples, f"lane_spacing_m {lane_spacing_m:g} over {length / 1000:,.1f} km of lanes"
+    )
     poses = sample_lane_poses(loaded, spacing_m=lane_spacing_m, seed=seed)
     ids = [f"lane{i:06d}" for i in range(len(poses))]
     samples = PoseSet(np.asarray(poses, dtype=np.float64).reshape(-1, 3), [loaded.city] * len(poses), ids)
@@ -105,12 +116,14 @@ def select_samples(
     lane_spacing_m: float | None = None,
     hdmap: str | Path | None = None,
     seed: int = 0,
+    max_samples: int | None = DEFAULT_MAX_SAMPLES,
 ) -> CacheSamples:
     """The samples of exactly one source (``dataroot``, ``av2_root``, ``pose_file`` or ``lane_spacing_m``)
     with the HD map of each: ``hdmap`` (a source for every sample), :data:`AUTO` or ``None`` (SD only).
 
     See :func:`nuscenes_samples`, :func:`av2_samples`, :func:`pose_file_samples`, :func:`lane_samples`;
-    ``lane_spacing_m`` needs ``hdmap`` and uses ``seed`` for its start offsets.
+    ``lane_spacing_m`` needs ``hdmap`` and uses ``seed`` for its start offsets; more than
+    ``max_samples`` lane poses are refused before they are made.
     """
     given = {
         "dataroot": dataroot,
@@ -132,4 +145,4 @@ def select_samples(
     if hdmap is None:
         raise ConfigError("lane_spacing_m needs hdmap: the HD map whose lanes to sample")
     assert lane_spacing_m is not None
-    return lane_samples(hdmap, lane_spacing_m, seed)
+    return lane_samples(hdmap, lane_spacing_m, seed, max_samples)

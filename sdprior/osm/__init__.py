@@ -7,7 +7,16 @@ by the functions that read or project.
 from __future__ import annotations
 
 from .categories import CATEGORIES, CATEGORY_OF, PRESETS, category_of, resolve_categories
-from .extract import ExtractOptions, default_store, embedded_osm_path, extract, extract_store
+from .coverage import check_coverage
+from .extract import (
+    ExtractOptions,
+    data_dir_stores,
+    default_store,
+    describe_options,
+    embedded_osm_path,
+    extract,
+    extract_store,
+)
 from .osm_reader import OSM_SUFFIXES, RawWays, is_osm_file, read_osm_ways
 from .vector_reader import VECTOR_SUFFIXES, is_vector_file, read_vector_ways
 
@@ -20,7 +29,10 @@ __all__ = [
     "ExtractOptions",
     "RawWays",
     "category_of",
+    "check_coverage",
+    "data_dir_stores",
     "default_store",
+    "describe_options",
     "embedded_osm_path",
     "extract",
     "extract_store",

@@ -1,12 +1,18 @@
 """The extract job: OSM (or an extracted vector file) -> city-frame SD map, and its store (GeoParquet).
 
-Steps: read the selected highway ways (pyosmium, or geopandas for vector files), drop area=yes ways
-and underground ways (tunnel=yes/building_passage or layer < 0) unless ``keep_tunnels``, project to the
-city frame through pyproj, keep the ways that intersect the city extent grown by ``margin_m`` and clip
-them to that box (cities without a known extent are not clipped), one row per way.
+Steps: read the selected highway ways (pyosmium, or geopandas for vector files), check the source
+covers the city (:mod:`sdprior.osm.coverage`: a source entirely outside the city's extent plus
+``margin_m``, or :data:`~sdprior.settings.COVERAGE_RADIUS_M` around the origin of a city without an
+extent, is an error), drop area=yes ways and underground ways (tunnel=yes/building_passage or
+layer < 0) unless ``keep_tunnels``, project to the city frame through pyproj, keep the ways that
+intersect the city extent grown by ``margin_m`` and clip them to that box (cities without a known
+extent are not clipped), one row per way.
 
 :func:`extract` does that and writes nothing; :func:`sdprior.store.write_sdmap_store` writes the result;
-:func:`extract_store` is both, with the default store path and a writability check before the work.
+:func:`extract_store` is both, with the default store path and the output checks (a ``.parquet`` name,
+not the input, writable) before the work. The data directory's stores of a city are
+``<city>.parquet`` (default options) and ``<city>-<config hash>.parquet`` (:func:`data_dir_stores`;
+:func:`sdprior.routing.city_store` picks one for ``--city``).
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import re
 import warnings
 from collections.abc import Iterable
 from importlib import resources
@@ -24,13 +31,14 @@ import numpy as np
 import shapely
 
 from .. import __version__
-from ..atomicio import check_writable
+from ..atomicio import check_outputs
 from ..cities import City, get_city
-from ..errors import EmptyResultError, InputFileError
+from ..errors import EmptyResultError, InputFileError, OutputError
 from ..grid import non_negative_float
 from ..settings import DEFAULT_MARGIN_M, DEFAULT_PRESET, default_store_path
-from ..store import SDMap, file_sha256, write_sdmap_store
-from .categories import category_of, resolve_categories
+from ..store import SDMap, file_sha256, read_store_metadata, write_sdmap_store
+from .categories import PRESETS, category_of, resolve_categories
+from .coverage import check_coverage, lonlat_bounds
 from .osm_reader import OSM_SUFFIXES, RawWays, is_osm_file, read_osm_ways
 from .vector_reader import VECTOR_SUFFIXES, is_vector_file, read_vector_ways
 
@@ -65,6 +73,8 @@ def _resolve_source(city: City, osm: str | Path | None) -> Path:
             )
         return embedded
     path = Path(osm)
+    if path.is_dir():
+        raise InputFileError(f"{path}: is a directory; pass --osm FILE with an OSM or vector file")
     if not (is_osm_file(path) or is_vector_file(path)):
         raise InputFileError(f"{path.name}: unknown file type; supported: {', '.join(OSM_SUFFIXES + VECTOR_SUFFIXES)}")
     if not path.is_file():
@@ -100,22 +110,19 @@ class _Job:
         self.proj = self.city.proj_string(self.frame)  # validates the frame
         self.include, self.exclude = tuple(include), tuple(exclude)
         self.categories = resolve_categories(preset, include_service, self.include, self.exclude)
-        non_negative_float("margin_m", margin_m)  # metres; the value is recorded as given
+        self.margin_m = non_negative_float("margin_m", margin_m)  # metres
         self.source = _resolve_source(self.city, osm)
         self.preset, self.include_service, self.keep_tunnels = preset, include_service, keep_tunnels
-        self.margin_m = margin_m
 
     def default_path(self) -> Path:
-        """``<data dir>/sdmaps/<city>.parquet``, with a configuration hash unless every option is the default."""
-        default = (
-            self.preset,
-            self.include_service,
-            self.include,
-            self.exclude,
-            self.frame,
-            self.keep_tunnels,
-            self.margin_m,
-        ) == (DEFAULT_PRESET, False, (), (), self.city.default_frame, False, DEFAULT_MARGIN_M)
+        """``<data dir>/sdmaps/<city>.parquet`` when the selection, frame, tunnels and margin are the
+        defaults' (whatever preset/include/exclude spelled them), else ``<city>-<config hash>.parquet``."""
+        default = (self.categories, self.frame, self.keep_tunnels, self.margin_m) == (
+            resolve_categories(DEFAULT_PRESET),
+            self.city.default_frame,
+            False,
+            DEFAULT_MARGIN_M,
+        )
         if default:
             return default_store_path(self.city.name)
         tag = config_tag(self.preset, self.categories, self.frame, self.keep_tunnels, self.margin_m)
@@ -127,6 +134,7 @@ class _Job:
 
         city, frame, source = self.city, self.frame, self.source
         raw = read_osm_ways(source, self.categories) if is_osm_file(source) else read_vector_ways(source)
+        check_coverage(city, frame, self.margin_m, lonlat_bounds(raw.geometry), source.name, len(raw))
         table, dropped = _select(raw, self.categories, self.keep_tunnels)
         if len(table) == 0:
             reasons = ", ".join(
@@ -225,8 +233,21 @@ def extract_store(
     """
     job = _Job(city, osm, **options)
     target = job.default_path() if out is None else Path(out)
-    check_writable(target)
+    check_store_target(target, job.source)
     return write_sdmap_store(job.run(), target)
+
+
+#: file name endings of an SD-map store (GeoParquet)
+STORE_SUFFIXES = (".parquet", ".geoparquet")
+
+
+def check_store_target(target: Path, source: Path | None = None) -> None:
+    """Fail before any work when ``target`` cannot be a new store: a directory, not a ``.parquet`` name,
+    the very file ``source`` is (the input would be overwritten while read), or not writable
+    (:func:`sdprior.atomicio.check_outputs`, which also removes what a killed earlier write left)."""
+    if target.is_dir():
+        raise OutputError(f"cannot write {target}: it is a directory; give a file name ending in .parquet")
+    check_outputs({"the SD-map store": (target, STORE_SUFFIXES)}, {"--osm": source})
 
 
 def _select(raw: RawWays, categories: Iterable[str], keep_tunnels: bool) -> tuple[pd.DataFrame, dict[str, int]]:
@@ -290,6 +311,53 @@ def _to_city(geoms: np.ndarray, city: City, frame: str) -> np.ndarray:
         return np.column_stack([x, y])
 
     return shapely.transform(geoms, project)
+
+
+def data_dir_stores(city: str | City, cities_file: str | Path | None = None) -> tuple[Path | None, list[Path]]:
+    """The stores of ``city`` in the data directory: (its default-options store or ``None``, the stores
+    extracted with other options, ``<city>-<config hash>.parquet`` recording that city, sorted by name)."""
+    city_obj = get_city(city, cities_file) if isinstance(city, str) else city
+    default = default_store_path(city_obj.name)
+    pattern = re.compile(re.escape(city_obj.name) + r"-[0-9a-f]{8}\.parquet")
+    others: list[Path] = []
+    if default.parent.is_dir():
+        for path in sorted(default.parent.iterdir()):
+            if pattern.fullmatch(path.name) and path.is_file() and _store_city(path) == city_obj.name:
+                others.append(path)
+    return (default if default.is_file() else None), others
+
+
+def _store_city(path: Path) -> str | None:
+    try:
+        return read_store_metadata(path).get("city")
+    except InputFileError:  # not a store (a stray file): never chosen
+        return None
+
+
+def describe_options(metadata: dict[str, object], city: str | City | None = None) -> str:
+    """The ``sdprior extract`` options a store's metadata records, as flags (``--include-service --margin
+    100``); ``default options`` when they are all the defaults."""
+    city_obj = get_city(city) if isinstance(city, str) else city
+    preset = str(metadata.get("preset", DEFAULT_PRESET))
+    flags = [] if preset == DEFAULT_PRESET else [f"--preset {preset}"]
+    include_service = bool(metadata.get("include_service", False))
+    if include_service:
+        flags.append("--include-service")
+    recorded = metadata.get("categories")
+    if isinstance(recorded, list) and preset in PRESETS:
+        base = set(resolve_categories(preset, include_service))
+        added, removed = sorted(set(map(str, recorded)) - base), sorted(base - set(map(str, recorded)))
+        flags += [f"--include {','.join(added)}"] if added else []
+        flags += [f"--exclude {','.join(removed)}"] if removed else []
+    margin = metadata.get("margin_m", DEFAULT_MARGIN_M)
+    if isinstance(margin, (int, float)) and margin != DEFAULT_MARGIN_M:
+        flags.append(f"--margin {margin:g}")
+    frame = metadata.get("frame")
+    if city_obj is not None and frame is not None and frame != city_obj.default_frame:
+        flags.append(f"--frame {frame}")
+    if metadata.get("keep_tunnels"):
+        flags.append("--keep-tunnels")
+    return " ".join(flags) or "default options"
 
 
 def default_store(city: str | City, cities_file: str | Path | None = None) -> Path:

@@ -54,6 +54,12 @@ def read_vector_ways(path: str | Path) -> RawWays:
         gdf = gdf.to_crs("EPSG:4326")
     geoms = np.asarray(gdf.geometry.values, dtype=object)
     is_line = np.isin(shapely.get_type_id(geoms), (1, 5))  # LineString, MultiLineString
+    if len(geoms) and not is_line.any():
+        kinds = sorted({"null" if g is None else g.geom_type for g in geoms})
+        raise InputFileError(
+            f"{path.name}: no line among its {len(geoms)} features ({'/'.join(kinds)}); roads must be "
+            "LineStrings or MultiLineStrings"
+        )
     gdf, geoms = gdf[is_line], geoms[is_line]
     _check_lonlat_range(geoms, path)
     columns = {c.lower(): c for c in gdf.columns}

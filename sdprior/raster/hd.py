@@ -7,7 +7,7 @@ pixel-aligned by construction.
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -102,53 +102,124 @@ def rasterize_hdmap(
     Poses outside ``hdmap.bounds`` (else the lines' bounds) grown by the patch half-diagonal trigger one
     :class:`~sdprior.raster.poses.FarPoseWarning`; their rasters are empty.
     """
-    grid, thickness, n_direction_classes = _patch(
-        grid, spec, range_m, resolution, thickness_px, thickness_m, n_direction_classes
+    job = _HDJob.prepare(
+        hdmap,
+        poses,
+        _patch(grid, spec, range_m, resolution, thickness_px, thickness_m, n_direction_classes),
+        directions,
     )
-    if directions:
-        n_direction_classes = positive_int("n_direction_classes", n_direction_classes)
-    pose_array = as_poses(poses)
-    if isinstance(hdmap, (str, os.PathLike)):
-        from ..hdmap import load_hdmap
+    if job.far_box is not None and job.far.any():
+        warn_far(job.far, "the HD map", job.far_box)
+    return job.draw(0, len(job.poses), instances, directions)
 
-        hdmap = load_hdmap(Path(hdmap))
-    index = hd_index(hdmap)
-    raw_bounds = getattr(hdmap, "bounds", None)
-    bounds = tuple(float(v) for v in raw_bounds) if raw_bounds is not None else index.bounds
-    far = np.zeros(len(pose_array), dtype=bool)
-    if bounds is not None:
-        grow = grid.half_diagonal
-        far_box = (bounds[0] - grow, bounds[1] - grow, bounds[2] + grow, bounds[3] + grow)
-        far = far_pose_mask(pose_array, far_box)
-        if far.any():
-            warn_far(far, "the HD map", far_box)
-    near = np.flatnonzero(~far)
-    drawn = pose_array[near]
 
-    n, n_classes = len(pose_array), N_CLASSES
-    height, width = grid.shape
-    selection = engine.select(index, drawn, grid, thickness)
-    rows = near[selection.sample]
-    plane = rows * n_classes + index.label[selection.piece]
-    semantic = np.zeros((n, n_classes, height, width), dtype=np.uint8)
-    engine.draw(semantic.reshape(n * n_classes, height, width), plane, selection.pixels, thickness)
+def rasterize_hdmap_batches(
+    hdmap: HDMapLike | str | os.PathLike[str],
+    poses: npt.ArrayLike,
+    instances: bool = False,
+    directions: bool = False,
+    *,
+    spec: RasterSpec | None = None,
+    grid: EgoGrid | None = None,
+    batch_size: int = 256,
+) -> Iterator[tuple[slice, HDRaster]]:
+    """:func:`rasterize_hdmap` of ``poses`` a batch of ``batch_size`` poses at a time: yields
+    ``(rows, raster)``, each array of ``raster`` equal to that of ``rasterize_hdmap(...)`` at ``rows``
+    (a slice of the pose rows; instance ids are numbered per sample, so batches do not change them).
 
-    instance_ids = None
-    if instances:
-        instance_ids = np.zeros((n, n_classes, height, width), dtype=np.int32)
-        ids = _instance_ids(plane, index.line[selection.piece])
-        engine.draw(instance_ids.reshape(n * n_classes, height, width), plane, selection.pixels, thickness, ids)
+    Everything is checked (the map read, the far-pose warning given once for all poses) when the
+    function is called, before the first batch.
+    """
+    batch_size = positive_int("batch_size", batch_size)
+    patch = _patch(
+        grid,
+        spec,
+        settings.DEFAULT_RANGE_M,
+        settings.DEFAULT_RESOLUTION_M,
+        settings.DEFAULT_THICKNESS_PX,
+        None,
+        settings.N_DIRECTION_CLASSES,
+    )
+    job = _HDJob.prepare(hdmap, poses, patch, directions)
+    if job.far_box is not None and job.far.any():
+        warn_far(job.far, "the HD map", job.far_box)
 
-    direction_mask = None
-    if directions:
-        n_dir = int(n_direction_classes) + 1
-        direction_mask = np.zeros((n, n_dir, height, width), dtype=np.uint8)
-        sample, classes, pixels = engine.both_direction_planes(index, selection, drawn, n_dir - 1)
-        engine.draw(
-            direction_mask.reshape(n * n_dir, height, width), near[sample] * n_dir + classes + 1, pixels, thickness
-        )
-        direction_mask[:, 0] = semantic.max(axis=1) == 0
-    return HDRaster(semantic, instance_ids, direction_mask)
+    def batches() -> Iterator[tuple[slice, HDRaster]]:
+        for start in range(0, len(job.poses), batch_size):
+            stop = min(start + batch_size, len(job.poses))
+            yield slice(start, stop), job.draw(start, stop, instances, directions)
+
+    return batches()
+
+
+@dataclass(frozen=True)
+class _HDJob:
+    """What :func:`rasterize_hdmap` draws: the grid, thickness, checked poses, the map's index, far poses."""
+
+    grid: EgoGrid
+    thickness: int
+    n_direction_classes: int
+    poses: np.ndarray
+    index: SegmentIndex
+    far: np.ndarray
+    far_box: tuple[float, float, float, float] | None
+
+    @classmethod
+    def prepare(
+        cls,
+        hdmap: HDMapLike | str | os.PathLike[str],
+        poses: npt.ArrayLike,
+        patch: tuple[EgoGrid, int, int],
+        directions: bool,
+    ) -> _HDJob:
+        grid, thickness, n_direction_classes = patch
+        if directions:
+            n_direction_classes = positive_int("n_direction_classes", n_direction_classes)
+        pose_array = as_poses(poses)
+        if isinstance(hdmap, (str, os.PathLike)):
+            from ..hdmap import load_hdmap
+
+            hdmap = load_hdmap(Path(hdmap))
+        index = hd_index(hdmap)
+        raw_bounds = getattr(hdmap, "bounds", None)
+        bounds = index.bounds if raw_bounds is None else tuple(float(v) for v in raw_bounds)
+        far = np.zeros(len(pose_array), dtype=bool)
+        far_box = None
+        if bounds is not None:
+            grow = grid.half_diagonal
+            far_box = (bounds[0] - grow, bounds[1] - grow, bounds[2] + grow, bounds[3] + grow)
+            far = far_pose_mask(pose_array, far_box)
+        return cls(grid, thickness, n_direction_classes, pose_array, index, far, far_box)
+
+    def draw(self, start: int, stop: int, instances: bool, directions: bool) -> HDRaster:
+        """The rasters of pose rows ``start:stop``."""
+        grid, thickness, index = self.grid, self.thickness, self.index
+        near = np.flatnonzero(~self.far[start:stop])
+        drawn = self.poses[start:stop][near]
+        n, n_classes = stop - start, N_CLASSES
+        height, width = grid.shape
+        selection = engine.select(index, drawn, grid, thickness)
+        rows = near[selection.sample]
+        plane = rows * n_classes + index.label[selection.piece]
+        semantic = np.zeros((n, n_classes, height, width), dtype=np.uint8)
+        engine.draw(semantic.reshape(n * n_classes, height, width), plane, selection.pixels, thickness)
+
+        instance_ids = None
+        if instances:
+            instance_ids = np.zeros((n, n_classes, height, width), dtype=np.int32)
+            ids = _instance_ids(plane, index.line[selection.piece])
+            engine.draw(instance_ids.reshape(n * n_classes, height, width), plane, selection.pixels, thickness, ids)
+
+        direction_mask = None
+        if directions:
+            n_dir = int(self.n_direction_classes) + 1
+            direction_mask = np.zeros((n, n_dir, height, width), dtype=np.uint8)
+            sample, classes, pixels = engine.both_direction_planes(index, selection, drawn, n_dir - 1)
+            engine.draw(
+                direction_mask.reshape(n * n_dir, height, width), near[sample] * n_dir + classes + 1, pixels, thickness
+            )
+            direction_mask[:, 0] = semantic.max(axis=1) == 0
+        return HDRaster(semantic, instance_ids, direction_mask)
 
 
 def _patch(

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
@@ -12,7 +13,7 @@ import numpy.typing as npt
 from .. import settings
 from ..errors import ConfigError
 from ..geometry import SegmentIndex
-from ..grid import EgoGrid, PoseNoise, RasterSpec
+from ..grid import EgoGrid, PoseNoise, RasterSpec, positive_int
 from ..osm.categories import CATEGORIES
 from ..poses.check import as_poses, as_sample_indices
 from . import engine
@@ -113,49 +114,119 @@ def rasterize(
     spec = resolve_spec(
         spec, range_m, resolution, thickness_px, thickness_m, channels, n_direction_classes, max_distance_m
     )
-    noise = resolve_noise(noise, noise_xy_m, noise_yaw_deg, seed)
-    pose_array = as_poses(poses)
-    indices = as_sample_indices(sample_indices, len(pose_array))
-    if isinstance(sdmap, (str, os.PathLike)):
-        from ..store import load_sdmap
+    job = _SDJob.prepare(sdmap, poses, spec, resolve_noise(noise, noise_xy_m, noise_yaw_deg, seed), sample_indices)
+    if job.far_box is not None and job.far.any():
+        warn_far(job.far, job.far_what, job.far_box)
+    return job.draw(0, len(job.poses))
 
-        sdmap = load_sdmap(sdmap)
-    elif not hasattr(sdmap, "lines"):
-        raise ConfigError(f"sdmap must be an SDMap (anything with .lines) or a store path; got {type(sdmap).__name__}")
-    index = sd_index(sdmap)
-    grid = spec.grid
 
-    far_box = getattr(sdmap, "clip_bounds", None)
-    what = "the SD map's clip box"
-    if far_box is None and index.bounds is not None:
-        grow = grid.half_diagonal + (spec.max_distance_m if spec.channels == "distance" else 0.0)
-        xmin, ymin, xmax, ymax = index.bounds
-        far_box, what = (xmin - grow, ymin - grow, xmax + grow, ymax + grow), "the SD map's lines"
-    far = far_pose_mask(pose_array, far_box)
-    if far_box is not None and far.any():
-        warn_far(far, what, far_box)
-    drawn = noise.apply(pose_array, indices)
-    near = np.flatnonzero(~far)
-    if len(near) < len(pose_array):
-        drawn = drawn[near]
+def rasterize_batches(
+    sdmap: SDMapLike | str | os.PathLike[str],
+    poses: npt.ArrayLike,
+    *,
+    spec: RasterSpec | None = None,
+    noise: PoseNoise | None = None,
+    sample_indices: npt.ArrayLike | None = None,
+    batch_size: int = 256,
+) -> Iterator[tuple[slice, np.ndarray]]:
+    """:func:`rasterize` of ``poses`` a batch of ``batch_size`` poses at a time: yields ``(rows, rasters)``
+    with ``rasters`` equal to ``rasterize(sdmap, poses, spec=spec, noise=noise)[rows]`` (``rows`` a slice
+    of the pose rows), so that a large pose set needs the memory of one batch only.
 
-    height, width = grid.shape
-    n = len(pose_array)
-    if spec.channels == "distance":
-        return _distance(index, drawn, near, n, grid, spec.max_distance_m)
-    n_planes = spec.n_channels
-    out = np.zeros((n, n_planes, height, width), dtype=np.uint8)
-    selection = engine.select(index, drawn, grid, spec.thickness_px)
-    rows = near[selection.sample]
-    if spec.channels == "skeleton":
-        plane, pixels = rows, selection.pixels
-    elif spec.channels == "category":
-        plane, pixels = rows * n_planes + index.label[selection.piece], selection.pixels
-    else:
-        sample, classes, pixels = engine.both_direction_planes(index, selection, drawn, n_planes)
-        plane = near[sample] * n_planes + classes
-    engine.draw(out.reshape(n * n_planes, height, width), plane, pixels, spec.thickness_px)
-    return out
+    Everything is checked (and the map opened, the far-pose warning given once for all poses) when
+    the function is called, before the first batch; ``spec`` / ``noise`` default to the defaults of
+    :func:`rasterize`.
+    """
+    batch_size = positive_int("batch_size", batch_size)
+    spec = resolve_spec(
+        spec,
+        settings.DEFAULT_RANGE_M,
+        settings.DEFAULT_RESOLUTION_M,
+        settings.DEFAULT_THICKNESS_PX,
+        None,
+        settings.DEFAULT_CHANNELS,
+        settings.N_DIRECTION_CLASSES,
+        settings.DEFAULT_MAX_DISTANCE_M,
+    )
+    job = _SDJob.prepare(sdmap, poses, spec, resolve_noise(noise, 0.0, 0.0, 0), sample_indices)
+    if job.far_box is not None and job.far.any():
+        warn_far(job.far, job.far_what, job.far_box)
+
+    def batches() -> Iterator[tuple[slice, np.ndarray]]:
+        for start in range(0, len(job.poses), batch_size):
+            stop = min(start + batch_size, len(job.poses))
+            yield slice(start, stop), job.draw(start, stop)
+
+    return batches()
+
+
+@dataclass(frozen=True)
+class _SDJob:
+    """What :func:`rasterize` draws: checked settings and poses, the map's index, the far poses."""
+
+    spec: RasterSpec
+    noise: PoseNoise
+    poses: np.ndarray
+    indices: np.ndarray
+    index: SegmentIndex
+    far: np.ndarray
+    far_box: tuple[float, float, float, float] | None
+    far_what: str
+
+    @classmethod
+    def prepare(
+        cls,
+        sdmap: SDMapLike | str | os.PathLike[str],
+        poses: npt.ArrayLike,
+        spec: RasterSpec,
+        noise: PoseNoise,
+        sample_indices: npt.ArrayLike | None,
+    ) -> _SDJob:
+        pose_array = as_poses(poses)
+        indices = as_sample_indices(sample_indices, len(pose_array))
+        if isinstance(sdmap, (str, os.PathLike)):
+            from ..store import load_sdmap
+
+            sdmap = load_sdmap(sdmap)
+        elif not hasattr(sdmap, "lines"):
+            raise ConfigError(
+                f"sdmap must be an SDMap (anything with .lines) or a store path; got {type(sdmap).__name__}"
+            )
+        index = sd_index(sdmap)
+        far_box = getattr(sdmap, "clip_bounds", None)
+        what = "the SD map's clip box"
+        if far_box is None and index.bounds is not None:
+            grow = spec.grid.half_diagonal + (spec.max_distance_m if spec.channels == "distance" else 0.0)
+            xmin, ymin, xmax, ymax = index.bounds
+            far_box, what = (xmin - grow, ymin - grow, xmax + grow, ymax + grow), "the SD map's lines"
+        far = far_pose_mask(pose_array, far_box)
+        return cls(spec, noise, pose_array, indices, index, far, far_box, what)
+
+    def draw(self, start: int, stop: int) -> np.ndarray:
+        """The rasters of pose rows ``start:stop``."""
+        spec, index, grid = self.spec, self.index, self.spec.grid
+        far = self.far[start:stop]
+        drawn = self.noise.apply(self.poses[start:stop], self.indices[start:stop])
+        near = np.flatnonzero(~far)
+        if len(near) < len(drawn):
+            drawn = drawn[near]
+        height, width = grid.shape
+        n = stop - start
+        if spec.channels == "distance":
+            return _distance(index, drawn, near, n, grid, spec.max_distance_m)
+        n_planes = spec.n_channels
+        out = np.zeros((n, n_planes, height, width), dtype=np.uint8)
+        selection = engine.select(index, drawn, grid, spec.thickness_px)
+        rows = near[selection.sample]
+        if spec.channels == "skeleton":
+            plane, pixels = rows, selection.pixels
+        elif spec.channels == "category":
+            plane, pixels = rows * n_planes + index.label[selection.piece], selection.pixels
+        else:
+            sample, classes, pixels = engine.both_direction_planes(index, selection, drawn, n_planes)
+            plane = near[sample] * n_planes + classes
+        engine.draw(out.reshape(n * n_planes, height, width), plane, pixels, spec.thickness_px)
+        return out
 
 
 def _distance(
