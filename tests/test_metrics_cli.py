@@ -118,36 +118,7 @@ def errors_of(capsys, *argv) -> str:
     return assert_one_line_error(code, err)
 
 
-def test_errors_are_one_line(files, capsys, tmp_path):
-    pred_file, gt_file, _, gt = files
-    assert "not found" in errors_of(capsys, tmp_path / "missing.npy", gt_file)
-    (tmp_path / "text.npy").write_text("not an array")
-    assert "not a readable .npy" in errors_of(capsys, tmp_path / "text.npy", gt_file)
-    np.savez(tmp_path / "arch.npz", a=gt)
-    assert ".npz" in errors_of(capsys, tmp_path / "arch.npz", gt_file)
-    np.save(tmp_path / "small.npy", gt[:, :, :50])
-    assert "differ" in errors_of(capsys, tmp_path / "small.npy", gt_file, "--range", "60x30")
-    np.save(tmp_path / "five.npy", np.zeros((7, 5, 100, 200), np.float32))
-    assert "channels" in errors_of(capsys, tmp_path / "five.npy", gt_file, "--range", "60x30")
-    np.save(tmp_path / "gt4.npy", np.zeros((7, 4, 100, 200), np.uint8))
-    assert "ground truth must have 3 channels" in errors_of(capsys, pred_file, tmp_path / "gt4.npy", "--range", "60x30")
-    np.save(tmp_path / "flat.npy", np.zeros((7, 100)))
-    assert "(N, C, H, W)" in errors_of(capsys, tmp_path / "flat.npy", gt_file)
-    assert "120x60" in errors_of(capsys, pred_file, gt_file, "--res", "0.3")  # 100 x 200 px at 0.3 m is 60 x 30 m
-    assert "--bands: band edges" in errors_of(capsys, pred_file, gt_file, "--range", "60x30", "--bands", "10,5")
-    assert "--batch must be a positive integer" in errors_of(
-        capsys, pred_file, gt_file, "--range", "60x30", "--batch", "0"
-    )
-    assert "--step must be a positive number" in errors_of(
-        capsys, pred_file, gt_file, "--range", "60x30", "--step", "0"
-    )
-    assert "--thresholds" in errors_of(capsys, pred_file, gt_file, "--range", "60x30", "--thresholds", "0,1")
-
-
-def test_directory_that_is_not_a_cache_is_a_one_line_error(files, capsys, tmp_path):
-    pred_file, _, _, _ = files
-    (tmp_path / "empty").mkdir()
-    assert "empty" in errors_of(capsys, pred_file, tmp_path / "empty", "--range", "60x30")
+# the one-line errors of bad files, values and arguments: tests/test_bad_inputs_metrics.py (table-driven)
 
 
 def test_cache_directories_are_read_through_the_cache(capsys, tmp_path, boston_store):

@@ -236,6 +236,7 @@ def test_reset_forgets_everything():
         dict(pred_instance_ids=True),
     ],
 )
+@pytest.mark.filterwarnings("ignore::sdprior.metrics.MetricWarning")  # pred_instance_ids alone: masks vs ids
 def test_merge_refuses_evaluators_of_other_grids_or_options(other):
     options = {"grid": GRID, **other}
     with pytest.raises(ConfigError) as exc:
@@ -287,16 +288,30 @@ def test_load_rasters_memory_maps_npy_files(tmp_path):
     assert load_rasters(tmp_path / "one.npy").shape == (1, *gt.shape[1:])  # one (C, H, W) sample
 
 
+def test_load_rasters_reads_npz_archives_by_array_name_or_their_only_array(tmp_path):
+    scores, gt = regression_input()
+    np.savez(tmp_path / "one.npz", anything=gt)
+    np.savez_compressed(tmp_path / "both.npz", gt=gt, pred=scores)
+    with (tmp_path / "named.dat").open("wb") as f:  # the content tells the format, not the name
+        np.save(f, gt)
+    np.testing.assert_array_equal(load_rasters(tmp_path / "one.npz"), gt)
+    np.testing.assert_array_equal(load_rasters(tmp_path / "both.npz", "pred"), scores)
+    np.testing.assert_array_equal(load_rasters(tmp_path / "both.npz"), gt)
+    np.testing.assert_array_equal(load_rasters(tmp_path / "named.dat"), gt)
+
+
 def test_load_rasters_errors_are_one_line(tmp_path):
     _, gt = regression_input()
     cases = {
         "missing.npy": "not found",
-        "text.npy": "not a readable .npy",
-        "arch.npz": ".npz",
+        "text.npy": "is not a .npy array (it is a text file starting 'not an array')",
+        "table.csv": "is not a .npy array (it is a text file starting 'a,b')",
+        "arch.npz": "no array 'gt' in this .npz archive (it has a, b)",
         "flat.npy": "(N, C, H, W)",
     }
     (tmp_path / "text.npy").write_text("not an array")
-    np.savez(tmp_path / "arch.npz", a=gt)
+    (tmp_path / "table.csv").write_text("a,b\n1,2\n")
+    np.savez(tmp_path / "arch.npz", a=gt, b=gt)
     np.save(tmp_path / "flat.npy", np.zeros((7, 100)))
     for name, fragment in cases.items():
         with pytest.raises(InputFileError) as exc:

@@ -180,3 +180,28 @@ def test_an_hd_map_source_path_is_read():
     assert isinstance(from_path, HDRaster) and from_path.semantic.any()
     assert np.array_equal(from_path.semantic, rasterize_hdmap(load_hdmap(AV2_LOG), poses).semantic)
     assert np.array_equal(from_path.semantic, rasterize_hdmap(str(AV2_LOG), poses).semantic)
+
+
+# -- instance ids follow the visible pieces (as clipping a polyline to the patch makes them) -----------
+
+
+def _boundary_ids(lines):
+    from sdprior.hdmap.model import HDMap
+
+    hdmap = HDMap(class_lines={"boundary": lines}, lane_centerlines=(), bounds=(-200.0, -200.0, 200.0, 200.0))
+    ids = rasterize_hdmap(hdmap, [[0.0, 0.0, 0.0]], range_m=(60, 30), resolution=0.3, instances=True).instances
+    return ids[0, 2]
+
+
+def test_a_polyline_that_leaves_and_reenters_the_patch_is_two_instances():
+    # a U: from inside (x = -20) forward, out through the front edge (x = 30) and back in at y = +10
+    u = np.array([[-20.0, -10.0], [40.0, -10.0], [40.0, 10.0], [-20.0, 10.0]])
+    assert sorted(np.unique(_boundary_ids([u])).tolist()) == [0, 1, 2]
+
+
+def test_a_ring_crossing_the_patch_edge_is_one_instance_per_visible_piece():
+    # a closed ring whose first vertex is inside the patch and that leaves it once: one visible piece
+    ring = np.array([[0.0, -5.0], [40.0, -5.0], [40.0, 5.0], [0.0, 5.0], [0.0, -5.0]])
+    assert sorted(np.unique(_boundary_ids([ring])).tolist()) == [0, 1]
+    inside = ring * [0.5, 1.0]  # wholly inside: one instance
+    assert sorted(np.unique(_boundary_ids([inside])).tolist()) == [0, 1]

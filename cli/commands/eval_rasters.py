@@ -3,12 +3,15 @@ predicted map rasters against ground truth.
 
 PRED and GT are ``.npy`` arrays (N, 3, H, W) in channel order divider, ped_crossing, boundary; PRED
 may also be float scores (N, 3, H, W; thresholded at ``--threshold``) or (N, 4, H, W) with channel 0
-background (arg-max). A directory is read as an sdprior training cache: its ``gt`` array for GT,
-the array named by ``--pred-array`` (default ``pred``; ``sd`` scores the SD prior itself when it has
-the three classes' channels) for PRED (:func:`sdprior.metrics.load_rasters`). Arrays are memory-mapped
-and evaluated in batches of ``--batch`` samples by :func:`sdprior.metrics.evaluate`, so large evaluation
-sets need little memory. Definitions: :mod:`sdprior.metrics`. This module only maps flags to those
-calls and formats the tables.
+background (arg-max); with ``--pred-instance-ids`` / ``--gt-instance-ids`` a side holds instance ids
+(0 background, any whole numbers per class). An ``.npz`` archive gives its array ``pred`` / ``gt`` (or
+its only array). A directory is read as an sdprior training cache: its ``gt`` array for GT
+(``instances`` with ``--gt-instance-ids``), the array named by ``--pred-array`` (default ``pred``;
+``sd`` scores the SD prior itself when it has the three classes' channels) for PRED
+(:func:`sdprior.metrics.load_rasters`). Arrays are memory-mapped and evaluated in batches of
+``--batch`` samples by :func:`sdprior.metrics.evaluate` (a progress bar on stderr when it is a
+terminal, none with ``--quiet``), so large evaluation sets need little memory. Definitions:
+:mod:`sdprior.metrics`. This module only maps flags to those calls and formats the tables.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from sdprior.classes import CLASSES
 from sdprior.errors import InputFileError
 from sdprior.metrics import defaults, evaluate, load_rasters, raster_grid
 
-from ..raster_args import add_range_argument
+from ..raster_args import add_range_argument, progress_from_args
 
 
 def _floats(text: str) -> tuple[float, ...]:
@@ -49,9 +52,13 @@ DESCRIPTION = (
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
-        "pred", metavar="PRED", help=".npy (N, 3, H, W) masks/scores or (N, 4, H, W) scores with background first"
+        "pred",
+        metavar="PRED",
+        help=".npy/.npz (N, 3, H, W) masks/scores or (N, 4, H, W) scores with background first (or a cache directory)",
     )
-    parser.add_argument("gt", metavar="GT", help=".npy (N, 3, H, W) ground-truth masks (or a cache directory)")
+    parser.add_argument(
+        "gt", metavar="GT", help=".npy/.npz (N, 3, H, W) ground-truth masks or instance ids (or a cache directory)"
+    )
     add_range_argument(parser, "patch size, forward x lateral metres (default {default})")
     parser.add_argument(
         "--res",
@@ -95,10 +102,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="AP interpolation: all-points (VOC) or HDMapNet's 10 recall points "
         f"(default {defaults.DEFAULT_INTERPOLATION})",
     )
-    parser.add_argument("--pred-instance-ids", action="store_true", help="PRED holds instance ids (0 = background)")
-    parser.add_argument("--gt-instance-ids", action="store_true", help="GT holds instance ids (0 = background)")
     parser.add_argument(
-        "--pred-array", default="pred", metavar="NAME", help="array of a PRED cache directory to score (default pred)"
+        "--pred-instance-ids",
+        action="store_true",
+        help="PRED holds instance ids (0 = background; any whole numbers, e.g. an embedding head's clusters)",
+    )
+    parser.add_argument(
+        "--gt-instance-ids",
+        action="store_true",
+        help="GT holds instance ids (0 = background), e.g. 'sdprior gt --instances' (a cache's instances array)",
+    )
+    parser.add_argument(
+        "--pred-array",
+        default="pred",
+        metavar="NAME",
+        help="array of a PRED cache directory or .npz archive to score (default pred)",
     )
     parser.add_argument(
         "--batch",
@@ -108,6 +126,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--no-ap", action="store_true", help="skip the (slower) vectorised AP")
     parser.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
+    parser.add_argument(
+        "--quiet", action="store_true", help="no progress bar (there is none either when stderr is not a terminal)"
+    )
 
 
 def _pct(value: float | None) -> str:
@@ -152,7 +173,7 @@ def format_tables(result: dict[str, Any]) -> str:
 
 def run(args: argparse.Namespace) -> int:
     pred = load_rasters(args.pred, args.pred_array)
-    gt = load_rasters(args.gt, "gt")
+    gt = load_rasters(args.gt, "instances" if args.gt_instance_ids else "gt")
     grid = raster_grid(gt.shape[2:], args.range_m, args.res)
     try:
         result = evaluate(
@@ -160,6 +181,7 @@ def run(args: argparse.Namespace) -> int:
             gt,
             grid,
             batch_size=args.batch,
+            progress=progress_from_args(args),
             bands_m=args.bands,
             thresholds_m=args.thresholds,
             step_m=args.step,

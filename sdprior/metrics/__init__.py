@@ -28,7 +28,7 @@ from .defaults import (
     DEFAULT_THRESHOLDS_M,
     INTERPOLATIONS,
 )
-from .evaluation import Evaluator, EvaluatorOptions, evaluate
+from .evaluation import Evaluator, EvaluatorOptions, MetricWarning, evaluate
 from .inputs import ArrayOrTensor, Raster, RasterSource, TensorLike, raster_grid, to_numpy
 from .io import CacheRasters, load_rasters
 from .iou import IoUAccumulator, IoUResult, iou_per_class
@@ -52,6 +52,7 @@ __all__ = [
     "EvaluatorOptions",
     "IoUAccumulator",
     "IoUResult",
+    "MetricWarning",
     "Raster",
     "RasterSource",
     "TensorLike",

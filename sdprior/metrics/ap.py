@@ -5,7 +5,8 @@ Inputs, per side (prediction, ground truth), either
 * rasters — numpy arrays or torch tensors (N, C, H, W), see :mod:`sdprior.metrics.inputs` for how a
   prediction becomes masks. Each class mask is thinned and traced into polylines
   (:mod:`sdprior.metrics.vectorize`); every polyline is one instance. With ``*_instance_ids=True`` the
-  raster holds instance ids (int, 0 = background) and each id is one instance (all its traced parts);
+  raster holds instance ids (whole numbers >= 0, 0 = background, any values per class, e.g. the
+  clusters of an embedding head) and each id is one instance (all its traced parts);
 * vectors — a Python list with one entry per sample; an entry is a sequence of C per-class lists (class
   order) or a mapping class name → list; each list holds instances, an instance being a (K, 2) polyline
   in ego metres (x forward, y left) or a list of such parts.
@@ -33,6 +34,12 @@ and no prediction AP is 0. mAP is the mean over classes and thresholds of the no
 Instances from semantic masks follow the skeleton's connectivity: a line is split at junctions, and a
 predicted line with a gap becomes two instances, each far (in Chamfer distance) from the whole ground
 truth line. The metric is therefore strict about fragmentation; predict instance ids to avoid it.
+Both sides should carry the same information: masks against masks, or instance ids against instance
+ids, score a perfect prediction 1. Masks against instance ids cannot: touching lines merge in a mask
+and a line meeting another (or itself) splits at the junction, while the instance ids also split lines
+where the map does (e.g. lane-segment ends) — invisible in a mask. The ground truth of ``sdprior gt``
+as masks against itself as instance ids scores a mAP of about 0.56 on the nuScenes fixture and 0.42
+on the Argoverse 2 log; :class:`sdprior.metrics.Evaluator` warns (:class:`~sdprior.metrics.MetricWarning`).
 
 Differences from HDMapNet's/P-MapNet's evaluation code: that code computes an AP per sample and averages
 them, matches by smallest Chamfer distance first regardless of confidence, uses every pixel of an
@@ -77,6 +84,7 @@ from .inputs import (
     class_probabilities,
     finite_float,
     gt_masks,
+    instance_id_values,
     is_raster,
     pred_masks,
     raster_grid,
@@ -417,12 +425,9 @@ class APAccumulator:
         grid = raster_grid(arr.shape[2:], self.range_m, self.resolution)
         probs = None
         conf_table = None
+        name = "prediction" if is_pred else "ground truth"
         if instance_ids:
-            if arr.shape[1] != n_cls or not np.issubdtype(arr.dtype, np.integer):
-                raise ShapeMismatchError(
-                    f"instance-id rasters must be integer with {n_cls} channels; got {arr.dtype} with {arr.shape[1]}"
-                )
-            masks = arr
+            masks = instance_id_values(arr, name, n_cls, self.samples)
             conf_table = None if confidence is None else _confidences(cast(ArrayOrTensor, confidence), flat=False)
             if conf_table is not None and (conf_table.ndim not in (2, 3) or conf_table.shape[0] != arr.shape[0]):
                 raise ShapeMismatchError(
@@ -437,7 +442,7 @@ class APAccumulator:
                 raise ShapeMismatchError(
                     f"ground truth must have {n_cls} channels ({', '.join(self.classes)}); got {arr.shape[1]}"
                 )
-            masks = pred_masks(arr, n_cls, self.threshold) if is_pred else gt_masks(arr)
+            masks = pred_masks(arr, n_cls, self.threshold, self.samples) if is_pred else gt_masks(arr, self.samples)
             probs = class_probabilities(arr, n_cls, self.logits) if is_pred else None
         out = []
         for n in range(arr.shape[0]):

@@ -22,6 +22,7 @@ it an (N, C, H, W) raster set batch by batch. The result is the JSON object that
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, TypedDict
 
@@ -31,7 +32,7 @@ from ..errors import ConfigError, ShapeMismatchError
 from ..grid import EgoGrid, positive_int
 from . import defaults
 from .ap import APAccumulator
-from .inputs import Raster, RasterSource, as_batch, check_pair, to_numpy
+from .inputs import Raster, RasterSource, as_batch, check_pair, instance_id_values, looks_like_mask, to_numpy
 from .iou import IoUAccumulator
 from .merging import check_mergeable
 
@@ -40,6 +41,32 @@ if TYPE_CHECKING:
 
 #: Progress callback of :func:`evaluate`: called with (samples done, samples in all) after each batch.
 ProgressCallback = Callable[[int, int], None]
+
+#: mAP that a perfect prediction scores when one side is masks and the other instance ids (the AP of
+#: the ground truth of ``sdprior gt`` as masks against itself as instance ids): what tracing instances
+#: out of a mask costs, measured on the repository's fixtures (README, "AP of masks against instance ids").
+MASK_VS_IDS_MAP = {"nuScenes fixture": 0.56, "AV2 log": 0.42}
+
+
+class MetricWarning(UserWarning):
+    """An evaluation that runs but whose figures are likely not what was meant (masks scored against
+    instance ids, a binary mask given as instance ids, logits thresholded as probabilities)."""
+
+
+def _mask_vs_ids_message(pred_instance_ids: bool) -> str:
+    measured = ", ".join(f"{100 * v:.0f} % on the {k}" for k, v in MASK_VS_IDS_MAP.items())
+    if pred_instance_ids:
+        return (
+            "AP of prediction instance ids against ground-truth masks: the ground-truth instances are traced out of "
+            "the masks, where touching lines merge and lines split at junctions, so even a perfect prediction scores "
+            f"well below 100 % (mAP {measured}); give instance-id ground truth too (gt_instance_ids, "
+            "--gt-instance-ids; 'sdprior gt --instances') or score masks against masks"
+        )
+    return (
+        "AP of prediction masks against ground-truth instance ids: instances traced out of a mask merge where lines "
+        f"touch and split at junctions, so even a perfect mask prediction scores well below 100 % (mAP {measured}); "
+        "give the prediction as instance ids too (pred_instance_ids, --pred-instance-ids) or score masks against masks"
+    )
 
 
 class EvaluatorOptions(TypedDict, total=False):
@@ -101,6 +128,10 @@ class Evaluator:
         self.step_m = ap_accumulator.step_m
         self.interpolation = ap_accumulator.interpolation
         self.ap: APAccumulator | None = ap_accumulator if ap else None
+        self._checked_ids = False  # the first batch with instance ids is checked for binary masks
+        self._checked_scores = False  # the first batch of thresholded scores is checked for logits
+        if ap and self.pred_instance_ids != self.gt_instance_ids:
+            warnings.warn(_mask_vs_ids_message(self.pred_instance_ids), MetricWarning, stacklevel=2)
 
     @property
     def samples(self) -> int:
@@ -114,9 +145,48 @@ class Evaluator:
         g = as_batch(gt, "ground truth")
         check_pair(p, g, len(self.iou.classes))
         self._check_shape(g.shape[2:])
-        self.iou.update(p, g)  # instance ids count as masks (non-zero)
+        # instance ids are checked (also for the IoU alone, ap=False) and made integers: the IoU counts
+        # them as masks (non-zero)
+        if self.pred_instance_ids:
+            p = instance_id_values(p, "prediction", len(self.iou.classes), self.samples)
+        if self.gt_instance_ids:
+            g = instance_id_values(g, "ground truth", len(self.iou.classes), self.samples)
+        self._warn_once(p, g)
+        self.iou.update(p, g)
         if self.ap is not None:
             self.ap.update(p, g, pred_instance_ids=self.pred_instance_ids, gt_instance_ids=self.gt_instance_ids)
+
+    def _warn_once(self, pred: np.ndarray, gt: np.ndarray) -> None:
+        """:class:`MetricWarning` for instance ids that look like a binary mask and for scores that look
+        like logits but are thresholded at the probabilities' default (each checked on one batch)."""
+        if not self._checked_ids and (self.pred_instance_ids or self.gt_instance_ids):
+            sides = [
+                (pred, self.pred_instance_ids, "prediction", "pred"),
+                (gt, self.gt_instance_ids, "ground truth", "gt"),
+            ]
+            if any(flag and arr.any() for arr, flag, _, _ in sides):
+                self._checked_ids = True
+                for arr, flag, name, key in sides:
+                    if flag and looks_like_mask(arr):
+                        warnings.warn(
+                            f"the {name} given as instance ids holds only the ids 0 and 1, and some id 1 has several "
+                            f"separate parts: each class of a sample then counts as one instance; if it is a binary "
+                            f"mask, score it as one (drop {key}_instance_ids, --{key}-instance-ids)",
+                            MetricWarning,
+                            stacklevel=3,
+                        )
+        thresholded = np.issubdtype(pred.dtype, np.floating) and pred.shape[1] == len(self.iou.classes)
+        if not self._checked_scores and thresholded and not self.pred_instance_ids and pred.size:
+            self._checked_scores = True
+            low, high = float(pred.min()), float(pred.max())
+            if self.iou.threshold == defaults.DEFAULT_SCORE_THRESHOLD and (low < 0.0 or high > 1.0):
+                warnings.warn(
+                    f"the prediction scores range from {low:g} to {high:g}, not [0, 1]: logits? they are thresholded "
+                    f"at {defaults.DEFAULT_SCORE_THRESHOLD:g} as if probabilities; for logits use threshold 0 "
+                    "(--threshold 0)",
+                    MetricWarning,
+                    stacklevel=3,
+                )
 
     def _check_shape(self, shape_hw: Sequence[int]) -> None:
         h, w = (int(v) for v in shape_hw)
@@ -187,15 +257,16 @@ def evaluate(
     grid: EgoGrid,
     *,
     batch_size: int = defaults.DEFAULT_BATCH_SIZE,
-    progress: bool | ProgressCallback | None = None,
+    progress: bool | ProgressCallback | None = False,
     **evaluator_options: Unpack[EvaluatorOptions],
 ) -> dict[str, Any]:
     """Metrics of ``pred`` vs ``gt`` on ``grid``: :meth:`Evaluator.result` after feeding an
     :class:`Evaluator` (built with ``evaluator_options``) ``batch_size`` samples at a time.
 
     ``pred`` and ``gt`` are (N, C, H, W) raster sets read by sample slices: numpy arrays, memory maps,
-    :func:`~sdprior.metrics.load_rasters` results, tensors. ``progress``: None or False, silent; True,
-    a tqdm bar on stderr; a callable, called with (samples done, samples in all) after each batch.
+    :func:`~sdprior.metrics.load_rasters` results, tensors. ``progress``: False (default), silent; True,
+    a tqdm bar on stderr; None, a tqdm bar when stderr is a terminal (as :mod:`sdprior.raster`'s
+    streams); a callable, called with (samples done, samples in all) after each batch.
     """
     batch_size = positive_int("batch_size", batch_size)
     evaluator = Evaluator(grid, **evaluator_options)
@@ -203,10 +274,10 @@ def evaluate(
     evaluator._check_shape(gt.shape[2:])
     total = int(gt.shape[0])
     bar = None
-    if progress is True:
+    if progress is True or progress is None:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, desc="evaluating", unit=" samples")
+        bar = tqdm(total=total, desc="evaluating", unit=" samples", disable=None if progress is None else False)
     try:
         for start in range(0, total, batch_size):
             stop = min(start + batch_size, total)

@@ -47,17 +47,22 @@ def _nanmean(values: np.ndarray) -> float:
 
 
 def intersections_unions_by_column(
-    pred: Raster, gt: Raster, threshold: float = DEFAULT_SCORE_THRESHOLD, num_classes: int = N_CLASSES
+    pred: Raster,
+    gt: Raster,
+    threshold: float = DEFAULT_SCORE_THRESHOLD,
+    num_classes: int = N_CLASSES,
+    first_sample: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Pixel intersection and union counts per class and column, summed over samples and rows.
 
-    Returns two int64 arrays (num_classes, W).
+    Returns two int64 arrays (num_classes, W). Values are checked (:mod:`sdprior.metrics.inputs`);
+    ``first_sample`` is the index of the batch's first sample in messages.
     """
     p = as_batch(pred, "prediction")
     g = as_batch(gt, "ground truth")
     check_pair(p, g, num_classes)
-    pm = pred_masks(p, num_classes, threshold)
-    gm = gt_masks(g)
+    pm = pred_masks(p, num_classes, threshold, first_sample)
+    gm = gt_masks(g, first_sample)
     inter = np.logical_and(pm, gm).sum(axis=(0, 2), dtype=np.int64)
     union = np.logical_or(pm, gm).sum(axis=(0, 2), dtype=np.int64)
     return inter, union
@@ -183,7 +188,7 @@ class IoUAccumulator:
         check_pair(p, g, len(self.classes))
         grid = raster_grid(g.shape[2:], self.range_m, self.resolution)
         self._check_grid(grid)
-        inter, union = intersections_unions_by_column(p, g, self.threshold, len(self.classes))
+        inter, union = intersections_unions_by_column(p, g, self.threshold, len(self.classes), self.samples)
         self._add(grid, inter, union, p.shape[0])
 
     def _check_grid(self, grid: EgoGrid) -> None:

@@ -207,7 +207,7 @@ class _HDJob:
         instance_ids = None
         if instances:
             instance_ids = np.zeros((n, n_classes, height, width), dtype=np.int32)
-            ids = _instance_ids(plane, index.line[selection.piece])
+            ids = _instance_ids(plane, selection.piece, selection.pixels, index, grid, thickness)
             engine.draw(instance_ids.reshape(n * n_classes, height, width), plane, selection.pixels, thickness, ids)
 
         direction_mask = None
@@ -258,13 +258,48 @@ def _patch(
     return spec.grid, spec.thickness_px, spec.n_direction_classes
 
 
-def _instance_ids(plane: np.ndarray, line: np.ndarray) -> np.ndarray:
-    """1-based rank of each piece's polyline among the distinct polylines of its (sample, class) plane."""
-    if len(line) == 0:
+def _instance_ids(
+    plane: np.ndarray, piece: np.ndarray, pixels: np.ndarray, index: SegmentIndex, grid: EgoGrid, thickness: int
+) -> np.ndarray:
+    """1-based instance id of each selected piece within its (sample, class) plane, in map order.
+
+    One id per *visible run* of a polyline: consecutive pieces whose shared vertex lies on the canvas
+    grown by thickness/2 + 1 px. A line that leaves the patch and comes back is two instances, as
+    clipping it to the patch (HDMapNet) makes it; a closed ring whose first vertex is on the canvas
+    joins its first and last runs. Vectorised over all pieces of a batch.
+    """
+    if len(piece) == 0:
         return np.zeros(0, dtype=np.int64)
-    keys = plane.astype(np.int64) * (int(line.max()) + 1) + line
-    unique, inverse = np.unique(keys, return_inverse=True)
-    unique_plane = unique // (int(line.max()) + 1)
-    first_of_plane = np.searchsorted(unique_plane, unique_plane, side="left")
-    rank = np.arange(len(unique)) - first_of_plane + 1
-    return rank[inverse].astype(np.int64)
+    order = np.lexsort((piece, plane))
+    p, pl = piece[order], plane[order].astype(np.int64)
+    line = index.line[p]
+    start = pixels[order, 0].astype(np.float64) / (1 << engine.SHIFT) + 0.5  # (column, row), continuous
+    grow = thickness / 2 + 1
+    on_canvas = (
+        (start[:, 0] >= -grow)
+        & (start[:, 0] <= grid.width + grow)
+        & (start[:, 1] >= -grow)
+        & (start[:, 1] <= grid.height + grow)
+    )
+    chained = np.zeros(len(p), dtype=bool)
+    chained[1:] = (pl[1:] == pl[:-1]) & (p[1:] == p[:-1] + 1) & (line[1:] == line[:-1]) & on_canvas[1:]
+    run = np.cumsum(~chained) - 1
+    first_piece = np.searchsorted(index.line, line, side="left")
+    last_piece = np.searchsorted(index.line, line, side="right") - 1
+    closed = (index.starts[first_piece] == index.ends[last_piece]).all(axis=1)
+    heads = np.flatnonzero((p == first_piece) & closed & on_canvas)
+    tails = np.flatnonzero(p == last_piece)
+    if len(heads) and len(tails):
+        n_lines = int(index.line.max()) + 1
+        head_keys, tail_keys = pl[heads] * n_lines + line[heads], pl[tails] * n_lines + line[tails]
+        at = np.minimum(np.searchsorted(head_keys, tail_keys), len(heads) - 1)
+        match = head_keys[at] == tail_keys
+        target = np.arange(run[-1] + 1)
+        target[run[tails[match]]] = run[heads[at[match]]]
+        run = target[run]
+    _, first, inverse = np.unique(run, return_index=True, return_inverse=True)
+    run_plane = pl[first]
+    rank = np.arange(len(first)) - np.searchsorted(run_plane, run_plane, side="left") + 1
+    ids = np.empty(len(p), dtype=np.int64)
+    ids[order] = rank[inverse.reshape(-1)]
+    return ids
