@@ -1,1 +1,21 @@
-"""pmapnet: the P-MapNet plug-in model (SD-prior cross-attention, HD-map prior). Filled by a later issue."""
+"""pmapnet: the P-MapNet SD-prior model as a thin PyTorch package, trained and evaluated on sdprior caches.
+
+Command line: ``pmapnet train | eval | predict | bench`` (:mod:`pmapnet.cli`). Library:
+
+- :mod:`pmapnet.models` — the model (``ModelConfig``, ``build_model``) and its BEV sources;
+- :mod:`pmapnet.losses` — P-MapNet's losses;
+- :mod:`pmapnet.config` — the run configuration (TOML: ``[model]``, ``[loss]``, ``[data]``, ``[optim]``,
+  ``[train]``);
+- :mod:`pmapnet.data` — a torch ``Dataset`` over an sdprior cache (online SD misalignment, cached BEV);
+- :mod:`pmapnet.train`, :mod:`pmapnet.evaluate`, :mod:`pmapnet.predict` — what the commands run.
+
+Submodules are imported on use, so ``import pmapnet`` stays cheap.
+"""
+
+from __future__ import annotations
+
+from .errors import PMapNetError
+
+__version__ = "0.1.0"
+
+__all__ = ["PMapNetError", "__version__"]

@@ -1,0 +1,283 @@
+"""pmapnet models: shapes for every range / fusion / BEV source / variant, P-MapNet's parameter count, SD
+use (gradients reach the SD encoder, ``none`` ignores SD), SD dropout, bf16 autocast, config round trips
+and the bench function."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from pmapnet.bench import bench  # noqa: E402
+from pmapnet.models import (  # noqa: E402
+    BEV_SOURCES,
+    CPU_SMALL,
+    FUSION_MODES,
+    TINY,
+    VARIANTS,
+    ModelConfig,
+    ObservedConfig,
+    build_model,
+)
+from sdprior.errors import ConfigError  # noqa: E402
+from sdprior.grid import EgoGrid  # noqa: E402
+
+#: P-MapNet's PMapNet_SD (C+L input, C = 192, C_sd = 1) parameter count
+PMAPNET_SD_PARAMS = 11_628_505
+#: 32 x 64 px test canvas
+SMALL = EgoGrid.make((19.2, 9.6), 0.3)
+#: the paper's ranges
+RANGES = {"60x30@0.15": ((60, 30), 0.15), "120x60@0.3": ((120, 60), 0.3), "240x60@0.3": ((240, 60), 0.3)}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def make_batch(grid: EgoGrid, cfg: ModelConfig, b: int = 2, seed: int = 0, device: str = "cpu") -> dict:
+    gen = torch.Generator().manual_seed(seed)
+    h, w = grid.shape
+    gt = (torch.rand(b, 3, h, w, generator=gen) > 0.9).float()
+    instances = (gt * torch.randint(1, 5, (b, 3, h, w), generator=gen)).long()
+    return {
+        "sd": (torch.rand(b, cfg.sd_channels, h, w, generator=gen) > 0.8).float(),
+        "gt": gt,
+        "instances": instances,
+        "index": torch.arange(b, dtype=torch.int64) + 10,
+        "bev": torch.randn(b, cfg.bev_channels, h, w, generator=gen),
+    }
+
+
+def expected_shapes(cfg: ModelConfig, b: int, grid: EgoGrid) -> dict:
+    h, w = grid.shape
+    return {
+        "seg": (b, cfg.n_classes + 1, h, w),
+        "embedding": (b, cfg.embed_dim, h, w),
+        "direction": (b, cfg.n_direction, h, w),
+        "bev": (b, cfg.bev_channels, h, w),
+    }
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("fusion", FUSION_MODES)
+@pytest.mark.parametrize("source", BEV_SOURCES)
+def test_output_shapes_for_every_fusion_source_and_variant(variant, fusion, source):
+    cfg = TINY.replace(variant=variant, fusion=fusion, bev_source=source)
+    model = build_model(cfg, SMALL)
+    out = model(make_batch(SMALL, cfg))
+    shapes = expected_shapes(cfg, 2, SMALL)
+    assert {k: tuple(out[k].shape) for k in shapes} == shapes
+    assert out["seg"].shape[1] == 4 and out["embedding"].shape[1] == 16 and out["direction"].shape[1] == 37
+    assert all(out[k].dtype == torch.float32 for k in shapes)
+    assert all(out[k].is_contiguous() for k in ("seg", "embedding", "direction"))
+    assert all(torch.isfinite(out[k]).all() for k in shapes)
+    assert ("observation" in out) == (source == "observed")
+
+
+@pytest.mark.parametrize("name", list(RANGES))
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_output_shapes_for_every_range_at_full_size_on_meta(name, variant):
+    """C = 192 cross-attention on the paper's three ranges (meta tensors: shapes without compute)."""
+    range_m, res = RANGES[name]
+    grid = EgoGrid.make(range_m, res)
+    cfg = ModelConfig(variant=variant)
+    with torch.device("meta"):
+        model = build_model(cfg, grid)
+        batch = {
+            "gt": torch.zeros(1, 3, *grid.shape),
+            "sd": torch.zeros(1, 1, *grid.shape),
+            "index": torch.zeros(1, dtype=torch.int64),
+        }
+        out = model(batch)
+    assert {k: tuple(out[k].shape) for k in ("seg", "embedding", "direction", "bev")} == expected_shapes(cfg, 1, grid)
+
+
+@pytest.mark.parametrize("name", list(RANGES))
+def test_tiny_model_runs_on_every_range(name):
+    range_m, res = RANGES[name]
+    grid = EgoGrid.make(range_m, res)
+    cfg = TINY.replace(fusion="cross-attn")
+    model = build_model(cfg, grid).eval()
+    with torch.no_grad():
+        out = model(make_batch(grid, cfg, b=1))
+    assert tuple(out["seg"].shape) == (1, 4, *grid.shape)
+
+
+def test_parameter_count_matches_pmapnet_sd():
+    model = build_model(ModelConfig(bev_channels=192, sd_channels=1, fusion="cross-attn"), EgoGrid())
+    count = model.post_bev_parameters()
+    assert abs(count - PMAPNET_SD_PARAMS) <= 0.05 * PMAPNET_SD_PARAMS
+    assert count == PMAPNET_SD_PARAMS  # the structure is P-MapNet's, block by block
+    post = model.post_bev
+    assert sum(p.numel() for p in post.sd_encoder.parameters()) == 99_040  # conv_osm
+    assert sum(p.numel() for p in post.bev_encoder.parameters()) == 1_770_240  # conv_bev
+    assert sum(p.numel() for p in post.attention.parameters()) == 117_120
+    assert sum(p.numel() for p in post.up.parameters()) == 1_377_024  # conv_up
+    assert sum(p.numel() for p in post.decoder.parameters()) == 8_252_729  # BevEncode
+    # range-independent, and the BEV source is not counted
+    assert build_model(ModelConfig(), EgoGrid.make((240, 60), 0.3)).post_bev_parameters() == count
+
+
+def test_fast_variant_keeps_inputs_and_outputs_and_is_smaller():
+    for fusion in FUSION_MODES:
+        ref = build_model(ModelConfig(fusion=fusion, bev_source="cached"), SMALL)
+        fast = build_model(ModelConfig(fusion=fusion, variant="fast", bev_source="cached"), SMALL)
+        assert fast.post_bev_parameters() < ref.post_bev_parameters()
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("fusion", ["cross-attn", "cnn-concat"])
+def test_gradients_reach_the_sd_encoder(variant, fusion):
+    cfg = TINY.replace(variant=variant, fusion=fusion, bev_source="cached", dropout=0.0)
+    model = build_model(cfg, SMALL)
+    out = model(make_batch(SMALL, cfg))
+    (out["seg"].square().mean() + out["embedding"].mean() + out["direction"].mean()).backward()
+    grads = [p.grad for p in model.post_bev.sd_encoder.parameters()]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_fusion_none_ignores_the_sd_raster(variant):
+    cfg = TINY.replace(variant=variant, fusion="none", bev_source="cached")
+    model = build_model(cfg, SMALL).eval()
+    batch = make_batch(SMALL, cfg)
+    with torch.no_grad():
+        a = model(batch)["seg"]
+        b = model({**batch, "sd": 1 - batch["sd"]})["seg"]
+        c = model({k: v for k, v in batch.items() if k != "sd"})["seg"]
+    assert torch.equal(a, b) and torch.equal(a, c)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+@pytest.mark.parametrize("fusion", ["concat", "cnn-concat", "cross-attn"])
+def test_sd_fusion_modes_use_the_sd_raster_of_any_channel_count(variant, fusion):
+    for sd_channels in (1, 4):
+        cfg = TINY.replace(variant=variant, fusion=fusion, bev_source="cached", sd_channels=sd_channels)
+        model = build_model(cfg, SMALL).eval()
+        batch = make_batch(SMALL, cfg)
+        with torch.no_grad():
+            a = model(batch)["seg"]
+            b = model({**batch, "sd": 1 - batch["sd"]})["seg"]
+        assert not torch.allclose(a, b)
+        with pytest.raises(KeyError, match="sd"):
+            model({k: v for k, v in batch.items() if k != "sd"})
+
+
+def test_sd_dropout_zeroes_a_seeded_fraction_of_samples_in_training_only():
+    cfg = TINY.replace(bev_source="cached", sd_dropout=0.5, seed=3)
+    model = build_model(cfg, SMALL)
+    batch = {"index": torch.arange(400)}
+    keep = model.sd_keep(batch).flatten()
+    assert 0.35 < float(keep.mean()) < 0.65
+    assert torch.equal(keep, model.sd_keep(batch).flatten())  # seeded
+    assert torch.equal(keep[100:110], model.sd_keep({"index": torch.arange(100, 110)}).flatten())  # per sample
+    model.set_epoch(1)
+    assert not torch.equal(keep, model.sd_keep(batch).flatten())  # fresh draws each epoch
+
+    cfg = TINY.replace(bev_source="cached", sd_dropout=1.0, dropout=0.0)
+    model = build_model(cfg, SMALL)
+    b = make_batch(SMALL, cfg)
+    model.train()
+    torch.manual_seed(0)
+    a = model(b)["seg"]
+    torch.manual_seed(0)
+    z = model({**b, "sd": 1 - b["sd"]})["seg"]
+    assert torch.allclose(a, z)  # all SD zeroed: the SD raster does not matter
+    model.eval()
+    with torch.no_grad():
+        assert not torch.allclose(model(b)["seg"], model({**b, "sd": 1 - b["sd"]})["seg"])
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_bfloat16_autocast_forward_and_backward_run_on_cpu(variant):
+    cfg = TINY.replace(variant=variant)
+    model = build_model(cfg, SMALL)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(make_batch(SMALL, cfg))
+    assert out["seg"].shape == (2, 4, *SMALL.shape)
+    assert torch.isfinite(out["seg"].float()).all()
+    out["seg"].float().mean().backward()
+    assert all(p.grad is None or p.grad.dtype == torch.float32 for p in model.parameters())
+
+
+def test_parameters_are_float32_and_set_epoch_reaches_the_source():
+    model = build_model(TINY, SMALL)
+    assert all(p.dtype == torch.float32 for p in model.parameters())
+    model.set_epoch(5)
+    assert int(model.epoch) == 5 and int(model.bev_source.epoch) == 5
+
+
+def test_state_dict_round_trip_reproduces_outputs():
+    cfg = TINY.replace(fusion="cross-attn")
+    a, b = build_model(cfg, SMALL).eval(), build_model(cfg.replace(seed=0), SMALL).eval()
+    b.load_state_dict(a.state_dict())
+    batch = make_batch(SMALL, cfg)
+    with torch.no_grad():
+        assert torch.equal(a(batch)["seg"], b(batch)["seg"])
+
+
+def test_model_config_round_trip_and_errors():
+    cfg = CPU_SMALL.replace(fusion="cnn-concat", observed={"range_ahead_m": 20.0})
+    data = cfg.to_dict()
+    assert data["observed"]["range_ahead_m"] == 20.0
+    assert ModelConfig.from_dict(data) == cfg
+    assert ModelConfig.from_dict({}) == ModelConfig()
+    with pytest.raises(ValueError, match="'bogus'"):
+        ModelConfig.from_dict({"bogus": 1})
+    with pytest.raises(ValueError, match="'nope'"):
+        ModelConfig.from_dict({"observed": {"nope": 1}})
+    for field, value in [
+        ("fusion", "sum"),
+        ("variant", "slow"),
+        ("bev_source", "lidar"),
+        ("sd_channels", 0),
+        ("downsample", 6),
+        ("sd_dropout", 1.5),
+        ("heads", 3),
+    ]:
+        with pytest.raises(ConfigError, match=field if field != "heads" else "heads"):
+            ModelConfig(**{field: value})
+    with pytest.raises(ConfigError, match="observed.range_ahead_m"):
+        ObservedConfig(range_ahead_m=-1.0)
+    assert dataclasses.is_dataclass(ModelConfig) and ModelConfig().uses_sd and not TINY.replace(fusion="none").uses_sd
+
+
+def test_other_downsample_factors_work():
+    for downsample in (2, 4, 16):
+        for variant in VARIANTS:
+            cfg = TINY.replace(downsample=downsample, variant=variant, bev_source="cached")
+            out = build_model(cfg, SMALL)(make_batch(SMALL, cfg))
+            assert out["seg"].shape == (2, 4, *SMALL.shape)
+
+
+def test_bench_returns_the_contract_keys():
+    result = bench(TINY.replace(fusion="cross-attn"), SMALL, batch_size=1, threads=1, repeats=2, warmup=1)
+    for key in ("ms_per_forward", "params", "train_step_ms", "peak_mem_mb", "fusion", "variant", "device"):
+        assert key in result
+    assert result["ms_per_forward"] > 0 and result["train_step_ms"] > 0
+    assert result["params"] == build_model(TINY, SMALL).post_bev_parameters()
+    assert result["range_m"] == [19.2, 9.6] and result["resolution"] == 0.3 and result["batch_size"] == 1
+    assert torch.get_num_threads() >= 1
+
+
+def test_forward_compiles_as_one_graph():
+    """torch.compile-friendly: dynamo traces the whole forward (no .item(), no data-dependent branches)."""
+    import torch._dynamo
+
+    cfg = TINY.replace(variant="fast", fusion="cross-attn", bev_source="observed", sd_dropout=0.3)
+    model = build_model(cfg, SMALL).train()
+    batch = make_batch(SMALL, cfg)
+    torch._dynamo.reset()
+    compiled = torch.compile(model, fullgraph=True, backend="eager")
+    out = compiled(batch)
+    model.set_epoch(2)  # the epoch is a buffer: no recompilation, new draws
+    again = compiled(batch)
+    assert out["seg"].shape == again["seg"].shape == (2, 4, *SMALL.shape)
+    assert not torch.equal(out["observation"], again["observation"])
