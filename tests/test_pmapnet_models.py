@@ -281,3 +281,18 @@ def test_forward_compiles_as_one_graph():
     again = compiled(batch)
     assert out["seg"].shape == again["seg"].shape == (2, 4, *SMALL.shape)
     assert not torch.equal(out["observation"], again["observation"])
+
+
+def test_fast_concat_stem_equals_one_conv_over_the_concatenation():
+    """The fast variant's split stem is the same function as a stem conv over [BEV, SD]."""
+    import torch.nn.functional as F
+
+    cfg = TINY.replace(fusion="concat", bev_source="cached", sd_channels=2)
+    post = build_model(cfg, SMALL).post_bev
+    batch = make_batch(SMALL, cfg)
+    conv = post.decoder.stem[0]
+    with torch.no_grad():
+        split = conv(batch["bev"]) + post.sd_stem(batch["sd"])
+        weight = torch.cat([conv.weight, post.sd_stem.weight], dim=1)
+        joint = F.conv2d(torch.cat([batch["bev"], batch["sd"]], dim=1), weight, None, 2, 1)
+    assert torch.allclose(split, joint, atol=1e-5)

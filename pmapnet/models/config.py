@@ -230,7 +230,8 @@ class ModelConfig:
         return cls(**values)
 
 
-#: a CPU-sized model at 120 x 60 m @0.3 m (trains a few hundred steps on 2 cores in minutes)
+#: a CPU-sized model at 120 x 60 m @0.3 m (configs/cpu-small.toml): 760,193 post-BEV parameters; a training
+#: step at batch 4 takes ~1.6 s on 2 quiet threads (cross-attn, "observed" source, loss and Adam included)
 CPU_SMALL = ModelConfig(
     bev_channels=32, variant="fast", d_model=64, heads=8, ffn=128, layers=2, sd_hidden=16, decoder_width=24
 )

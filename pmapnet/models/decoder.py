@@ -148,5 +148,16 @@ class FastDecoder(nn.Module):
         x = self.conv(resize_to(self.up1(x), size)).contiguous()
         return [head(x) for head in self.heads]
 
-    def forward(self, x: Tensor) -> list[Tensor]:
-        return self.from_stem(self.stem(x), x.shape[-2:])
+    def stem_features(self, x: Tensor, extra: Tensor | None = None) -> Tensor:
+        """Stem output (B, w, ⌈H/2⌉, ⌈W/2⌉); ``extra`` (same shape) is added before its BN + ReLU.
+
+        Adding a second input's convolution there equals one convolution over the concatenated inputs,
+        without building the concatenated tensor.
+        """
+        y = self.stem[0](x)
+        if extra is not None:
+            y = y + extra
+        return self.stem[2](self.stem[1](y))
+
+    def forward(self, x: Tensor, extra: Tensor | None = None) -> list[Tensor]:
+        return self.from_stem(self.stem_features(x, extra), x.shape[-2:])

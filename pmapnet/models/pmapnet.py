@@ -11,8 +11,7 @@
 - ``concat``: the decoder on [BEV, SD raster] (C + C_sd channels; the paper's "simple concat").
 - ``cnn-concat``: ``conv_osm`` features (d_model at /downsample) upsampled bilinearly to H × W and
   concatenated to the BEV map (C + d_model channels; the paper's "CNN concat", whose exact layers it
-  does not give: this is our choice). The fast variant concatenates them at H/2 to the stem output
-  instead (then a 1×1 conv-BN-ReLU back to w channels), sparing full-resolution traffic.
+  does not give: this is our choice).
 
 ``variant = "fast"``: same inputs, outputs and fusion semantics, built from the profile of the reference
 (C = 192, 120 × 60 m @0.3 m, 2 CPU threads: the three full-resolution head decoders are ~70 % of the
@@ -21,7 +20,11 @@ time, the 7×7 stem and the full-resolution ``conv_up``/``conv_bev`` layers most
 for ``cross-attn`` the BEV tokens are taken from the decoder's stem output at H/2 (so the first
 full-resolution C → C conv of ``conv_bev`` disappears), ``conv_up`` returns to H/2 only (w channels)
 and is ADDED to the stem features (a skip that the reference lacks: the decoder also sees the BEV at
-H/2, not only through the token bottleneck), then the decoder's trunk and heads run as usual. The fast
+H/2, not only through the token bottleneck), then the decoder's trunk and heads run as usual. For
+``concat`` the SD raster gets its own 3×3 stride-2 conv whose output is added to the stem conv's before
+its BN (the same function as a stem conv over [BEV, SD], without the concatenated full-resolution
+tensor: the concatenation alone cost ~20 % of the forward); for ``cnn-concat`` the SD features,
+upsampled to H/2 only, enter the same way through a 1×1 conv. The fast
 variant also drops the dropout on the attention probabilities (``attn_dropout`` None → 0; residual and
 FFN dropout stay): on the CPU it forces PyTorch's math attention kernel, which materialises the
 B × 8 × 1250 × 1250 weights and makes a training step several times slower.
@@ -68,9 +71,15 @@ class PostBEV(nn.Module):
         if cfg.fusion in ("cross-attn", "cnn-concat"):
             self.sd_encoder = sd_encoder(cfg.sd_channels, cfg.sd_hidden, d, steps)
         c_in = {"none": c, "concat": c + cfg.sd_channels, "cnn-concat": c + d, "cross-attn": c}[cfg.fusion]
-        if self.fast and cfg.fusion == "cnn-concat":
-            c_in = c  # fast: the SD features join at H/2, after the stem
-            self.sd_fuse = conv_bn_relu(w + d, w, 1)
+        if self.fast and cfg.fusion in ("concat", "cnn-concat"):
+            # fast: the SD part of the decoder's stem convolution is its own conv, added before the stem's
+            # BN (= a conv over the concatenation, without the concatenated full-resolution tensor)
+            c_in = c
+            self.sd_stem = (
+                nn.Conv2d(cfg.sd_channels, w, 3, 2, 1, bias=False)
+                if cfg.fusion == "concat"
+                else nn.Conv2d(d, w, 1, bias=False)  # on the SD features upsampled to H/2
+            )
         self.decoder = decoder(c_in, w, cfg.decoder_blocks, heads)
         if cfg.fusion == "cross-attn":
             # fast: no dropout on the attention probabilities by default (see SDCrossAttention)
@@ -103,14 +112,16 @@ class PostBEV(nn.Module):
         assert sd is not None
         sd = sd.to(bev.dtype)
         if self.fusion == "concat":
+            if self.fast:
+                assert isinstance(self.decoder, FastDecoder)
+                return self.decoder(bev, extra=self.sd_stem(sd))
             return self.decoder(torch.cat([bev, sd], dim=1))
         if self.fusion == "cnn-concat":
-            if not self.fast:
-                return self.decoder(torch.cat([bev, resize_to(self.sd_encoder(sd), size)], dim=1))
-            assert isinstance(self.decoder, FastDecoder)
-            stem = self.decoder.stem(bev)
-            sd_features = resize_to(self.sd_encoder(sd), stem.shape[-2:])
-            return self.decoder.from_stem(self.sd_fuse(torch.cat([stem, sd_features], dim=1)), size)
+            if self.fast:
+                assert isinstance(self.decoder, FastDecoder)
+                half = ((size[0] + 1) // 2, (size[1] + 1) // 2)  # the stride-2 stem's output size
+                return self.decoder(bev, extra=self.sd_stem(resize_to(self.sd_encoder(sd), half)))
+            return self.decoder(torch.cat([bev, resize_to(self.sd_encoder(sd), size)], dim=1))
         sd_tokens = self.sd_encoder(sd)
         if not self.fast:
             q = self.input_proj(self.bev_encoder(bev))
