@@ -25,30 +25,27 @@ import torch
 from torch import Tensor, nn
 
 
-def down_stack(c_in: int, widths: Sequence[int]) -> nn.Sequential:
-    """Conv k4 s2 p1 per width (ReLU between); the last without bias + BN + ReLU. Divides H, W by 2**len."""
+def _stack(conv: type[nn.Conv2d] | type[nn.ConvTranspose2d], c_in: int, widths: Sequence[int]) -> nn.Sequential:
+    """``conv`` k4 s2 p1 per width (ReLU between); the last without bias + BN + ReLU."""
     layers: list[nn.Module] = []
     for i, c_out in enumerate(widths):
         last = i == len(widths) - 1
-        layers.append(nn.Conv2d(c_in, c_out, 4, 2, 1, bias=not last))
+        layers.append(conv(c_in, c_out, 4, 2, 1, bias=not last))
         if last:
             layers.append(nn.BatchNorm2d(c_out))
         layers.append(nn.ReLU(inplace=True))
         c_in = c_out
     return nn.Sequential(*layers)
+
+
+def down_stack(c_in: int, widths: Sequence[int]) -> nn.Sequential:
+    """Conv k4 s2 p1 per width (ReLU between); the last without bias + BN + ReLU. Divides H, W by 2**len."""
+    return _stack(nn.Conv2d, c_in, widths)
 
 
 def up_stack(c_in: int, widths: Sequence[int]) -> nn.Sequential:
     """ConvTranspose k4 s2 p1 per width (ReLU between); the last without bias + BN + ReLU. ×2**len."""
-    layers: list[nn.Module] = []
-    for i, c_out in enumerate(widths):
-        last = i == len(widths) - 1
-        layers.append(nn.ConvTranspose2d(c_in, c_out, 4, 2, 1, bias=not last))
-        if last:
-            layers.append(nn.BatchNorm2d(c_out))
-        layers.append(nn.ReLU(inplace=True))
-        c_in = c_out
-    return nn.Sequential(*layers)
+    return _stack(nn.ConvTranspose2d, c_in, widths)
 
 
 def sd_encoder(sd_channels: int, hidden: int, d_model: int, steps: int) -> nn.Sequential:
