@@ -296,3 +296,37 @@ def test_fast_concat_stem_equals_one_conv_over_the_concatenation():
         weight = torch.cat([conv.weight, post.sd_stem.weight], dim=1)
         joint = F.conv2d(torch.cat([batch["bev"], batch["sd"]], dim=1), weight, None, 2, 1)
     assert torch.allclose(split, joint, atol=1e-5)
+
+
+def test_strided_pointwise_conv_equals_a_strided_1x1_conv():
+    from pmapnet.models.decoder import StridedPointwiseConv
+
+    torch.manual_seed(0)
+    ours = StridedPointwiseConv(8, 16, 2)
+    plain = torch.nn.Conv2d(8, 16, 1, 2, bias=False)
+    plain.load_state_dict(ours.state_dict())
+    assert set(ours.state_dict()) == set(plain.state_dict())
+    for shape in ((2, 8, 33, 64), (1, 8, 32, 65)):
+        x = torch.randn(shape)
+        torch.testing.assert_close(ours(x), plain(x), rtol=0, atol=1e-6)
+
+
+def test_narrow_fast_decoder_trains_channels_last_at_full_size():
+    """torch 2.13 CPU: a channels-last 1×1 stride-2 conv backward with 2 <= c_in < 16 corrupts the heap at
+    100 × 200 px; the fast variant's ResNet projections (decoder_width 8) must not hit it. In a subprocess,
+    so that a regression fails this test instead of killing the suite."""
+    import subprocess
+    import sys
+
+    code = (
+        "import torch\n"
+        "from pmapnet.models.decoder import FastDecoder\n"
+        "torch.manual_seed(0)\n"
+        "d = FastDecoder(8, 8, 1, (4, 16, 37)).to(memory_format=torch.channels_last)\n"
+        "x = torch.randn(2, 8, 200, 400).contiguous(memory_format=torch.channels_last)\n"
+        "for _ in range(2):\n"
+        "    sum(o.mean() for o in d(x)).backward()\n"
+        "print('ok')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "ok", done.stderr[-500:]

@@ -33,6 +33,24 @@ def conv_bn_relu(c_in: int, c_out: int, kernel: int = 3, stride: int = 1) -> nn.
     )
 
 
+class StridedPointwiseConv(nn.Conv2d):
+    """A 1×1 convolution with stride s computed as ``x[..., ::s, ::s]`` then a stride-1 1×1 convolution.
+
+    The same function, parameters and state-dict keys as ``nn.Conv2d(c_in, c_out, 1, s, bias=False)``. Why not
+    that module: on torch 2.13's CPU (oneDNN) its backward with channels-last tensors and 2 <= c_in < 16 input
+    channels corrupts the heap (``double free or corruption``; measured at 100 × 200 px), which is exactly the
+    ResNet projection of a narrow decoder (width 8 or 12) in the fast variant. Subsampling first also skips
+    the 3/4 of the products that the stride throws away.
+    """
+
+    def __init__(self, c_in: int, c_out: int, stride: int) -> None:
+        super().__init__(c_in, c_out, 1, stride, 0, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        s = self.stride
+        return F.conv2d(x[..., :: s[0], :: s[1]], self.weight)
+
+
 class BasicBlock(nn.Module):
     """ResNet basic block (two 3×3 convs), 1×1 projection when the shape changes; zero-init last BN."""
 
@@ -45,7 +63,7 @@ class BasicBlock(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.downsample: nn.Module | None = None
         if stride != 1 or c_in != c_out:
-            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), nn.BatchNorm2d(c_out))
+            self.downsample = nn.Sequential(StridedPointwiseConv(c_in, c_out, stride), nn.BatchNorm2d(c_out))
         for conv in (self.conv1, self.conv2):
             nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
         nn.init.zeros_(self.bn2.weight)  # zero_init_residual, as torchvision's resnet18(zero_init_residual=True)
