@@ -10,7 +10,8 @@ its only array). A directory is read as an sdprior training cache: its ``gt`` ar
 ``sd`` scores the SD prior itself when it has the three classes' channels) for PRED
 (:func:`sdprior.metrics.load_rasters`). Arrays are memory-mapped and evaluated in batches of
 ``--batch`` samples by :func:`sdprior.metrics.evaluate` (a progress bar on stderr when it is a
-terminal, none with ``--quiet``), so large evaluation sets need little memory. Definitions:
+terminal, none with ``--quiet``), so large evaluation sets need little memory. ``--realism`` adds the
+skeleton-length ratio and fragments per 100 m of GT (:mod:`sdprior.metrics.realism`). Definitions:
 :mod:`sdprior.metrics`. This module only maps flags to those calls and formats the tables.
 """
 
@@ -125,6 +126,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"samples evaluated at once (default {defaults.DEFAULT_BATCH_SIZE})",
     )
     parser.add_argument("--no-ap", action="store_true", help="skip the (slower) vectorised AP")
+    parser.add_argument(
+        "--realism",
+        action="store_true",
+        help="also the map realism measure: skeleton-length ratio pred/GT and fragments per 100 m of GT, by band",
+    )
     parser.add_argument("--json", action="store_true", help="print a JSON object instead of tables")
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bar (there is none either when stderr is not a terminal)"
@@ -138,6 +144,27 @@ def _pct(value: float | None) -> str:
 def _mean(values: list[float | None]) -> float | None:
     finite = [v for v in values if v is not None and not math.isnan(v)]
     return sum(finite) / len(finite) if finite else None
+
+
+def _num(value: float | None) -> str:
+    return "-" if value is None or math.isnan(value) else f"{value:.2f}"
+
+
+def realism_table(realism: dict[str, Any]) -> list[str]:
+    """Lines of the realism table of a result's ``realism`` object (None: no GT length)."""
+    head = "".join(f"{c:>16}" for c in CLASSES)
+    levels = [("all", realism), *((label + " m", values) for label, values in realism["by_band"].items())]
+    lines = [f"{'length pred/GT':16}{head}"]
+    for label, values in levels:
+        lines.append(f"{label:16}" + "".join(f"{_num(values['length_ratio'][c]):>16}" for c in CLASSES))
+    lines += ["", f"{'frag./100m p/GT':16}{head}"]
+    for label, values in levels:
+        cells = (
+            f"{_num(values['fragments_per_100m'][c])} / {_num(values['gt_fragments_per_100m'][c])}" for c in CLASSES
+        )
+        lines.append(f"{label:16}" + "".join(f"{cell:>16}" for cell in cells))
+    lines.append("(skeleton length ratio; predicted / GT pieces per 100 m of GT skeleton; - = no GT)")
+    return lines
 
 
 def format_tables(result: dict[str, Any]) -> str:
@@ -168,6 +195,8 @@ def format_tables(result: dict[str, Any]) -> str:
             f"mAP: {_pct(result['map'])}  (AP: {cfg['interpolation']} interpolation, "
             f"step {cfg['step_m']:g} m; - = no ground truth)"
         )
+    if result.get("realism") is not None:
+        lines += ["", *realism_table(result["realism"])]
     return "\n".join(lines)
 
 
@@ -190,6 +219,7 @@ def run(args: argparse.Namespace) -> int:
             ap=not args.no_ap,
             pred_instance_ids=args.pred_instance_ids,
             gt_instance_ids=args.gt_instance_ids,
+            realism=args.realism,
         )
     except MemoryError:
         raise InputFileError(f"out of memory evaluating {args.pred}; lower --batch (now {args.batch})") from None

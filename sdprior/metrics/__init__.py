@@ -1,4 +1,5 @@
-"""Map-generation metrics: pooled IoU / mIoU (also by forward-distance band) and vectorised Chamfer AP.
+"""Map-generation metrics: pooled IoU / mIoU (also by forward-distance band), vectorised Chamfer AP and
+a weight-free map realism measure (skeleton-length ratio, fragments per 100 m; :mod:`sdprior.metrics.realism`).
 
 Pure numpy (OpenCV, for thinning, is imported on first use); torch tensors on any device are accepted
 by duck typing and torch is never imported. Channel order of the classes:
@@ -32,6 +33,7 @@ from .evaluation import Evaluator, EvaluatorOptions, MetricWarning, evaluate
 from .inputs import ArrayOrTensor, Raster, RasterSource, TensorLike, raster_grid, to_numpy
 from .io import CacheRasters, load_rasters
 from .iou import IoUAccumulator, IoUResult, iou_per_class
+from .realism import RealismAccumulator, RealismResult
 from .vectorize import instance_mask_to_polylines, mask_to_polylines, thin, trace_skeleton
 
 __all__ = [
@@ -55,6 +57,8 @@ __all__ = [
     "MetricWarning",
     "Raster",
     "RasterSource",
+    "RealismAccumulator",
+    "RealismResult",
     "TensorLike",
     "average_precision",
     "chamfer_matrix",

@@ -35,6 +35,7 @@ from .ap import APAccumulator
 from .inputs import Raster, RasterSource, as_batch, check_pair, instance_id_values, looks_like_mask, to_numpy
 from .iou import IoUAccumulator
 from .merging import check_mergeable
+from .realism import RealismAccumulator
 
 if TYPE_CHECKING:
     from typing_extensions import Unpack
@@ -80,6 +81,7 @@ class EvaluatorOptions(TypedDict, total=False):
     ap: bool
     pred_instance_ids: bool
     gt_instance_ids: bool
+    realism: bool
 
 
 class Evaluator:
@@ -89,8 +91,9 @@ class Evaluator:
     Chamfer thresholds of AP (metres); ``step_m``: polyline resampling step of AP (metres);
     ``threshold``: score threshold of C-channel float predictions (0.0 for logits);
     ``interpolation``: ``"all"`` or ``"10point"``; ``ap=False`` skips AP; ``pred_instance_ids`` /
-    ``gt_instance_ids``: the rasters hold instance ids (0 = background). Bad values raise
-    :class:`~sdprior.errors.ConfigError` naming the parameter.
+    ``gt_instance_ids``: the rasters hold instance ids (0 = background); ``realism=True`` adds the
+    skeleton-length ratio and fragments per 100 m (:mod:`sdprior.metrics.realism`, instance ids count
+    as masks there). Bad values raise :class:`~sdprior.errors.ConfigError` naming the parameter.
 
     Picklable (it holds numpy arrays and lists only), so the evaluators of the ranks of a distributed
     run can be gathered (``torch.distributed.all_gather_object``) and combined with :meth:`merge`.
@@ -108,6 +111,7 @@ class Evaluator:
         ap: bool = True,
         pred_instance_ids: bool = False,
         gt_instance_ids: bool = False,
+        realism: bool = False,
     ) -> None:
         if not isinstance(grid, EgoGrid):
             raise ConfigError(f"grid must be an EgoGrid; got {type(grid).__name__}")
@@ -128,6 +132,9 @@ class Evaluator:
         self.step_m = ap_accumulator.step_m
         self.interpolation = ap_accumulator.interpolation
         self.ap: APAccumulator | None = ap_accumulator if ap else None
+        self.realism: RealismAccumulator | None = None
+        if realism:
+            self.realism = RealismAccumulator(grid.range_m, grid.resolution, bands_m=bands_m, threshold=threshold)
         self._checked_ids = False  # the first batch with instance ids is checked for binary masks
         self._checked_scores = False  # the first batch of thresholded scores is checked for logits
         if ap and self.pred_instance_ids != self.gt_instance_ids:
@@ -155,6 +162,8 @@ class Evaluator:
         self.iou.update(p, g)
         if self.ap is not None:
             self.ap.update(p, g, pred_instance_ids=self.pred_instance_ids, gt_instance_ids=self.gt_instance_ids)
+        if self.realism is not None:
+            self.realism.update(p, g)
 
     def _warn_once(self, pred: np.ndarray, gt: np.ndarray) -> None:
         """:class:`MetricWarning` for instance ids that look like a binary mask and for scores that look
@@ -202,20 +211,27 @@ class Evaluator:
         self.iou.reset()
         if self.ap is not None:
             self.ap.reset()
+        if self.realism is not None:
+            self.realism.reset()
 
     def _config(self) -> tuple[object, ...]:
-        return self.grid, self.pred_instance_ids, self.gt_instance_ids, self.ap is not None
+        return self.grid, self.pred_instance_ids, self.gt_instance_ids, self.ap is not None, self.realism is not None
 
     def merge(self, other: Evaluator) -> Evaluator:
         """Add ``other``'s state (samples disjoint from this one's): the result is then that of one
         evaluator over both sample sets. ``other`` must have the same grid and options
         (:class:`~sdprior.errors.ConfigError` otherwise). Returns ``self``."""
         check_mergeable(
-            self, other, "evaluators of different grids or options", "grid, pred_instance_ids, gt_instance_ids, ap"
+            self,
+            other,
+            "evaluators of different grids or options",
+            "grid, pred_instance_ids, gt_instance_ids, ap, realism",
         )
         self.iou.merge(other.iou)
         if self.ap is not None and other.ap is not None:
             self.ap.merge(other.ap)
+        if self.realism is not None and other.realism is not None:
+            self.realism.merge(other.realism)
         return self
 
     def result(self) -> dict[str, Any]:
@@ -223,12 +239,15 @@ class Evaluator:
 
         Keys: ``samples``; ``iou`` (class → IoU), ``miou``, ``iou_by_band`` (band label, e.g. ``"0-30"``
         → class → IoU and ``"mean"``); ``ap`` (class → threshold label, e.g. ``"0.5"`` → AP; None
-        without AP) and ``map`` (None without AP); ``config``: ``range_m`` [X, Y], ``resolution_m``,
+        without AP) and ``map`` (None without AP); ``realism`` only with ``realism=True``
+        (:meth:`sdprior.metrics.RealismResult.to_dict`); ``config``: ``range_m`` [X, Y], ``resolution_m``,
         ``canvas_px`` [H, W], ``thresholds_m``, ``step_m``, ``interpolation``.
         """
         result: dict[str, object] = {"samples": self.samples, **self.iou.compute().to_dict(), "ap": None, "map": None}
         if self.ap is not None:
             result.update(self.ap.compute().to_dict())
+        if self.realism is not None:
+            result["realism"] = self.realism.compute().to_dict()
         result["config"] = {
             "range_m": list(self.grid.range_m),
             "resolution_m": self.grid.resolution,
