@@ -15,7 +15,7 @@ online SD misalignment noise (2 m / 3°). Each is evaluated on the clean validat
 whose SD rasters carry a fixed seeded misalignment of 2 m / 3°.
 
 Writes <work>/far_seeing.md (the table) and <work>/far_seeing.png (predictions vs GT) and prints the
-table. Usage: .venv/bin/python benchmarks/far_seeing.py [--steps 60] [--spacing 4] [--work benchmarks/_work/far_seeing]
+table. Usage: .venv/bin/python benchmarks/far_seeing.py [--steps 150] [--spacing 4] [--work benchmarks/_work/far_seeing]
 """
 
 from __future__ import annotations
@@ -230,7 +230,7 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--work", type=Path, default=REPO / "benchmarks" / "_work" / "far_seeing")
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=150)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--spacing", type=float, default=4.0, help="lane-pose spacing, metres (default 4)")
