@@ -5,6 +5,10 @@ Both are frozen dataclasses with ``to_dict`` / ``from_dict`` (JSON/TOML-ready; u
 ``ValueError`` naming them). Bad values raise :class:`sdprior.errors.ConfigError` (a ``ValueError``) naming
 the field. Defaults give P-MapNet's SD-prior model (``PMapNet_SD``, C+L input: C = 192) at its reference
 sizes; :data:`CPU_SMALL` and :data:`TINY` are smaller presets.
+
+The HD prior (issue 10): :class:`MAEConfig` (the masked autoencoder, P-MapNet's ``vit_base_patch8`` head by
+default; presets :data:`MAE_CPU_SMALL`, :data:`MAE_TINY`) with its nested :class:`MaskConfig` (the
+pre-training masking); their errors name ``mae.<field>`` / ``mask.<field>``.
 """
 
 from __future__ import annotations
@@ -248,3 +252,159 @@ TINY = ModelConfig(
     decoder_blocks=1,
     observed=ObservedConfig(stem_channels=8),
 )
+
+
+# -- the HD-map prior (masked autoencoder, issue 10) ------------------------------------------------------
+
+#: masking of the pre-training input (see :mod:`pmapnet.models.masking`)
+MASK_MODES: tuple[str, ...] = ("random", "grid", "none")
+
+
+def _check_range(name: str, value: object) -> tuple[float, float]:
+    """A (low, high) pair of numbers with 0 <= low <= high <= 1 (a list from TOML is accepted)."""
+    if isinstance(value, (str, bytes)) or not isinstance(value, (tuple, list)) or len(value) != 2:
+        raise ConfigError(f"{name} must be two numbers [low, high] in [0, 1]; got {value!r}")
+    for v in value:
+        _check_float(name, v, 0.0, 1.0)
+    low, high = float(value[0]), float(value[1])
+    if low > high:
+        raise ConfigError(f"{name} must be [low, high] with low <= high; got {value!r}")
+    return low, high
+
+
+@dataclass(frozen=True)
+class MaskConfig:
+    """How the 4-channel GT map is masked for MAE pre-training (see :mod:`pmapnet.models.masking`).
+
+    - ``mode``: one of :data:`MASK_MODES`. ``random``: per sample an n × n patch grid, n drawn from
+      ``grid_counts`` (P-MapNet's code: 25, 20, 10, 8 = 8×16 … 25×50 px patches at 200 × 400), the
+      divider + ped_crossing group and the boundary channel each masking their own patches;
+      ``grid``: the checkerboard of a ``grid_count`` × ``grid_count`` grid (every other patch, ratio 0.5);
+      ``none``: nothing masked.
+    - ``ratio``: ``None`` (P-MapNet's 120 m config, ``mask_ratio = -1``): per sample, the divider + ped
+      ratio is drawn from U(``ratio_range``) and the boundary ratio from U(``boundary_ratio_range``);
+      a number in [0, 1] fixes both (the reference's 60 / 240 m configs: 0.5). ``random`` mode only.
+    - ``seed``: seeds the draws together with the sample index and the epoch.
+    """
+
+    mode: str = "random"
+    ratio: float | None = None
+    ratio_range: tuple[float, float] = (0.0, 0.7)
+    boundary_ratio_range: tuple[float, float] = (0.0, 0.5)
+    grid_counts: tuple[int, ...] = (25, 20, 10, 8)
+    grid_count: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check_choice("mask.mode", self.mode, MASK_MODES)
+        if self.ratio is not None:
+            _check_float("mask.ratio", self.ratio, 0.0, 1.0)
+            object.__setattr__(self, "ratio", float(self.ratio))
+        object.__setattr__(self, "ratio_range", _check_range("mask.ratio_range", self.ratio_range))
+        object.__setattr__(
+            self, "boundary_ratio_range", _check_range("mask.boundary_ratio_range", self.boundary_ratio_range)
+        )
+        counts = self.grid_counts
+        if isinstance(counts, (str, bytes)) or not isinstance(counts, (tuple, list)) or not counts:
+            raise ConfigError(f"mask.grid_counts must be a non-empty list of integers >= 1; got {counts!r}")
+        for n in counts:
+            _check_int("mask.grid_counts", n, 1)
+        object.__setattr__(self, "grid_counts", tuple(int(n) for n in counts))
+        _check_int("mask.grid_count", self.grid_count, 2)
+        _check_int("mask.seed", self.seed, 0)
+
+    def replace(self, **changes: Any) -> MaskConfig:
+        """A copy with ``changes`` (validated)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict, JSON/TOML-ready (``ratio`` omitted while ``None``)."""
+        data = dataclasses.asdict(self)
+        if data["ratio"] is None:
+            del data["ratio"]
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MaskConfig:
+        """Inverse of :meth:`to_dict`; missing keys take the defaults, unknown keys raise ``ValueError``."""
+        _unknown_keys(cls, data)
+        return cls(**dict(data))
+
+
+@dataclass(frozen=True)
+class MAEConfig:
+    """The HD-map prior: a ViT masked autoencoder over the 4-channel map raster (:class:`~.mae.MapMAE`).
+
+    Defaults are P-MapNet's ``vit_base_patch8`` head (MODEL_REFERENCE.md, "HD prior"): ``patch`` 8,
+    ``embed_dim`` 768, ``depth`` 12, ``heads`` 12, ``mlp_ratio`` 4, ``qkv_bias``; ``dropout`` on the
+    position embedding, the attention output projection and the MLP (timm's ``drop_rate``; 0 in the
+    reference). ``decoder_width`` / ``decoder_blocks``: the BEV decoder (as :class:`ModelConfig`);
+    ``variant``: ``reference`` (P-MapNet's structure) or ``fast`` (cheaper upsampling and decoder, see
+    :mod:`pmapnet.models.mae`); ``embed_out`` / ``n_direction`` / ``n_classes``: the heads (16, 37, 3);
+    ``mask``: the pre-training masking (:class:`MaskConfig`). Bad values raise
+    :class:`~sdprior.errors.ConfigError` naming ``mae.<field>`` (``mask.<field>`` for the mask).
+    """
+
+    patch: int = 8
+    embed_dim: int = 768
+    depth: int = 12
+    heads: int = 12
+    mlp_ratio: float = 4.0
+    qkv_bias: bool = True
+    dropout: float = 0.0
+    decoder_width: int = 64
+    decoder_blocks: int = 2
+    variant: str = "reference"
+    embed_out: int = DEFAULT_EMBED_DIM
+    n_direction: int = DEFAULT_N_DIRECTION
+    n_classes: int = N_CLASSES
+    mask: MaskConfig = field(default_factory=MaskConfig)
+
+    def __post_init__(self) -> None:
+        for name in ("patch", "embed_dim", "heads", "decoder_width", "decoder_blocks", "embed_out", "n_direction"):
+            _check_int(f"mae.{name}", getattr(self, name), 1)
+        _check_int("mae.n_classes", self.n_classes, 1)
+        _check_int("mae.depth", self.depth, 0)
+        if self.embed_dim % self.heads:
+            raise ConfigError(f"mae.embed_dim ({self.embed_dim}) must be a multiple of mae.heads ({self.heads})")
+        _check_float("mae.mlp_ratio", self.mlp_ratio, 1e-6)
+        _check_float("mae.dropout", self.dropout, 0.0, 1.0, high_open=True)
+        if not isinstance(self.qkv_bias, bool):
+            raise ConfigError(f"mae.qkv_bias must be true or false; got {self.qkv_bias!r}")
+        _check_choice("mae.variant", self.variant, VARIANTS)
+        if isinstance(self.mask, Mapping):
+            object.__setattr__(self, "mask", MaskConfig.from_dict(self.mask))
+        if not isinstance(self.mask, MaskConfig):
+            raise ConfigError(f"mae.mask must be a MaskConfig or a mapping; got {type(self.mask).__name__}")
+
+    @property
+    def seg_channels(self) -> int:
+        """Input and segmentation-head channels: background + the HD classes."""
+        return self.n_classes + 1
+
+    def replace(self, **changes: Any) -> MAEConfig:
+        """A copy with ``changes`` (validated); ``mask`` may be a mapping of its fields to change."""
+        if isinstance(changes.get("mask"), Mapping):
+            changes["mask"] = dataclasses.replace(self.mask, **changes["mask"])
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (nested ``mask``), JSON/TOML-ready."""
+        data = dataclasses.asdict(self)
+        data["mask"] = self.mask.to_dict()
+        return data
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> MAEConfig:
+        """Inverse of :meth:`to_dict`; missing keys take the defaults, unknown keys raise ``ValueError``."""
+        _unknown_keys(cls, data)
+        values = dict(data)
+        if isinstance(values.get("mask"), Mapping):
+            values["mask"] = MaskConfig.from_dict(values["mask"])
+        return cls(**values)
+
+
+#: a tiny MAE for unit tests (32 × 64 canvases, patch 8: 32 tokens)
+MAE_TINY = MAEConfig(embed_dim=32, depth=1, heads=2, mlp_ratio=2.0, decoder_width=8, decoder_blocks=1, variant="fast")
+#: a CPU-sized MAE at 120 × 60 m @0.3 m (configs/cpu-small.toml), fast variant
+MAE_CPU_SMALL = MAEConfig(embed_dim=64, depth=2, heads=4, decoder_width=16, variant="fast")
