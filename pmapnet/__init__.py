@@ -1,11 +1,14 @@
-"""pmapnet: the P-MapNet SD-prior model as a thin PyTorch package, trained and evaluated on sdprior caches.
+"""pmapnet: P-MapNet's SD-prior model and HD-map prior as a thin PyTorch package, trained and evaluated
+on sdprior caches.
 
-Command line: ``pmapnet train | eval | predict | bench`` (:mod:`pmapnet.cli`). Library:
+Command line: ``pmapnet train | pretrain-mae | eval | predict | bench`` (:mod:`pmapnet.cli`). Library:
 
-- :mod:`pmapnet.models` — the model (``ModelConfig``, ``build_model``) and its BEV sources;
+- :mod:`pmapnet.models` — the SD-prior model (``ModelConfig``, ``build_model``) and its BEV sources; the
+  HD prior (``MAEConfig``, ``MapMAE``, masking, ``RefinedPMapNet``: S+H);
+- :mod:`pmapnet.run_model` — the three kinds of run (``sd``, ``mae-pretrain``, ``refine``) and their models;
 - :mod:`pmapnet.losses` — P-MapNet's losses;
 - :mod:`pmapnet.config` — the run configuration (TOML: ``[model]``, ``[loss]``, ``[data]``, ``[optim]``,
-  ``[train]``);
+  ``[train]``, ``[mae]``, ``[refine]``);
 - :mod:`pmapnet.data` — a torch ``Dataset`` over an sdprior cache (online SD misalignment, cached BEV);
 - :mod:`pmapnet.train`, :mod:`pmapnet.evaluate`, :mod:`pmapnet.predict` — what the commands run.
 

@@ -1,6 +1,6 @@
 """The run configuration: what ``pmapnet train`` trains, as one TOML file.
 
-A run configuration has five tables; every key is optional (defaults below and in the model/loss
+A run configuration has seven tables; every key is optional (defaults below and in the model/loss
 configs), an unknown table or key is an error that names it::
 
     [model]   # pmapnet.models.config.ModelConfig: fusion, variant, bev_source, bev_channels, ...
@@ -8,6 +8,13 @@ configs), an unknown table or key is an error that names it::
     [data]    # DataConfig: the grid expected of the caches, online SD misalignment augmentation
     [optim]   # OptimConfig: Adam lr / weight decay, StepLR step / gamma, gradient clipping
     [train]   # TrainConfig: epochs or steps, batch size, seed, checkpoints, workers, device
+    [mae]     # pmapnet.models.config.MAEConfig: the HD-prior masked autoencoder; [mae.mask] its masking
+    [refine]  # RefineConfig: the MAE pre-training run to refine with, freezing, the refinement input
+
+``[mae]`` and ``[refine]`` matter to the HD prior only: ``pmapnet pretrain-mae`` trains ``[mae]``
+(with ``[loss]``, ``[optim]``, ``[train]``, ``[data]``; ``[model]`` is unused), and ``pmapnet train`` with
+``refine.mae_run`` set (``--refine RUN``) trains the SD model of ``[model]`` followed by the MAE of that
+pre-training run (its ``[mae]`` replaces this one: the weights fix the architecture).
 
 ``pmapnet train`` resolves the configuration as defaults < ``--config FILE.toml`` < flags, sets
 ``model.sd_channels`` from the cache, and saves the result in the run directory as ``config.toml``
@@ -29,7 +36,7 @@ from sdprior.errors import first_line
 
 from .errors import ConfigError
 from .losses import LossConfig
-from .models.config import ModelConfig
+from .models.config import MAEConfig, ModelConfig
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -37,7 +44,13 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 #: tables of a run configuration, in file order
-SECTIONS = ("model", "loss", "data", "optim", "train")
+SECTIONS = ("model", "loss", "data", "optim", "train", "mae", "refine")
+
+#: the tables every saved run configuration writes ([mae] / [refine] are written when used or set)
+BASE_SECTIONS = SECTIONS[:5]
+
+#: values of ``refine.input`` (as :data:`pmapnet.models.refine.REFINE_INPUTS`; kept here torch-free)
+REFINE_INPUTS = ("logits", "probabilities")
 
 #: values of ``train.device``
 DEVICES = ("auto", "cpu", "cuda")
@@ -142,12 +155,53 @@ class TrainConfig:
             raise ConfigError(f"train.amp must be true or false; got {self.amp!r}")
 
 
+@dataclass(frozen=True)
+class RefineConfig:
+    """The HD-prior refinement of ``pmapnet train --refine`` (S+H; MODEL_REFERENCE.md "HD prior").
+
+    ``mae_run``: the ``pmapnet pretrain-mae`` run directory (or its ``checkpoint.pt``) whose MAE weights
+    initialise the refinement head; ``""``: not a refine run. Only a fresh run reads it: the refine
+    run's own checkpoint holds both parts afterwards (it records the path, it never needs it again).
+    ``freeze_sd``: train the MAE head only, the SD model kept fixed in eval mode (the reference's
+    ``freeze_backbone``). ``input``: what the MAE sees of the SD model's segmentation, ``logits`` (the
+    reference code: raw logits) or ``probabilities`` (the paper's text: soft-max over the 4 channels).
+    ``init_sd``: an SD run directory (or checkpoint) whose weights initialise the SD model (the
+    reference's ``modelf_map``); ``""``: the SD model starts from its seeded initialisation.
+    """
+
+    mae_run: str = ""
+    freeze_sd: bool = False
+    input: str = "logits"
+    init_sd: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("mae_run", "init_sd"):
+            if not isinstance(getattr(self, name), str):
+                raise ConfigError(f"refine.{name} must be a path (a string); got {getattr(self, name)!r}")
+        if not isinstance(self.freeze_sd, bool):
+            raise ConfigError(f"refine.freeze_sd must be true or false; got {self.freeze_sd!r}")
+        if self.input not in REFINE_INPUTS:
+            raise ConfigError(f"refine.input: unknown value {self.input!r}; use one of: {', '.join(REFINE_INPUTS)}")
+        if not self.mae_run and (self.freeze_sd or self.init_sd or self.input != "logits"):
+            what = "freeze_sd" if self.freeze_sd else "init_sd" if self.init_sd else "input"
+            raise ConfigError(
+                f"refine.{what} is set but refine.mae_run is not: it applies to refine runs only (--refine MAE_RUN)"
+            )
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the run refines with an MAE (``mae_run`` set)."""
+        return bool(self.mae_run)
+
+
 _SECTION_TYPES: dict[str, type] = {
     "model": ModelConfig,
     "loss": LossConfig,
     "data": DataConfig,
     "optim": OptimConfig,
     "train": TrainConfig,
+    "mae": MAEConfig,
+    "refine": RefineConfig,
 }
 
 
@@ -160,6 +214,8 @@ class RunConfig:
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    mae: MAEConfig = field(default_factory=MAEConfig)
+    refine: RefineConfig = field(default_factory=RefineConfig)
 
     def to_dict(self) -> dict[str, Any]:
         """``{section: {key: value}}``, JSON/TOML-ready (nested model tables stay nested)."""
@@ -169,7 +225,19 @@ class RunConfig:
             "data": _plain(dataclasses.asdict(self.data)),
             "optim": _plain(dataclasses.asdict(self.optim)),
             "train": _plain(dataclasses.asdict(self.train)),
+            "mae": _plain(self.mae.to_dict()),
+            "refine": _plain(dataclasses.asdict(self.refine)),
         }
+
+    def used_sections(self) -> tuple[str, ...]:
+        """The tables a saved configuration writes: the five base tables, plus ``[mae]`` and ``[refine]``
+        when they are set (not their defaults) or the run uses them (a refine run)."""
+        extra = []
+        if self.refine.enabled or self.mae != MAEConfig():
+            extra.append("mae")
+        if self.refine != RefineConfig():
+            extra.append("refine")
+        return (*BASE_SECTIONS, *extra)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], source: str = "config") -> RunConfig:
@@ -234,13 +302,17 @@ def read_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"{path} is not valid TOML: {first_line(exc)}") from None
 
 
-def to_toml(cfg: RunConfig, header: str = "pmapnet run configuration") -> str:
+def to_toml(cfg: RunConfig, header: str = "pmapnet run configuration", sections: tuple[str, ...] | None = None) -> str:
     """``cfg`` as TOML text that :func:`load_config` reads back to an equal configuration
-    (keys whose value is ``None`` are written as comments and read back as their default, ``None``)."""
+    (keys whose value is ``None`` are written as comments and read back as their default, ``None``).
+    ``sections``: the tables to write (default :meth:`RunConfig.used_sections`; a table left out reads
+    back as its defaults, so the default choice loses nothing)."""
     lines = [f"# {header}"]
     data = cfg.to_dict()
+    wanted = cfg.used_sections() if sections is None else sections
     for section in SECTIONS:
-        _table(lines, section, data[section])
+        if section in wanted:
+            _table(lines, section, data[section])
     return "\n".join(lines) + "\n"
 
 

@@ -166,7 +166,8 @@ def _store(path: Path, sha256: str | None) -> Any:
 class MapDataset(Dataset):
     """Map-style torch dataset over an sdprior cache (see the module docstring for the items).
 
-    ``cache``: a cache directory or an open :class:`~sdprior.cache.CacheDataset`. ``sd``: the SD input.
+    ``cache``: a cache directory or an open :class:`~sdprior.cache.CacheDataset`. ``sd``: the SD input
+    (``None``: items carry no ``"sd"`` and the cache need not hold one: GT-only use, MAE pre-training).
     ``bev_dir``: cached BEV features (the ``cached`` BEV source; ``None`` = none; ``"default"`` =
     ``<cache>/bev``); ``bev_channels``: their expected C (checked). ``require_gt``: refuse a cache
     without ground truth.
@@ -175,7 +176,7 @@ class MapDataset(Dataset):
     def __init__(
         self,
         cache: str | Path | CacheDataset,
-        sd: SDInput = SDInput(),
+        sd: SDInput | None = SDInput(),
         bev_dir: str | Path | None = None,
         bev_channels: int | None = None,
         require_gt: bool = True,
@@ -185,10 +186,10 @@ class MapDataset(Dataset):
         self.grid = self.cache.grid
         self.spec = self.cache.spec
         self.sd = sd
-        self.sd_channels = cache_channels(self.cache, "sd")
+        self.sd_channels = cache_channels(self.cache, "sd") if sd is not None else 0
         self.arrays = [a for a in _ARRAY_DTYPES if self.cache.has(a)]
         self._stores: dict[str, tuple[Path, str | None]] = {}
-        if sd.redraws:
+        if sd is not None and sd.redraws:
             sha = {city: info.get("sha256") for city, info in self.cache.manifest.get("stores", {}).items()}
             self._stores = {city: (path, sha.get(city)) for city, path in self.cache.store_paths.items()}
             if not self._stores:
@@ -220,7 +221,8 @@ class MapDataset(Dataset):
             if name == "sd":
                 continue
             item[name] = torch.from_numpy(np.array(raw[name], dtype=_ARRAY_DTYPES[name]))
-        item["sd"] = self._sd(raw, i, int(epoch))
+        if self.sd is not None:
+            item["sd"] = self._sd(raw, i, int(epoch))
         item["index"] = torch.tensor(i, dtype=torch.int64)
         if self.bev_dir is not None:
             item["bev"] = self._bev(raw["sample_id"])
@@ -228,6 +230,7 @@ class MapDataset(Dataset):
 
     # -- SD input ---------------------------------------------------------------------------------------
     def _sd(self, raw: dict[str, Any], index: int, epoch: int) -> torch.Tensor:
+        assert self.sd is not None
         if self.sd.mode == "none":
             return torch.zeros((self.sd_channels, *self.grid.shape), dtype=torch.float32)
         if not self.sd.redraws:

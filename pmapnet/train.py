@@ -1,4 +1,12 @@
-"""Training: :func:`train` runs ``pmapnet train`` (one process, or one rank of a ``torchrun`` job).
+"""Training: :func:`train` runs ``pmapnet train`` and :func:`pretrain_mae` ``pmapnet pretrain-mae`` (one
+process, or one rank of a ``torchrun`` job).
+
+One loop trains the three kinds of run (:mod:`pmapnet.run_model`): ``sd`` (the SD-prior model),
+``mae-pretrain`` (the HD prior's masked autoencoder on ground truth alone: the caches need ``gt``, no
+SD raster is read; the loss compares the reconstruction of the masked map with the whole GT) and
+``refine`` (``train.refine.mae_run`` set: the SD model followed by the pre-trained MAE, the loss on
+the refined output, as P-MapNet's fine-tuning; only a fresh run reads the MAE run, and the SD run of
+``refine.init_sd``). Everything below holds for all three.
 
 What a run is (P-MapNet's recipe, train.py of jike5/P-MapNet, unless stated): Adam (lr 5e-4, weight
 decay 1e-7), StepLR stepped once per epoch (the reference hard-codes step 3, gamma 0.1; here
@@ -33,7 +41,14 @@ Run directory layout::
 ``metrics.csv`` columns: ``epoch`` (1-based), ``step`` (optimizer steps so far), ``complete`` (1 when
 the epoch ran to its end), ``train_loss`` (mean loss of the epoch's steps), ``val_miou``,
 ``val_iou_<class>``, ``val_miou_<band>`` (forward-distance bands of sdprior's metrics, e.g. ``0-30``),
-``lr``, ``seconds`` (training time of the epoch, without validation) and ``samples_per_s``.
+``lr``, ``seconds`` (training time of the epoch, without validation) and ``samples_per_s``. The
+``val_*`` scores are those of the run's ``"seg"`` output: the SD model's prediction (``sd``), the
+refined one (S+H, ``refine``) or the reconstruction of the masked GT (``mae-pretrain``). Extra
+columns: ``refine`` runs ``val_miou_S`` and ``val_iou_S_<class>`` (the SD model's own prediction, S,
+of the same forward); ``mae-pretrain`` runs ``val_masked_miou`` and ``val_masked_iou_<class>`` (IoU
+over the pixels the mask zeroed in that class's channel: what the MAE had to fill in; see
+:class:`MaskedAreaIoU`) and ``val_input_miou`` (the masked input itself scored as a prediction, the
+baseline a reconstruction must beat).
 """
 
 from __future__ import annotations
@@ -52,7 +67,7 @@ from collections.abc import Callable, Iterator, Mapping
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -67,9 +82,10 @@ from . import distributed as ddp
 from .config import RunConfig, load_config, read_toml, to_toml
 from .data import MapDataset, SDInput, check_compatible, open_cache
 from .errors import ConfigError, DataError, RunError
+from .run_model import COMMANDS, build_run_model, config_kind, load_init_weights, run_kind
 
 if TYPE_CHECKING:
-    from .models import PMapNet
+    from sdprior.cache import CacheDataset
 
 CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.toml"
@@ -263,7 +279,72 @@ def train(
     stderr is a terminal and not ``quiet``); ``log`` gets the one-line epoch summaries (default stderr,
     silent when ``quiet``). Every input is checked before anything is written; a run that fails before
     its first checkpoint leaves no run directory behind.
+
+    With ``refine.mae_run`` set (``--refine``) this is a ``refine`` run (S+H): the SD model of
+    ``[model]`` followed by the MAE of that pre-training run (whose ``[mae]`` the run adopts; the grids
+    must match), optionally initialised from the SD run ``refine.init_sd``.
     """
+    return _train(
+        train_cache,
+        val_cache,
+        out,
+        pretrain=False,
+        config=config,
+        overrides=overrides,
+        resume=resume,
+        bev_dirs=(train_bev_dir, val_bev_dir),
+        quiet=quiet,
+        progress=progress,
+        log=log,
+    )
+
+
+def pretrain_mae(
+    train_cache: str | Path,
+    val_cache: str | Path,
+    out: str | Path,
+    *,
+    config: RunConfig | str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    resume: bool = False,
+    quiet: bool = False,
+    progress: bool | None = None,
+    log: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Pre-train (or ``resume``) the HD prior's masked autoencoder (``[mae]``, masking ``[mae.mask]``) in
+    ``out``: self-supervised on the caches' ground truth alone (``gt``; ``instances`` / ``directions``
+    feed the embedding / direction losses when the cache has them; SD rasters are never read, a cache
+    need not hold them). Same losses, optimiser, checkpoints, resume, DDP and progress as :func:`train`
+    (whose arguments these are); validation scores the reconstruction (see the module docstring)."""
+    return _train(
+        train_cache,
+        val_cache,
+        out,
+        pretrain=True,
+        config=config,
+        overrides=overrides,
+        resume=resume,
+        bev_dirs=(None, None),
+        quiet=quiet,
+        progress=progress,
+        log=log,
+    )
+
+
+def _train(
+    train_cache: str | Path,
+    val_cache: str | Path,
+    out: str | Path,
+    *,
+    pretrain: bool,
+    config: RunConfig | str | Path | None,
+    overrides: Mapping[str, Any] | None,
+    resume: bool,
+    bev_dirs: tuple[str | Path | None, str | Path | None],
+    quiet: bool,
+    progress: bool | None,
+    log: Callable[[str], None] | None,
+) -> TrainResult:
     out = Path(out)
     overrides = dict(overrides or {})
     if resume:
@@ -276,12 +357,20 @@ def train(
         cfg = config.override(overrides)
     else:
         cfg = resolve_config(out, config, overrides, resume)
+    kind = config_kind(cfg, pretrain)
+    if resume and run_kind(out) != kind:
+        saved = run_kind(out)
+        raise RunError(f"run {out} is a {saved!r} run; continue it with '{COMMANDS[saved]} ... --resume'")
+    if pretrain:
+        _check_mask(cfg)
 
-    train_data = open_cache(train_cache, "training")
-    val_data = open_cache(val_cache, "validation")
-    check_compatible(train_data, val_data)
+    train_data = _open(train_cache, "training", pretrain)
+    val_data = _open(val_cache, "validation", pretrain)
+    if pretrain:
+        _check_same_grid(train_data, val_data)
+    else:
+        check_compatible(train_data, val_data)
     grid = train_data.grid
-    sd_channels = int(train_data.array_info("sd").shape[0])
     if cfg.data.range_m is not None and tuple(cfg.data.range_m) != grid.range_m:
         raise DataError(
             f"the config is for a {cfg.data.range_m[0]:g}x{cfg.data.range_m[1]:g} m range; the caches are "
@@ -292,35 +381,97 @@ def train(
             f"the config is for {cfg.data.resolution:g} m/px; the caches are {grid.resolution:g} m/px "
             "(set data.resolution, or use caches of that resolution)"
         )
-    if cfg.model.sd_channels != sd_channels:
-        if resume:
-            raise DataError(f"run {out} has {cfg.model.sd_channels} SD channels; these caches have {sd_channels}")
-        cfg = cfg.override({"model.sd_channels": sd_channels}, "caches")
+    if not pretrain:
+        sd_channels = int(train_data.array_info("sd").shape[0])
+        if cfg.model.sd_channels != sd_channels:
+            if resume:
+                raise DataError(f"run {out} has {cfg.model.sd_channels} SD channels; these caches have {sd_channels}")
+            cfg = cfg.override({"model.sd_channels": sd_channels}, "caches")
+    if kind == "refine" and not resume:
+        cfg = _adopt_refine_sources(cfg, grid)
 
-    cached_bev = cfg.model.bev_source == "cached"
-    sd_train = (
-        SDInput("noise", cfg.data.sd_noise_xy_m, cfg.data.sd_noise_yaw_deg, cfg.train.seed)
-        if cfg.data.online_noise
-        else SDInput()
-    )
-    train_ds = MapDataset(
-        train_data,
-        sd_train,
-        bev_dir=(train_bev_dir or "default") if cached_bev else None,
-        bev_channels=cfg.model.bev_channels,
-    )
-    val_ds = MapDataset(
-        val_data, bev_dir=(val_bev_dir or "default") if cached_bev else None, bev_channels=cfg.model.bev_channels
-    )
+    if pretrain:
+        train_ds = MapDataset(train_data, sd=None)
+        val_ds = MapDataset(val_data, sd=None, role="validation")
+    else:
+        cached_bev = cfg.model.bev_source == "cached"
+        train_bev_dir, val_bev_dir = bev_dirs
+        sd_train = (
+            SDInput("noise", cfg.data.sd_noise_xy_m, cfg.data.sd_noise_yaw_deg, cfg.train.seed)
+            if cfg.data.online_noise
+            else SDInput()
+        )
+        train_ds = MapDataset(
+            train_data,
+            sd_train,
+            bev_dir=(train_bev_dir or "default") if cached_bev else None,
+            bev_channels=cfg.model.bev_channels,
+        )
+        val_ds = MapDataset(
+            val_data,
+            bev_dir=(val_bev_dir or "default") if cached_bev else None,
+            bev_channels=cfg.model.bev_channels,
+        )
     inputs = {"train_cache": train_ds.describe(), "val_cache": val_ds.describe()}
     if resume:
         _check_same_inputs(out, inputs)
 
     ctx = ddp.init("cuda" if _device(cfg, 0).type == "cuda" else "cpu")
     try:
-        return _run(cfg, train_ds, val_ds, out, resume, inputs, ctx, quiet, progress, log)
+        return _run(cfg, kind, train_ds, val_ds, out, resume, inputs, ctx, quiet, progress, log)
     finally:
         ddp.shutdown(ctx)
+
+
+def _open(path: str | Path, role: str, pretrain: bool) -> CacheDataset:
+    """A cache for ``role``; for pre-training without its SD rasters (never read; a cache may lack them)."""
+    cache = open_cache(path, role, why="MAE pre-training learns from it" if pretrain else "")
+    if pretrain:
+        from sdprior.cache import CacheDataset
+
+        cache = CacheDataset(cache.path, arrays=[a for a in cache.available if a != "sd"], copy=False)
+    return cache
+
+
+def _check_same_grid(a: CacheDataset, b: CacheDataset) -> None:
+    if a.grid != b.grid:
+        raise DataError(
+            f"the training and validation caches differ in grid: {_grid_text(a.grid)} ({a.path}) vs "
+            f"{_grid_text(b.grid)} ({b.path}); build both with the same --range and --res"
+        )
+
+
+def _grid_text(grid: Any) -> str:
+    return f"{grid.range_x:g}x{grid.range_y:g} m @ {grid.resolution:g} m"
+
+
+def _check_mask(cfg: RunConfig) -> None:
+    """A fixed ratio applies to the random mask only (the grid mask is 0.5 by construction, none masks nothing)."""
+    mask = cfg.mae.mask
+    if mask.ratio is not None and mask.mode != "random":
+        raise ConfigError(
+            f"mae.mask.ratio (--ratio) = {mask.ratio:g} is set but mae.mask.mode is {mask.mode!r}: a fixed ratio "
+            "applies to the random mask only (grid masks half the patches, none masks nothing)"
+        )
+
+
+def _adopt_refine_sources(cfg: RunConfig, grid: Any) -> RunConfig:
+    """A fresh refine run: check the MAE run (and the SD run of ``init_sd``) now, before anything is
+    written, and take the MAE's architecture from its run (absolute paths are recorded)."""
+    from .run_model import mae_state_from, sd_state_from
+
+    mae_cfg, _, _ = mae_state_from(cfg.refine.mae_run, grid)
+    changes: dict[str, Any] = {"mae": mae_cfg.to_dict(), "refine.mae_run": os.path.abspath(cfg.refine.mae_run)}
+    if cfg.refine.init_sd:
+        sd_state_from(cfg.refine.init_sd, grid)
+        changes["refine.init_sd"] = os.path.abspath(cfg.refine.init_sd)
+    elif cfg.refine.freeze_sd:
+        warnings.warn(
+            "refine.freeze_sd (--freeze-sd) without refine.init_sd (--init-sd): the SD model stays at its "
+            "random initialisation",
+            stacklevel=3,
+        )
+    return cfg.override(changes, "refine")
 
 
 def _check_resumable(out: Path) -> None:
@@ -352,6 +503,7 @@ def _seed_everything(seed: int) -> None:
 
 def _run(
     cfg: RunConfig,
+    kind: str,
     train_ds: MapDataset,
     val_ds: MapDataset,
     out: Path,
@@ -363,7 +515,6 @@ def _run(
     log: Callable[[str], None] | None,
 ) -> TrainResult:
     from .losses import PMapNetLoss
-    from .models import build_model
 
     device = _device(cfg, ctx.local_rank)
     if cfg.train.threads:
@@ -374,9 +525,13 @@ def _run(
     show_bar = (progress if progress is not None else (not quiet and sys.stderr.isatty())) and ctx.is_main
 
     _seed_everything(cfg.train.seed)
-    model = cast("PMapNet", ddp.sync_batchnorm(build_model(cfg.model, train_ds.grid).to(device), ctx))
+    model: Any = build_run_model(cfg, train_ds.grid, kind)
+    if not resume:
+        load_init_weights(model, cfg, kind)  # refine: the pre-trained MAE (and the SD run of init_sd)
+    model = ddp.sync_batchnorm(model.to(device), ctx)
     loss_fn = PMapNetLoss(cfg.loss).to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    trained = [p for p in model.parameters() if p.requires_grad]  # refine.freeze_sd: the MAE head only
+    optimizer = torch.optim.Adam(trained, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.optim.step_size, gamma=cfg.optim.gamma)
     state = _State()
     if resume:
@@ -416,9 +571,9 @@ def _run(
     wrote_checkpoint = resume
     try:
         if ctx.is_main:
-            write_bytes_atomic(out / CONFIG, to_toml(cfg, "pmapnet run configuration (resolved)").encode())
+            write_bytes_atomic(out / CONFIG, _config_text(cfg, kind).encode())
             if not resume:
-                write_json_atomic(out / RUN_INFO, _run_info(cfg, inputs, ctx))
+                write_json_atomic(out / RUN_INFO, _run_info(cfg, kind, inputs, ctx))
         amp = cfg.train.amp and device.type == "cuda"
         total_rate_samples, total_rate_seconds = 0, 0.0
         while state.step < max_steps and state.epoch < max_epochs:
@@ -433,12 +588,12 @@ def _run(
                 batch = {k: v.to(device, non_blocking=pin) for k, v in batch.items()}
                 with torch.autocast("cuda", dtype=torch.bfloat16) if amp else nullcontext():
                     outputs = net(batch)
-                outputs = {k: v.float() for k, v in outputs.items()}
+                outputs = {k: v.float() if v.is_floating_point() else v for k, v in outputs.items()}
                 loss, _parts = loss_fn(outputs, batch)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 if cfg.optim.grad_clip > 0:
-                    nn.utils.clip_grad_norm_(net.parameters(), cfg.optim.grad_clip)
+                    nn.utils.clip_grad_norm_(trained, cfg.optim.grad_clip)
                 optimizer.step()
                 value = ddp.mean_over_ranks(ctx, float(loss.detach()))
                 state.step += 1
@@ -454,7 +609,7 @@ def _run(
                     bar.set_postfix(loss=f"{value:.4f}", samples_per_s=f"{rate:.1f}", refresh=False)
                     bar.update()
                 if cfg.train.checkpoint_every and state.step % cfg.train.checkpoint_every == 0:
-                    _save_checkpoint(out, model, optimizer, scheduler, state, cfg, ctx)
+                    _save_checkpoint(out, model, optimizer, scheduler, state, cfg, ctx, kind)
                     wrote_checkpoint = True
                 if state.step >= max_steps:
                     stopped_early = state.batch_in_epoch < sampler.batches_per_epoch
@@ -463,7 +618,7 @@ def _run(
                 bar.close()
             total_rate_samples += state.epoch_steps * cfg.train.batch_size
             total_rate_seconds += state.epoch_seconds
-            metrics = validate(net, val_loader, val_ds.grid, ctx, device, amp)
+            metrics = validate(net, val_loader, val_ds.grid, ctx, device, amp, kind=kind)
             row = _row(state, metrics, lr, not stopped_early, cfg.train.batch_size)
             state.history.append(row)
             say(_summary(row))
@@ -472,7 +627,7 @@ def _run(
                 state.epoch += 1
                 state.batch_in_epoch = 0
                 state.epoch_loss_sum, state.epoch_steps, state.epoch_seconds = 0.0, 0, 0.0
-            _save_checkpoint(out, model, optimizer, scheduler, state, cfg, ctx)
+            _save_checkpoint(out, model, optimizer, scheduler, state, cfg, ctx, kind)
             wrote_checkpoint = True
             if ctx.is_main:
                 _write_metrics(out / METRICS, state.history)
@@ -498,11 +653,21 @@ def _bar(show: bool, total: int, state: _State) -> Any:
     return tqdm(total=total, desc=f"epoch {state.epoch + 1}", unit=" steps", file=sys.stderr, leave=False)
 
 
-def _run_info(cfg: RunConfig, inputs: dict[str, Any], ctx: ddp.DistContext) -> dict[str, Any]:
+def _config_text(cfg: RunConfig, kind: str) -> str:
+    """``config.toml`` of a run: the tables its kind uses (pre-training: [mae] always; refine: [mae], the
+    MAE run's architecture, and [refine], so the run reloads without the MAE run)."""
+    sections = cfg.used_sections()
+    extra = {"sd": (), "mae-pretrain": ("mae",), "refine": ("mae", "refine")}[kind]
+    sections = (*sections, *(s for s in extra if s not in sections))
+    return to_toml(cfg, f"pmapnet run configuration (resolved; a {kind!r} run)", sections)
+
+
+def _run_info(cfg: RunConfig, kind: str, inputs: dict[str, Any], ctx: ddp.DistContext) -> dict[str, Any]:
     import sdprior
 
     return {
         "format": "pmapnet-run",
+        "kind": kind,
         "inputs": inputs,
         "world_size": ctx.world_size,
         "per_rank_batch_size": cfg.train.batch_size // ctx.world_size,
@@ -521,6 +686,52 @@ def predictions(seg_logits: torch.Tensor) -> np.ndarray:
     return torch.softmax(seg_logits.float(), dim=1).to(torch.float16).cpu().numpy()
 
 
+class MaskedAreaIoU:
+    """IoU of a reconstruction over the masked area (MAE pre-training): for class ``c``, intersection and
+    union of the arg-max prediction (background first, sdprior's rule) and the GT, counted over the pixels
+    whose ``c`` channel the mask zeroed (``masked[:, 1 + c]``), pooled over the set like sdprior's IoU.
+    ``fraction``: the masked share of each class channel's pixels. Picklable; :meth:`merge` adds another
+    rank's counts."""
+
+    def __init__(self) -> None:
+        n = len(CLASSES)
+        self.inter = np.zeros(n, np.int64)
+        self.union = np.zeros(n, np.int64)
+        self.masked = np.zeros(n, np.int64)
+        self.total = 0
+
+    def update(self, seg_logits: torch.Tensor, gt: torch.Tensor, masked: torch.Tensor) -> None:
+        """``seg_logits`` (B, 4, H, W), ``gt`` (B, 3, H, W) 0/1, ``masked`` (B, 4, H, W) bool."""
+        label = seg_logits.argmax(dim=1, keepdim=True)  # (B, 1, H, W), 0 = background
+        classes = torch.arange(1, len(CLASSES) + 1, device=label.device).view(1, -1, 1, 1)
+        pred, truth, area = label == classes, gt > 0.5, masked[:, 1:].bool()
+        self.inter += ((pred & truth) & area).sum(dim=(0, 2, 3)).cpu().numpy()
+        self.union += ((pred | truth) & area).sum(dim=(0, 2, 3)).cpu().numpy()
+        self.masked += area.sum(dim=(0, 2, 3)).cpu().numpy()
+        self.total += int(label.numel())
+
+    def merge(self, other: MaskedAreaIoU) -> None:
+        self.inter += other.inter
+        self.union += other.union
+        self.masked += other.masked
+        self.total += other.total
+
+    def result(self) -> dict[str, Any]:
+        """``{"iou": {class: IoU or None}, "miou": mean of the defined ones or None, "fraction": {class: share}}``."""
+        iou = {c: (float(self.inter[i] / self.union[i]) if self.union[i] else None) for i, c in enumerate(CLASSES)}
+        defined = [v for v in iou.values() if v is not None]
+        fraction = {c: (float(self.masked[i] / self.total) if self.total else None) for i, c in enumerate(CLASSES)}
+        return {"iou": iou, "miou": sum(defined) / len(defined) if defined else None, "fraction": fraction}
+
+
+def _merged(ctx: ddp.DistContext, accumulator: Any) -> Any:
+    gathered = ddp.all_gather_objects(ctx, accumulator)
+    merged = gathered[0]
+    for other in gathered[1:]:
+        merged.merge(other)
+    return merged
+
+
 @torch.no_grad()
 def validate(
     net: nn.Module,
@@ -530,9 +741,13 @@ def validate(
     device: torch.device,
     amp: bool = False,
     ap: bool = False,
+    kind: str = "sd",
 ) -> dict[str, Any]:
     """Metrics of ``net`` on ``loader`` (this rank's shard), merged over the ranks with
-    :meth:`sdprior.metrics.Evaluator.merge`: the ``sdprior eval-rasters`` JSON object (IoU only unless ``ap``)."""
+    :meth:`sdprior.metrics.Evaluator.merge`: the ``sdprior eval-rasters`` JSON object (IoU only unless ``ap``)
+    of the ``"seg"`` output. ``kind`` ``refine`` adds ``"S"``: the same object for the SD model's own
+    ``"sd_seg"`` (one forward gives both); ``mae-pretrain`` adds ``"masked_area"``
+    (:meth:`MaskedAreaIoU.result`) and ``"input"`` (the masked input scored as a prediction: IoU only)."""
     from sdprior.metrics import Evaluator
 
     was_training = net.training
@@ -540,17 +755,27 @@ def validate(
     model.set_epoch(EVAL_EPOCH)  # the training loop sets the next epoch again
     net.eval()
     evaluator = Evaluator(grid, ap=ap)
+    extra: dict[str, Any] = {}
+    if kind == "refine":
+        extra["S"] = Evaluator(grid, ap=ap)
+    elif kind == "mae-pretrain":
+        extra = {"masked_area": MaskedAreaIoU(), "input": Evaluator(grid, ap=False)}
     for batch in loader:
         batch = {k: v.to(device) for k, v in batch.items()}
         with torch.autocast("cuda", dtype=torch.bfloat16) if amp else nullcontext():
             outputs = net(batch)
-        evaluator.update(predictions(outputs["seg"]), batch["gt"].to(torch.uint8).cpu().numpy())
-    gathered = ddp.all_gather_objects(ctx, evaluator)
-    merged = gathered[0]
-    for other in gathered[1:]:
-        merged.merge(other)
+        gt = batch["gt"].to(torch.uint8).cpu().numpy()
+        evaluator.update(predictions(outputs["seg"]), gt)
+        if kind == "refine":
+            extra["S"].update(predictions(outputs["sd_seg"]), gt)
+        elif kind == "mae-pretrain":
+            extra["masked_area"].update(outputs["seg"].float(), batch["gt"], outputs["masked"])
+            extra["input"].update(outputs["input"].float().cpu().numpy(), gt)  # arg-max, background first
+    result = _merged(ctx, evaluator).result()
+    for key, accumulator in extra.items():
+        result[key] = _merged(ctx, accumulator).result()
     net.train(was_training)
-    return merged.result()
+    return result
 
 
 def _row(state: _State, metrics: dict[str, Any], lr: float, complete: bool, batch_size: int) -> dict[str, Any]:
@@ -565,6 +790,15 @@ def _row(state: _State, metrics: dict[str, Any], lr: float, complete: bool, batc
         row[f"val_iou_{c}"] = _num(metrics.get("iou", {}).get(c))
     for band, values in (metrics.get("iou_by_band") or {}).items():
         row[f"val_miou_{band}"] = _num(values.get("mean"))
+    if "S" in metrics:  # refine: the SD model's own prediction
+        row["val_miou_S"] = _num(metrics["S"].get("miou"))
+        for c in CLASSES:
+            row[f"val_iou_S_{c}"] = _num(metrics["S"].get("iou", {}).get(c))
+    if "masked_area" in metrics:  # MAE pre-training: what it filled in, and the masked input's own score
+        row["val_masked_miou"] = _num(metrics["masked_area"].get("miou"))
+        for c in CLASSES:
+            row[f"val_masked_iou_{c}"] = _num(metrics["masked_area"]["iou"].get(c))
+        row["val_input_miou"] = _num(metrics["input"].get("miou"))
     row["lr"] = lr
     row["seconds"] = state.epoch_seconds
     row["samples_per_s"] = (
@@ -578,10 +812,17 @@ def _num(value: Any) -> float:
 
 
 def _summary(row: dict[str, Any]) -> str:
-    bands = "  ".join(f"{k[len('val_miou_') :]} m {100 * v:.1f}" for k, v in row.items() if k.startswith("val_miou_"))
+    bands = "  ".join(
+        f"{k[len('val_miou_') :]} m {100 * v:.1f}" for k, v in row.items() if k[len("val_miou_") :][:1].isdigit()
+    )
+    extra = ""
+    if "val_miou_S" in row:
+        extra = f", S {100 * row['val_miou_S']:.2f}%"
+    if "val_masked_miou" in row:
+        extra = f", masked area {100 * row['val_masked_miou']:.2f}% (masked input {100 * row['val_input_miou']:.2f}%)"
     return (
         f"epoch {row['epoch']}{'' if row['complete'] else ' (partial)'}: step {row['step']}, "
-        f"loss {row['train_loss']:.4f}, val mIoU {100 * row['val_miou']:.2f}% ({bands}), "
+        f"loss {row['train_loss']:.4f}, val mIoU {100 * row['val_miou']:.2f}% ({bands}){extra}, "
         f"lr {row['lr']:.2g}, {row['seconds']:.1f} s"
     )
 
@@ -638,12 +879,13 @@ def _set_rng_state(state: dict[str, Any]) -> None:
 
 def _save_checkpoint(
     out: Path,
-    model: PMapNet,
+    model: Any,
     optimizer: torch.optim.Optimizer,
     scheduler: Any,
     state: _State,
     cfg: RunConfig,
     ctx: ddp.DistContext,
+    kind: str = "sd",
 ) -> None:
     """Write ``checkpoint.pt`` atomically (rank 0; every rank's RNG state is gathered into it)."""
     rng = ddp.all_gather_objects(ctx, _rng_state())
@@ -652,6 +894,7 @@ def _save_checkpoint(
     payload = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
+        "kind": kind,
         "config": cfg.to_dict(),
         "grid": model.grid.to_dict(),
         "model": model.state_dict(),
@@ -717,10 +960,14 @@ def _load_checkpoint(
     )
 
 
-def default_run_dir(cfg: RunConfig) -> Path:
-    """``runs/<fusion>-<bev source>-<YYYYmmdd-HHMMSS>`` (used when no ``--out`` is given)."""
+def default_run_dir(cfg: RunConfig, kind: str = "sd") -> Path:
+    """``runs/<fusion>-<bev source>-<YYYYmmdd-HHMMSS>`` (used when no ``--out`` is given); a refine run
+    ``runs/refine-<fusion>-<bev source>-<stamp>``, an MAE pre-training run ``runs/mae-<mask mode>-<stamp>``."""
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path("runs") / f"{cfg.model.fusion}-{cfg.model.bev_source}-{stamp}"
+    if kind == "mae-pretrain":
+        return Path("runs") / f"mae-{cfg.mae.mask.mode}-{stamp}"
+    prefix = "refine-" if kind == "refine" else ""
+    return Path("runs") / f"{prefix}{cfg.model.fusion}-{cfg.model.bev_source}-{stamp}"
 
 
 def checkpoint_exists(run_dir: str | Path) -> bool:
