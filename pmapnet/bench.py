@@ -12,6 +12,16 @@ millisecond from ``/proc/self/statm`` during the training steps minus the reside
 was built (so model, inputs, optimizer state and activations; memory the allocator had already cached
 before the call is not seen again, so a repeated call in one process can report less). Where
 ``/proc`` is missing the CPU figure is the growth of ``ru_maxrss`` (a lower bound).
+
+:func:`bench_mae` (``pmapnet bench --refine``) times the HD prior's MAE head alone
+(:class:`~pmapnet.models.MapMAE`, ``forward`` on a (B, 4, H, W) map raster: the synthetic GT below as
+[background, divider, ped_crossing, boundary]; in S+H the head reads the SD model's 4-channel
+output instead, which costs the same), with the same measurements: the training step is forward +
+:class:`PMapNetLoss` on the synthetic GT + backward + Adam over the MAE's parameters (what
+pre-training and the refinement's head update cost; masking is not timed). For reference, P-MapNet's
+own MAE head (``MapMAEHead``, patch 8, embed 768, depth 12: 116.7 M parameters of which 968 k are
+unused) takes about 4.3 s a forward at 120 x 60 m @0.3 m, batch 1, on 2 CPU threads. ``params`` counts
+all of our MAE's parameters (115.74 M at that size: it has none of the reference's unused ones).
 """
 
 from __future__ import annotations
@@ -21,7 +31,7 @@ import resource
 import statistics
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import torch
@@ -107,6 +117,63 @@ def _timed(fn: Callable[[], object], repeats: int, warmup: int, device: torch.de
     return times
 
 
+def _measure(
+    forward: Callable[[], dict[str, Tensor]],
+    module: torch.nn.Module,
+    trained: Iterable[torch.nn.Parameter],
+    data: dict[str, Tensor],
+    dev: torch.device,
+    repeats: int,
+    warmup: int,
+    train_repeats: int,
+    loss: LossConfig | None,
+    rss_start: int | None,
+    maxrss_start: int,
+) -> dict[str, Any]:
+    """The shared timing of :func:`bench` and :func:`bench_mae`: ``forward()`` in eval mode without
+    autograd, then training steps (``forward()`` + :class:`PMapNetLoss` on ``data`` + backward + Adam over
+    ``trained``) with the peak memory (see the module docstring)."""
+    module.eval()
+    with torch.no_grad():
+        times = _timed(forward, repeats, warmup, dev)
+
+    module.train()
+    criterion = PMapNetLoss(loss)
+    optimizer = torch.optim.Adam(trained, lr=5e-4, weight_decay=1e-7)
+
+    def step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        total, _ = criterion(forward(), data)
+        total.backward()
+        optimizer.step()
+
+    if dev.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(dev)
+        train = _timed(step, train_repeats, 1, dev)
+        peak_mb, kind = torch.cuda.max_memory_allocated(dev) / 2**20, "cuda-max-allocated"
+    elif rss_start is not None:
+        with _RssSampler() as sampler:
+            train = _timed(step, train_repeats, 1, dev)
+        peak_mb, kind = (sampler.peak - rss_start) / 2**20, "cpu-peak-rss-delta"
+    else:
+        train = _timed(step, train_repeats, 1, dev)
+        grown_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - maxrss_start
+        peak_mb, kind = grown_kb / 1024, "cpu-maxrss-growth"
+    return {
+        "ms_per_forward": statistics.median(times),
+        "train_step_ms": statistics.median(train),
+        "peak_mem_mb": round(float(peak_mb), 1),
+        "peak_mem_kind": kind,
+    }
+
+
+def _device(device: str) -> torch.device:
+    dev = torch.device(device)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device 'cuda' requested but torch.cuda.is_available() is False")
+    return dev
+
+
 def bench(
     cfg: ModelConfig,
     grid: EgoGrid,
@@ -125,9 +192,7 @@ def bench(
     (post-BEV), ``train_step_ms``, ``peak_mem_mb``, ``peak_mem_kind``, ``fusion``, ``variant``, ``device``,
     ``batch_size``, ``bev_channels``, ``sd_channels``, ``range_m``, ``resolution``, ``threads``, ``repeats``.
     """
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device 'cuda' requested but torch.cuda.is_available() is False")
+    dev = _device(device)
     previous = torch.get_num_threads()
     if threads is not None:
         torch.set_num_threads(int(threads))
@@ -140,49 +205,126 @@ def bench(
         gen = torch.Generator(device="cpu").manual_seed(0)
         bev = torch.randn(batch_size, cfg.bev_channels, *grid.shape, generator=gen).to(dev)
         sd = data["sd"] if cfg.uses_sd else None
+        measured = _measure(
+            lambda: model.forward_post_bev(bev, sd),
+            model,
+            model.post_bev.parameters(),
+            data,
+            dev,
+            repeats,
+            warmup,
+            train_repeats,
+            loss,
+            rss_start,
+            maxrss_start,
+        )
+        return _result(
+            measured,
+            model.post_bev_parameters(),
+            {
+                "fusion": cfg.fusion,
+                "variant": cfg.variant,
+                "bev_channels": cfg.bev_channels,
+                "sd_channels": cfg.sd_channels,
+            },
+            dev,
+            batch_size,
+            grid,
+            repeats,
+        )
+    finally:
+        torch.set_num_threads(previous)
 
-        model.eval()
-        with torch.no_grad():
-            forward = _timed(lambda: model.forward_post_bev(bev, sd), repeats, warmup, dev)
 
-        model.train()
-        criterion = PMapNetLoss(loss)
-        optimizer = torch.optim.Adam(model.post_bev.parameters(), lr=5e-4, weight_decay=1e-7)
+def _result(
+    measured: dict[str, Any],
+    params: int,
+    model_keys: dict[str, Any],
+    dev: torch.device,
+    batch_size: int,
+    grid: EgoGrid,
+    repeats: int,
+) -> dict[str, Any]:
+    """The JSON object of a bench: the measured keys, ``params``, the model's own keys, then the setting."""
+    keys = ("ms_per_forward", "train_step_ms", "peak_mem_mb", "peak_mem_kind")
+    head = {k: measured[k] for k in keys}
+    return {
+        **{"ms_per_forward": head["ms_per_forward"], "params": params},
+        **{k: head[k] for k in keys[1:]},
+        **model_keys,
+        "device": str(dev),
+        "batch_size": batch_size,
+        "range_m": list(grid.range_m),
+        "resolution": grid.resolution,
+        "threads": torch.get_num_threads(),
+        "repeats": repeats,
+    }
 
-        def step() -> None:
-            optimizer.zero_grad(set_to_none=True)
-            total, _ = criterion(model.forward_post_bev(bev, sd), data)
-            total.backward()
-            optimizer.step()
 
-        if dev.type == "cuda":
-            torch.cuda.reset_peak_memory_stats(dev)
-            train = _timed(step, train_repeats, 1, dev)
-            peak_mb, kind = torch.cuda.max_memory_allocated(dev) / 2**20, "cuda-max-allocated"
-        elif rss_start is not None:
-            with _RssSampler() as sampler:
-                train = _timed(step, train_repeats, 1, dev)
-            peak_mb, kind = (sampler.peak - rss_start) / 2**20, "cpu-peak-rss-delta"
-        else:
-            train = _timed(step, train_repeats, 1, dev)
-            grown_kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - maxrss_start
-            peak_mb, kind = grown_kb / 1024, "cpu-maxrss-growth"
-        return {
-            "ms_per_forward": statistics.median(forward),
-            "params": model.post_bev_parameters(),
-            "train_step_ms": statistics.median(train),
-            "peak_mem_mb": round(float(peak_mb), 1),
-            "peak_mem_kind": kind,
-            "fusion": cfg.fusion,
-            "variant": cfg.variant,
-            "device": str(dev),
-            "batch_size": batch_size,
-            "bev_channels": cfg.bev_channels,
-            "sd_channels": cfg.sd_channels,
-            "range_m": list(grid.range_m),
-            "resolution": grid.resolution,
-            "threads": torch.get_num_threads(),
-            "repeats": repeats,
-        }
+def bench_mae(
+    cfg: Any = None,
+    grid: EgoGrid | None = None,
+    batch_size: int = 1,
+    device: str = "cpu",
+    threads: int | None = None,
+    repeats: int = 20,
+    warmup: int = 3,
+    train_repeats: int | None = None,
+    loss: LossConfig | None = None,
+) -> dict[str, Any]:
+    """Forward / training-step times (ms, medians) and peak memory of the MAE head of ``cfg``
+    (a :class:`~pmapnet.models.MAEConfig`; None = ``MAEConfig()``, P-MapNet's size) on ``grid`` (None =
+    120 x 60 m @0.3 m), input (``batch_size``, 4, H, W); see the module docstring. Returns the keys of
+    :func:`bench` that apply (``ms_per_forward``, ``params`` — all of the MAE's —, ``train_step_ms``,
+    ``peak_mem_mb``, ``peak_mem_kind``, ``variant``, ``device``, ``batch_size``, ``range_m``,
+    ``resolution``, ``threads``, ``repeats``) plus ``model`` = ``"mae"``, ``patch``, ``embed_dim``,
+    ``depth``, ``heads`` and ``tokens`` (ViT tokens per sample)."""
+    from .models import MAEConfig, build_mae
+    from .models.masking import to_map_channels
+
+    cfg = MAEConfig() if cfg is None else cfg
+    grid = EgoGrid.make((120.0, 60.0), 0.3) if grid is None else grid
+    dev = _device(device)
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    train_repeats = max(3, repeats // 4) if train_repeats is None else train_repeats
+    try:
+        rss_start = _rss_bytes()
+        maxrss_start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        mae = build_mae(cfg, grid).to(dev)
+        data = synthetic_batch(batch_size, grid, 1, dev, cfg.n_direction)
+        x = to_map_channels(data["gt"])
+        measured = _measure(
+            lambda: mae(x),
+            mae,
+            mae.parameters(),
+            data,
+            dev,
+            repeats,
+            warmup,
+            train_repeats,
+            loss,
+            rss_start,
+            maxrss_start,
+        )
+        h, w = grid.shape
+        return _result(
+            measured,
+            sum(p.numel() for p in mae.parameters()),
+            {
+                "model": "mae",
+                "variant": cfg.variant,
+                "patch": cfg.patch,
+                "embed_dim": cfg.embed_dim,
+                "depth": cfg.depth,
+                "heads": cfg.heads,
+                "tokens": -(-h // cfg.patch) * -(-w // cfg.patch),
+            },
+            dev,
+            batch_size,
+            grid,
+            repeats,
+        )
     finally:
         torch.set_num_threads(previous)

@@ -5,17 +5,23 @@ Output directory::
     OUT/pred.npy        (N, 4, H, W) float16: soft-max probabilities of (background, divider,
                         ped_crossing, boundary) per pixel, samples in the cache's index order
                         (``sdprior eval-rasters OUT/pred.npy CACHE`` scores it: arg-max, background first)
-    OUT/predict.json    what was predicted: run, step, cache, grid, SD input, sample ids (pred.npy's rows)
-    OUT/png/NNNNN.png   with --png: sample NNNNN (its cache index) as four panels side by side — SD prior,
+    OUT/pred_S.npy      refine runs only: the same for S, the SD branch's initial prediction (pred.npy
+                        then holds S+H, the prediction refined by the HD prior); one forward gives both
+    OUT/predict.json    what was predicted: run, kind, step, cache, grid, SD input, sample ids (pred.npy's rows)
+    OUT/png/NNNNN.png   with --png: sample NNNNN (its cache index) as panels side by side — SD prior,
                         the BEV input (the observed source's class raster, labelled SIMULATED; the
-                        mean |feature| of cached BEV features; nothing for sd-only), prediction, ground truth
+                        mean |feature| of cached BEV features; nothing for sd-only), prediction (a
+                        refine run: S, then S+H), ground truth
 
-Every file is written atomically (a temporary file renamed over the target).
+Every file is written atomically (a temporary file renamed over the target). An MAE pre-training run
+(kind ``mae-pretrain``) predicts no HD map from a prior and is refused (``pmapnet eval`` scores its
+reconstruction of masked ground truth).
 """
 
 from __future__ import annotations
 
 import os
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +31,8 @@ from sdprior.atomicio import atomic_path, write_json_atomic
 from sdprior.classes import CLASSES
 from sdprior.errors import OutputError
 
-from .evaluate import eval_dataset, iter_predictions, load_run
+from .evaluate import REFINE, REFINE_HEADS, SD, eval_dataset, iter_outputs, load_run
+from .train import predictions
 
 #: channel order of pred.npy
 PRED_CHANNELS = ("background", *CLASSES)
@@ -44,62 +51,87 @@ def predict_run(
     sd: str = "cached",
     shift: tuple[float, float, float] = (0.0, 0.0, 0.0),
 ) -> dict[str, Any]:
-    """Write ``pred.npy`` (and with ``png`` up to ``png_limit`` pictures; None = all) for ``cache`` into
-    ``out``; returns the ``predict.json`` object. The cache needs no ground truth (its panel is then empty)."""
+    """Write ``pred.npy`` (a refine run: S+H, and ``pred_S.npy``: S) and with ``png`` up to ``png_limit``
+    pictures (None = all) for ``cache`` into ``out``; returns the ``predict.json`` object. The cache needs
+    no ground truth (its panel is then empty). An MAE pre-training run is refused (RunError)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out} is a file; --out is a directory")
-    run = load_run(run_dir, device)
+    hint = " ('pmapnet eval' scores a pre-training run's reconstruction of masked GT)"
+    run = load_run(run_dir, device, kinds=(SD, REFINE), command="predict", hint=hint)
     dataset = eval_dataset(run, cache, sd, shift, bev_dir, require_gt=False)
     n = len(dataset)
     h, w = run.grid.shape
+    # file -> output key of its segmentation logits (pred.npy: the run's final prediction, S+H if refined)
+    files = {"pred.npy": "seg"}
+    if run.kind == REFINE:
+        files["pred_S.npy"] = REFINE_HEADS["S"]
     out.mkdir(parents=True, exist_ok=True)
     written_png = 0
     limit = n if png_limit is None else max(0, int(png_limit))
-    with atomic_path(out / "pred.npy", suffix=".npy") as tmp:
-        pred = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(n, len(PRED_CHANNELS), h, w))
+    shape = (n, len(PRED_CHANNELS), h, w)
+    with ExitStack() as stack:
+        tmps = {name: stack.enter_context(atomic_path(out / name, suffix=".npy")) for name in files}
+        arrays = {
+            name: np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape) for name, tmp in tmps.items()
+        }
         start = 0
-        for probs, batch, outputs in iter_predictions(run, dataset, batch_size):
-            stop = start + probs.shape[0]
-            pred[start:stop] = probs
-            if png and written_png < limit:
-                for k in range(probs.shape[0]):
-                    if written_png >= limit:
-                        break
-                    index = int(batch["index"][k])
-                    _save_panels(
-                        out / "png" / f"{index:05d}.png",
-                        run,
-                        dataset,
-                        {name: v[k].numpy() for name, v in batch.items() if v.ndim > 1},
-                        {name: v[k].numpy() for name, v in outputs.items()},
-                        probs[k],
-                        dataset.cache.sample_ids[index],
-                    )
-                    written_png += 1
+        for batch, outputs in iter_outputs(run, dataset, batch_size):
+            probs = {name: predictions(outputs[key]) for name, key in files.items()}
+            stop = start + probs["pred.npy"].shape[0]
+            for name, array in arrays.items():
+                array[start:stop] = probs[name]
+            for k in range(stop - start):
+                if not png or written_png >= limit:
+                    break
+                index = int(batch["index"][k])
+                shown = [(probs["pred.npy"][k], "prediction")]
+                if run.kind == REFINE:
+                    shown = [(probs["pred_S.npy"][k], "S (SD branch)"), (probs["pred.npy"][k], "S+H (refined)")]
+                _save_panels(
+                    out / "png" / f"{index:05d}.png",
+                    run,
+                    dataset,
+                    {name: v[k].numpy() for name, v in batch.items() if v.ndim > 1},
+                    {name: v[k].numpy() for name, v in outputs.items()},
+                    shown,
+                    dataset.cache.sample_ids[index],
+                )
+                written_png += 1
             start = stop
-        pred.flush()
-        del pred
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-    info = {
+        while arrays:  # flush and drop every memmap before the files are synced and renamed
+            arrays.popitem()[1].flush()
+        for tmp in tmps.values():
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+    info: dict[str, Any] = {
         "format": "pmapnet-predictions",
         "run": str(Path(run_dir).resolve()),
+        "kind": run.kind,
         "step": run.step,
         "cache": str(Path(cache).resolve()),
         "grid": run.grid.to_dict(),
         "sd_mode": sd,
-        "pred": {
-            "file": "pred.npy",
-            "shape": [n, len(PRED_CHANNELS), h, w],
-            "dtype": "float16",
-            "channels": list(PRED_CHANNELS),
-            "values": "soft-max probabilities over the channels; the prediction is their arg-max",
-        },
-        "png": written_png,
-        "sample_ids": list(dataset.cache.sample_ids),
+        "pred": _pred_info("pred.npy", shape, "S+H: refined by the HD prior" if run.kind == REFINE else None),
     }
+    if run.kind == REFINE:
+        info["pred_S"] = _pred_info("pred_S.npy", shape, "S: the SD branch's initial prediction")
+    info["png"] = written_png
+    info["sample_ids"] = list(dataset.cache.sample_ids)
     write_json_atomic(out / "predict.json", info)
+    return info
+
+
+def _pred_info(name: str, shape: tuple[int, ...], what: str | None) -> dict[str, Any]:
+    info: dict[str, Any] = {
+        "file": name,
+        "shape": list(shape),
+        "dtype": "float16",
+        "channels": list(PRED_CHANNELS),
+        "values": "soft-max probabilities over the channels; the prediction is their arg-max",
+    }
+    if what is not None:
+        info["output"] = what
     return info
 
 
@@ -109,17 +141,20 @@ def _save_panels(
     dataset: Any,
     item: dict[str, np.ndarray],
     outputs: dict[str, np.ndarray],
-    probs: np.ndarray,
+    shown: list[tuple[np.ndarray, str]],
     sample_id: str,
 ) -> None:
-    """One PNG: SD prior | BEV input | prediction | ground truth (sdprior's raster colours)."""
+    """One PNG: SD prior | BEV input | the predictions ``shown`` ((4, H, W) probabilities, title) | ground
+    truth (sdprior's raster colours)."""
     import cv2
 
     from sdprior.raster.png import render_sample
 
     scale = max(1, int(round(400 / run.grid.width)))
-    label = np.argmax(probs.astype(np.float32), axis=0)
-    pred_masks = (label[None] == np.arange(1, len(PRED_CHANNELS))[:, None, None]).astype(np.uint8)
+    classes = np.arange(1, len(PRED_CHANNELS))[:, None, None]
+    pred_masks = [
+        ((np.argmax(p.astype(np.float32), axis=0)[None] == classes).astype(np.uint8), title) for p, title in shown
+    ]
     sd = item["sd"]
     if dataset.spec.channels != "distance":  # 0/1 planes (float32 in the batch): sdprior's line colours
         sd = (sd > 0).astype(np.uint8)
@@ -131,9 +166,9 @@ def _save_panels(
     elif source == "cached" and "bev" in item:
         energy = np.abs(item["bev"]).mean(axis=0, keepdims=True).astype(np.float32)
         panels.append((render_sample(energy.max() - energy, None, scale), "cached BEV features (mean |f|)"))
-    panels.append((render_sample(pred_masks, None, scale), "prediction"))
+    panels += [(render_sample(masks, None, scale), title) for masks, title in pred_masks]
     gt = item.get("gt")
-    gt_masks = (gt > 0).astype(np.uint8) if gt is not None else np.zeros_like(pred_masks)
+    gt_masks = (gt > 0).astype(np.uint8) if gt is not None else np.zeros_like(pred_masks[0][0])
     panels.append((render_sample(gt_masks, None, scale), "ground truth" if gt is not None else "no ground truth"))
 
     gap = 6
