@@ -31,7 +31,8 @@ import resource
 import statistics
 import threading
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
@@ -167,6 +168,23 @@ def _measure(
     }
 
 
+@contextmanager
+def _threads(threads: int | None) -> Iterator[None]:
+    """``torch.set_num_threads(threads)`` for the block (None: unchanged), restored after."""
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _memory_baseline() -> tuple[int | None, int]:
+    """(RSS bytes or None, ru_maxrss kB) now: what :func:`_measure`'s peak memory is relative to."""
+    return _rss_bytes(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def _device(device: str) -> torch.device:
     dev = torch.device(device)
     if dev.type == "cuda" and not torch.cuda.is_available():
@@ -193,13 +211,9 @@ def bench(
     ``batch_size``, ``bev_channels``, ``sd_channels``, ``range_m``, ``resolution``, ``threads``, ``repeats``.
     """
     dev = _device(device)
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(int(threads))
     train_repeats = max(3, repeats // 4) if train_repeats is None else train_repeats
-    try:
-        rss_start = _rss_bytes()
-        maxrss_start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with _threads(threads):
+        rss_start, maxrss_start = _memory_baseline()
         model = build_model(cfg.replace(bev_source="cached"), grid).to(dev)
         data = synthetic_batch(batch_size, grid, cfg.sd_channels, dev, cfg.n_direction)
         gen = torch.Generator(device="cpu").manual_seed(0)
@@ -232,8 +246,6 @@ def bench(
             grid,
             repeats,
         )
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _result(
@@ -246,11 +258,12 @@ def _result(
     repeats: int,
 ) -> dict[str, Any]:
     """The JSON object of a bench: the measured keys, ``params``, the model's own keys, then the setting."""
-    keys = ("ms_per_forward", "train_step_ms", "peak_mem_mb", "peak_mem_kind")
-    head = {k: measured[k] for k in keys}
     return {
-        **{"ms_per_forward": head["ms_per_forward"], "params": params},
-        **{k: head[k] for k in keys[1:]},
+        "ms_per_forward": measured["ms_per_forward"],
+        "params": params,
+        "train_step_ms": measured["train_step_ms"],
+        "peak_mem_mb": measured["peak_mem_mb"],
+        "peak_mem_kind": measured["peak_mem_kind"],
         **model_keys,
         "device": str(dev),
         "batch_size": batch_size,
@@ -285,13 +298,9 @@ def bench_mae(
     cfg = MAEConfig() if cfg is None else cfg
     grid = EgoGrid.make((120.0, 60.0), 0.3) if grid is None else grid
     dev = _device(device)
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(int(threads))
     train_repeats = max(3, repeats // 4) if train_repeats is None else train_repeats
-    try:
-        rss_start = _rss_bytes()
-        maxrss_start = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with _threads(threads):
+        rss_start, maxrss_start = _memory_baseline()
         mae = build_mae(cfg, grid).to(dev)
         data = synthetic_batch(batch_size, grid, 1, dev, cfg.n_direction)
         x = to_map_channels(data["gt"])
@@ -326,5 +335,3 @@ def bench_mae(
             grid,
             repeats,
         )
-    finally:
-        torch.set_num_threads(previous)
