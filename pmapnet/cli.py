@@ -136,15 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fusion", choices=FUSION_MODES, help="SD fusion (model.fusion)")
     p.add_argument("--bev", choices=BEV_SOURCES, help="BEV source (model.bev_source)")
     p.add_argument("--variant", choices=VARIANTS, help="model variant (model.variant)")
-    budget = p.add_mutually_exclusive_group()
-    budget.add_argument("--epochs", type=_int(1), metavar="N", help="train N epochs (train.epochs)")
-    budget.add_argument("--max-steps", type=_int(1), metavar="N", help="train N optimizer steps (train.max_steps)")
-    p.add_argument("--batch-size", type=_int(1), metavar="B", help="global batch (train.batch_size)")
-    p.add_argument("--seed", type=_int(0), metavar="S", help="seed of everything (train.seed, model.seed)")
-    p.add_argument("--workers", type=_int(0), metavar="N", help="DataLoader workers (train.workers)")
-    p.add_argument("--threads", type=_int(1), metavar="N", help="torch CPU threads (train.threads)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="train.device (default auto)")
-    p.add_argument("--checkpoint-every", type=_int(1), metavar="N", help="also checkpoint every N steps")
+    _budget_args(p, "train.seed, model.seed")
     p.add_argument("--sd-noise-xy", type=_float(), metavar="M", help="online SD misalignment std, metres")
     p.add_argument("--sd-noise-yaw", type=_float(), metavar="DEG", help="online SD misalignment std, degrees")
     p.add_argument(
@@ -184,7 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="random mask: fixed masked fraction in [0, 1] (mae.mask.ratio; default drawn per sample)",
     )
     p.add_argument("--variant", choices=VARIANTS, help="MAE variant (mae.variant)")
-    _budget_args(p)
+    _budget_args(p, "train.seed, mae.mask.seed")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no epoch lines")
     p.set_defaults(func=_pretrain_mae)
 
@@ -225,13 +217,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _budget_args(p: argparse.ArgumentParser) -> None:
-    """The training-loop flags of ``pretrain-mae`` (as ``train``'s)."""
+def _budget_args(p: argparse.ArgumentParser, seeded: str) -> None:
+    """The training-loop flags of ``train`` and ``pretrain-mae`` (``seeded``: what ``--seed`` sets)."""
     budget = p.add_mutually_exclusive_group()
     budget.add_argument("--epochs", type=_int(1), metavar="N", help="train N epochs (train.epochs)")
     budget.add_argument("--max-steps", type=_int(1), metavar="N", help="train N optimizer steps (train.max_steps)")
     p.add_argument("--batch-size", type=_int(1), metavar="B", help="global batch (train.batch_size)")
-    p.add_argument("--seed", type=_int(0), metavar="S", help="seed of everything (train.seed, mae.mask.seed)")
+    p.add_argument("--seed", type=_int(0), metavar="S", help=f"seed of everything ({seeded})")
     p.add_argument("--workers", type=_int(0), metavar="N", help="DataLoader workers (train.workers)")
     p.add_argument("--threads", type=_int(1), metavar="N", help="torch CPU threads (train.threads)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="train.device (default auto)")
