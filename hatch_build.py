@@ -1,10 +1,11 @@
 """Build hook: the `sdprior_cli` package of an editable install.
 
-A wheel installs the repository's ``cli/`` folder as ``sdprior_cli`` (``[tool.hatch.build.targets.wheel.sources]``
-in pyproject.toml), so it claims no generic ``cli`` name in site-packages. An editable install cannot rename a
-folder (it puts the repository root on ``sys.path``), so this hook adds one file to the editable wheel:
+A wheel installs the repository's ``cli/`` folder as ``sdprior_cli`` (``[tool.hatch.build.targets.wheel.force-include]``
+in pyproject.toml), so it claims no generic ``cli`` name in site-packages. An editable install is exact
+(``dev-mode-exact``: an import hook maps ``sdprior`` and ``pmapnet`` onto the work tree, the repository root is
+not put on ``sys.path``) and cannot rename a folder, so this hook adds one file to the editable wheel:
 ``sdprior_cli/__init__.py``, whose ``__path__`` is the work tree's ``cli/``. ``sdprior_cli.sdprior:main`` (the
-console script) then runs the work tree's code in both install modes.
+console script) then runs the work tree's code in both install modes, and ``import cli`` fails in both.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ from __future__ import annotations
 import ast
 import configparser
 import email
+import importlib.metadata
 import os
 import re
 import subprocess
@@ -80,7 +81,7 @@ def test_console_scripts_point_at_shipped_modules(wheel, wheel_names):
     assert scripts == {"sdprior": "sdprior_cli.sdprior:main", "pmapnet": "pmapnet.cli:main"}
     for target in scripts.values():
         module = target.split(":")[0].replace(".", "/")
-        assert f"{module}.py" in wheel_names, target
+        assert f"{module}.py" in wheel_names or f"{module}/__init__.py" in wheel_names, target
 
 
 def test_one_version_and_torch_only_in_the_model_extra(wheel):
@@ -93,16 +94,84 @@ def test_one_version_and_torch_only_in_the_model_extra(wheel):
     assert {"pytest", "hypothesis", "ruff", "mypy", "hatchling"} <= test_extra
 
 
-def test_editable_wheel_maps_sdprior_cli_to_the_work_tree(tmp_path):
-    editable = _build(tmp_path, "editable")
+@pytest.fixture(scope="module")
+def editable(tmp_path_factory) -> Path:
+    pytest.importorskip(
+        "editables", reason="editables (hatchling's exact editable installs, `test` extra) is not installed"
+    )
+    return _build(tmp_path_factory.mktemp("editable"), "editable")
+
+
+def test_editable_wheel_maps_exactly_the_distributions_packages(editable):
+    """``dev-mode-exact``: no ``.pth`` puts a directory (the repository root) on ``sys.path``; an import hook maps
+    ``sdprior`` and ``pmapnet`` onto the work tree and ``sdprior_cli`` is a package whose __path__ is cli/."""
     names = zipfile.ZipFile(editable).namelist()
     assert not any(n.startswith("cli/") for n in names)
-    assert [n for n in names if n.endswith(".pth")] == ["_sdprior.pth"]
-    assert _read(editable, "_sdprior.pth").split() == [str(REPO)]
+    pth = [n for n in names if n.endswith(".pth")]
+    assert pth == ["_editable_impl_sdprior.pth"], pth
+    assert all(line.startswith("import ") for line in _read(editable, pth[0]).splitlines() if line.strip())
+    hook = _read(editable, "_editable_impl_sdprior.py")
+    mapped = dict(re.findall(r"map_module\('(\w+)', '([^']+)'\)", hook))
+    assert mapped == {name: str((REPO / name / "__init__.py").resolve()) for name in ("sdprior", "pmapnet")}
     namespace: dict = {}
     exec(_read(editable, "sdprior_cli/__init__.py"), namespace)
     assert namespace["__path__"] == [str((REPO / "cli").resolve())]
+    metadata = email.message_from_string(_read(editable, f"{DIST_INFO}/METADATA"))
+    assert any(re.match(r"editables\b", r) for r in metadata.get_all("Requires-Dist")), "the import hook's runtime"
     assert _entry_points(_read(editable, f"{DIST_INFO}/entry_points.txt"))["sdprior"] == "sdprior_cli.sdprior:main"
+
+
+_PROBE = """
+import importlib.util, site, sys
+sys.path.append(sys.argv[2])  # this interpreter's packages (numpy, editables, ...), without running their .pth
+site.addsitedir(sys.argv[1])  # the unpacked editable wheel: its .pth runs as at install
+sys.path.insert(0, sys.path.pop(sys.path.index(sys.argv[1])))  # ... and it comes first
+import sdprior, pmapnet, sdprior_cli.sdprior
+print(sdprior.__file__, pmapnet.__file__, sdprior_cli.__file__, sdprior_cli.sdprior.__file__)
+print(importlib.util.find_spec("cli"), importlib.util.find_spec("hatch_build"), importlib.util.find_spec("tests"))
+"""
+
+
+def test_editable_install_imports_the_work_tree_but_not_cli(editable, tmp_path):
+    """From another directory, the unpacked editable wheel imports sdprior, pmapnet and sdprior_cli from the work
+    tree, and not ``cli`` (nor any other top-level name of the repository)."""
+    site_dir = tmp_path / "site"
+    zipfile.ZipFile(editable).extractall(site_dir)
+    packages = Path(wheel_builder.__file__).resolve().parents[2]  # where hatchling (and the rest) is installed
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    done = subprocess.run(
+        [sys.executable, "-S", "-c", _PROBE, str(site_dir), str(packages)],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stderr
+    files, specs = done.stdout.splitlines()
+    assert files.split() == [
+        str(REPO / "sdprior" / "__init__.py"),
+        str(REPO / "pmapnet" / "__init__.py"),
+        str(site_dir / "sdprior_cli" / "__init__.py"),
+        str(REPO / "cli" / "sdprior.py"),
+    ]
+    assert specs == "None None None"
+
+
+def test_the_installed_project_claims_no_cli_import_name(tmp_path):
+    """Whichever way this interpreter has the project (editable or wheel), ``import cli`` works only under pytest's
+    ``pythonpath``, never from another directory."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    probe = "import importlib.util as u; print(u.find_spec('cli') is None, u.find_spec('sdprior_cli') is not None)"
+    done = subprocess.run(
+        [sys.executable, "-c", probe], cwd=tmp_path, env=env, capture_output=True, text=True, check=True
+    )
+    no_cli, has_sdprior_cli = done.stdout.split()
+    assert no_cli == "True", "`import cli` resolves outside the repository: reinstall with README's first command"
+    try:
+        importlib.metadata.distribution("sdprior")
+    except importlib.metadata.PackageNotFoundError:
+        return
+    assert has_sdprior_cli == "True"
 
 
 def test_unpacked_wheel_runs_the_main_job_from_another_directory(wheel, tmp_path):
