@@ -20,6 +20,7 @@ import math
 import numpy as np
 
 from sdprior.errors import PoseError
+from sdprior.poses.check import yaw_error
 from sdprior.poses.poseset import PoseSet, default_sample_ids
 
 _NUSCENES_ONLY = (("nuscenes_version", "--version"), ("token", "--token"), ("all_samples", "--all-samples"))
@@ -110,9 +111,16 @@ def parse_pose(text: str) -> tuple[float, float, float]:
         values = tuple(float(p) for p in parts)
     except ValueError:
         values = ()
-    if len(values) != 3 or not all(math.isfinite(v) for v in values):
-        raise PoseError(f"--pose {text!r}: expected X,Y,YAW (three finite numbers: metres, metres, degrees)")
+    expected = "expected X,Y,YAW (three finite numbers: metres, metres, degrees)"
+    if len(values) != 3:
+        raise PoseError(f"--pose {text!r}: {expected}")
     x, y, yaw = values
+    for label, value in (("x", x), ("y", y), ("yaw", yaw)):
+        if not math.isfinite(value):
+            raise PoseError(f"--pose {text!r}: {label} {value} is not finite; {expected}")
+    problem = yaw_error(yaw)  # the library's bound on |yaw| (sdprior.poses.check), named with the option's text
+    if problem:
+        raise PoseError(f"--pose {text!r}: {problem}")
     return x, y, yaw
 
 

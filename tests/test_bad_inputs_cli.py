@@ -43,6 +43,8 @@ def inputs(tmp_path_factory) -> Path:
     extract_store(city="PIT", osm=AV2_SD / "PIT.geojson", out=folder / "pit.parquet")
     np.save(folder / "poses.npy", np.array([[1232.8, 969.1, 49.2]]))
     (folder / "pit_poses.csv").write_text("x,y,yaw_deg,city\n1470,211.5,19.2,PIT\n")
+    np.save(folder / "huge_yaw.npy", np.array([[1232.8, 969.1, 49.2], [1232.8, 969.1, 1e300]]))
+    (folder / "huge_yaw.csv").write_text("x,y,yaw_deg\n1232.8,969.1,49.2\n1232.8,969.1,-2e6\n")
     (folder / "other.json").write_text('{"token": "abc", "scene": []}')
     (folder / "file.txt").write_text("x")
     (folder / "folder.npy").mkdir()
@@ -118,6 +120,14 @@ CASES: list[tuple[str, list[str], list[str], Setup]] = [
     ("r-negative-pose", [*R, "--pose", "-5,3,90"], ["--pose: expected one argument", "write --pose=-5,3,90"], None),
     ("r-pose-two-numbers", [*R, "--pose=1,2"], ["--pose '1,2'", "X,Y,YAW"], None),
     ("r-pose-nan", [*R, "--pose", "1,nan,2"], ["three finite numbers"], None),
+    ("r-pose-yaw-huge", [*R, "--pose", "1232.8,969.1,1e300", "--out", "{out}/r.npy"],
+     ["--pose '1232.8,969.1,1e300'", "yaw 1e+300 degrees is out of range", "1,000,000"], None),
+    ("r-pose-yaw-inf", [*R, "--pose", "1232.8,969.1,inf", "--out", "{out}/r.npy"], ["yaw inf is not finite"], None),
+    ("r-pose-yaw-nan", [*R, "--pose", "1232.8,969.1,nan", "--out", "{out}/r.npy"], ["yaw nan is not finite"], None),
+    ("r-poses-npy-yaw-huge", [*R, "--poses", "{in}/huge_yaw.npy", "--out", "{out}/r.npy"],
+     ["huge_yaw.npy: row 1: yaw 1e+300 degrees is out of range"], None),
+    ("r-poses-csv-yaw-huge", [*R, "--poses", "{in}/huge_yaw.csv", "--out", "{out}/r.npy"],
+     ["huge_yaw.csv line 3: yaw -2000000.0 degrees is out of range"], None),
     ("r-no-pose-source", [*R], ["one of the arguments --pose --poses --dataroot --av2-log is required"], None),
     ("r-two-pose-sources", [*R, "--pose", POSE, "--poses", "{in}/poses.npy"], ["not allowed with"], None),
     ("r-sdmap-and-city", [*R, "--city", "boston", "--pose", POSE], ["--city: not allowed with argument"], None),

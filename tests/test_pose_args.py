@@ -39,6 +39,30 @@ def test_bad_pose_syntax(text):
         parse_pose(text)
 
 
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("1,2,1e300", r"^--pose '1,2,1e300': yaw 1e\+300 degrees is out of range \(\|yaw\| <= 1,000,000; "),
+        ("1,2,-1000000.5", r"yaw -1000000.5 degrees is out of range"),
+        ("1,2,inf", r"^--pose '1,2,inf': yaw inf is not finite; expected X,Y,YAW"),
+        ("1,2,-inf", r"yaw -inf is not finite"),
+        ("1,2,nan", r"yaw nan is not finite"),
+        ("inf,2,3", r"^--pose 'inf,2,3': x inf is not finite; expected X,Y,YAW"),
+        ("1,-inf,3", r"y -inf is not finite"),
+    ],
+)
+def test_a_non_finite_or_absurd_yaw_is_named(text, message):
+    with pytest.raises(PoseError, match=message) as info:
+        parse([f"--pose={text}"])
+    one_line_message(info)
+
+
+def test_large_but_plausible_yaws_are_poses():
+    """Unwrapped headings of a long drive, and the bound itself, are accepted as given (no wrapping)."""
+    poses = parse(["--pose=1,2,-720", "--pose", "1,2,7200.5", "--pose", "1,2,1e6", "--pose=1,2,-1e6"])
+    np.testing.assert_array_equal(poses.poses[:, 2], [-720, 7200.5, 1e6, -1e6])
+
+
 def test_pose_file(tmp_path):
     path = tmp_path / "p.csv"
     path.write_text("x,y,yaw_deg,city\n1,2,3,PIT\n")

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from sdprior.errors import InputFileError, PoseError, SdpriorError
-from sdprior.poses.check import as_poses, as_sample_indices
+from sdprior.poses.check import MAX_ABS_YAW_DEG, as_poses, as_sample_indices, yaw_error
 from sdprior.poses.generic import read_pose_file
 from sdprior.poses.poseset import PoseSet, as_pose_set
 
@@ -141,3 +141,37 @@ def test_the_one_pose_check():
     np.testing.assert_array_equal(as_sample_indices(None, 3), [0, 1, 2])
     with pytest.raises(PoseError, match="non-negative integers"):
         as_sample_indices([0, -1], 2)
+
+
+def test_the_pose_check_bounds_the_yaw():
+    """|yaw| <= MAX_ABS_YAW_DEG (1e6 degrees): larger ones are units slips; within it, yaws are kept as given."""
+    assert MAX_ABS_YAW_DEG == 1e6
+    kept = as_poses([[0, 0, 1e6], [0, 0, -1e6], [0, 0, 3600.25], [1e7, -1e7, 0]])
+    np.testing.assert_array_equal(kept[:, 2], [1e6, -1e6, 3600.25, 0])
+    with pytest.raises(PoseError, match=r"^pose row 1: yaw 1e\+300 degrees is out of range \(\|yaw\| <= 1,000,000; "):
+        as_poses([[0, 0, 0], [0, 0, 1e300]])
+    with pytest.raises(PoseError, match=r"^p.npy: row 0 \(and 1 more\): yaw -1000000.5 degrees is out of range"):
+        as_poses([[0, 0, -1000000.5], [0, 0, 0], [0, 0, 2e6]], "p.npy")
+    with pytest.raises(PoseError, match="yaw 1e\\+300"):
+        PoseSet(np.array([[0.0, 0.0, 1e300]]))
+    assert yaw_error(-1e6) is None and yaw_error(0.0) is None
+    assert yaw_error(float("inf")) == "yaw inf is not finite" and yaw_error(float("nan")) == "yaw nan is not finite"
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("x,y,yaw_deg\n1,2,3\n1,2,1e300\n", r"^poses.csv line 3: yaw 1e\+300 degrees is out of range"),
+        ("x,y,yaw_deg\n1,2,-1000001\n", r"^poses.csv line 2: yaw -1000001.0 degrees is out of range"),
+    ],
+)
+def test_csv_yaw_out_of_range_names_the_line(tmp_path, text, message):
+    with pytest.raises(PoseError, match=message) as info:
+        read_pose_file(write(tmp_path, "poses.csv", text))
+    assert "\n" not in str(info.value)
+
+
+def test_npy_yaw_out_of_range_names_the_row(tmp_path):
+    np.save(tmp_path / "p.npy", np.array([[1.0, 2.0, 3.0], [1.0, 2.0, 5e6]]))
+    with pytest.raises(PoseError, match=r"^p.npy: row 1: yaw 5000000.0 degrees is out of range"):
+        read_pose_file(tmp_path / "p.npy")

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputFileError, PoseError, first_line
-from .check import as_poses
+from .check import as_poses, yaw_error
 from .poseset import PoseSet, default_sample_ids
 
 POSE_COLUMNS = ("x", "y", "yaw_deg")
@@ -100,6 +100,9 @@ def _number(record: list[str], index: int, column: str, name: str, line: int) ->
         raise PoseError(f"{name} line {line}: {column} is not a number ({text!r})") from None
     if not math.isfinite(value):
         raise PoseError(f"{name} line {line}: {column} is not finite ({text!r})")
+    problem = yaw_error(value) if column == "yaw_deg" else None
+    if problem:
+        raise PoseError(f"{name} line {line}: {problem}")
     return value
 
 
