@@ -10,6 +10,7 @@ state with real ``sdprior`` processes.
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import os
 import signal
 import subprocess
@@ -237,6 +238,24 @@ CASES = [
         ("bad.osm: way 3 has node 1 with coordinates out of range",),
     ),
     Case(
+        "extract-pbf-named-shp",
+        extract("--osm", lambda tmp: source(tmp, "x.shp", BOSTON_PBF.read_bytes())),
+        (
+            "x.shp: this is an OSM PBF file (it starts with an OSMHeader block), not a shapefile",
+            "rename it to x.osm.pbf",
+        ),
+    ),
+    Case(
+        "extract-osm-xml-named-geojson",
+        extract("--osm", lambda tmp: source(tmp, "roads.geojson", OSM_XML.format(WAY))),
+        ("roads.geojson: this is an OSM XML file", "not GeoJSON", "rename it to roads.osm "),
+    ),
+    Case(
+        "extract-gzipped-osm-named-gpkg",
+        extract("--osm", lambda tmp: source(tmp, "roads.osm.gpkg", gzip.compress(OSM_XML.format(WAY).encode()))),
+        ("roads.osm.gpkg: this is a gzip-compressed OSM XML file, not a GeoPackage", "rename it to roads.osm.gz "),
+    ),
+    Case(
         "extract-geojson-projected-without-crs",
         extract(
             "--osm",
@@ -460,7 +479,22 @@ def test_bad_input(case, tmp_path, monkeypatch, capsys):
 
 
 def test_the_number_of_cases():
-    assert len(CASES) == len({c.id for c in CASES}) == 55
+    assert len(CASES) == len({c.id for c in CASES}) == 58
+
+
+def test_a_pbf_named_shp_gives_one_stderr_line_in_a_real_process(tmp_path):
+    """The content is sniffed before GDAL opens the file: no GDAL/pyogrio warning (its OSM driver would warn
+    about the PBF's layers) reaches the real stderr, only the error line."""
+    shp = source(tmp_path, "x.shp", BOSTON_PBF.read_bytes())
+    argv = ["extract", "--city", "boston-seaport", "--osm", shp, "--out", out(tmp_path)]
+    done = subprocess.run([*SDPRIOR, *map(str, argv)], cwd=REPO, env=env(tmp_path), capture_output=True, text=True)
+    assert done.returncode == 2 and done.stdout == ""
+    assert done.stderr.splitlines() == [
+        "sdprior: error: x.shp: this is an OSM PBF file (it starts with an OSMHeader block), not a shapefile; "
+        "rename it to x.osm.pbf (OSM files are read by their extension: .osm.pbf, .pbf, .osm, .osm.bz2, .osm.gz, "
+        ".osm.xml)"
+    ]
+    assert not (tmp_path / "out").exists() and not (tmp_path / "data").exists()
 
 
 def test_a_rerun_after_a_killed_extract_writes_the_store_and_removes_what_the_killed_run_left(tmp_path):

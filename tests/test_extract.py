@@ -30,6 +30,7 @@ from sdprior.osm.extract import (
     extract,
     extract_store,
 )
+from sdprior.osm.osm_reader import sniff_osm_content
 from sdprior.settings import COVERAGE_RADIUS_M, default_store_path
 from sdprior.store import SDMap, load_sdmap, read_store_metadata, write_sdmap_store
 
@@ -386,3 +387,49 @@ def test_extract_says_which_flag_finds_the_store(capsys, tmp_path, monkeypatch):
         f"sdprior: warning: city PIT: using its default-options store {stores / 'PIT.parquet'}; the same directory "
         f"also has 2 stores of PIT extracted with other options ({listed}): pass --sdmap STORE to use one of them\n"
     )
+
+
+def test_osm_content_is_recognised_whatever_the_name(tmp_path):
+    """sniff_osm_content: PBF by its OSMHeader block, XML by its <osm> root (also gzip/bzip2-compressed);
+    vector files, other text and unreadable files are not OSM."""
+    import bz2
+    import gzip
+
+    xml = b'\xef\xbb\xbf<?xml version="1.0"?>\n<!-- c -->\n<osm version="0.6"><node id="1" lat="1" lon="2"/></osm>'
+    files = {
+        "a.shp": BOSTON_PBF.read_bytes(),
+        "b.geojson": xml,
+        "c.gpkg": gzip.compress(xml),
+        "d.parquet": bz2.compress(xml),
+        "e.json": b'{"type": "FeatureCollection", "features": []}',
+        "f.xml": b'<?xml version="1.0"?><osmChange version="0.6"/>',
+        "g.gz": gzip.compress(b"x,y\n1,2\n"),
+        "h.shp": b"",
+        "i.shp": b"\x00\x00\x00\x0d" + b"\x00" * 20,
+    }
+    for name, data in files.items():
+        (tmp_path / name).write_bytes(data)
+    found = {name: sniff_osm_content(tmp_path / name) for name in files}
+    assert found == {
+        "a.shp": "pbf",
+        "b.geojson": "xml",
+        "c.gpkg": "gz",
+        "d.parquet": "bz2",
+        "e.json": None,
+        "f.xml": None,
+        "g.gz": None,
+        "h.shp": None,
+        "i.shp": None,
+    }
+    assert sniff_osm_content(BOSTON_SHP) is None and sniff_osm_content(AV2_SD / "PIT.geojson") is None
+    assert sniff_osm_content(tmp_path / "missing.shp") is None and sniff_osm_content(tmp_path) is None
+
+
+def test_an_osm_file_under_a_vector_name_is_refused_before_reading(tmp_path):
+    (tmp_path / "boston.osm.shp").write_bytes(BOSTON_PBF.read_bytes())
+    with pytest.raises(
+        InputFileError, match=r"^boston.osm.shp: this is an OSM PBF file .*rename it to boston.osm.pbf "
+    ) as info:
+        extract("boston-seaport", osm=tmp_path / "boston.osm.shp")
+    one_line_message(info)
+    assert len(extract("boston-seaport", osm=BOSTON_SHP)) == 372  # a real shapefile still reads

@@ -39,7 +39,7 @@ from ..settings import DEFAULT_MARGIN_M, DEFAULT_PRESET, default_store_path
 from ..store import SDMap, file_sha256, read_store_metadata, write_sdmap_store
 from .categories import PRESETS, category_of, resolve_categories
 from .coverage import check_coverage, lonlat_bounds
-from .osm_reader import OSM_SUFFIXES, RawWays, is_osm_file, read_osm_ways
+from .osm_reader import OSM_CONTENT, OSM_SUFFIXES, RawWays, is_osm_file, read_osm_ways, sniff_osm_content
 from .vector_reader import VECTOR_SUFFIXES, is_vector_file, read_vector_ways
 
 if TYPE_CHECKING:
@@ -79,7 +79,29 @@ def _resolve_source(city: City, osm: str | Path | None) -> Path:
         raise InputFileError(f"{path.name}: unknown file type; supported: {', '.join(OSM_SUFFIXES + VECTOR_SUFFIXES)}")
     if not path.is_file():
         raise InputFileError(f"OSM file not found: {path}")
+    if is_vector_file(path) and not is_osm_file(path):
+        _refuse_misnamed_osm(path)
     return path
+
+
+_VECTOR_FORMAT = {".shp": "a shapefile", ".gpkg": "a GeoPackage", ".parquet": "GeoParquet", ".geoparquet": "GeoParquet"}
+
+
+def _refuse_misnamed_osm(path: Path) -> None:
+    """An OSM file under a vector file's name is refused, naming what it is and the name that reads it: the
+    vector reader (GDAL) would open it with its own OSM driver, warn about its layers and find no road in the
+    default one. The content decides, before any reader sees the file."""
+    found = sniff_osm_content(path)
+    if found is None:
+        return
+    what, suffix = OSM_CONTENT[found]
+    stem = path.name[: -len(path.suffix)]
+    stem = stem[:-4] if stem.lower().endswith(".osm") else stem
+    claimed = _VECTOR_FORMAT.get(path.suffix.lower(), "GeoJSON")
+    raise InputFileError(
+        f"{path.name}: this is {what}, not {claimed}; rename it to {stem}{suffix} "
+        f"(OSM files are read by their extension: {', '.join(OSM_SUFFIXES)})"
+    )
 
 
 def config_tag(preset: str, categories: Iterable[str], frame: str, keep_tunnels: bool, margin_m: float) -> str:

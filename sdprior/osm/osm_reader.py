@@ -8,6 +8,7 @@ decoded by shapely in one vectorised call.
 from __future__ import annotations
 
 import os
+import re
 import sys
 import tempfile
 from collections.abc import Iterable, Iterator
@@ -54,6 +55,51 @@ def is_osm_file(path: Path) -> bool:
     """True for the OSM formats pyosmium reads."""
     name = path.name.lower()
     return any(name.endswith(s) for s in OSM_SUFFIXES)
+
+
+#: what :func:`sniff_osm_content` can recognise: the name of the format and the extension that reads it
+OSM_CONTENT = {
+    "pbf": ("an OSM PBF file (it starts with an OSMHeader block)", ".osm.pbf"),
+    "xml": ("an OSM XML file (its root element is <osm>)", ".osm"),
+    "gz": ("a gzip-compressed OSM XML file", ".osm.gz"),
+    "bz2": ("a bzip2-compressed OSM XML file", ".osm.bz2"),
+}
+
+_SNIFF_BYTES = 4096
+
+
+def sniff_osm_content(path: Path) -> str | None:
+    """Which OSM format ``path`` holds by its first bytes, whatever its name: a key of :data:`OSM_CONTENT`,
+    or ``None`` (not OSM, or unreadable: the reader for its extension reports that).
+
+    PBF: a 4-byte big-endian BlobHeader length, then the BlobHeader, whose ``type`` is ``OSMHeader`` in the
+    first block of every PBF file. XML: an ``<osm`` root element (after an optional XML declaration and
+    comments); gzip and bzip2 files are recognised when their first decompressed bytes are OSM XML.
+    """
+    import bz2
+    import gzip
+
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(_SNIFF_BYTES)
+        if len(head) >= 8:
+            header_length = int.from_bytes(head[:4], "big")
+            if 0 < header_length <= 64 * 1024 and b"OSMHeader" in head[4 : 4 + header_length]:
+                return "pbf"
+        if _is_osm_xml(head):
+            return "xml"
+        for key, magic, opener in (("gz", b"\x1f\x8b", gzip.open), ("bz2", b"BZh", bz2.open)):
+            if head.startswith(magic):
+                with opener(path, "rb") as fh:
+                    return key if _is_osm_xml(fh.read(_SNIFF_BYTES)) else None
+    except (OSError, EOFError, ValueError):
+        return None
+    return None
+
+
+def _is_osm_xml(head: bytes) -> bool:
+    text = head.removeprefix(b"\xef\xbb\xbf").lstrip()
+    return text.startswith(b"<") and re.search(rb"<osm[\s>/]", text) is not None
 
 
 def _index_spec(path: Path) -> tuple[str, Path | None]:
