@@ -46,6 +46,8 @@ REPO = Path(__file__).resolve().parents[1]
 LOG = REPO / "fixtures" / "av2" / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 PIT_GEOJSON = REPO / "fixtures" / "av2_sd" / "PIT.geojson"
 BIN = Path(sys.executable).parent
+#: the run configuration every variant trains with (its [model.observed] is the simulated sensor)
+CONFIG = REPO / "configs" / "cpu-small.toml"
 RANGE, RES = (120.0, 60.0), 0.3
 NOISE_XY_M, NOISE_YAW_DEG = 2.0, 3.0
 
@@ -127,21 +129,14 @@ def train_and_eval(work: Path, caches: dict[str, Path], args: argparse.Namespace
     rows = []
     for name, fusion, noisy in VARIANTS:
         run_dir = work / "runs" / name.replace(" + ", "-").replace(" ", "-")
-        if not (run_dir / "done").exists():
-            if run_dir.exists():
-                import shutil
-
-                shutil.rmtree(run_dir)
-            extra = ["--sd-noise-xy", NOISE_XY_M, "--sd-noise-yaw", NOISE_YAW_DEG] if noisy else []
-            start = time.perf_counter()
-            run(
-                BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"],
-                "--config", REPO / "configs" / "cpu-small.toml", "--fusion", fusion, "--bev", "observed",
-                "--max-steps", args.steps, "--batch-size", args.batch_size, "--seed", args.seed,
-                "--out", run_dir, "--quiet", *extra,
-            )  # fmt: skip
-            (run_dir / "done").write_text(f"{time.perf_counter() - start:.1f}\n")
-        seconds = float((run_dir / "done").read_text())
+        extra = ["--sd-noise-xy", NOISE_XY_M, "--sd-noise-yaw", NOISE_YAW_DEG] if noisy else []
+        seconds = _train_once(
+            run_dir,
+            [BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"],
+             "--config", CONFIG, "--fusion", fusion, "--bev", "observed",
+             "--max-steps", args.steps, "--batch-size", args.batch_size, "--seed", args.seed,
+             "--out", run_dir, "--quiet", *extra],
+        )  # fmt: skip
         row = {"variant": name, "fusion": fusion, "trained_noisy": noisy, "train_s": seconds, "run": run_dir}
         for key in ("val", "val-noisy"):
             saved = run_dir / f"eval-{key}.json"  # kept with the run, so a rerun only redoes what is missing
@@ -162,9 +157,11 @@ def picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples: in
     prediction | ground truth, the classes coloured as sdprior's pictures colour them."""
     import cv2
 
+    from pmapnet.config import load_config
     from sdprior.cache import CacheDataset
     from sdprior.raster.png import render_sample
 
+    observed_cfg = load_config(CONFIG).model.observed  # the simulation every variant was trained with
     val = CacheDataset(caches["val"])
     picks = np.linspace(0, len(val) - 1, n_samples).round().astype(int)
     preds = {}
@@ -174,11 +171,6 @@ def picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples: in
             run(BIN / "pmapnet", "predict", "--run", row["run"], "--cache", caches["val"], "--out", out)
         preds[row["variant"]] = np.load(out / "pred.npy", mmap_mode="r")
 
-    def label(image: np.ndarray, text: str) -> np.ndarray:
-        strip = np.full((22, image.shape[1], 3), 255, np.uint8)
-        cv2.putText(strip, text, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
-        return np.concatenate([strip, image], axis=0)
-
     def one_hot(prob: np.ndarray) -> np.ndarray:
         arg = np.asarray(prob, dtype=np.float32).argmax(axis=0)
         return (arg[None] == np.arange(1, 4)[:, None, None]).astype(np.uint8)
@@ -186,13 +178,15 @@ def picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples: in
     tiles_rows = []
     for i in picks:
         sample = val[int(i)]
-        tiles = [label(render_sample(sample["sd"]), "SD prior (OSM)")]
-        visible = np.abs(val.grid.column_x()) <= 30.0
+        tiles = [_labelled(render_sample(sample["sd"]), "SD prior (OSM)")]
+        x = val.grid.column_x()
+        visible = (x >= -observed_cfg.range_behind_m) & (x <= observed_cfg.range_ahead_m)
         observed = sample["gt"] * visible[None, None, :]
-        tiles.append(label(render_sample(observed), "simulated sensor range: GT |x|<=30 m"))
+        sensor = f"simulated sensor range: GT {-observed_cfg.range_behind_m:g} <= x <= {observed_cfg.range_ahead_m:g} m"
+        tiles.append(_labelled(render_sample(observed), sensor))
         for name, pred in preds.items():
-            tiles.append(label(render_sample(one_hot(pred[int(i)])), f"pred: {name}"))
-        tiles.append(label(render_sample(sample["gt"]), "ground truth"))
+            tiles.append(_labelled(render_sample(one_hot(pred[int(i)])), f"pred: {name}"))
+        tiles.append(_labelled(render_sample(sample["gt"]), "ground truth"))
         gap = np.full((tiles[0].shape[0], 6, 3), 255, np.uint8)
         tiles_rows.append(np.concatenate([t for tile in tiles for t in (tile, gap)][:-1], axis=1))
     sep = np.full((6, tiles_rows[0].shape[1], 3), 255, np.uint8)
@@ -266,17 +260,22 @@ def build_pretrain_cache(work: Path, split_spacing: float, spacing: float) -> Pa
     return out
 
 
-def _train_once(run_dir: Path, argv: list[object]) -> float:
-    """Run ``argv`` (a pmapnet training command writing ``run_dir``) unless it finished before; its seconds."""
-    if not (run_dir / "done").exists():
-        if run_dir.exists():
-            import shutil
+def _train_once(run_dir: Path, argv: list[object], start_from: Path | None = None) -> float:
+    """Run ``argv`` (a pmapnet training command writing ``run_dir``) unless it finished before (its ``done``
+    marker holds the seconds it took); ``start_from``: a finished run copied to ``run_dir`` first (the
+    command then resumes it). Returns the seconds."""
+    import shutil
 
-            shutil.rmtree(run_dir)
+    done = run_dir / "done"
+    if not done.exists():
+        shutil.rmtree(run_dir, ignore_errors=True)
+        if start_from is not None:
+            shutil.copytree(start_from, run_dir)
+            (run_dir / "done").unlink(missing_ok=True)
         start = time.perf_counter()
         run(*argv)
-        (run_dir / "done").write_text(f"{time.perf_counter() - start:.1f}\n")
-    return float((run_dir / "done").read_text())
+        done.write_text(f"{time.perf_counter() - start:.1f}\n")
+    return float(done.read_text())
 
 
 def _predict_once(run_dir: Path, cache: Path, out: Path) -> Path:
@@ -299,22 +298,17 @@ def _scores(pred_path: Path, val_cache: Path) -> dict:
 def hd_prior(work: Path, caches: dict[str, Path], args: argparse.Namespace) -> tuple[list[dict], str]:
     sd_run = work / "runs" / "cross-attn"
     pre_cache = build_pretrain_cache(work, args.spacing, args.spacing / 2)
-    config = REPO / "configs" / "cpu-small.toml"
+    config = CONFIG
     common = ["--batch-size", args.batch_size, "--seed", args.seed, "--quiet"]
     rows = [{"variant": "S (cross-attn)", "pred": work / "predict" / "cross-attn" / "pred.npy", "seconds": None}]
     # control: the SD model alone, trained --refine-steps more (an exact resume of a copy of its run)
     cont = work / "runs" / "cross-attn-continued"
-    if not (cont / "done").exists():
-        import shutil
-
-        shutil.rmtree(cont, ignore_errors=True)
-        shutil.copytree(sd_run, cont)
-        (cont / "done").unlink()
-        start = time.perf_counter()
-        run(BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"], "--out", cont,
-            "--resume", "--max-steps", args.steps + args.refine_steps, "--quiet")  # fmt: skip
-        (cont / "done").write_text(f"{time.perf_counter() - start:.1f}\n")
-    seconds = float((cont / "done").read_text())
+    seconds = _train_once(
+        cont,
+        [BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"], "--out", cont,
+         "--resume", "--max-steps", args.steps + args.refine_steps, "--quiet"],
+        start_from=sd_run,
+    )  # fmt: skip
     pred = _predict_once(cont, caches["val"], work / "predict" / "cross-attn-continued") / "pred.npy"
     rows.append({"variant": f"S, +{args.refine_steps} steps alone (control)", "pred": pred, "seconds": seconds})
     for mask in MAE_MASKS:

@@ -31,7 +31,8 @@ sys.path.insert(0, str(REPO))
 import torch  # noqa: E402
 
 from pmapnet.bench import bench  # noqa: E402
-from pmapnet.models import FUSION_MODES, ModelConfig, build_model  # noqa: E402
+from pmapnet.config import FUSION_MODES, ModelConfig  # noqa: E402
+from pmapnet.models import build_model  # noqa: E402
 from sdprior.grid import EgoGrid  # noqa: E402
 
 

@@ -1,24 +1,47 @@
 """pmapnet: P-MapNet's SD-prior model and HD-map prior as a thin PyTorch package, trained and evaluated
 on sdprior caches.
 
-Command line: ``pmapnet train | pretrain-mae | eval | predict | bench`` (:mod:`pmapnet.cli`). Library:
+Command line: ``pmapnet train | pretrain-mae | eval | predict | bench`` (:mod:`pmapnet.cli`). Library,
+one layer on the next (``docs/architecture.md``):
 
-- :mod:`pmapnet.models` — the SD-prior model (``ModelConfig``, ``build_model``) and its BEV sources; the
-  HD prior (``MAEConfig``, ``MapMAE``, masking, ``RefinedPMapNet``: S+H);
-- :mod:`pmapnet.run_model` — the three kinds of run (``sd``, ``mae-pretrain``, ``refine``) and their models;
-- :mod:`pmapnet.losses` — P-MapNet's losses;
-- :mod:`pmapnet.config` — the run configuration (TOML: ``[model]``, ``[loss]``, ``[data]``, ``[optim]``,
-  ``[train]``, ``[mae]``, ``[refine]``);
-- :mod:`pmapnet.data` — a torch ``Dataset`` over an sdprior cache (online SD misalignment, cached BEV);
-- :mod:`pmapnet.train`, :mod:`pmapnet.evaluate`, :mod:`pmapnet.predict` — what the commands run.
+- :mod:`pmapnet.config` — the run configuration (TOML tables, validation; torch-free);
+- :mod:`pmapnet.registry` — the built-in BEV sources and fusion modes, plug-ins as ``module:Class``;
+- :mod:`pmapnet.models` — BEV sources, fusion modes, the SD-prior model, the HD prior;
+- :mod:`pmapnet.losses`, :mod:`pmapnet.scoring` — P-MapNet's losses; how outputs are scored;
+- :mod:`pmapnet.data` — a torch ``Dataset`` over an sdprior cache, samplers and loaders;
+- :mod:`pmapnet.runs` — run directories, the checkpoint format, run kinds (``sd``, ``mae-pretrain``,
+  ``refine``);
+- :mod:`pmapnet.engine` — the training loop, validation, metrics history, distributed training;
+- :mod:`pmapnet.evaluate`, :mod:`pmapnet.predict`, :mod:`pmapnet.bench` — what the other commands run;
+  :mod:`pmapnet.report` formats results.
 
-Submodules are imported on use, so ``import pmapnet`` stays cheap.
+At the top level: :class:`BEVSource` (subclass it for your own encoder) and :func:`fit` (train a run from
+a config, optionally with a BEV source instance, e.g. in a notebook). They are imported on first use, so
+``import pmapnet`` and ``import pmapnet.config`` load no torch.
 """
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
+from ._version import __version__
 from .errors import PMapNetError
 
-__version__ = "0.1.0"
+__all__ = ["BEVSource", "PMapNetError", "__version__", "fit"]
 
-__all__ = ["PMapNetError", "__version__"]
+if TYPE_CHECKING:
+    from .engine.fit import fit
+    from .models.bev import BEVSource
+
+
+def __getattr__(name: str) -> Any:
+    # PEP 562: the two torch-backed names load torch only when used (pmapnet.config must stay torch-free)
+    if name == "BEVSource":
+        from .models.bev import BEVSource
+
+        return BEVSource
+    if name == "fit":
+        from .engine.fit import fit
+
+        return fit
+    raise AttributeError(f"module 'pmapnet' has no attribute {name!r}")

@@ -33,6 +33,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -40,8 +41,11 @@ from torch import Tensor
 
 from sdprior.grid import EgoGrid
 
-from .losses import LossConfig, PMapNetLoss
-from .models import ModelConfig, build_model
+from .config import LossConfig, MAEConfig, ModelConfig
+from .devices import resolve_device
+from .losses import PMapNetLoss
+from .models import build_mae, build_model
+from .models.hd_prior.masking import to_map_channels
 
 _PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
@@ -186,10 +190,68 @@ def _memory_baseline() -> tuple[int | None, int]:
 
 
 def _device(device: str) -> torch.device:
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device 'cuda' requested but torch.cuda.is_available() is False")
-    return dev
+    """The bench device: ``cpu`` or ``cuda`` (one-line ConfigError naming ``device`` without CUDA)."""
+    return torch.device(resolve_device(device, key="device").type)
+
+
+@dataclass
+class _Subject:
+    """What a bench times: ``forward()``, the module (eval/train mode), the trained parameters, the
+    synthetic batch the loss reads, the parameter count it reports and its own result keys."""
+
+    forward: Callable[[], dict[str, Tensor]]
+    module: torch.nn.Module
+    trained: Iterable[torch.nn.Parameter]
+    data: dict[str, Tensor]
+    params: int
+    keys: dict[str, Any]
+
+
+def _bench(
+    build: Callable[[torch.device], _Subject],
+    grid: EgoGrid,
+    batch_size: int,
+    device: str,
+    threads: int | None,
+    repeats: int,
+    warmup: int,
+    train_repeats: int | None,
+    loss: LossConfig | None,
+) -> dict[str, Any]:
+    """The shared frame of :func:`bench` and :func:`bench_mae`: the device, the threads, the memory baseline
+    taken before the subject is built, the measurement and the result object."""
+    dev = _device(device)
+    train_repeats = max(3, repeats // 4) if train_repeats is None else train_repeats
+    with _threads(threads):
+        rss_start, maxrss_start = _memory_baseline()
+        subject = build(dev)
+        measured = _measure(
+            subject.forward,
+            subject.module,
+            subject.trained,
+            subject.data,
+            dev,
+            repeats,
+            warmup,
+            train_repeats,
+            loss,
+            rss_start,
+            maxrss_start,
+        )
+        return {
+            "ms_per_forward": measured["ms_per_forward"],
+            "params": subject.params,
+            "train_step_ms": measured["train_step_ms"],
+            "peak_mem_mb": measured["peak_mem_mb"],
+            "peak_mem_kind": measured["peak_mem_kind"],
+            **subject.keys,
+            "device": str(dev),
+            "batch_size": batch_size,
+            "range_m": list(grid.range_m),
+            "resolution": grid.resolution,
+            "threads": torch.get_num_threads(),
+            "repeats": repeats,
+        }
 
 
 def bench(
@@ -210,72 +272,23 @@ def bench(
     (post-BEV), ``train_step_ms``, ``peak_mem_mb``, ``peak_mem_kind``, ``fusion``, ``variant``, ``device``,
     ``batch_size``, ``bev_channels``, ``sd_channels``, ``range_m``, ``resolution``, ``threads``, ``repeats``.
     """
-    dev = _device(device)
-    train_repeats = max(3, repeats // 4) if train_repeats is None else train_repeats
-    with _threads(threads):
-        rss_start, maxrss_start = _memory_baseline()
+
+    def build(dev: torch.device) -> _Subject:
         model = build_model(cfg.replace(bev_source="cached"), grid).to(dev)
         data = synthetic_batch(batch_size, grid, cfg.sd_channels, dev, cfg.n_direction)
         gen = torch.Generator(device="cpu").manual_seed(0)
         bev = torch.randn(batch_size, cfg.bev_channels, *grid.shape, generator=gen).to(dev)
-        sd = data["sd"] if cfg.uses_sd else None
-        measured = _measure(
-            lambda: model.forward_post_bev(bev, sd),
-            model,
-            model.post_bev.parameters(),
-            data,
-            dev,
-            repeats,
-            warmup,
-            train_repeats,
-            loss,
-            rss_start,
-            maxrss_start,
-        )
-        return _result(
-            measured,
-            model.post_bev_parameters(),
-            {
-                "fusion": cfg.fusion,
-                "variant": cfg.variant,
-                "bev_channels": cfg.bev_channels,
-                "sd_channels": cfg.sd_channels,
-            },
-            dev,
-            batch_size,
-            grid,
-            repeats,
-        )
+        sd = data["sd"] if model.uses_sd else None
+        keys = {"fusion": cfg.fusion, "variant": cfg.variant, "bev_channels": cfg.bev_channels,
+                "sd_channels": cfg.sd_channels}  # fmt: skip
+        forward = lambda: model.forward_post_bev(bev, sd)  # noqa: E731
+        return _Subject(forward, model, model.post_bev.parameters(), data, model.post_bev_parameters(), keys)
 
-
-def _result(
-    measured: dict[str, Any],
-    params: int,
-    model_keys: dict[str, Any],
-    dev: torch.device,
-    batch_size: int,
-    grid: EgoGrid,
-    repeats: int,
-) -> dict[str, Any]:
-    """The JSON object of a bench: the measured keys, ``params``, the model's own keys, then the setting."""
-    return {
-        "ms_per_forward": measured["ms_per_forward"],
-        "params": params,
-        "train_step_ms": measured["train_step_ms"],
-        "peak_mem_mb": measured["peak_mem_mb"],
-        "peak_mem_kind": measured["peak_mem_kind"],
-        **model_keys,
-        "device": str(dev),
-        "batch_size": batch_size,
-        "range_m": list(grid.range_m),
-        "resolution": grid.resolution,
-        "threads": torch.get_num_threads(),
-        "repeats": repeats,
-    }
+    return _bench(build, grid, batch_size, device, threads, repeats, warmup, train_repeats, loss)
 
 
 def bench_mae(
-    cfg: Any = None,
+    cfg: MAEConfig | None = None,
     grid: EgoGrid | None = None,
     batch_size: int = 1,
     device: str = "cpu",
@@ -286,52 +299,25 @@ def bench_mae(
     loss: LossConfig | None = None,
 ) -> dict[str, Any]:
     """Forward / training-step times (ms, medians) and peak memory of the MAE head of ``cfg``
-    (a :class:`~pmapnet.models.MAEConfig`; None = ``MAEConfig()``, P-MapNet's size) on ``grid`` (None =
+    (a :class:`~pmapnet.config.MAEConfig`; None = ``MAEConfig()``, P-MapNet's size) on ``grid`` (None =
     120 x 60 m @0.3 m), input (``batch_size``, 4, H, W); see the module docstring. Returns the keys of
     :func:`bench` that apply (``ms_per_forward``, ``params`` — all of the MAE's —, ``train_step_ms``,
     ``peak_mem_mb``, ``peak_mem_kind``, ``variant``, ``device``, ``batch_size``, ``range_m``,
-    ``resolution``, ``threads``, ``repeats``) plus ``model`` = ``"mae"``, ``patch``, ``embed_dim``,
-    ``depth``, ``heads`` and ``tokens`` (ViT tokens per sample)."""
-    from .models import MAEConfig, build_mae
-    from .models.masking import to_map_channels
+    ``resolution``, ``threads``, ``repeats``) plus ``model`` = ``"mae"``, ``patch``, ``embed_dim`` (the ViT
+    width, ``MAEConfig.vit_dim``; the JSON key predates the rename), ``depth``, ``heads`` and ``tokens``
+    (ViT tokens per sample)."""
+    mae_cfg = MAEConfig() if cfg is None else cfg
+    on = EgoGrid.make((120.0, 60.0), 0.3) if grid is None else grid
 
-    cfg = MAEConfig() if cfg is None else cfg
-    grid = EgoGrid.make((120.0, 60.0), 0.3) if grid is None else grid
-    dev = _device(device)
-    train_repeats = max(3, repeats // 4) if train_repeats is None else train_repeats
-    with _threads(threads):
-        rss_start, maxrss_start = _memory_baseline()
-        mae = build_mae(cfg, grid).to(dev)
-        data = synthetic_batch(batch_size, grid, 1, dev, cfg.n_direction)
+    def build(dev: torch.device) -> _Subject:
+        mae = build_mae(mae_cfg, on).to(dev)
+        data = synthetic_batch(batch_size, on, 1, dev, mae_cfg.n_direction)
         x = to_map_channels(data["gt"])
-        measured = _measure(
-            lambda: mae(x),
-            mae,
-            mae.parameters(),
-            data,
-            dev,
-            repeats,
-            warmup,
-            train_repeats,
-            loss,
-            rss_start,
-            maxrss_start,
-        )
-        h, w = grid.shape
-        return _result(
-            measured,
-            sum(p.numel() for p in mae.parameters()),
-            {
-                "model": "mae",
-                "variant": cfg.variant,
-                "patch": cfg.patch,
-                "embed_dim": cfg.embed_dim,
-                "depth": cfg.depth,
-                "heads": cfg.heads,
-                "tokens": -(-h // cfg.patch) * -(-w // cfg.patch),
-            },
-            dev,
-            batch_size,
-            grid,
-            repeats,
-        )
+        h, w = on.shape
+        keys = {"model": "mae", "variant": mae_cfg.variant, "patch": mae_cfg.patch, "embed_dim": mae_cfg.vit_dim,
+                "depth": mae_cfg.depth, "heads": mae_cfg.heads,
+                "tokens": -(-h // mae_cfg.patch) * -(-w // mae_cfg.patch)}  # fmt: skip
+        params = sum(p.numel() for p in mae.parameters())
+        return _Subject(lambda: mae(x), mae, mae.parameters(), data, params, keys)
+
+    return _bench(build, on, batch_size, device, threads, repeats, warmup, train_repeats, loss)

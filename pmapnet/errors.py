@@ -1,20 +1,36 @@
-"""Errors raised by pmapnet.
+"""Errors raised by pmapnet: one class per user cause.
 
 Every error a user can cause derives from :class:`PMapNetError`; its message is one line saying what is
-wrong and how to fix it. The ``pmapnet`` command prints it as ``pmapnet: error: <message>`` and exits
-with status 2, never with a traceback (errors of :mod:`sdprior`, :class:`sdprior.errors.SdpriorError`,
-are reported the same way).
+wrong and how to fix it, naming library parameters (``train.batch_size``), never command-line flags.
+The ``pmapnet`` command prints it as ``pmapnet: error: <message>`` (mapping the parameters a flag set to
+that flag, :mod:`pmapnet.cli.args`) and exits with status 2, never with a traceback (errors of
+:mod:`sdprior`, :class:`sdprior.errors.SdpriorError`, are reported the same way).
+
+Which to raise: a bad configuration value or combination → :class:`ConfigError`; a cache, BEV feature
+set or batch the model cannot use → :class:`DataError`; a run directory or checkpoint that cannot be
+used → :class:`RunError`; a plug-in (``module:Class``) that cannot be imported or breaks its contract
+→ :class:`PluginError`. Programming errors (wrong types passed from Python) stay ``TypeError``.
 """
 
 from __future__ import annotations
+
+from sdprior.errors import ConfigError as _SdpriorConfigError
 
 
 class PMapNetError(Exception):
     """Base class of every user-facing pmapnet error (one-line message)."""
 
 
-class ConfigError(PMapNetError, ValueError):
-    """A bad run configuration: unknown key (named), bad value, conflicting flags."""
+class ConfigError(PMapNetError, _SdpriorConfigError):
+    """A bad run configuration: unknown key (named), bad value, conflicting settings.
+
+    ``key``: the dotted config key at fault (``train.batch_size``), when there is one. It is also an
+    :class:`sdprior.errors.ConfigError`: one configuration error class across both packages.
+    """
+
+    def __init__(self, message: str, key: str | None = None) -> None:
+        super().__init__(message)
+        self.key = key
 
 
 class DataError(PMapNetError):
@@ -22,4 +38,8 @@ class DataError(PMapNetError):
 
 
 class RunError(PMapNetError):
-    """A run directory that cannot be used: exists without ``--resume``, missing, damaged checkpoint."""
+    """A run directory that cannot be used: exists without resume, missing, damaged checkpoint or run.json."""
+
+
+class PluginError(PMapNetError):
+    """A plug-in BEV source or fusion (``module:Class``) that cannot be imported or breaks its contract."""

@@ -1,4 +1,4 @@
-"""Training losses, as P-MapNet (HDMapNet's losses) trains, plus focal / class-weighted segmentation options.
+"""Training losses (the kinds and weights are :class:`pmapnet.config.LossConfig`, ``[loss]``), as P-MapNet (HDMapNet's losses) trains, plus focal / class-weighted segmentation options.
 
 :class:`PMapNetLoss` = ``seg_weight · seg + embed_weight · (var_weight · var + dist_weight · dist) +
 direction_weight · direction``:
@@ -27,82 +27,14 @@ The embedding and direction terms are skipped (0) when the batch lacks ``instanc
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sdprior.errors import ConfigError
-
-#: segmentation loss kinds
-SEG_LOSSES: tuple[str, ...] = ("bce", "focal", "weighted-ce")
-
-
-def _number(name: str, value: object, minimum: float = 0.0) -> None:
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool)) or not math.isfinite(float(value)):
-        raise ConfigError(f"loss.{name} must be a number >= {minimum:g}; got {value!r}")
-    if float(value) < minimum:
-        raise ConfigError(f"loss.{name} must be a number >= {minimum:g}; got {value!r}")
-
-
-@dataclass(frozen=True)
-class LossConfig:
-    """Loss kinds and weights (P-MapNet's values by default). See the module docstring."""
-
-    seg: str = "bce"
-    pos_weight: float = 2.13
-    focal_gamma: float = 2.0
-    class_weights: tuple[float, ...] = (1.0, 5.0, 5.0, 5.0)
-    seg_weight: float = 1.0
-    embed_weight: float = 1.0
-    var_weight: float = 0.1
-    dist_weight: float = 0.1
-    delta_v: float = 0.5
-    delta_d: float = 3.0
-    direction_weight: float = 0.1
-
-    def __post_init__(self) -> None:
-        if self.seg not in SEG_LOSSES:
-            raise ConfigError(f"loss.seg: unknown value {self.seg!r}; use one of: {', '.join(SEG_LOSSES)}")
-        for name in (
-            "pos_weight",
-            "focal_gamma",
-            "seg_weight",
-            "embed_weight",
-            "var_weight",
-            "dist_weight",
-            "delta_v",
-            "delta_d",
-            "direction_weight",
-        ):
-            _number(name, getattr(self, name))
-        weights = tuple(self.class_weights)
-        for w in weights:
-            _number("class_weights", w)
-        object.__setattr__(self, "class_weights", tuple(float(w) for w in weights))
-
-    def to_dict(self) -> dict[str, Any]:
-        data = dataclasses.asdict(self)
-        data["class_weights"] = list(self.class_weights)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> LossConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(
-                f"LossConfig: unknown key(s) {', '.join(map(repr, unknown))}; known: {', '.join(sorted(names))}"
-            )
-        values = dict(data)
-        if "class_weights" in values:
-            values["class_weights"] = tuple(values["class_weights"])
-        return cls(**values)
+from .config import LossConfig
+from .errors import ConfigError
 
 
 def seg_target(gt: Tensor) -> Tensor:

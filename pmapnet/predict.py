@@ -31,8 +31,9 @@ from sdprior.atomicio import atomic_path, write_json_atomic
 from sdprior.classes import CLASSES
 from sdprior.errors import OutputError
 
-from .evaluate import REFINE, REFINE_HEADS, SD, eval_dataset, iter_outputs, load_run
-from .train import predictions
+from .evaluate import eval_dataset, iter_outputs, load_run
+from .runs.kinds import KINDS
+from .scoring import predictions
 
 #: channel order of pred.npy
 PRED_CHANNELS = ("background", *CLASSES)
@@ -58,14 +59,13 @@ def predict_run(
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out} is a file; --out is a directory")
     hint = " ('pmapnet eval' scores a pre-training run's reconstruction of masked GT)"
-    run = load_run(run_dir, device, kinds=(SD, REFINE), command="predict", hint=hint)
+    predicting = tuple(name for name, kind in KINDS.items() if kind.predicts)
+    run = load_run(run_dir, device, kinds=predicting, command="predict", hint=hint)
     dataset = eval_dataset(run, cache, sd, shift, bev_dir, require_gt=False)
     n = len(dataset)
     h, w = run.grid.shape
     # file -> output key of its segmentation logits (pred.npy: the run's final prediction, S+H if refined)
-    files = {"pred.npy": "seg"}
-    if run.kind == REFINE:
-        files["pred_S.npy"] = REFINE_HEADS["S"]
+    files = {name: key for name, key, _ in run.kind.predicts}
     out.mkdir(parents=True, exist_ok=True)
     written_png = 0
     limit = n if png_limit is None else max(0, int(png_limit))
@@ -86,7 +86,7 @@ def predict_run(
                     break
                 index = int(batch["index"][k])
                 shown = [(probs["pred.npy"][k], "prediction")]
-                if run.kind == REFINE:
+                if "pred_S.npy" in probs:
                     shown = [(probs["pred_S.npy"][k], "S (SD branch)"), (probs["pred.npy"][k], "S+H (refined)")]
                 _save_panels(
                     out / "png" / f"{index:05d}.png",
@@ -107,15 +107,14 @@ def predict_run(
     info: dict[str, Any] = {
         "format": "pmapnet-predictions",
         "run": str(Path(run_dir).resolve()),
-        "kind": run.kind,
+        "kind": run.kind.name,
         "step": run.step,
         "cache": str(Path(cache).resolve()),
         "grid": run.grid.to_dict(),
         "sd_mode": sd,
-        "pred": _pred_info("pred.npy", shape, "S+H: refined by the HD prior" if run.kind == REFINE else None),
     }
-    if run.kind == REFINE:
-        info["pred_S"] = _pred_info("pred_S.npy", shape, "S: the SD branch's initial prediction")
+    for name, _, what in run.kind.predicts:
+        info[name.removesuffix(".npy")] = _pred_info(name, shape, what or None)
     info["png"] = written_png
     info["sample_ids"] = list(dataset.cache.sample_ids)
     write_json_atomic(out / "predict.json", info)
@@ -158,12 +157,11 @@ def _save_panels(
     sd = item["sd"]
     if dataset.spec.channels != "distance":  # 0/1 planes (float32 in the batch): sdprior's line colours
         sd = (sd > 0).astype(np.uint8)
-    panels = [(render_sample(sd if run.config.model.uses_sd else np.zeros_like(sd), None, scale), _sd_title(run))]
-    source = run.config.model.bev_source
-    if source == "observed" and "observation" in outputs:
+    panels = [(render_sample(sd if _uses_sd(run) else np.zeros_like(sd), None, scale), _sd_title(run))]
+    if "observation" in outputs:
         observed = (outputs["observation"][: len(CLASSES)] >= 0.5).astype(np.uint8)
         panels.append((render_sample(observed, None, scale), "observed BEV (SIMULATED from GT)"))
-    elif source == "cached" and "bev" in item:
+    elif "bev" in item:
         energy = np.abs(item["bev"]).mean(axis=0, keepdims=True).astype(np.float32)
         panels.append((render_sample(energy.max() - energy, None, scale), "cached BEV features (mean |f|)"))
     panels += [(render_sample(masks, None, scale), title) for masks, title in pred_masks]
@@ -208,8 +206,13 @@ def _legend(width: int, height: int = 26) -> np.ndarray:
     return strip
 
 
+def _uses_sd(run: Any) -> bool:
+    model = getattr(run.model, "sd_model", run.model)
+    return bool(model.uses_sd)
+
+
 def _sd_title(run: Any) -> str:
-    return "SD prior" if run.config.model.uses_sd else "SD prior (not used: fusion none)"
+    return "SD prior" if _uses_sd(run) else f"SD prior (not used: fusion {run.config.model.fusion})"
 
 
 def _strip(text: str, width: int, height: int = 24) -> np.ndarray:

@@ -1,9 +1,11 @@
-"""Shared test fixtures: paths of the committed fixture data, an isolated sdprior data directory."""
+"""Shared test fixtures: paths of the committed fixture data, an isolated sdprior data directory, and the
+scaffolding of the pmapnet tests (tiny caches, tiny run configurations, the in-process ``pmapnet`` command)."""
 
 from __future__ import annotations
 
 import tempfile
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from hypothesis import settings
@@ -134,3 +136,115 @@ class FakeTensor:
 
     def __array__(self, *args, **kwargs):  # a real tensor on a GPU refuses this; so do we
         raise TypeError("use detach().cpu().numpy()")
+
+
+# -- pmapnet scaffolding (torch is imported lazily: this file must load without it) ---------------------
+
+#: the grid of the tiny pmapnet caches (``sdprior cache --range/--res``): 24 x 12 m @ 0.3 m = 40 x 80 px
+TINY_RANGE, TINY_RES = "24x12", "0.3"
+
+
+def _sdprior(*argv: object) -> None:
+    from cli.sdprior import main
+
+    status = main([str(a) for a in argv])
+    assert status == 0, argv
+
+
+def _write_poses(path: Path, poses, ids: list[str]) -> Path:
+    import csv
+
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["x", "y", "yaw_deg", "city", "sample_id"])
+        for (x, y, yaw), sid in zip(poses, ids):
+            writer.writerow([repr(float(x)), repr(float(y)), repr(float(yaw)), "PIT", sid])
+    return path
+
+
+def tiny_caches(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
+    """The session's tiny pmapnet caches (built on first use with the real ``sdprior cache`` command from the
+    AV2 fixture log, then reused): ``train`` (16 samples, with instances and directions), ``val`` (8),
+    ``nogt`` (no HD ground truth), ``grid2`` (another grid), ``cat4`` (4 SD channels), and ``store`` (the
+    PIT SD-map store). 24 x 12 m @ 0.3 m = 40 x 80 px (:data:`TINY_RANGE`, :data:`TINY_RES`).
+
+    test_pmapnet_regression.py pins what pmapnet computes on exactly these caches: do not change them."""
+    root = tmp_path_factory.getbasetemp() / "pmapnet-caches"
+    names = ("lanes", "train", "val", "nogt", "grid2", "cat4")
+    caches = SimpleNamespace(root=root, store=root / "PIT.parquet", **{n: root / n for n in names})
+    if (root / "done").exists():
+        return caches
+    root.mkdir(parents=True, exist_ok=True)
+    _sdprior("extract", "--city", "PIT", "--osm", AV2_SD / "PIT.geojson", "--out", caches.store)
+    common = ["--sdmap", caches.store, "--hdmap", AV2_LOG, "--range", TINY_RANGE, "--res", TINY_RES]
+    _sdprior("cache", "--lane-poses", 60, *common, "--out", caches.lanes)
+    from sdprior.cache import CacheDataset
+
+    lanes = CacheDataset(caches.lanes)
+    ids = [f"s{i:03d}" for i in range(len(lanes))]
+    train = _write_poses(root / "train.csv", lanes.poses[0:48:3], ids[0:48:3])
+    val = _write_poses(root / "val.csv", lanes.poses[1:48:6], ids[1:48:6])
+    _sdprior("cache", "--poses", train, *common, "--instances", "--directions", "--out", caches.train)
+    _sdprior("cache", "--poses", val, *common, "--instances", "--directions", "--out", caches.val)
+    _sdprior("cache", "--poses", val, "--sdmap", caches.store, "--range", TINY_RANGE, "--res", TINY_RES,
+             "--out", caches.nogt)  # fmt: skip
+    _sdprior("cache", "--poses", val, "--sdmap", caches.store, "--hdmap", AV2_LOG, "--range", "48x24",
+             "--res", TINY_RES, "--out", caches.grid2)  # fmt: skip
+    _sdprior("cache", "--poses", val, *common, "--channels", "category", "--out", caches.cat4)
+    (root / "done").write_text("ok")
+    return caches
+
+
+@pytest.fixture(scope="module")
+def caches(tmp_path_factory) -> SimpleNamespace:
+    """The tiny pmapnet caches (:func:`tiny_caches`)."""
+    return tiny_caches(tmp_path_factory)
+
+
+@pytest.fixture
+def one_thread():
+    """One torch CPU thread for the test (restored after). pmapnet modules opt in with
+    ``pytestmark = pytest.mark.usefixtures("one_thread")``."""
+    import torch
+
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+def tiny(**overrides):
+    """A tiny run configuration (``RunConfig(model=TINY)``) for the 40 x 80 px caches: one CPU thread,
+    batch 4, StepLR step 1000; ``overrides``: dotted keys over it."""
+    from pmapnet.config import TINY, RunConfig
+
+    base = {"train.threads": 1, "train.batch_size": 4, "train.device": "cpu", "optim.step_size": 1000}
+    return RunConfig(model=TINY).override({**base, **overrides})
+
+
+def mae_tiny(**overrides):
+    """:func:`tiny` with lr 4e-3 and the tiny MAE (``[mae]`` = MAE_TINY: patch 8 on 40 x 80 px)."""
+    from pmapnet.config import MAE_TINY
+
+    return tiny(**{"optim.lr": 4e-3, **overrides}).override({"mae": MAE_TINY.to_dict()})
+
+
+def quiet_train(*args, **kwargs):
+    """:func:`pmapnet.engine.fit.fit` without a progress bar or epoch lines."""
+    from pmapnet.engine.fit import fit
+
+    return fit(*args, progress=False, log=lambda line: None, **kwargs)
+
+
+def quiet_pretrain(*args, **kwargs):
+    """:func:`quiet_train` of an MAE pre-training run (``kind="mae-pretrain"``)."""
+    return quiet_train(*args, kind="mae-pretrain", **kwargs)
+
+
+def run_pmapnet(capsys, *argv) -> tuple[int, str, str]:
+    """Run the ``pmapnet`` command in-process: (exit status, stdout, stderr)."""
+    from pmapnet.cli import main
+
+    status = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return status, captured.out, captured.err

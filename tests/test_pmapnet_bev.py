@@ -8,7 +8,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from pmapnet.models import CachedBEV, ObservedConfig, SDOnlyBEV, SimulatedObservation  # noqa: E402
+from pmapnet.config import ObservedConfig  # noqa: E402
+from pmapnet.errors import DataError  # noqa: E402
+from pmapnet.models import CachedBEV, SDOnlyBEV, SimulatedObservation  # noqa: E402
 from pmapnet.models.hashing import hash_keys, uniform  # noqa: E402
 from sdprior.grid import EgoGrid  # noqa: E402
 
@@ -16,13 +18,7 @@ from sdprior.grid import EgoGrid  # noqa: E402
 GRID = EgoGrid.make((120, 60), 0.6)
 CLEAN = dict(instance_dropout=0.0, occluders=0, blur_px=0.0, false_positive_rate=0.0)
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def lines_batch(b: int = 3, index=None) -> dict:
@@ -43,12 +39,6 @@ def simulate(batch, seed=0, epoch=0, **observed) -> torch.Tensor:
     sim = SimulatedObservation(ObservedConfig(**observed), GRID, channels=8, seed=seed)
     sim.set_epoch(epoch)
     return sim.simulate(batch)
-
-
-def test_the_simulation_is_labelled_as_such():
-    doc = SimulatedObservation.__doc__ or ""
-    assert "SIMULATED" in doc and "NOT simulated" in doc
-    assert "simulat" in (ObservedConfig.__doc__ or "").lower()
 
 
 def test_nothing_is_visible_beyond_the_sensor_range():
@@ -161,16 +151,16 @@ def test_observed_source_lifts_to_c_channels_and_needs_gt_and_index():
     sim = SimulatedObservation(ObservedConfig(), GRID, channels=12, seed=0)
     batch = lines_batch(2)
     assert sim(batch).shape == (2, 12, *GRID.shape)
-    with pytest.raises(KeyError, match="gt"):
+    with pytest.raises(DataError, match=r"needs batch\['gt'\]"):
         sim({"index": batch["index"]})
-    with pytest.raises(KeyError, match="index"):
+    with pytest.raises(KeyError, match=r"batch\['index'\]"):
         sim({"gt": batch["gt"]})
-    with pytest.raises(ValueError, match="gt"):
+    with pytest.raises(DataError, match=r"batch\['gt'\] must be \(B, 3, 100, 200\)"):
         sim({"gt": batch["gt"][..., :50], "index": batch["index"]})
 
 
 def test_sd_only_source_is_one_learned_map_for_every_sample():
-    source = SDOnlyBEV(6, GRID.shape)
+    source = SDOnlyBEV(6, GRID)
     out = source({"sd": torch.zeros(3, 1, *GRID.shape)})
     assert out.shape == (3, 6, *GRID.shape) and torch.equal(out[0], out[2])
     out.sum().backward()
@@ -181,9 +171,9 @@ def test_cached_source_returns_the_batch_features():
     source = CachedBEV(5)
     bev = torch.randn(2, 5, 4, 8)
     assert torch.equal(source({"bev": bev}), bev)
-    with pytest.raises(KeyError, match="bev"):
+    with pytest.raises(DataError, match=r"needs batch\['bev'\]"):
         source({})
-    with pytest.raises(ValueError, match="5"):
+    with pytest.raises(DataError, match=r"must be \(B, 5, H, W\); got \(2, 4, 4, 8\)"):
         source({"bev": torch.randn(2, 4, 4, 8)})
 
 

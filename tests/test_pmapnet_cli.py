@@ -11,24 +11,19 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO, assert_no_leftovers, assert_one_line_error, run_cli  # noqa: E402
-from test_pmapnet_data import RANGE, RES, tiny_caches  # noqa: E402
-from test_pmapnet_train import tiny  # noqa: E402
+from conftest import (  # noqa: E402
+    REPO,
+    TINY_RANGE,
+    TINY_RES,
+    assert_no_leftovers,
+    assert_one_line_error,
+    run_cli,
+    run_pmapnet,
+    tiny,
+)
 
 from pmapnet.cli import main  # noqa: E402
 from pmapnet.config import to_toml  # noqa: E402
-
-
-def run_pmapnet(capsys, *argv) -> tuple[int, str, str]:
-    """Run ``pmapnet`` in-process: (exit status, stdout, stderr)."""
-    status = main([str(a) for a in argv])
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +81,10 @@ def _train_args(caches, tiny_config, out):
         ({"--batch-size": "0"}, ["train: argument --batch-size: must be at least 1; got 0"]),
         ({"--max-steps": "x"}, ["argument --max-steps: expected an integer; got 'x'"]),
         ({"--batch-size": "32"}, ["16 samples, fewer than one batch of 32"]),
-        ({"--fusion": "sum"}, ["argument --fusion: invalid choice: 'sum'"]),
+        (
+            {"--fusion": "sum"},
+            ["--fusion", "unknown value 'sum'; use one of: none, concat, cnn-concat, cross-attn, or module:Class"],
+        ),
         ({"--sd-noise-xy": "-1"}, ["argument --sd-noise-xy: must be a number >= 0"]),
         ({"--epochs": "2", "--max-steps": "3"}, ["not allowed with argument"]),
         ({"--config": "unknown-key"}, ["unknown config key train.bacth_size"]),
@@ -119,12 +117,12 @@ def test_train_refusals(caches, tiny_config, tmp_path, capsys, change, fragments
 def test_train_refuses_an_existing_run(caches, tiny_config, run_dir, capsys):
     before = sorted(p.name for p in run_dir.iterdir())
     status, _, err = run_pmapnet(capsys, *_train_args(caches, tiny_config, run_dir))
-    assert_one_line_error(status, err, "exists; pass --resume", prog="pmapnet")
+    assert_one_line_error(status, err, "exists; resume it, or choose another output directory", prog="pmapnet")
     status, _, err = run_pmapnet(
         capsys, "train", "--train-cache", caches.train, "--val-cache", caches.val, "--out", run_dir, "--resume",
         "--bev", "sd-only",
     )  # fmt: skip
-    assert_one_line_error(status, err, "trained with model.bev_source = 'observed'", prog="pmapnet")
+    assert_one_line_error(status, err, "was trained with", "--bev", "= 'observed' (asked: 'sd-only')", prog="pmapnet")
     assert sorted(p.name for p in run_dir.iterdir()) == before
 
 
@@ -137,7 +135,7 @@ def test_no_command_and_interrupt(capsys, monkeypatch, caches, tiny_config, tmp_
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr("pmapnet.train.train", interrupted)
+    monkeypatch.setattr("pmapnet.engine.fit.fit", interrupted)
     status, _, err = run_pmapnet(capsys, *_train_args(caches, tiny_config, tmp_path / "run"))
     assert status == 130 and err.strip() == "pmapnet: interrupted"
 
@@ -149,9 +147,8 @@ def test_eval_equals_sdprior_eval_rasters_on_the_predictions(run_dir, caches, tm
     )
     assert status == 0, err
     assert "(8x4x40x80) float16 probabilities" in stdout
-    status, stdout, err = run_cli(
-        capsys, "eval-rasters", tmp_path / "p" / "pred.npy", caches.val, "--json", "--range", RANGE, "--res", RES
-    )
+    grid = ["--range", TINY_RANGE, "--res", TINY_RES]
+    status, stdout, err = run_cli(capsys, "eval-rasters", tmp_path / "p" / "pred.npy", caches.val, "--json", *grid)
     assert status == 0, err
     expected = json.loads(stdout)
     status, stdout, err = run_pmapnet(
@@ -187,8 +184,11 @@ def test_eval_prior_reliance_modes(run_dir, caches, capsys):
 @pytest.mark.parametrize(
     ("argv", "fragment"),
     [
-        (["--sd", "shifted"], "--sd shifted needs --shift-m"),
-        (["--sd", "none", "--shift-m", "1,0"], "need --sd shifted"),
+        (["--sd", "shifted"], "--sd 'shifted' needs a shift (dx m, dy m, dyaw deg), not (0, 0, 0)"),
+        (
+            ["--sd", "none", "--shift-m", "1,0"],
+            "--shift-m/--shift-yaw (1.0, 0.0, 0.0) is given but the SD input is 'none'",
+        ),
         (["--shift-m", "1"], "expected DX,DY"),
         (["--cache", "grid2"], "was trained on 24x12 m"),
         (["--cache", "cat4"], "has 4 SD channels"),
@@ -216,7 +216,12 @@ def test_eval_refusals(run_dir, caches, tmp_path, capsys, argv, fragment):
 def test_predict_writes_what_it_says(run_dir, caches, tmp_path, capsys):
     out = tmp_path / "pred"
     status, _, err = run_pmapnet(capsys, "predict", "--run", run_dir, "--cache", caches.nogt, "--out", out)
-    assert_one_line_error(status, err, "no ground truth ('gt'; the observed BEV source simulates", prog="pmapnet")
+    assert_one_line_error(
+        status,
+        err,
+        "no ground truth ('gt'; the observed BEV source reads it (a simulation from the ground truth))",
+        prog="pmapnet",
+    )
     status, _, err = run_pmapnet(
         capsys, "predict", "--run", run_dir, "--cache", caches.val, "--out", out, "--png", "--png-limit", 3
     )

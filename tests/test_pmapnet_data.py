@@ -1,78 +1,19 @@
 """pmapnet.data: tensors from sdprior caches, online SD misalignment, the cached-BEV file layout.
 
-Also the home of the tiny test caches every pmapnet test module uses (:func:`tiny_caches`): built once
-per session with the real ``sdprior cache`` command from the AV2 fixture log (lane poses, 24 x 12 m @
-0.3 m = 40 x 80 px, a few dozen samples).
+The tiny caches (``caches``) are conftest's :func:`conftest.tiny_caches`.
 """
 
 from __future__ import annotations
 
-import csv
 import os
-from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import AV2_LOG, AV2_SD  # noqa: E402
-
 from pmapnet.data import MapDataset, SDInput, check_compatible, open_cache, shift_poses  # noqa: E402
 from pmapnet.errors import DataError  # noqa: E402
-
-RANGE, RES = "24x12", "0.3"
-
-
-def _sdprior(*argv: object) -> None:
-    from cli.sdprior import main
-
-    status = main([str(a) for a in argv])
-    assert status == 0, argv
-
-
-def _write_poses(path: Path, poses: np.ndarray, ids: list[str]) -> Path:
-    with open(path, "w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["x", "y", "yaw_deg", "city", "sample_id"])
-        for (x, y, yaw), sid in zip(poses, ids):
-            writer.writerow([repr(float(x)), repr(float(y)), repr(float(yaw)), "PIT", sid])
-    return path
-
-
-def tiny_caches(tmp_path_factory: pytest.TempPathFactory) -> SimpleNamespace:
-    """The session's tiny caches (built on first use, then reused): ``train`` (16 samples, with
-    instances and directions), ``val`` (8), ``nogt`` (no HD ground truth), ``grid2`` (another grid),
-    ``cat4`` (4 SD channels), and ``store`` (the PIT SD-map store)."""
-    root = tmp_path_factory.getbasetemp() / "pmapnet-caches"
-    names = ("lanes", "train", "val", "nogt", "grid2", "cat4")
-    caches = SimpleNamespace(root=root, store=root / "PIT.parquet", **{n: root / n for n in names})
-    if (root / "done").exists():
-        return caches
-    root.mkdir(parents=True, exist_ok=True)
-    _sdprior("extract", "--city", "PIT", "--osm", AV2_SD / "PIT.geojson", "--out", caches.store)
-    common = ["--sdmap", caches.store, "--hdmap", AV2_LOG, "--range", RANGE, "--res", RES]
-    _sdprior("cache", "--lane-poses", 60, *common, "--out", caches.lanes)
-    from sdprior.cache import CacheDataset
-
-    lanes = CacheDataset(caches.lanes)
-    ids = [f"s{i:03d}" for i in range(len(lanes))]
-    train = _write_poses(root / "train.csv", lanes.poses[0:48:3], ids[0:48:3])
-    val = _write_poses(root / "val.csv", lanes.poses[1:48:6], ids[1:48:6])
-    _sdprior("cache", "--poses", train, *common, "--instances", "--directions", "--out", caches.train)
-    _sdprior("cache", "--poses", val, *common, "--instances", "--directions", "--out", caches.val)
-    _sdprior("cache", "--poses", val, "--sdmap", caches.store, "--range", RANGE, "--res", RES, "--out", caches.nogt)
-    _sdprior("cache", "--poses", val, "--sdmap", caches.store, "--hdmap", AV2_LOG, "--range", "48x24", "--res", RES,
-             "--out", caches.grid2)  # fmt: skip
-    _sdprior("cache", "--poses", val, *common, "--channels", "category", "--out", caches.cat4)
-    (root / "done").write_text("ok")
-    return caches
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
 
 
 def test_items_are_model_tensors(caches):
@@ -94,7 +35,7 @@ def test_items_are_model_tensors(caches):
 
 def test_redrawing_at_zero_noise_reproduces_the_cache(caches):
     """The online path draws with the cache's own spec: zero noise gives the cached rasters exactly."""
-    ds = MapDataset(caches.train, SDInput("shift", shift=(0.0, 0.0, 0.0)))
+    ds = MapDataset(caches.train, SDInput("shifted", shift=(0.0, 0.0, 0.0)))
     assert ds.sd.redraws
     for i in range(len(ds)):
         assert np.array_equal(ds[i]["sd"].numpy(), ds.cache[i]["sd"].astype(np.float32)), i
@@ -121,7 +62,7 @@ def test_online_noise_is_fresh_each_epoch_and_reproducible(caches):
 
 
 def test_shift_and_none(caches):
-    shifted = MapDataset(caches.train, SDInput("shift", shift=(0.0, 3.0, 0.0)))
+    shifted = MapDataset(caches.train, SDInput("shifted", shift=(0.0, 3.0, 0.0)))
     none = MapDataset(caches.train, SDInput("none"))
     base = MapDataset(caches.train)
     assert none[1]["sd"].sum() == 0 and none[1]["gt"].equal(base[1]["gt"])

@@ -10,18 +10,11 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO  # noqa: E402
-from test_pmapnet_data import tiny_caches  # noqa: E402
-from test_pmapnet_train import quiet_train, tiny  # noqa: E402
+from conftest import REPO, quiet_train, tiny  # noqa: E402
 
 from pmapnet.config import to_toml  # noqa: E402
 from pmapnet.data import MapDataset  # noqa: E402
-from pmapnet.train import read_checkpoint  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
+from pmapnet.runs.checkpoint import read_checkpoint  # noqa: E402
 
 
 def test_two_processes_equal_one(caches, tmp_path):

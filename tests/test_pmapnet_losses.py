@@ -11,8 +11,9 @@ import pytest
 torch = pytest.importorskip("torch")
 import torch.nn.functional as F  # noqa: E402
 
+from pmapnet.config import TINY, LossConfig  # noqa: E402
+from pmapnet.errors import ConfigError  # noqa: E402
 from pmapnet.losses import (  # noqa: E402
-    LossConfig,
     PMapNetLoss,
     direction_loss,
     discriminative_loss,
@@ -20,19 +21,12 @@ from pmapnet.losses import (  # noqa: E402
     seg_loss,
     seg_target,
 )
-from pmapnet.models import TINY, build_model  # noqa: E402
-from sdprior.errors import ConfigError  # noqa: E402
+from pmapnet.models import build_model  # noqa: E402
 from sdprior.grid import EgoGrid  # noqa: E402
 
 H, W = 32, 64
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def line_batch(b: int = 2) -> dict:
@@ -189,13 +183,13 @@ def test_losses_run_under_bfloat16_autocast():
 def test_loss_config_round_trip_and_errors():
     cfg = LossConfig(seg="focal", class_weights=(1, 2, 3, 4))
     assert LossConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="'oops'"):
+    with pytest.raises(ConfigError, match=r"^unknown config key loss\.oops \(known in \[loss\]: "):
         LossConfig.from_dict({"oops": 1})
-    with pytest.raises(ConfigError, match="loss.seg"):
+    with pytest.raises(ConfigError, match=r"^loss\.seg: unknown value 'dice'; use one of: bce, focal, weighted-ce"):
         LossConfig(seg="dice")
-    with pytest.raises(ConfigError, match="pos_weight"):
+    with pytest.raises(ConfigError, match=r"^loss\.pos_weight must be a number >= 0; got -1"):
         LossConfig(pos_weight=-1)
-    with pytest.raises(ConfigError, match="class_weights"):
+    with pytest.raises(ConfigError, match=r"^loss\.class_weights needs 4 values \(bg \+ classes\); got 2"):
         seg_loss(torch.zeros(1, 4, H, W), torch.zeros(1, 3, H, W), LossConfig(seg="weighted-ce", class_weights=(1, 2)))
 
 

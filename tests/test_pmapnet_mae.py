@@ -9,11 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_pmapnet_data import tiny_caches  # noqa: E402
-
-from pmapnet.data import MapDataset  # noqa: E402
-from pmapnet.losses import PMapNetLoss  # noqa: E402
-from pmapnet.models import (  # noqa: E402
+from pmapnet.config import (  # noqa: E402
     MAE_CPU_SMALL,
     MAE_TINY,
     MASK_MODES,
@@ -21,15 +17,19 @@ from pmapnet.models import (  # noqa: E402
     TINY,
     VARIANTS,
     MAEConfig,
-    MAEPretrainer,
     MaskConfig,
+)
+from pmapnet.data import MapDataset  # noqa: E402
+from pmapnet.errors import ConfigError  # noqa: E402
+from pmapnet.losses import PMapNetLoss  # noqa: E402
+from pmapnet.models import (  # noqa: E402
+    MAEPretrainer,
     RefinedPMapNet,
     build_mae,
     build_model,
     mask_map,
     to_map_channels,
 )
-from sdprior.errors import ConfigError  # noqa: E402
 from sdprior.grid import EgoGrid  # noqa: E402
 
 #: P-MapNet's MAE head (vit_base_patch8, 120 x 60 m @0.3 m) less its 967,912 unused parameters
@@ -39,13 +39,7 @@ SMALL = EgoGrid.make((19.2, 9.6), 0.3)
 WIDE = EgoGrid.make((38.4, 9.6), 0.3)
 ODD = EgoGrid.make((20.1, 9.9), 0.3)
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def random_map(b: int, grid: EgoGrid = SMALL, seed: int = 0, density: float = 0.2) -> torch.Tensor:
@@ -192,7 +186,6 @@ def test_reference_size_is_pmapnets():
         fast = build_mae(MAEConfig(variant="fast"), grid)
         small = build_mae(MAE_CPU_SMALL, grid)
     assert reference.tokens_shape == (25, 50)
-    assert abs(reference.parameters_count() - PMAPNET_MAE_PARAMS) <= 0.05 * PMAPNET_MAE_PARAMS
     assert reference.parameters_count() == PMAPNET_MAE_PARAMS  # layer for layer
     assert fast.parameters_count() < reference.parameters_count()
     assert 1e5 <= small.parameters_count() <= 1e6
@@ -321,51 +314,72 @@ def test_refine_input_logits_or_probabilities():
 
 
 def test_config_round_trips():
-    for cfg in (MAEConfig(), MAE_TINY, MAE_CPU_SMALL, MAEConfig(mask=MaskConfig(mode="grid", ratio=0.25, seed=3))):
+    masks = (MaskConfig(ratio=0.25, seed=3), MaskConfig(mode="grid", grid_count=6, seed=3), MaskConfig(mode="none"))
+    for cfg in (MAEConfig(), MAE_TINY, MAE_CPU_SMALL, *(MAEConfig(mask=m) for m in masks)):
         assert MAEConfig.from_dict(cfg.to_dict()) == cfg
-    data = MAEConfig().to_dict()
-    assert "ratio" not in data["mask"]  # None is omitted (TOML has no null)
     toml_like = {"patch": 16, "mask": {"ratio_range": [0.1, 0.2], "grid_counts": [5, 4], "mode": "random"}}
     cfg = MAEConfig.from_dict(toml_like)
     assert cfg.mask.ratio_range == (0.1, 0.2) and cfg.mask.grid_counts == (5, 4) and cfg.patch == 16
     assert cfg.replace(mask={"ratio": 0.75}).mask.ratio == 0.75
     assert set(MASK_MODES) == {"random", "grid", "none"}
-    with pytest.raises(ValueError, match="bogus"):
+    # the names before 0.3 are read: embed_dim (the ViT width) and embed_out (the instance embedding)
+    assert MAEConfig.from_dict({"embed_dim": 48, "embed_out": 8}) == MAEConfig(vit_dim=48, instance_dim=8)
+    with pytest.raises(ConfigError, match=r"^unknown config key mae\.bogus \(known in \[mae\]: "):
         MAEConfig.from_dict({"bogus": 1})
-    with pytest.raises(ValueError, match="nope"):
+    with pytest.raises(ConfigError, match=r"^unknown config key mae\.mask\.nope \(known in \[mae\.mask\]: "):
         MAEConfig.from_dict({"mask": {"nope": 1}})
+
+
+def test_unset_values_round_trip_through_toml(tmp_path):
+    """``to_dict()`` keeps a None value (``ratio``: drawn per sample); TOML, which has no null, writes it as
+    a comment and reads it back as None."""
+    from pmapnet.config import ModelConfig, RunConfig, load_config, to_toml
+
+    assert MaskConfig().to_dict()["ratio"] is None and ModelConfig().to_dict()["attn_dropout"] is None
+    cfg = RunConfig(mae=MAEConfig(mask=MaskConfig(ratio=None)))
+    text = to_toml(cfg, sections=("model", "mae"))
+    assert "# ratio: not set" in text and "# attn_dropout: not set" in text
+    path = tmp_path / "cfg.toml"
+    path.write_text(text)
+    assert load_config(path) == cfg
 
 
 @pytest.mark.parametrize(
     ("changes", "field"),
     [
         ({"patch": 0}, "mae.patch"),
-        ({"embed_dim": 30, "heads": 4}, "mae.embed_dim"),
+        ({"vit_dim": 30, "heads": 4}, "mae.vit_dim (30) must be a multiple of mae.heads (4)"),
+        ({"embed_dim": 30, "heads": 4}, "mae.vit_dim (30) must be a multiple of mae.heads (4)"),  # the old name
         ({"variant": "slow"}, "mae.variant"),
         ({"dropout": 1.0}, "mae.dropout"),
         ({"qkv_bias": 1}, "mae.qkv_bias"),
         ({"mlp_ratio": 0}, "mae.mlp_ratio"),
-        ({"mask": {"mode": "blocks"}}, "mask.mode"),
-        ({"mask": {"ratio": 1.5}}, "mask.ratio"),
-        ({"mask": {"ratio_range": [0.8, 0.2]}}, "mask.ratio_range"),
-        ({"mask": {"boundary_ratio_range": [0.1]}}, "mask.boundary_ratio_range"),
-        ({"mask": {"grid_counts": []}}, "mask.grid_counts"),
-        ({"mask": {"grid_counts": [8, 0]}}, "mask.grid_counts"),
-        ({"mask": {"grid_count": 1}}, "mask.grid_count"),
-        ({"mask": {"seed": -1}}, "mask.seed"),
+        ({"mask": {"mode": "blocks"}}, "mae.mask.mode"),
+        ({"mask": {"ratio": 1.5}}, "mae.mask.ratio"),
+        ({"mask": {"mode": "grid", "ratio": 0.5}}, "mae.mask.ratio = 0.5 is set but mae.mask.mode is 'grid'"),
+        ({"mask": {"ratio_range": [0.8, 0.2]}}, "mae.mask.ratio_range"),
+        ({"mask": {"boundary_ratio_range": [0.1]}}, "mae.mask.boundary_ratio_range"),
+        ({"mask": {"grid_counts": []}}, "mae.mask.grid_counts"),
+        ({"mask": {"grid_counts": [8, 0]}}, "mae.mask.grid_counts"),
+        ({"mask": {"grid_count": 1}}, "mae.mask.grid_count"),
+        ({"mask": {"seed": -1}}, "mae.mask.seed"),
     ],
 )
 def test_bad_config_values_name_the_field(changes, field):
-    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+    """Every message starts with the full dotted key."""
+    with pytest.raises(ConfigError) as info:
         MAEConfig.from_dict(changes)
+    assert str(info.value).startswith(field), info.value
+
+
+def test_mask_config_refuses_a_ratio_with_another_mode():
+    for mode in ("grid", "none"):
+        with pytest.raises(ConfigError, match=rf"^mae\.mask\.ratio = 0\.25 is set but mae\.mask\.mode is '{mode}'"):
+            MaskConfig(mode=mode, ratio=0.25)
+    assert MaskConfig(mode="random", ratio=0.25).ratio == 0.25
 
 
 # -- pre-training on fixture GT --------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
 
 
 def _stack(path) -> tuple[dict, EgoGrid]:

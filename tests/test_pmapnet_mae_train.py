@@ -13,36 +13,28 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO, assert_no_leftovers, assert_one_line_error  # noqa: E402
-from test_pmapnet_data import tiny_caches  # noqa: E402
-from test_pmapnet_train import quiet_train, tiny  # noqa: E402
+from conftest import (  # noqa: E402
+    REPO,
+    assert_no_leftovers,
+    assert_one_line_error,
+    mae_tiny,
+    quiet_pretrain,
+    quiet_train,
+    run_pmapnet,
+)
 
 from pmapnet.cli import main  # noqa: E402
-from pmapnet.config import REFINE_INPUTS, RefineConfig, RunConfig, load_config, read_toml, to_toml  # noqa: E402
+from pmapnet.config import MAE_CPU_SMALL, MAE_TINY, RefineConfig, RunConfig, load_config, read_toml, to_toml  # noqa: E402
+from pmapnet.engine.history import read_metrics  # noqa: E402
 from pmapnet.errors import ConfigError, RunError  # noqa: E402
-from pmapnet.models.config import MAE_CPU_SMALL, MAE_TINY  # noqa: E402
-from pmapnet.run_model import build_run_model, load_init_weights, mae_state_from, run_kind  # noqa: E402
-from pmapnet.train import pretrain_mae, read_checkpoint, read_metrics  # noqa: E402
+from pmapnet.runs.checkpoint import read_checkpoint  # noqa: E402
+from pmapnet.runs.kinds import KINDS, mae_weights, open_run  # noqa: E402
+from pmapnet.runs.layout import read_run_info  # noqa: E402
 
 
-def mae_tiny(**overrides) -> RunConfig:
-    """The tiny run configuration with the tiny MAE (40 x 80 px caches, patch 8)."""
-    return tiny(**{"optim.lr": 4e-3, **overrides}).override({"mae": MAE_TINY.to_dict()})
-
-
-def quiet_pretrain(*args, **kwargs):
-    return pretrain_mae(*args, progress=False, log=lambda line: None, **kwargs)
-
-
-def run_pmapnet(capsys, *argv) -> tuple[int, str, str]:
-    status = main([str(a) for a in argv])
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
+def run_kind(run_dir) -> str:
+    """The kind a run directory's ``run.json`` records."""
+    return read_run_info(run_dir)["kind"]
 
 
 @pytest.fixture(scope="module")
@@ -93,15 +85,12 @@ def test_mae_and_refine_tables():
         with pytest.raises(ConfigError) as info:
             RunConfig.from_dict(table, "cfg.toml")
         assert fragment in str(info.value) and "\n" not in str(info.value), info.value
-    from pmapnet.models.refine import REFINE_INPUTS as MODEL_INPUTS
-
-    assert REFINE_INPUTS == MODEL_INPUTS
 
 
 # -- pre-training ---------------------------------------------------------------------------------------
 
 
-def test_pretrain_writes_the_run(pretrain_run):
+def test_pretrain_writes_the_run(pretrain_run, caches):
     assert {p.name for p in pretrain_run.iterdir()} == {"config.toml", "run.json", "checkpoint.pt", "metrics.csv"}
     assert run_kind(pretrain_run) == "mae-pretrain"
     info = json.loads((pretrain_run / "run.json").read_text())
@@ -115,9 +104,25 @@ def test_pretrain_writes_the_run(pretrain_run):
     assert [r["epoch"] for r in rows] == ["1", "2"]
     for key in ("val_miou", "val_masked_miou", "val_masked_iou_divider", "val_input_miou", "train_loss"):
         assert rows[-1][key] != "", key
-    # the masked input scores low on what was masked (zeroed = background): the reconstruction is scored there
-    cfg, grid, state = mae_state_from(pretrain_run / "checkpoint.pt")
-    assert cfg == MAE_TINY and grid == ckpt["grid"] and set(state) == {k[4:] for k in ckpt["model"]}
+    # the masked input scores nothing on what was masked (zeroed = background); the reconstruction is scored
+    # there: recomputed from the saved model on the validation cache, it is metrics.csv's val_masked_miou
+    from pmapnet.evaluate import eval_dataset, load_run
+    from pmapnet.scoring import MaskedAreaIoU
+
+    run = load_run(pretrain_run, "cpu")
+    data = eval_dataset(run, caches.val)
+    batch = {k: torch.stack([data[i][k] for i in range(len(data))]) for k in data[0]}
+    with torch.no_grad():
+        out = run.model(batch)
+    given, rebuilt = MaskedAreaIoU(), MaskedAreaIoU()
+    given.update(out["input"], batch["gt"], out["masked"])
+    rebuilt.update(out["seg"], batch["gt"], out["masked"])
+    assert given.result()["miou"] == 0.0, given.result()
+    assert float(rows[-1]["val_masked_miou"]) == pytest.approx(rebuilt.result()["miou"], rel=1e-5)
+    stored = open_run(pretrain_run / "checkpoint.pt", "MAE pre-training run", ("mae-pretrain",))
+    state = mae_weights(stored)
+    assert stored.config.mae == MAE_TINY and stored.grid.to_dict() == ckpt["grid"]
+    assert set(state) == {k[4:] for k in ckpt["model"]}
 
 
 def test_pretrain_reads_no_sd(caches, tmp_path, monkeypatch):
@@ -201,8 +206,8 @@ def test_refine_starts_from_the_pretrained_mae_and_the_sd_run(caches, config, pr
     cfg = RunConfig.from_dict(read_toml(config)).override(
         {"refine.mae_run": str(pretrain_run), "refine.init_sd": str(sd_run)}
     )
-    model = build_run_model(cfg, tiny_grid(caches), "refine")
-    load_init_weights(model, cfg, "refine")
+    model = KINDS["refine"].build(cfg, tiny_grid(caches))
+    KINDS["refine"].init_weights(model, cfg)
     mae = read_checkpoint(pretrain_run / "checkpoint.pt")["model"]
     sd = read_checkpoint(sd_run / "checkpoint.pt")["model"]
     for key, value in model.state_dict().items():
@@ -244,10 +249,13 @@ def test_freeze_sd_keeps_the_sd_model(caches, config, pretrain_run, sd_run, tmp_
         (["--train-cache", "nogt"], ["has no ground truth ('gt'; MAE pre-training learns from it)"]),
         (["--val-cache", "grid2"], ["differ in grid: 24x12 m @ 0.3 m", "48x24 m"]),
         (["--config", "unknown-key"], ["unknown config key mae.embed_dims"]),
-        (["--config", "ratio-none"], ["mae.mask.ratio (--ratio) = 0.5 is set but mae.mask.mode is 'none'"]),
+        (["--config", "ratio-none"], ["mae.mask.ratio (--ratio) = 0.5 is set but mae.mask.mode (--mask) is 'none'"]),
         (["--ratio", "1.5"], ["argument --ratio: must be a number in [0, 1]; got '1.5'"]),
         (["--ratio", "-0.1"], ["argument --ratio: must be a number in [0, 1]"]),
-        (["--ratio", "0.5", "--mask", "none"], ["--ratio applies to --mask random only"]),
+        (
+            ["--ratio", "0.5", "--mask", "none"],
+            ["--ratio", "--mask", "is 'none': a fixed ratio applies to the random mask only"],
+        ),
         (["--mask", "stripes"], ["argument --mask: invalid choice: 'stripes'"]),
         (["--resume"], ["nothing to resume"]),
     ],
@@ -274,13 +282,22 @@ def test_pretrain_refusals(caches, config, tmp_path, capsys, argv, fragments):
 @pytest.mark.parametrize(
     ("argv", "fragments"),
     [
-        (["--refine", "SD"], ["is not an MAE pre-training run (it is a 'sd' run of 'pmapnet train')"]),
+        (
+            ["--refine", "SD"],
+            ["is a 'sd' run of 'pmapnet train'; the MAE pre-training run must be a run of 'pmapnet pretrain-mae'"],
+        ),
         (["--refine", "nowhere"], ["MAE pre-training run not found"]),
         (["--refine", "MAE", "--grid2"], ["was trained on 24x12 m @ 0.3 m; this run's caches are 48x24 m"]),
-        (["--refine", "MAE", "--init-sd", "MAE"], ["is an MAE pre-training run; --init-sd takes a run"]),
-        (["--freeze-sd"], ["train: --freeze-sd needs --refine MAE_RUN"]),
-        (["--init-sd", "SD"], ["train: --init-sd needs --refine MAE_RUN"]),
-        (["--refine-input", "probabilities"], ["train: --refine-input needs --refine MAE_RUN"]),
+        (
+            ["--refine", "MAE", "--init-sd", "MAE"],
+            ["is a 'mae-pretrain' run of 'pmapnet pretrain-mae'; the SD run must be a run of 'pmapnet train'"],
+        ),
+        (
+            ["--freeze-sd"],
+            ["--freeze-sd", "is set but refine.mae_run (--refine) is not: it applies to refine runs only"],
+        ),
+        (["--init-sd", "SD"], ["--init-sd", "is set but refine.mae_run (--refine) is not"]),
+        (["--refine-input", "probabilities"], ["--refine-input", "is set but refine.mae_run (--refine) is not"]),
     ],
 )
 def test_refine_refusals(caches, config, pretrain_run, sd_run, tmp_path, capsys, argv, fragments):
@@ -308,20 +325,22 @@ def test_resume_needs_the_command_of_the_run(caches, pretrain_run, sd_run, capsy
         capsys, "pretrain-mae", "--train-cache", caches.val, "--val-cache", caches.val, "--out", sd_run, "--resume"
     )
     assert_one_line_error(status, err, "is a 'sd' run; continue it with 'pmapnet train", prog="pmapnet")
-    with pytest.raises(RunError, match="is not an MAE pre-training run"):
-        mae_state_from(sd_run)
+    with pytest.raises(RunError, match="is a 'sd' run of 'pmapnet train'; the MAE pre-training run must be a run of"):
+        open_run(sd_run, "MAE pre-training run", ("mae-pretrain",))
 
 
 def test_without_torch_one_line(tmp_path):
-    """No PyTorch: one line naming the extra, exit 2 (a fake 'torch' that fails to import comes first)."""
+    """No PyTorch (a fake 'torch' that fails to import comes first): a command that runs PyTorch fails with
+    one line naming the extra, exit 2; parsing needs no torch, so --help and --version still work."""
     fake = tmp_path / "fake"
     (fake / "torch").mkdir(parents=True)
     (fake / "torch" / "__init__.py").write_text(
         "raise ModuleNotFoundError(\"No module named 'torch'\", name='torch')\n"
     )
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(fake), str(REPO)])}
-    for command in (["train", "--train-cache", "a", "--val-cache", "b"], ["pretrain-mae", "--help"]):
-        done = subprocess.run(
+
+    def pmapnet(*command: str) -> subprocess.CompletedProcess:
+        return subprocess.run(
             [sys.executable, "-m", "pmapnet", *command],
             capture_output=True,
             text=True,
@@ -329,9 +348,16 @@ def test_without_torch_one_line(tmp_path):
             cwd=tmp_path,
             timeout=60,
         )
+
+    for command in ("train", "pretrain-mae"):
+        done = pmapnet(command, "--train-cache", "a", "--val-cache", "b")
         assert_one_line_error(
             done.returncode, done.stderr, "PyTorch cannot be imported", "(pip install 'sdprior[model]')", prog="pmapnet"
         )
+    done = pmapnet("pretrain-mae", "--help")
+    assert done.returncode == 0 and done.stdout.startswith("usage: pmapnet pretrain-mae") and done.stderr == ""
+    done = pmapnet("--version")
+    assert done.returncode == 0 and done.stdout.strip() == "pmapnet 0.3.0", (done.stdout, done.stderr)
 
 
 # -- distributed ----------------------------------------------------------------------------------------

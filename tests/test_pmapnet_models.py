@@ -4,24 +4,14 @@ and the bench function."""
 
 from __future__ import annotations
 
-import dataclasses
-
 import pytest
 
 torch = pytest.importorskip("torch")
 
 from pmapnet.bench import bench  # noqa: E402
-from pmapnet.models import (  # noqa: E402
-    BEV_SOURCES,
-    CPU_SMALL,
-    FUSION_MODES,
-    TINY,
-    VARIANTS,
-    ModelConfig,
-    ObservedConfig,
-    build_model,
-)
-from sdprior.errors import ConfigError  # noqa: E402
+from pmapnet.config import BEV_SOURCES, CPU_SMALL, FUSION_MODES, TINY, VARIANTS, ModelConfig, ObservedConfig  # noqa: E402
+from pmapnet.errors import ConfigError, DataError  # noqa: E402
+from pmapnet.models import build_model  # noqa: E402
 from sdprior.grid import EgoGrid  # noqa: E402
 
 #: P-MapNet's PMapNet_SD (C+L input, C = 192, C_sd = 1) parameter count
@@ -31,13 +21,7 @@ SMALL = EgoGrid.make((19.2, 9.6), 0.3)
 #: the paper's ranges
 RANGES = {"60x30@0.15": ((60, 30), 0.15), "120x60@0.3": ((120, 60), 0.3), "240x60@0.3": ((240, 60), 0.3)}
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def make_batch(grid: EgoGrid, cfg: ModelConfig, b: int = 2, seed: int = 0, device: str = "cpu") -> dict:
@@ -58,7 +42,7 @@ def expected_shapes(cfg: ModelConfig, b: int, grid: EgoGrid) -> dict:
     h, w = grid.shape
     return {
         "seg": (b, cfg.n_classes + 1, h, w),
-        "embedding": (b, cfg.embed_dim, h, w),
+        "embedding": (b, cfg.instance_dim, h, w),
         "direction": (b, cfg.n_direction, h, w),
         "bev": (b, cfg.bev_channels, h, w),
     }
@@ -112,7 +96,6 @@ def test_tiny_model_runs_on_every_range(name):
 def test_parameter_count_matches_pmapnet_sd():
     model = build_model(ModelConfig(bev_channels=192, sd_channels=1, fusion="cross-attn"), EgoGrid())
     count = model.post_bev_parameters()
-    assert abs(count - PMAPNET_SD_PARAMS) <= 0.05 * PMAPNET_SD_PARAMS
     assert count == PMAPNET_SD_PARAMS  # the structure is P-MapNet's, block by block
     post = model.post_bev
     assert sum(p.numel() for p in post.sd_encoder.parameters()) == 99_040  # conv_osm
@@ -125,10 +108,22 @@ def test_parameter_count_matches_pmapnet_sd():
 
 
 def test_fast_variant_keeps_inputs_and_outputs_and_is_smaller():
+    """Per fusion mode, the full-size fast variant reads the same batch as the reference and returns the
+    same outputs (keys, shapes, dtypes; SD read or ignored alike), with fewer post-BEV parameters."""
     for fusion in FUSION_MODES:
-        ref = build_model(ModelConfig(fusion=fusion, bev_source="cached"), SMALL)
-        fast = build_model(ModelConfig(fusion=fusion, variant="fast", bev_source="cached"), SMALL)
-        assert fast.post_bev_parameters() < ref.post_bev_parameters()
+        cfg = ModelConfig(fusion=fusion, bev_source="cached")
+        ref = build_model(cfg, SMALL).eval()
+        fast = build_model(cfg.replace(variant="fast"), SMALL).eval()
+        assert fast.post_bev_parameters() < ref.post_bev_parameters(), fusion
+        batch = make_batch(SMALL, cfg, b=1)
+        with torch.no_grad():
+            a, b = ref(batch), fast(batch)
+        assert set(a) == set(b), fusion
+        assert {k: (tuple(v.shape), v.dtype) for k, v in a.items()} == {
+            k: (tuple(v.shape), v.dtype) for k, v in b.items()
+        }, fusion
+        assert tuple(a["seg"].shape) == (1, 4, *SMALL.shape)
+        assert ref.uses_sd == fast.uses_sd == (fusion != "none"), fusion
 
 
 @pytest.mark.parametrize("variant", VARIANTS)
@@ -166,7 +161,7 @@ def test_sd_fusion_modes_use_the_sd_raster_of_any_channel_count(variant, fusion)
             a = model(batch)["seg"]
             b = model({**batch, "sd": 1 - batch["sd"]})["seg"]
         assert not torch.allclose(a, b)
-        with pytest.raises(KeyError, match="sd"):
+        with pytest.raises(DataError, match=rf"fusion '{fusion}' needs batch\['sd'\]"):
             model({k: v for k, v in batch.items() if k != "sd"})
 
 
@@ -229,24 +224,26 @@ def test_model_config_round_trip_and_errors():
     assert data["observed"]["range_ahead_m"] == 20.0
     assert ModelConfig.from_dict(data) == cfg
     assert ModelConfig.from_dict({}) == ModelConfig()
-    with pytest.raises(ValueError, match="'bogus'"):
+    assert ModelConfig.from_dict({"embed_dim": 8}) == ModelConfig(instance_dim=8)  # the name before 0.3 is read
+    with pytest.raises(ConfigError, match=r"unknown config key model\.bogus \(known in \[model\]: attn_dropout, "):
         ModelConfig.from_dict({"bogus": 1})
-    with pytest.raises(ValueError, match="'nope'"):
+    with pytest.raises(ConfigError, match=r"unknown config key model\.observed\.nope \(known in \[model\.observed\]"):
         ModelConfig.from_dict({"observed": {"nope": 1}})
-    for field, value in [
-        ("fusion", "sum"),
-        ("variant", "slow"),
-        ("bev_source", "lidar"),
-        ("sd_channels", 0),
-        ("downsample", 6),
-        ("sd_dropout", 1.5),
-        ("heads", 3),
+    for field, value, message in [
+        ("fusion", "sum", r"model\.fusion: unknown value 'sum'; use one of: none, concat, cnn-concat, cross-attn, or"),
+        ("variant", "slow", r"model\.variant: unknown value 'slow'; use one of: reference, fast"),
+        ("bev_source", "lidar", r"model\.bev_source: unknown value 'lidar'; use one of: cached, sd-only, observed"),
+        ("sd_channels", 0, r"model\.sd_channels must be an integer >= 1; got 0"),
+        ("downsample", 6, r"model\.downsample must be a power of two \(2, 4, 8, 16\.\.\.\); got 6"),
+        ("sd_dropout", 1.5, r"model\.sd_dropout must be a number in \[0, 1\]; got 1\.5"),
+        ("heads", 3, r"model\.d_model \(64\) must be a multiple of model\.heads \(3\)"),
     ]:
-        with pytest.raises(ConfigError, match=field if field != "heads" else "heads"):
+        with pytest.raises(ConfigError, match=f"^{message}") as info:
             ModelConfig(**{field: value})
-    with pytest.raises(ConfigError, match="observed.range_ahead_m"):
+        assert info.value.key == ("model.d_model" if field == "heads" else f"model.{field}")
+    with pytest.raises(ConfigError, match=r"^model\.observed\.range_ahead_m must be a number >= 0; got -1\.0"):
         ObservedConfig(range_ahead_m=-1.0)
-    assert dataclasses.is_dataclass(ModelConfig) and ModelConfig().uses_sd and not TINY.replace(fusion="none").uses_sd
+    assert ModelConfig().uses_sd and not TINY.replace(fusion="none").uses_sd
 
 
 def test_other_downsample_factors_work():
@@ -258,13 +255,15 @@ def test_other_downsample_factors_work():
 
 
 def test_bench_returns_the_contract_keys():
+    torch.set_num_threads(3)  # (the one_thread fixture restores the suite's count after the test)
     result = bench(TINY.replace(fusion="cross-attn"), SMALL, batch_size=1, threads=1, repeats=2, warmup=1)
     for key in ("ms_per_forward", "params", "train_step_ms", "peak_mem_mb", "fusion", "variant", "device"):
         assert key in result
     assert result["ms_per_forward"] > 0 and result["train_step_ms"] > 0
     assert result["params"] == build_model(TINY, SMALL).post_bev_parameters()
     assert result["range_m"] == [19.2, 9.6] and result["resolution"] == 0.3 and result["batch_size"] == 1
-    assert torch.get_num_threads() >= 1
+    assert result["threads"] == 1  # bench ran on the threads it was given ...
+    assert torch.get_num_threads() == 3  # ... and restored the caller's count
 
 
 def test_forward_compiles_as_one_graph():

@@ -2,8 +2,8 @@
 
 The runs are tiny and built once per module: an SD run trained through the CLI (16 steps), then a
 refine run whose SD model carries the SD run's weights and whose MAE head is freshly initialised
-(seeded), and an MAE pre-training run (fresh MAE, grid masking), both written as ``pmapnet train``
-writes a run directory (config.toml, run.json with its kind, checkpoint.pt).
+(seeded), and an MAE pre-training run (fresh MAE, grid masking), both written with the run directory's
+public writers (config.toml, run.json with its kind, checkpoint.pt), as ``pmapnet train`` writes them.
 """
 
 from __future__ import annotations
@@ -17,46 +17,33 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import assert_no_leftovers, assert_one_line_error, run_cli  # noqa: E402
-from test_pmapnet_data import RANGE, RES, tiny_caches  # noqa: E402
-from test_pmapnet_train import tiny  # noqa: E402
+from conftest import (  # noqa: E402
+    TINY_RANGE,
+    TINY_RES,
+    assert_no_leftovers,
+    assert_one_line_error,
+    run_cli,
+    run_pmapnet,
+    tiny,
+)
 
 from pmapnet.cli import main  # noqa: E402
-from pmapnet.config import RunConfig, read_toml, to_toml  # noqa: E402
-from pmapnet.models.config import MAE_TINY  # noqa: E402
-from pmapnet.train import CHECKPOINT_FORMAT, CHECKPOINT_VERSION, read_checkpoint  # noqa: E402
+from pmapnet.config import MAE_TINY, RunConfig, read_toml, to_toml  # noqa: E402
+from pmapnet.runs.checkpoint import TrainState, checkpoint_payload, read_checkpoint, write_checkpoint  # noqa: E402
+from pmapnet.runs.kinds import KINDS  # noqa: E402
+from pmapnet.runs.layout import CHECKPOINT, write_run_config, write_run_info  # noqa: E402
 
 #: keys every eval object has (the sdprior eval-rasters object plus fps)
 EVAL_KEYS = {"iou", "miou", "iou_by_band", "ap", "map", "fps", "samples", "config", "sd_mode"}
 
 
-def run_pmapnet(capsys, *argv) -> tuple[int, str, str]:
-    status = main([str(a) for a in argv])
-    captured = capsys.readouterr()
-    return status, captured.out, captured.err
-
-
 def write_run(out: Path, cfg: RunConfig, model: torch.nn.Module, kind: str, step: int = 0) -> Path:
-    """A run directory as ``pmapnet train`` leaves it (the files eval / predict read)."""
+    """A run directory as ``pmapnet train`` leaves it (the files eval / predict read); weights only."""
     out.mkdir(parents=True)
-    (out / "config.toml").write_text(to_toml(cfg))
-    (out / "run.json").write_text(json.dumps({"format": "pmapnet-run", "kind": kind}))
-    payload = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "kind": kind,
-        "config": cfg.to_dict(),
-        "grid": model.grid.to_dict(),
-        "model": model.state_dict(),
-        "step": step,
-    }
-    torch.save(payload, out / "checkpoint.pt")
+    write_run_config(out, cfg, kind, KINDS[kind].sections)
+    write_run_info(out, kind, {}, 1, cfg.train.batch_size, {})
+    write_checkpoint(out / CHECKPOINT, checkpoint_payload(model, kind, cfg, TrainState(step=step)))
     return out
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
@@ -77,15 +64,13 @@ def sd_run(caches, tmp_path_factory):
 @pytest.fixture(scope="module")
 def refine_run(sd_run, tmp_path_factory):
     """A refine run: the SD run's SD model + a fresh seeded MAE head (MAE_TINY)."""
-    from pmapnet.run_model import build_run_model
-
     sd_cfg = RunConfig.from_dict(read_toml(sd_run / "config.toml"))
     cfg = dataclasses.replace(sd_cfg.override({"refine.mae_run": "hand-built"}), mae=MAE_TINY)
     payload = read_checkpoint(sd_run / "checkpoint.pt")
     from sdprior.grid import EgoGrid
 
     torch.manual_seed(3)
-    model = build_run_model(cfg, EgoGrid.from_dict(payload["grid"]), "refine")
+    model = KINDS["refine"].build(cfg, EgoGrid.from_dict(payload["grid"]))
     model.sd_model.load_state_dict(payload["model"])
     return write_run(tmp_path_factory.mktemp("refine-eval") / "refine", cfg, model, "refine", step=7)
 
@@ -93,14 +78,13 @@ def refine_run(sd_run, tmp_path_factory):
 @pytest.fixture(scope="module")
 def pretrain_run(sd_run, tmp_path_factory):
     """An MAE pre-training run (fresh seeded MAE_TINY, checkerboard masking of a 10 x 10 grid)."""
-    from pmapnet.run_model import build_run_model
     from sdprior.grid import EgoGrid
 
     mae = MAE_TINY.replace(mask={"mode": "grid", "grid_count": 10})
     cfg = RunConfig(mae=mae).override({"train.threads": 1, "train.device": "cpu"})
     grid = EgoGrid.from_dict(read_checkpoint(sd_run / "checkpoint.pt")["grid"])
     torch.manual_seed(4)
-    model = build_run_model(cfg, grid, "mae-pretrain")
+    model = KINDS["mae-pretrain"].build(cfg, grid)
     return write_run(tmp_path_factory.mktemp("refine-eval") / "pretrain", cfg, model, "mae-pretrain")
 
 
@@ -196,7 +180,7 @@ def test_pretrain_eval_scores_the_reconstruction_of_masked_gt(pretrain_run, cach
 def test_runs_trained_by_the_cli_load_and_match_their_validation(sd_run, caches, tmp_path, capsys):
     """pretrain-mae, then train --refine --freeze-sd --init-sd SD_RUN: S is exactly the SD run; eval's numbers
     are the runs' own last validation (metrics.csv)."""
-    from pmapnet.train import read_metrics
+    from pmapnet.engine.history import read_metrics
 
     sd_cfg = RunConfig.from_dict(read_toml(sd_run / "config.toml"))
     config = tmp_path / "hd.toml"
@@ -251,7 +235,7 @@ def test_refine_predict_writes_S_and_SH(refine_run, caches, tmp_path, capsys):
     got = eval_json(capsys, refine_run, caches.val, "--fps-runs", 0)
     for name, key in (("pred.npy", "S+H"), ("pred_S.npy", "S")):
         status, stdout, err = run_cli(
-            capsys, "eval-rasters", out / name, caches.val, "--json", "--range", RANGE, "--res", RES
+            capsys, "eval-rasters", out / name, caches.val, "--json", "--range", TINY_RANGE, "--res", TINY_RES
         )
         assert status == 0, err
         assert json.loads(stdout) == without(got[key], "fps", "sd_mode")
@@ -276,7 +260,7 @@ def test_bench_refine_times_the_mae_head(tmp_path, capsys):
     assert result["model"] == "mae" and result["ms_per_forward"] > 0 and result["train_step_ms"] > 0
     expected = sum(p.numel() for p in build_mae(MAE_TINY, EgoGrid.make((24.0, 12.0), 0.3)).parameters())
     assert result["params"] == expected
-    assert result["tokens"] == 5 * 10 and result["embed_dim"] == MAE_TINY.embed_dim  # 40 x 80 px, patch 8
+    assert result["tokens"] == 5 * 10 and result["embed_dim"] == MAE_TINY.vit_dim  # 40 x 80 px, patch 8
     status, stdout, err = run_pmapnet(
         capsys, "bench", "--refine", "--config", config, "--variant", "reference", "--range", "24x12",
         "--repeats", 1, "--threads", 1,
@@ -287,19 +271,27 @@ def test_bench_refine_times_the_mae_head(tmp_path, capsys):
 
 def test_bench_refine_default_size_is_the_reference(monkeypatch):
     """Without a config, the MAE is MAEConfig() (P-MapNet's size); checked without building it."""
-    import pmapnet.models
-    from pmapnet.bench import bench_mae
-    from pmapnet.models.config import MAEConfig
+    import pmapnet.bench
+    from pmapnet.config import MAEConfig
+    from pmapnet.models import MapMAE
 
     seen = []
 
+    class Built(Exception):
+        pass
+
     def capture(cfg, grid):
         seen.append((cfg, grid))
-        raise KeyboardInterrupt  # stop before anything is built
+        raise Built  # stop before anything is built
 
-    monkeypatch.setattr(pmapnet.models, "build_mae", capture)
-    with pytest.raises(KeyboardInterrupt):
-        bench_mae()
+    def refuse(self, *args, **kwargs):
+        raise AssertionError("bench_mae built a MapMAE without going through pmapnet.bench.build_mae")
+
+    monkeypatch.setattr(pmapnet.bench, "build_mae", capture)
+    monkeypatch.setattr(MapMAE, "__init__", refuse)
+    with pytest.raises(Built):
+        pmapnet.bench.bench_mae()
+    assert len(seen) == 1
     assert seen[0][0] == MAEConfig() and seen[0][1].range_m == (120.0, 60.0) and seen[0][1].resolution == 0.3
 
 
@@ -312,7 +304,7 @@ def test_bench_refine_default_size_is_the_reference(monkeypatch):
         (["bench", "--refine", "--fusion", "none"], "--fusion does not apply to --refine"),
         (["bench", "--refine", "--bev-channels", "8"], "--bev-channels does not apply to --refine"),
         (["bench", "--refine", "--config", "{bad_mae}"], "unknown config key mae.patchh"),
-        (["bench", "--refine", "--config", "{bad_heads}"], "mae.embed_dim (32) must be a multiple of mae.heads (3)"),
+        (["bench", "--refine", "--config", "{bad_heads}"], "mae.vit_dim (32) must be a multiple of mae.heads (3)"),
         (["bench", "--refine", "--range", "24x12", "--res", "0.7"], "--range"),
         (["eval", "--run", "{pretrain}", "--cache", "{val}", "--sd", "none"], "MAE pre-training run; it reads no SD"),
         (["eval", "--run", "{pretrain}", "--cache", "{grid2}"], "was trained on 24x12 m"),
@@ -325,7 +317,7 @@ def test_bench_refine_default_size_is_the_reference(monkeypatch):
 )
 def test_refusals(refine_run, pretrain_run, caches, tmp_path, capsys, argv, fragment):
     (tmp_path / "bad_mae.toml").write_text("[mae]\npatchh = 4\n")
-    (tmp_path / "bad_heads.toml").write_text("[mae]\nembed_dim = 32\nheads = 3\n")
+    (tmp_path / "bad_heads.toml").write_text("[mae]\nembed_dim = 32\nheads = 3\n")  # the ViT width's old name
     names = {
         "bad_mae": tmp_path / "bad_mae.toml",
         "bad_heads": tmp_path / "bad_heads.toml",

@@ -6,7 +6,7 @@ what today's code computes, through stable public interfaces only: the ``pmapnet
 ``torch.load(..., weights_only=True)`` (the ``"model"`` state dict) and the ``eval --json`` / ``predict``
 outputs. The run configurations are TOML text written out literally below (not produced by pmapnet).
 
-Pinned, on the tiny caches of :func:`test_pmapnet_data.tiny_caches` (16 training samples = 4 steps an
+Pinned, on the tiny caches of :func:`conftest.tiny_caches` (16 training samples = 4 steps an
 epoch at batch 4, 8 validation samples, 40 x 80 px):
 
 - ``sd``: the tiny model (observed BEV simulation, cross-attn fusion) trained 6 steps (2 epochs, the
@@ -48,7 +48,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from test_pmapnet_data import tiny_caches  # noqa: E402
+from conftest import tiny_caches  # noqa: E402
 
 from pmapnet.cli import main  # noqa: E402
 

@@ -11,30 +11,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from conftest import REPO  # noqa: E402
-from test_pmapnet_data import tiny_caches  # noqa: E402
+from conftest import REPO, quiet_train, tiny  # noqa: E402
 
-from pmapnet.config import RunConfig, load_config, read_toml, to_toml  # noqa: E402
+from pmapnet.config import CPU_SMALL, RunConfig, load_config, read_toml, to_toml  # noqa: E402
+from pmapnet.data import GlobalBatchSampler  # noqa: E402
+from pmapnet.engine.history import read_metrics  # noqa: E402
 from pmapnet.errors import ConfigError, DataError, RunError  # noqa: E402
-from pmapnet.models.config import CPU_SMALL, TINY  # noqa: E402
-from pmapnet.train import GlobalBatchSampler, read_checkpoint, read_metrics, train  # noqa: E402
+from pmapnet.runs.checkpoint import read_checkpoint  # noqa: E402
 
 CONFIGS = sorted((REPO / "configs").glob("*.toml"))
-
-
-@pytest.fixture(scope="module")
-def caches(tmp_path_factory):
-    return tiny_caches(tmp_path_factory)
-
-
-def tiny(**overrides) -> RunConfig:
-    """A tiny run configuration for 40 x 80 px caches: one CPU thread, batch 4."""
-    base = {"train.threads": 1, "train.batch_size": 4, "train.device": "cpu", "optim.step_size": 1000}
-    return RunConfig(model=TINY).override({**base, **overrides})
-
-
-def quiet_train(*args, **kwargs):
-    return train(*args, progress=False, log=lambda line: None, **kwargs)
 
 
 # -- configuration -------------------------------------------------------------------------------------
@@ -91,7 +76,10 @@ def test_toml_roundtrip_and_overrides():
         ({"train": {"epochs": 0, "max_steps": 0}}, "both 0"),
         ({"train": {"device": "tpu"}}, "train.device"),
         ({"optim": {"lr": -1}}, "optim.lr must be a positive number"),
-        ({"model": {"fusion": "sum"}}, "[model] fusion: unknown value 'sum'"),
+        (
+            {"model": {"fusion": "sum"}},
+            "model.fusion: unknown value 'sum'; use one of: none, concat, cnn-concat, cross-attn, or module:Class",
+        ),
         ({"loss": {"seg": "dice"}}, "loss.seg"),
         ({"data": {"range_m": [1, 2, 3]}}, "data.range_m"),
     ],
@@ -213,22 +201,19 @@ def test_resume_continues_exactly(caches, tmp_path):
     assert done.losses == [] and done.step == 6  # nothing left to do
 
 
-def test_checkpoint_every(caches, tmp_path):
+def test_checkpoint_every(caches, tmp_path, monkeypatch):
     cfg = tiny(**{"train.max_steps": 3, "train.epochs": 0, "train.checkpoint_every": 2})
     seen = []
-    import pmapnet.train as train_module
+    import pmapnet.engine.fit
 
-    original = train_module._save_checkpoint
+    original = pmapnet.engine.fit.write_checkpoint
 
-    def spy(out, model, optimizer, scheduler, state, *args):
-        seen.append(state.step)
-        return original(out, model, optimizer, scheduler, state, *args)
+    def spy(path, payload):
+        seen.append(payload["step"])
+        return original(path, payload)
 
-    train_module._save_checkpoint = spy
-    try:
-        quiet_train(caches.train, caches.val, tmp_path / "run", config=cfg)
-    finally:
-        train_module._save_checkpoint = original
+    monkeypatch.setattr(pmapnet.engine.fit, "write_checkpoint", spy)
+    quiet_train(caches.train, caches.val, tmp_path / "run", config=cfg)
     assert seen == [2, 3]
     assert not [p for p in (tmp_path / "run").iterdir() if p.name.startswith(".")]  # no temporary files
 
@@ -240,19 +225,29 @@ def test_run_directory_rules(caches, tmp_path):
     assert {p.name for p in out.iterdir()} == {"config.toml", "run.json", "checkpoint.pt", "metrics.csv"}
     saved = RunConfig.from_dict(read_toml(out / "config.toml"))
     assert saved == cfg  # sd_channels (1) already matched the cache
-    with pytest.raises(RunError, match="exists; pass --resume"):
+    with pytest.raises(RunError, match="exists; resume it, or choose another output directory"):
         quiet_train(caches.train, caches.val, out, config=cfg)
     with pytest.raises(RunError, match="nothing to resume"):
         quiet_train(caches.train, caches.val, tmp_path / "other", resume=True)
     with pytest.raises(ConfigError, match="trained with model.fusion = 'cross-attn'"):
         quiet_train(caches.train, caches.val, out, resume=True, overrides={"model.fusion": "none"})
-    with pytest.raises(ConfigError, match="--config cannot be combined with --resume"):
-        quiet_train(caches.train, caches.val, out, resume=True, config=REPO / "configs" / "cpu-small.toml")
     with pytest.raises(DataError, match="another training cache"):
         quiet_train(caches.val, caches.val, out, resume=True, overrides={"train.max_steps": 2})
     with pytest.raises(DataError, match="the config is for a 120x60 m range"):
         quiet_train(caches.train, caches.val, tmp_path / "r2", config=cfg.override({"data.range_m": [120, 60]}))
     assert not (tmp_path / "r2").exists()
+
+
+def test_resume_with_a_config_compares_only_the_tables_the_run_uses(caches, tmp_path):
+    """A resume may repeat the run's config; keys of tables the run's kind does not use (an SD run's [mae])
+    are not compared, those it uses are (test_pmapnet_extension.py tests the CLI cases)."""
+    cfg = tiny(**{"train.max_steps": 1, "train.epochs": 0})
+    out = tmp_path / "run"
+    quiet_train(caches.train, caches.val, out, config=cfg)
+    unused = cfg.override({"mae.depth": 3, "train.max_steps": 2})
+    assert quiet_train(caches.train, caches.val, out, resume=True, config=unused).step == 2
+    with pytest.raises(ConfigError, match=r"optim.lr = 0.0005 \(asked: 0.001\)"):
+        quiet_train(caches.train, caches.val, out, resume=True, config=cfg.override({"optim.lr": 1e-3}))
 
 
 def test_failure_before_the_first_checkpoint_leaves_no_run_dir(caches, tmp_path, monkeypatch):

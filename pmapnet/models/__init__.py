@@ -1,56 +1,36 @@
-"""pmapnet models: :func:`build_model` (a :class:`PMapNet` from a :class:`ModelConfig` on an
-:class:`sdprior.EgoGrid`), the BEV sources and the building blocks; the HD prior: :func:`build_mae` (a
-:class:`MapMAE` from an :class:`MAEConfig`), its masking, :class:`MAEPretrainer` and :class:`RefinedPMapNet`."""
+"""pmapnet's models (``nn.Module`` only; configurations are :mod:`pmapnet.config`).
+
+- :mod:`.bev`: the BEV sources (:class:`BEVSource` and the built-ins, plug-ins by ``module:Class``);
+- :mod:`.fusion`: the SD fusion modes, each with its decoder (:class:`Fusion`);
+- :mod:`.sd_prior`: :class:`PMapNet` = BEV source → fusion → three heads (:func:`build_model`);
+- :mod:`.hd_prior`: the HD prior's masked autoencoder (:func:`build_mae`, :class:`MapMAE`), its masking,
+  :class:`MAEPretrainer` and :class:`RefinedPMapNet` (S+H);
+- :mod:`.decoder`, :mod:`.heads`, :mod:`.hashing`: shared layers, the head keys, counter-based noise.
+"""
 
 from __future__ import annotations
 
 from .bev import BEVSource, CachedBEV, SDOnlyBEV, SimulatedObservation, make_bev_source
-from .config import (
-    BEV_SOURCES,
-    CPU_SMALL,
-    FUSION_MODES,
-    MAE_CPU_SMALL,
-    MAE_TINY,
-    MASK_MODES,
-    TINY,
-    VARIANTS,
-    MAEConfig,
-    MaskConfig,
-    ModelConfig,
-    ObservedConfig,
-)
-from .mae import MapMAE, build_mae
-from .masking import mask_map, to_map_channels
-from .pmapnet import HEAD_KEYS, PMapNet, PostBEV, build_model
-from .refine import REFINE_INPUTS, MAEPretrainer, RefinedPMapNet
+from .fusion import Fusion, make_fusion
+from .hd_prior import MAEPretrainer, MapMAE, RefinedPMapNet, build_mae, mask_map, to_map_channels
+from .heads import HEAD_KEYS
+from .sd_prior import PMapNet, build_model
 
 __all__ = [
-    "BEV_SOURCES",
-    "CPU_SMALL",
-    "FUSION_MODES",
     "HEAD_KEYS",
-    "MAE_CPU_SMALL",
-    "MAE_TINY",
-    "MASK_MODES",
-    "REFINE_INPUTS",
-    "TINY",
-    "VARIANTS",
     "BEVSource",
     "CachedBEV",
-    "MAEConfig",
+    "Fusion",
     "MAEPretrainer",
     "MapMAE",
-    "MaskConfig",
-    "ModelConfig",
-    "ObservedConfig",
     "PMapNet",
-    "PostBEV",
     "RefinedPMapNet",
     "SDOnlyBEV",
     "SimulatedObservation",
     "build_mae",
     "build_model",
     "make_bev_source",
+    "make_fusion",
     "mask_map",
     "to_map_channels",
 ]

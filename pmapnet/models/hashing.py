@@ -12,6 +12,23 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+
+class Stream:
+    """The hash stream of each kind of random draw, in one table so that no two draws share one: the
+    observed-BEV simulation (1-4), SD dropout (5) and the MAE masking (11-14). A new kind of draw takes
+    a new number here."""
+
+    INSTANCE = 1
+    CELL = 2
+    OCCLUDER = 3
+    FALSE_POSITIVE = 4
+    SD_DROPOUT = 5
+    MASK_GRID = 11
+    MASK_RATIO = 12
+    MASK_PATCH = 13
+    MASK_PHASE = 14
+
+
 _MASK = (1 << 31) - 1
 _M1 = 0x2C1B3C6D
 _M2 = 0x297A2D39

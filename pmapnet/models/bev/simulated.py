@@ -1,15 +1,5 @@
-"""BEV sources: what produces the (B, C, H, W) float32 BEV feature map the post-BEV model consumes.
-
-The post-BEV model never knows which source it gets (``PMapNet.forward_post_bev(bev, sd)`` sees only the
-tensor). Three sources, chosen by ``ModelConfig.bev_source``:
-
-- ``cached`` (:class:`CachedBEV`): precomputed BEV features, ``batch["bev"]`` (B, C, H, W) float32 on the
-  model's grid, for users with their own camera/LiDAR encoder. The data loader reads them by sample id
-  (the file layout is documented with the data pipeline in :mod:`pmapnet.data`).
-- ``sd-only`` (:class:`SDOnlyBEV`): a learned constant (C, H, W) map, the same for every sample, so the
-  model must draw the HD map from the SD prior alone.
-- ``observed`` (:class:`SimulatedObservation`): a SIMULATION of onboard perception built from the ground
-  truth, lifted to C channels by a small conv stem.
+"""``observed``: a SIMULATION of onboard perception built from the ground truth, lifted to C channels
+by a small conv stem (:class:`SimulatedObservation`).
 
 Every random choice of the simulation is a counter-based hash (:mod:`pmapnet.models.hashing`) of
 (``seed``, ``batch["index"]``, epoch, what is drawn), so a sample's observation depends only on those: not
@@ -19,6 +9,7 @@ on the batch it is in, the device, the number of processes or the random state.
 from __future__ import annotations
 
 import math
+from typing import ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -27,66 +18,13 @@ from torch import Tensor, nn
 from sdprior.classes import N_CLASSES
 from sdprior.grid import EgoGrid
 
-from .config import ModelConfig, ObservedConfig
-from .hashing import uniform
+from ...config import ModelConfig, ObservedConfig
+from ...errors import DataError
+from ..hashing import Stream, uniform
+from .base import BEVSource, sample_index
 
-#: hash streams (one per kind of random draw)
-STREAM_INSTANCE, STREAM_CELL, STREAM_OCCLUDER, STREAM_FALSE_POSITIVE, STREAM_SD_DROPOUT = 1, 2, 3, 4, 5
 #: instance ids are hashed modulo this table size (ids above it share a draw; a patch holds far fewer)
 INSTANCE_TABLE = 1024
-
-
-def batch_size(batch: dict[str, Tensor]) -> int:
-    """Number of samples of a batch (from ``index``, ``sd``, ``gt`` or ``bev``)."""
-    for key in ("index", "sd", "gt", "bev"):
-        if key in batch:
-            return int(batch[key].shape[0])
-    raise KeyError("the batch has none of 'index', 'sd', 'gt', 'bev'")
-
-
-def sample_index(batch: dict[str, Tensor]) -> Tensor:
-    """(B,) int64 global sample indices (``batch["index"]``), which seed every per-sample random draw."""
-    if "index" not in batch:
-        raise KeyError("batch['index'] (B,) int64 global sample indices is needed to seed the random draws")
-    return batch["index"].reshape(-1).to(torch.int64)
-
-
-class BEVSource(nn.Module):
-    """Base of the BEV sources: ``forward(batch) -> (B, C, H, W)`` float32; ``set_epoch`` reseeds noise."""
-
-    channels: int
-
-    def set_epoch(self, epoch: int) -> None:
-        """Epoch of the coming batches (sources without epoch-dependent noise ignore it)."""
-
-
-class CachedBEV(BEVSource):
-    """Precomputed BEV features: returns ``batch["bev"]`` (B, C, H, W) as float32."""
-
-    def __init__(self, channels: int) -> None:
-        super().__init__()
-        self.channels = channels
-
-    def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        if "bev" not in batch:
-            raise KeyError("bev_source 'cached' needs batch['bev'] (B, C, H, W) precomputed BEV features")
-        bev = batch["bev"]
-        if bev.dim() != 4 or bev.shape[1] != self.channels:
-            raise ValueError(f"batch['bev'] must be (B, {self.channels}, H, W); got {tuple(bev.shape)}")
-        return bev.float()
-
-
-class SDOnlyBEV(BEVSource):
-    """A learned constant BEV map (C, H, W), identical for every sample: only the SD prior varies."""
-
-    def __init__(self, channels: int, shape: tuple[int, int]) -> None:
-        super().__init__()
-        self.channels = channels
-        self.map = nn.Parameter(torch.empty(channels, *shape))
-        nn.init.trunc_normal_(self.map, std=0.02)
-
-    def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        return self.map.unsqueeze(0).expand(batch_size(batch), -1, -1, -1)
 
 
 def _gaussian_kernel(sigma_px: float) -> Tensor:
@@ -132,6 +70,8 @@ class SimulatedObservation(BEVSource):
     and the pixels; no ``.item()`` (``torch.compile``-friendly: the epoch is a buffer, not a Python int).
     """
 
+    requires: ClassVar[tuple[str, ...]] = ("gt",)
+
     epoch: Tensor
     col_x: Tensor
     row_y: Tensor
@@ -142,9 +82,8 @@ class SimulatedObservation(BEVSource):
     fp_col: Tensor
 
     def __init__(self, cfg: ObservedConfig, grid: EgoGrid, channels: int, seed: int = 0) -> None:
-        super().__init__()
+        super().__init__(channels=channels, grid=grid)
         self.cfg = cfg
-        self.channels = channels
         self.seed = int(seed)
         self.shape = grid.shape
         res = grid.resolution
@@ -182,6 +121,11 @@ class SimulatedObservation(BEVSource):
             nn.Conv2d(cfg.stem_channels, channels, 1),
         )
 
+    @classmethod
+    def from_config(cls, cfg: ModelConfig, grid: EgoGrid) -> SimulatedObservation:
+        """The simulation of ``cfg.observed``, seeded by ``cfg.seed``, lifted to ``cfg.bev_channels``."""
+        return cls(cfg.observed, grid, cfg.bev_channels, cfg.seed)
+
     def set_epoch(self, epoch: int) -> None:
         self.epoch.fill_(int(epoch))
 
@@ -193,7 +137,7 @@ class SimulatedObservation(BEVSource):
         cls = torch.arange(c, device=gt.device)
         if "instances" in batch:
             ids = torch.arange(INSTANCE_TABLE, device=gt.device)
-            draw = uniform(self.seed, STREAM_INSTANCE, idx[:, None, None], self.epoch, cls[None, :, None], ids)
+            draw = uniform(self.seed, Stream.INSTANCE, idx[:, None, None], self.epoch, cls[None, :, None], ids)
             keep = (draw >= p) | (ids == 0)  # id 0: no instance
             inst = batch["instances"].to(torch.int64).remainder(INSTANCE_TABLE).reshape(b, c, h * w)
             return torch.gather(keep.to(gt.dtype), 2, inst).reshape(b, c, h, w)
@@ -201,7 +145,7 @@ class SimulatedObservation(BEVSource):
         rows = torch.arange(hc, device=gt.device)[:, None]
         cols = torch.arange(wc, device=gt.device)[None, :]
         draw = uniform(
-            self.seed, STREAM_CELL, idx[:, None, None, None], self.epoch, cls[None, :, None, None], rows, cols
+            self.seed, Stream.CELL, idx[:, None, None, None], self.epoch, cls[None, :, None, None], rows, cols
         )
         keep = (draw >= p).to(gt.dtype)
         return keep[:, :, self.cell_row][:, :, :, self.cell_col]
@@ -212,7 +156,7 @@ class SimulatedObservation(BEVSource):
         cls = torch.arange(c, device=gt.device)[None, :, None, None]
         rows = torch.arange(hf, device=gt.device)[:, None]
         cols = torch.arange(wf, device=gt.device)[None, :]
-        draw = uniform(self.seed, STREAM_FALSE_POSITIVE, idx[:, None, None, None], self.epoch, cls, rows, cols)
+        draw = uniform(self.seed, Stream.FALSE_POSITIVE, idx[:, None, None, None], self.epoch, cls, rows, cols)
         lit = (draw < self.cfg.false_positive_rate).to(gt.dtype)
         return lit[:, :, self.fp_row][:, :, :, self.fp_col]
 
@@ -224,7 +168,7 @@ class SimulatedObservation(BEVSource):
             return torch.zeros(b, 1, *self.shape, dtype=dtype, device=idx.device)
         blocks = torch.arange(k, device=idx.device)[None, :, None]
         what = torch.arange(4, device=idx.device)[None, None, :]
-        u = uniform(self.seed, STREAM_OCCLUDER, idx[:, None, None], self.epoch, blocks, what)  # (B, K, 4)
+        u = uniform(self.seed, Stream.OCCLUDER, idx[:, None, None], self.epoch, blocks, what)  # (B, K, 4)
         x_lo, x_hi, y_lo, y_hi = self.occluder_box
         lo, hi = self.cfg.occluder_min_m, self.cfg.occluder_max_m
         cx = x_lo + (x_hi - x_lo) * u[..., 0]
@@ -247,10 +191,10 @@ class SimulatedObservation(BEVSource):
     def simulate(self, batch: dict[str, Tensor]) -> Tensor:
         """The SIMULATED observation (B, 3 [+ 1 visibility], H, W) float32 in [0, 1] (see the class doc)."""
         if "gt" not in batch:
-            raise KeyError("bev_source 'observed' (a simulation from the ground truth) needs batch['gt']")
+            raise DataError("bev_source 'observed' (a simulation from the ground truth) needs batch['gt']")
         gt = batch["gt"].to(torch.float32)
         if tuple(gt.shape[-2:]) != tuple(self.shape) or gt.shape[1] != N_CLASSES:
-            raise ValueError(
+            raise DataError(
                 f"batch['gt'] must be (B, {N_CLASSES}, {self.shape[0]}, {self.shape[1]}); got {tuple(gt.shape)}"
             )
         idx = sample_index(batch)
@@ -270,11 +214,7 @@ class SimulatedObservation(BEVSource):
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
         return self.lift(self.simulate(batch))
 
-
-def make_bev_source(cfg: ModelConfig, grid: EgoGrid) -> BEVSource:
-    """The BEV source named by ``cfg.bev_source``."""
-    if cfg.bev_source == "cached":
-        return CachedBEV(cfg.bev_channels)
-    if cfg.bev_source == "sd-only":
-        return SDOnlyBEV(cfg.bev_channels, grid.shape)
-    return SimulatedObservation(cfg.observed, grid, cfg.bev_channels, cfg.seed)
+    def forward_with_extras(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, Tensor]]:
+        """(the BEV map, ``{"observation": the simulated class raster (B, 3|4, H, W)}``)."""
+        observation = self.simulate(batch)
+        return self.lift(observation), {"observation": observation}

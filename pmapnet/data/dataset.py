@@ -8,17 +8,18 @@ below) is a dict of tensors, the model's batch keys (``pmapnet.models.PMapNet.fo
 - ``"instances"``: (3, H, W) int64 instance ids, when the cache has them (``sdprior cache --instances``);
 - ``"directions"``: (37, H, W) float32 0/1 direction targets, when cached (``--directions``);
 - ``"index"``: () int64, the sample's index in the cache (seeds per-sample simulation noise);
-- ``"bev"``: (C, H, W) float32 cached BEV features (only with ``bev_dir``, the ``cached`` BEV source).
+- ``"bev"``: (C, H, W) float32 cached BEV features (only with ``bev_dir``: for a BEV source that
+  requires ``"bev"``, the built-in ``cached``).
 
 **SD input** (:class:`SDInput`): ``cached`` uses the cache's rasters as they are; ``none`` zeroes them
 (the prior-reliance diagnostic of ``pmapnet eval --sd none``); ``noise`` re-draws every sample's raster
 from the cache's SD-map store (``CacheDataset.store_paths``, loaded once per process) with the cache's
 raster spec at the sample's pose perturbed by :class:`sdprior.PoseNoise` ``(xy_m, yaw_deg, seed +
 epoch)`` — online misalignment augmentation, fresh noise every epoch (a sample's noise depends only on
-the seed, the epoch and its index, never on batches, workers or processes); ``shift`` re-draws it at
+the seed, the epoch and its index, never on batches, workers or processes); ``shifted`` re-draws it at
 the pose displaced by a fixed ego-frame offset (``dx`` forward, ``dy`` left metres, ``dyaw`` degrees
 counter-clockwise) — a localisation error of that size (``pmapnet eval --sd shifted``). The cache's
-own build-time noise is not re-applied by ``noise``/``shift``: they draw from the recorded poses.
+own build-time noise is not re-applied by ``noise``/``shifted``: they draw from the recorded poses.
 
 The epoch reaches the dataset through the index: the training sampler yields ``(epoch, i)`` keys, so
 online noise is fresh every epoch even with persistent DataLoader workers; a plain ``ds[i]`` is epoch 0.
@@ -49,10 +50,10 @@ from sdprior.cache import CacheDataset
 from sdprior.errors import first_line
 from sdprior.grid import EgoGrid, PoseNoise
 
-from .errors import DataError
+from ..errors import DataError
 
 #: modes of :class:`SDInput`
-SD_MODES = ("cached", "none", "noise", "shift")
+SD_MODES = ("cached", "none", "noise", "shifted")
 
 #: the cache arrays the model reads, and the dtype each becomes
 _ARRAY_DTYPES = {"sd": np.float32, "gt": np.float32, "instances": np.int64, "directions": np.float32}
@@ -62,7 +63,7 @@ _ARRAY_DTYPES = {"sd": np.float32, "gt": np.float32, "instances": np.int64, "dir
 class SDInput:
     """How the SD prior enters the model (see the module docstring): ``mode`` in :data:`SD_MODES`;
     ``xy_m``/``yaw_deg``: noise standard deviations (``noise``); ``seed``: noise seed base (epoch e
-    uses ``seed + e``); ``shift``: (dx forward m, dy left m, dyaw degrees) (``shift``)."""
+    uses ``seed + e``); ``shift``: (dx forward m, dy left m, dyaw degrees) (mode ``shifted``)."""
 
     mode: str = "cached"
     xy_m: float = 0.0
@@ -78,18 +79,10 @@ class SDInput:
 
     @property
     def redraws(self) -> bool:
-        """True when rasters are drawn from the SD-map store (``noise`` with non-zero noise, ``shift``)."""
+        """True when rasters are drawn from the SD-map store (``noise`` with non-zero noise, ``shifted``)."""
         if self.mode == "noise":
             return self.xy_m > 0 or self.yaw_deg > 0
-        return self.mode == "shift"
-
-    def describe(self) -> str:
-        if self.mode == "noise":
-            return f"noise {self.xy_m:g} m / {self.yaw_deg:g} deg (seed {self.seed} + epoch)"
-        if self.mode == "shift":
-            dx, dy, dyaw = self.shift
-            return f"shifted by ({dx:g} m, {dy:g} m, {dyaw:g} deg)"
-        return self.mode
+        return self.mode == "shifted"
 
 
 # -- cache facts ----------------------------------------------------------------------------------------
@@ -119,12 +112,7 @@ def open_cache(path: str | Path, role: str, require_gt: bool = True, why: str = 
 
 def check_compatible(a: CacheDataset, b: CacheDataset, what: str = "training and validation caches") -> None:
     """Two caches a model can move between: the same ego grid and the same SD channels."""
-    ga, gb = a.grid, b.grid
-    if ga != gb:
-        raise DataError(
-            f"the {what} differ in grid: {_grid_text(ga)} ({a.path}) vs {_grid_text(gb)} ({b.path}); "
-            "build both with the same --range and --res"
-        )
+    check_same_grid(a, b, what)
     ca, cb = cache_channels(a, "sd"), cache_channels(b, "sd")
     if ca != cb:
         raise DataError(
@@ -132,8 +120,23 @@ def check_compatible(a: CacheDataset, b: CacheDataset, what: str = "training and
         )
 
 
-def _grid_text(grid: EgoGrid) -> str:
+def grid_text(grid: EgoGrid) -> str:
+    """``"120x60 m @ 0.3 m"``: a grid in messages."""
     return f"{grid.range_x:g}x{grid.range_y:g} m @ {grid.resolution:g} m"
+
+
+def check_same_grid(a: CacheDataset, b: CacheDataset, what: str = "training and validation caches") -> None:
+    """Two caches on the same ego grid (a DataError naming both otherwise)."""
+    if a.grid != b.grid:
+        raise DataError(
+            f"the {what} differ in grid: {grid_text(a.grid)} ({a.path}) vs {grid_text(b.grid)} ({b.path}); "
+            "build both with the same --range and --res"
+        )
+
+
+def default_bev_dir(cache: CacheDataset) -> Path:
+    """Where cached BEV features of ``cache`` are looked for when no directory is given: ``<cache>/bev``."""
+    return cache.path / "bev"
 
 
 # -- the dataset ----------------------------------------------------------------------------------------
@@ -168,8 +171,8 @@ class MapDataset(Dataset):
 
     ``cache``: a cache directory or an open :class:`~sdprior.cache.CacheDataset`. ``sd``: the SD input
     (``None``: items carry no ``"sd"`` and the cache need not hold one: GT-only use, MAE pre-training).
-    ``bev_dir``: cached BEV features (the ``cached`` BEV source; ``None`` = none; ``"default"`` =
-    ``<cache>/bev``); ``bev_channels``: their expected C (checked). ``require_gt``: refuse a cache
+    ``bev_dir``: cached BEV features to return as ``"bev"`` (``None``: none; :func:`default_bev_dir` is
+    where they usually are); ``bev_channels``: their expected C (checked). ``require_gt``: refuse a cache
     without ground truth.
     """
 
@@ -199,16 +202,11 @@ class MapDataset(Dataset):
         self.bev_dir: Path | None = None
         self.bev_channels = bev_channels
         if bev_dir is not None:
-            self.bev_dir = self.cache.path / "bev" if str(bev_dir) == "default" else Path(bev_dir)
+            self.bev_dir = Path(bev_dir)
             self._check_bev()
 
     def __len__(self) -> int:
         return len(self.cache)
-
-    @property
-    def has(self) -> set[str]:
-        """Names of the target arrays present (``gt``, ``instances``, ``directions``)."""
-        return {a for a in self.arrays if a != "sd"}
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         epoch, index = key if isinstance(key, tuple) else (0, key)
@@ -230,17 +228,19 @@ class MapDataset(Dataset):
 
     # -- SD input ---------------------------------------------------------------------------------------
     def _sd(self, raw: dict[str, Any], index: int, epoch: int) -> torch.Tensor:
-        assert self.sd is not None
-        if self.sd.mode == "none":
+        sd = self.sd
+        if sd is None:  # pragma: no cover - __getitem__ only calls this with an SD input
+            raise DataError("this dataset was opened without an SD input")
+        if sd.mode == "none":
             return torch.zeros((self.sd_channels, *self.grid.shape), dtype=torch.float32)
-        if not self.sd.redraws:
+        if not sd.redraws:
             return torch.from_numpy(np.array(raw["sd"], dtype=np.float32))
         pose = np.asarray(raw["pose"], dtype=np.float64).reshape(1, 3)
-        if self.sd.mode == "shift":
-            pose = shift_poses(pose, self.sd.shift)
+        if sd.mode == "shifted":
+            pose = shift_poses(pose, sd.shift)
             noise = PoseNoise()
         else:
-            noise = PoseNoise(self.sd.xy_m, self.sd.yaw_deg, self.sd.seed + epoch)
+            noise = PoseNoise(sd.xy_m, sd.yaw_deg, sd.seed + epoch)
         raster = self.draw_sd(pose, raw["city"], noise, [index])[0]
         return torch.from_numpy(np.asarray(raster, dtype=np.float32))
 
@@ -257,15 +257,15 @@ class MapDataset(Dataset):
     # -- cached BEV -------------------------------------------------------------------------------------
     def bev_path(self, sample_id: str) -> Path:
         """``<bev_dir>/<sample_id>.npy``."""
-        assert self.bev_dir is not None
+        if self.bev_dir is None:
+            raise DataError(f"cache {self.cache.path} was opened without cached BEV features")
         parts = Path(sample_id).parts
         if not parts or Path(sample_id).is_absolute() or ".." in parts:
             raise DataError(f"sample id {sample_id!r} cannot name a BEV feature file")
         return self.bev_dir / f"{sample_id}.npy"
 
     def _check_bev(self) -> None:
-        assert self.bev_dir is not None
-        if not self.bev_dir.is_dir():
+        if self.bev_dir is None or not self.bev_dir.is_dir():
             raise DataError(
                 f"cached BEV features not found: {self.bev_dir} is not a directory "
                 "(layout: <bev_dir>/<sample_id>.npy, (C, H, W) float16/float32)"

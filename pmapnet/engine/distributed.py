@@ -86,13 +86,13 @@ def all_gather_objects(ctx: DistContext, obj: Any) -> list[Any]:
     return out
 
 
-def broadcast_object(ctx: DistContext, obj: Any) -> Any:
-    """Rank 0's ``obj`` on every rank."""
-    if not ctx.distributed:
-        return obj
-    box = [obj]
-    dist.broadcast_object_list(box, src=0)
-    return box[0]
+def merged(ctx: DistContext, accumulator: Any) -> Any:
+    """An accumulator with every rank's counts (its ``merge``); one process: ``accumulator`` itself."""
+    gathered = all_gather_objects(ctx, accumulator)
+    total = gathered[0]
+    for other in gathered[1:]:
+        total.merge(other)
+    return total
 
 
 def mean_over_ranks(ctx: DistContext, value: float) -> float:

@@ -24,14 +24,13 @@ from collections.abc import Mapping
 import torch
 from torch import Tensor, nn
 
-from .bev import sample_index
-from .config import MAEConfig, MaskConfig
+from ...config import REFINE_INPUTS, MAEConfig, MaskConfig
+from ..bev import sample_index
+from ..heads import HEAD_KEYS
+from ..sd_prior import PMapNet
 from .mae import MapMAE
 from .masking import mask_map, to_map_channels
-from .pmapnet import HEAD_KEYS, PMapNet
 
-#: what the MAE reads from the SD model in refinement
-REFINE_INPUTS: tuple[str, ...] = ("logits", "probabilities")
 #: the epoch at which :class:`MAEPretrainer` draws its masks in eval mode (deterministic validation)
 EVAL_EPOCH = 0
 

@@ -1,4 +1,4 @@
-"""SD-prior fusion blocks, as P-MapNet's ``PMapNet_SD`` builds them (MODEL_REFERENCE.md, "SD prior model").
+"""The building blocks of the SD fusions, as P-MapNet's ``PMapNet_SD`` builds them (MODEL_REFERENCE.md, "SD prior model").
 
 - :func:`down_stack` / :func:`up_stack`: k4 s2 p1 (transposed) conv stacks, ReLU between, the last conv
   without bias + BN + ReLU. P-MapNet: ``conv_bev`` = 3 convs C → C → C (/8), ``conv_osm`` = C_sd → 32 → 64 →

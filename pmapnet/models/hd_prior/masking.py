@@ -12,7 +12,7 @@ reads as background (bg 1) unless another, visible class covers it. There is no 
 indicator channel: the model cannot tell hidden map from empty map, which is also what it sees when it
 refines an SD model's prediction with gaps.
 
-Modes (:class:`~.config.MaskConfig`):
+Modes (:class:`~pmapnet.config.MaskConfig`):
 
 - ``random``: per sample an n × n patch grid, n drawn uniformly from ``grid_counts`` (one n per sample,
   shared by both groups). Patch (i, j) covers rows ``floor(y · n / H) = i`` and columns
@@ -38,11 +38,9 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from .config import MaskConfig
-from .hashing import hash_keys, uniform
+from ...config import MaskConfig
+from ..hashing import Stream, hash_keys, uniform
 
-#: hash streams of the masking draws (the BEV simulation in :mod:`.bev` uses 1-5)
-STREAM_MASK_GRID, STREAM_MASK_RATIO, STREAM_MASK_PATCH, STREAM_MASK_PHASE = 11, 12, 13, 14
 #: channels of the map raster and the two masking groups (divider + ped_crossing, boundary)
 MAP_CHANNELS: tuple[str, ...] = ("bg", "divider", "ped_crossing", "boundary")
 GROUP_CHANNELS: tuple[tuple[int, ...], ...] = ((1, 2), (3,))
@@ -69,19 +67,19 @@ def _random_groups(shape: tuple[int, int, int], cfg: MaskConfig, idx: Tensor, ep
     b, h, w = shape
     dev = idx.device
     counts = torch.tensor(cfg.grid_counts, dtype=torch.int64, device=dev)
-    pick = (uniform(cfg.seed, STREAM_MASK_GRID, idx, epoch) * len(cfg.grid_counts)).to(torch.int64)
+    pick = (uniform(cfg.seed, Stream.MASK_GRID, idx, epoch) * len(cfg.grid_counts)).to(torch.int64)
     n = counts[pick.clamp_max(len(cfg.grid_counts) - 1)]  # (B,)
     groups = torch.arange(2, dtype=torch.int64, device=dev)
     if cfg.ratio is None:
         low = torch.tensor([cfg.ratio_range[0], cfg.boundary_ratio_range[0]], device=dev)
         high = torch.tensor([cfg.ratio_range[1], cfg.boundary_ratio_range[1]], device=dev)
-        ratio = low + uniform(cfg.seed, STREAM_MASK_RATIO, idx[:, None], epoch, groups[None, :]) * (high - low)
+        ratio = low + uniform(cfg.seed, Stream.MASK_RATIO, idx[:, None], epoch, groups[None, :]) * (high - low)
     else:
         ratio = torch.full((b, 2), cfg.ratio, device=dev)
     n_max = max(cfg.grid_counts)
     i = torch.arange(n_max, dtype=torch.int64, device=dev)
     score = hash_keys(  # (B, 2, n_max, n_max) random ranking keys of the patches
-        cfg.seed, STREAM_MASK_PATCH, idx[:, None, None, None], epoch, groups[None, :, None, None], i[:, None], i
+        cfg.seed, Stream.MASK_PATCH, idx[:, None, None, None], epoch, groups[None, :, None, None], i[:, None], i
     )
     valid = (i[None, :, None] < n[:, None, None]) & (i[None, None, :] < n[:, None, None])  # (B, n_max, n_max)
     score = torch.where(valid[:, None], score, torch.full_like(score, _NO_PATCH)).flatten(2)
@@ -96,7 +94,7 @@ def _grid_groups(shape: tuple[int, int, int], cfg: MaskConfig, idx: Tensor, epoc
     """(B, 2, H, W) bool: the checkerboard of ``grid_count`` × ``grid_count`` patches (seeded colour)."""
     b, h, w = shape
     n = torch.full((1,), cfg.grid_count, dtype=torch.int64, device=idx.device)
-    phase = (uniform(cfg.seed, STREAM_MASK_PHASE, idx, epoch) < 0.5).to(torch.int64)  # (B,)
+    phase = (uniform(cfg.seed, Stream.MASK_PHASE, idx, epoch) < 0.5).to(torch.int64)  # (B,)
     parity = _patch_index(h, n)[0][:, None] + _patch_index(w, n)[0][None, :]  # (H, W)
     masked = (parity[None] + phase[:, None, None]) % 2 == 1
     return masked[:, None].expand(b, 2, h, w)

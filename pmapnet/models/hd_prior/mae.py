@@ -49,9 +49,9 @@ from torch import Tensor, nn
 
 from sdprior.grid import EgoGrid
 
-from .config import MAEConfig
-from .decoder import FastDecoder, ReferenceDecoder, conv_bn_relu
-from .pmapnet import HEAD_KEYS, to_memory_format
+from ...config import MAEConfig
+from ..decoder import FastDecoder, ReferenceDecoder, conv_bn_relu
+from ..heads import HEAD_KEYS, to_memory_format
 
 
 class Attention(nn.Module):
@@ -102,7 +102,7 @@ class MapMAE(nn.Module):
 
     ``x`` is a map raster [bg, divider, ped_crossing, boundary] on ``grid`` (H, W = ``grid.shape``): masked
     GT in pre-training, the SD model's segmentation output in refinement. Outputs: ``seg`` (B, 4, H, W)
-    logits, ``embedding`` (B, embed_out, H, W), ``direction`` (B, n_direction, H, W) logits, contiguous.
+    logits, ``embedding`` (B, instance_dim, H, W), ``direction`` (B, n_direction, H, W) logits, contiguous.
     """
 
     def __init__(self, cfg: MAEConfig, grid: EgoGrid) -> None:
@@ -111,7 +111,7 @@ class MapMAE(nn.Module):
         self.grid = grid
         self.fast = cfg.variant == "fast"
         h, w = grid.shape
-        p, d, width = cfg.patch, cfg.embed_dim, cfg.decoder_width
+        p, d, width = cfg.patch, cfg.vit_dim, cfg.decoder_width
         self.padded = (math.ceil(h / p) * p, math.ceil(w / p) * p)
         self.tokens_shape = (self.padded[0] // p, self.padded[1] // p)
         n_tokens = self.tokens_shape[0] * self.tokens_shape[1]
@@ -124,8 +124,9 @@ class MapMAE(nn.Module):
         self.norm = nn.LayerNorm(d, eps=1e-6)
         nn.init.trunc_normal_(self.pos_embed, std=0.02)
         self.apply(_init_vit)
-        heads = (cfg.seg_channels, cfg.embed_out, cfg.n_direction)
+        heads = (cfg.seg_channels, cfg.instance_dim, cfg.n_direction)
         self.decoder: ReferenceDecoder | FastDecoder
+        self.proj: nn.Module
         if not self.fast:
             self.up = nn.Sequential(nn.ConvTranspose2d(d, d, 4, 2, 1), nn.ConvTranspose2d(d, d, 4, 2, 1))
             self.proj = nn.Conv2d(d, d, 1, bias=False)  # runs before the bilinear resize (commutes)
@@ -170,14 +171,13 @@ class MapMAE(nn.Module):
     def forward(self, x: Tensor) -> dict[str, Tensor]:
         h, w = x.shape[-2:]
         y = self.up(self.encode(x).contiguous(memory_format=torch.channels_last))
-        if not self.fast:
-            y = _resize(self.proj(y), self.padded)[..., :h, :w]
-            outputs = self.decoder(self.proj_bn(y))
-        else:
+        if isinstance(self.decoder, FastDecoder):
             half = (math.ceil(self.padded[0] / 2), math.ceil(self.padded[1] / 2))
             y = _resize(self.proj(y), half)[..., : math.ceil(h / 2), : math.ceil(w / 2)]
-            assert isinstance(self.decoder, FastDecoder)
             outputs = self.decoder.from_stem(y, (h, w))
+        else:
+            y = _resize(self.proj(y), self.padded)[..., :h, :w]
+            outputs = self.decoder(self.proj_bn(y))
         return {key: out.contiguous() for key, out in zip(HEAD_KEYS, outputs)}
 
 

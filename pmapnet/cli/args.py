@@ -1,0 +1,166 @@
+"""The ``pmapnet`` command line's vocabulary: argument types, the ONE table of flags that set config keys
+(:data:`CONFIG_FLAGS`), and the mapping of library messages (which name config keys and parameters) back
+to the flags a user typed. Torch-free."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import re
+from typing import Any
+
+#: per command, the flags that set run-configuration keys: argparse dest -> (flag, the keys it sets)
+CONFIG_FLAGS: dict[str, dict[str, tuple[str, tuple[str, ...]]]] = {
+    "train": {
+        "fusion": ("--fusion", ("model.fusion",)),
+        "bev": ("--bev", ("model.bev_source",)),
+        "variant": ("--variant", ("model.variant",)),
+        "seed": ("--seed", ("train.seed", "model.seed")),
+        "sd_noise_xy": ("--sd-noise-xy", ("data.sd_noise_xy_m",)),
+        "sd_noise_yaw": ("--sd-noise-yaw", ("data.sd_noise_yaw_deg",)),
+        "sd_dropout": ("--sd-dropout", ("model.sd_dropout",)),
+        "refine": ("--refine", ("refine.mae_run",)),
+        "freeze_sd": ("--freeze-sd", ("refine.freeze_sd",)),
+        "init_sd": ("--init-sd", ("refine.init_sd",)),
+        "refine_input": ("--refine-input", ("refine.input",)),
+    },
+    "pretrain-mae": {
+        "mask": ("--mask", ("mae.mask.mode",)),
+        "ratio": ("--ratio", ("mae.mask.ratio",)),
+        "variant": ("--variant", ("mae.variant",)),
+        "seed": ("--seed", ("train.seed", "mae.mask.seed")),
+    },
+}
+#: the training-loop flags both training commands share
+LOOP_FLAGS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "batch_size": ("--batch-size", ("train.batch_size",)),
+    "workers": ("--workers", ("train.workers",)),
+    "threads": ("--threads", ("train.threads",)),
+    "device": ("--device", ("train.device",)),
+    "checkpoint_every": ("--checkpoint-every", ("train.checkpoint_every",)),
+    "epochs": ("--epochs", ("train.epochs",)),
+    "max_steps": ("--max-steps", ("train.max_steps",)),
+}
+for _table in CONFIG_FLAGS.values():
+    _table.update(LOOP_FLAGS)
+
+#: parameters of library functions (not config keys) -> flags, for every command
+PARAMETER_FLAGS: dict[str, str] = {
+    "range_m": "--range",
+    "resolution": "--res",
+    "sd": "--sd",
+    "shift": "--shift-m/--shift-yaw",
+    "device": "--device",
+}
+
+
+def overrides(command: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The dotted config overrides the given flags of ``command`` set (flags not given are left out).
+    A budget flag sets one budget and clears the other (``--epochs N``: ``train.max_steps = 0``)."""
+    out: dict[str, Any] = {}
+    for dest, (_, keys) in CONFIG_FLAGS[command].items():
+        value = getattr(args, dest, None)
+        if value is not None:
+            out.update(dict.fromkeys(keys, value))
+    if getattr(args, "epochs", None) is not None:
+        out["train.max_steps"] = 0
+    if getattr(args, "max_steps", None) is not None:
+        out["train.epochs"] = 0
+    return out
+
+
+def flag_message(message: str, command: str | None, key: str | None = None) -> str:
+    """A library message in the command's words: each config key the command has a flag for is followed by
+    that flag (``train.batch_size (--batch-size)``), and the library parameter the error is about (``key``:
+    ``sd``, ``device``...) or an sdprior parameter (``range_m``) becomes its flag."""
+    flags: dict[str, str] = {}
+    for flag, keys in CONFIG_FLAGS.get(command or "", {}).values():
+        for name in keys:
+            flags.setdefault(name, flag)
+    if flags:
+        names = sorted(flags, key=len, reverse=True)
+        pattern = re.compile(r"(?<![\w.])(" + "|".join(map(re.escape, names)) + r")(?![\w.(])(?! \(-)")
+        message = pattern.sub(lambda m: f"{m.group(1)} ({flags[m.group(1)]})", message)
+    if key in PARAMETER_FLAGS and message.startswith(key):
+        message = PARAMETER_FLAGS[key] + message[len(key) :]
+    return _SDPRIOR_PARAMETER.sub(lambda m: PARAMETER_FLAGS[m.group(1)], message)
+
+
+#: sdprior's parameter names in its messages (distinctive words: replaced wherever they stand)
+_SDPRIOR_PARAMETER = re.compile(r"\b(range_m|resolution)\b")
+
+
+# -- argument types ------------------------------------------------------------------------------------
+
+
+def integer(minimum: int) -> Any:
+    """An argparse type: an integer >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer; got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be at least {minimum}; got {value}")
+        return value
+
+    return parse
+
+
+def number(minimum: float = 0.0, strict: bool = False) -> Any:
+    """An argparse type: a finite number >= ``minimum`` (> with ``strict``)."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number; got {text!r}") from None
+        if not math.isfinite(value) or value < minimum or (strict and value == minimum):
+            raise argparse.ArgumentTypeError(f"must be a number {'>' if strict else '>='} {minimum:g}; got {text!r}")
+        return value
+
+    return parse
+
+
+def number_in(low: float, high: float) -> Any:
+    """An argparse type: a finite number in [low, high]."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number; got {text!r}") from None
+        if not (math.isfinite(value) and low <= value <= high):
+            raise argparse.ArgumentTypeError(f"must be a number in [{low:g}, {high:g}]; got {text!r}")
+        return value
+
+    return parse
+
+
+def finite(text: str) -> float:
+    """An argparse type: a finite number."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number; got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number; got {text!r}")
+    return value
+
+
+def pair(text: str) -> tuple[float, float]:
+    """An argparse type: ``DX,DY`` metres."""
+    parts = text.replace(" ", "").split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected DX,DY metres (e.g. 2,0); got {text!r}")
+    return finite(parts[0]), finite(parts[1])
+
+
+def extent(text: str) -> tuple[float, float]:
+    """An argparse type: ``XxY`` metres."""
+    parts = text.lower().split("x")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected XxY metres (e.g. 120x60); got {text!r}")
+    values = tuple(number(0.0, strict=True)(p) for p in parts)
+    return values[0], values[1]

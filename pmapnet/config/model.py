@@ -1,0 +1,195 @@
+"""Model configuration: :class:`ModelConfig` (``[model]``: the SD-prior model and its BEV source) and
+:class:`ObservedConfig` (``[model.observed]``: the SIMULATED onboard perception of the ``observed``
+source), with the presets :data:`CPU_SMALL` and :data:`TINY`. Torch-free.
+
+Defaults give P-MapNet's SD-prior model (``PMapNet_SD``, C+L input: C = 192) at its reference sizes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import ClassVar
+
+from sdprior.classes import N_CLASSES
+from sdprior.settings import N_DIRECTION_CLASSES
+
+from .. import registry
+from . import fields as f
+
+#: model variants: P-MapNet's structure, or the faster one with the same inputs and outputs
+VARIANTS: tuple[str, ...] = ("reference", "fast")
+#: built-in SD fusion modes (the paper's ablation; :data:`pmapnet.registry.FUSIONS`)
+FUSION_MODES: tuple[str, ...] = tuple(registry.FUSIONS)
+#: built-in BEV sources (:data:`pmapnet.registry.BEV_SOURCES`)
+BEV_SOURCES: tuple[str, ...] = tuple(registry.BEV_SOURCES)
+#: instance embedding size and direction classes (36 bins of 10 degrees + "none") of P-MapNet's heads
+DEFAULT_INSTANCE_DIM = 16
+DEFAULT_N_DIRECTION = N_DIRECTION_CLASSES + 1
+
+
+@dataclass(frozen=True)
+class ObservedConfig(f.Table):
+    """Parameters of the SIMULATED onboard perception (``bev_source = "observed"``), metres / pixels.
+
+    See :class:`pmapnet.models.bev.simulated.SimulatedObservation` for what is simulated and what is not.
+
+    - ``range_ahead_m`` / ``range_behind_m``: visible where ``-range_behind_m <= x_ego <= range_ahead_m``
+      (P-MapNet's question: what lies beyond the sensors); ``range_lateral_m``: ``|y_ego|`` limit, 0 = none.
+    - ``instance_dropout``: probability that a whole GT instance (a polyline of one class) is missed
+      (with ``batch["instances"]``; without it, ``cell_m``-sized cells of GT are dropped instead).
+    - ``occluders``: random axis-aligned occlusion blocks per sample, sides uniform in
+      [``occluder_min_m``, ``occluder_max_m``], placed inside the visible range.
+    - ``blur_px``: Gaussian blur sigma (pixels) of the observed class raster (0 = none).
+    - ``false_positive_rate``: probability that a ``fp_cell_m`` (lateral) × 4·``fp_cell_m`` (forward) cell of
+      the visible area is lit, per class (spurious short marks along the driving direction).
+    - ``visibility_channel``: append the visibility mask as a 4th channel (the sensor knows what it saw).
+    - ``stem_channels``: width of the small conv stem lifting the 3/4-channel raster to C channels.
+    """
+
+    TABLE: ClassVar[str] = "model.observed"
+
+    range_ahead_m: float = 30.0
+    range_behind_m: float = 30.0
+    range_lateral_m: float = 0.0
+    instance_dropout: float = 0.15
+    cell_m: float = 6.0
+    occluders: int = 3
+    occluder_min_m: float = 2.0
+    occluder_max_m: float = 8.0
+    blur_px: float = 1.0
+    false_positive_rate: float = 0.01
+    fp_cell_m: float = 1.5
+    visibility_channel: bool = True
+    stem_channels: int = 32
+
+    def __post_init__(self) -> None:
+        for name in ("range_ahead_m", "range_behind_m", "range_lateral_m", "blur_px"):
+            f.float_in(self, name, 0.0)
+        for name in ("cell_m", "occluder_min_m", "fp_cell_m"):
+            f.float_in(self, name, 1e-6)
+        f.float_in(self, "occluder_max_m", float(self.occluder_min_m))
+        f.float_in(self, "instance_dropout", 0.0, 1.0)
+        f.float_in(self, "false_positive_rate", 0.0, 1.0)
+        f.int_at_least(self, "occluders", 0)
+        f.int_at_least(self, "stem_channels", 1)
+        f.boolean(self, "visibility_channel")
+
+    @property
+    def n_channels(self) -> int:
+        """Channels of the observed raster: the HD classes (+ visibility)."""
+        return N_CLASSES + int(self.visibility_channel)
+
+
+@dataclass(frozen=True)
+class ModelConfig(f.Table):
+    """The model: BEV source → SD fusion → BEV decoder with three heads (seg 4, instance embedding 16,
+    direction 37).
+
+    - ``bev_channels`` C of the BEV map (P-MapNet C+L: 192, camera only: 64); ``sd_channels`` C_sd >= 1.
+    - ``fusion``: a built-in fusion mode (:data:`FUSION_MODES`) or a plug-in ``module:Class``;
+      ``variant``: ``reference`` (P-MapNet's structure and size) or ``fast`` (same inputs/outputs, see
+      :mod:`pmapnet.models.fusion`); ``bev_source``: a built-in source (:data:`BEV_SOURCES`) or a plug-in
+      ``module:Class`` (a :class:`pmapnet.BEVSource` subclass).
+    - attention: ``d_model`` 64, ``heads`` 8 (attention heads), ``ffn`` 192, ``layers`` 2, ``dropout`` 0.1
+      (P-MapNet's code); ``attn_dropout``: dropout of the attention probabilities; ``None`` = ``dropout``
+      for the reference variant (P-MapNet), 0 for the fast one (on the CPU it forces PyTorch's slow math
+      attention kernel); ``downsample`` 8: BEV → token grid factor (log2(downsample) stride-2 convs).
+    - ``sd_hidden``: first width of the SD conv encoder (P-MapNet: 32, then ``d_model``).
+    - ``decoder_width`` w: ResNet-18-style decoder widths w, 2w, 4w (P-MapNet: 64 → 64/128/256, heads
+      4w → 2w); ``decoder_blocks``: residual blocks per stage (ResNet-18: 2).
+    - ``instance_dim``: channels of the instance-embedding head (P-MapNet: 16; called ``embed_dim`` before
+      0.3, which is still read).
+    - ``sd_dropout``: training only, the fraction of samples whose SD input is zeroed (seeded by
+      ``seed``, the sample index and the epoch). ``seed`` also seeds the observed simulation.
+    """
+
+    TABLE: ClassVar[str] = "model"
+    RENAMED: ClassVar[dict[str, str]] = {"embed_dim": "instance_dim"}
+
+    bev_channels: int = 192
+    sd_channels: int = 1
+    fusion: str = "cross-attn"
+    variant: str = "reference"
+    bev_source: str = "observed"
+    d_model: int = 64
+    heads: int = 8
+    ffn: int = 192
+    layers: int = 2
+    dropout: float = 0.1
+    attn_dropout: float | None = None
+    instance_dim: int = DEFAULT_INSTANCE_DIM
+    n_direction: int = DEFAULT_N_DIRECTION
+    n_classes: int = N_CLASSES
+    downsample: int = 8
+    sd_hidden: int = 32
+    decoder_width: int = 64
+    decoder_blocks: int = 2
+    sd_dropout: float = 0.0
+    seed: int = 0
+    observed: ObservedConfig = field(default_factory=ObservedConfig)
+
+    def __post_init__(self) -> None:
+        for name in (
+            "bev_channels",
+            "sd_channels",
+            "d_model",
+            "heads",
+            "ffn",
+            "instance_dim",
+            "n_direction",
+            "n_classes",
+            "sd_hidden",
+            "decoder_width",
+            "decoder_blocks",
+        ):
+            f.int_at_least(self, name, 1)
+        f.int_at_least(self, "layers", 0)
+        f.int_at_least(self, "seed", 0)
+        f.int_at_least(self, "downsample", 2)
+        if self.downsample & (self.downsample - 1):
+            raise f.fail(self, "downsample", f"must be a power of two (2, 4, 8, 16...); got {self.downsample!r}")
+        if self.d_model % 2:
+            raise f.fail(
+                self, "d_model", f"must be even (sine position embedding: d_model/2 per axis); got {self.d_model}"
+            )
+        if self.d_model % self.heads:
+            raise f.fail(self, "d_model", f"({self.d_model}) must be a multiple of model.heads ({self.heads})")
+        f.float_in(self, "dropout", 0.0, 1.0, high_open=True)
+        if self.attn_dropout is not None:
+            f.float_in(self, "attn_dropout", 0.0, 1.0, high_open=True)
+        f.float_in(self, "sd_dropout", 0.0, 1.0)
+        for name, table in (("fusion", registry.FUSIONS), ("bev_source", registry.BEV_SOURCES)):
+            if not registry.known(table, getattr(self, name)):
+                value = getattr(self, name)
+                raise f.fail(self, name, f": unknown value {value!r}; use one of: {registry.describe_choices(table)}")
+        f.choice(self, "variant", VARIANTS)
+        f.nested(self, "observed", ObservedConfig)
+
+    @property
+    def seg_channels(self) -> int:
+        """Segmentation head channels: background + the HD classes."""
+        return self.n_classes + 1
+
+    @property
+    def uses_sd(self) -> bool:
+        """Whether the SD raster enters the model (every fusion but ``none``)."""
+        return self.fusion != "none"
+
+
+#: a CPU-sized model at 120 x 60 m @0.3 m (configs/cpu-small.toml): 760,193 post-BEV parameters
+CPU_SMALL = ModelConfig(
+    bev_channels=32, variant="fast", d_model=64, heads=8, ffn=128, layers=2, sd_hidden=16, decoder_width=24
+)
+#: a tiny model for unit tests (32 x 64 canvases)
+TINY = ModelConfig(
+    bev_channels=8,
+    variant="fast",
+    d_model=16,
+    heads=2,
+    ffn=32,
+    layers=1,
+    sd_hidden=8,
+    decoder_width=8,
+    decoder_blocks=1,
+    observed=ObservedConfig(stem_channels=8),
+)

@@ -1,0 +1,151 @@
+"""The training tables of a run configuration: ``[data]``, ``[optim]``, ``[train]``, ``[refine]``. Torch-free."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar
+
+from . import fields as f
+
+#: values of ``refine.input``: what the MAE reads from the SD model
+REFINE_INPUTS: tuple[str, ...] = ("logits", "probabilities")
+
+#: values of ``train.device``
+DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+
+
+@dataclass(frozen=True)
+class DataConfig(f.Table):
+    """Data settings.
+
+    ``range_m`` (forward, lateral metres) and ``resolution`` (m/px): the ego grid the configuration is
+    sized for; when set, the caches must have this grid (``None``: whatever grid the caches have).
+    ``sd_noise_xy_m`` / ``sd_noise_yaw_deg``: online SD misalignment augmentation of the training set
+    (0 = the cached SD rasters as they are): each epoch every training sample's SD raster is drawn again
+    from the cache's SD-map store at its pose perturbed by fresh Gaussian noise of these standard
+    deviations (ego-frame metres, degrees; seed ``train.seed + epoch``, see :class:`sdprior.PoseNoise`).
+    Validation always uses the cached rasters.
+    """
+
+    TABLE: ClassVar[str] = "data"
+
+    range_m: tuple[float, float] | None = None
+    resolution: float | None = None
+    sd_noise_xy_m: float = 0.0
+    sd_noise_yaw_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.range_m is not None:
+            values = self.range_m
+            if not (isinstance(values, (list, tuple)) and len(values) == 2 and all(map(f.is_positive, values))):
+                raise f.fail(self, "range_m", f"must be two positive numbers (metres); got {self.range_m!r}")
+            f.setfield(self, "range_m", (float(values[0]), float(values[1])))
+        if self.resolution is not None:
+            f.setfield(self, "resolution", f.positive_float(self, "resolution"))
+        f.setfield(self, "sd_noise_xy_m", f.non_negative_float(self, "sd_noise_xy_m"))
+        f.setfield(self, "sd_noise_yaw_deg", f.non_negative_float(self, "sd_noise_yaw_deg"))
+
+    @property
+    def online_noise(self) -> bool:
+        """True when training SD rasters are re-drawn with fresh noise each epoch."""
+        return self.sd_noise_xy_m > 0 or self.sd_noise_yaw_deg > 0
+
+
+@dataclass(frozen=True)
+class OptimConfig(f.Table):
+    """Optimiser: Adam (``lr``, ``weight_decay``), StepLR (×``gamma`` every ``step_size`` epochs), and
+    gradient-norm clipping at ``grad_clip`` (0 = off).
+
+    Defaults are P-MapNet's: Adam lr 5e-4, weight decay 1e-7, clip 5.0. Its train.py hard-codes
+    ``StepLR(step_size=3, gamma=0.1)`` (its configs' ``steplr=10`` is unused); here both are configurable,
+    with the hard-coded values as defaults. The scheduler steps once per epoch, as the reference does.
+    """
+
+    TABLE: ClassVar[str] = "optim"
+
+    lr: float = 5e-4
+    weight_decay: float = 1e-7
+    step_size: int = 3
+    gamma: float = 0.1
+    grad_clip: float = 5.0
+
+    def __post_init__(self) -> None:
+        f.setfield(self, "lr", f.positive_float(self, "lr"))
+        f.setfield(self, "weight_decay", f.non_negative_float(self, "weight_decay"))
+        f.setfield(self, "step_size", f.positive_int(self, "step_size"))
+        f.setfield(self, "gamma", f.positive_float(self, "gamma"))
+        f.setfield(self, "grad_clip", f.non_negative_float(self, "grad_clip"))
+
+
+@dataclass(frozen=True)
+class TrainConfig(f.Table):
+    """Training loop.
+
+    Training stops after ``epochs`` epochs or ``max_steps`` optimiser steps, whichever comes first
+    (0 = no limit; not both 0). ``batch_size`` is the GLOBAL batch: with ``W`` distributed processes each
+    takes ``batch_size / W`` samples a step (it must divide), so a run gives the same result on any
+    number of processes. ``val_batch_size``: samples per forward in validation (per process).
+    ``checkpoint_every``: also checkpoint every N steps (0: only at the end of each epoch).
+    ``workers``: DataLoader worker processes (0: load in the training process). ``threads``: torch CPU
+    threads (0: torch's default). ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
+    ``amp``: bfloat16 autocast on CUDA (ignored on CPU, which trains in float32).
+    """
+
+    TABLE: ClassVar[str] = "train"
+
+    epochs: int = 30
+    max_steps: int = 0
+    batch_size: int = 4
+    val_batch_size: int = 4
+    seed: int = 0
+    checkpoint_every: int = 0
+    workers: int = 0
+    threads: int = 0
+    device: str = "auto"
+    amp: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "max_steps", "seed", "checkpoint_every", "workers", "threads"):
+            f.setfield(self, name, f.non_negative_int(self, name))
+        for name in ("batch_size", "val_batch_size"):
+            f.setfield(self, name, f.positive_int(self, name))
+        if self.epochs == 0 and self.max_steps == 0:
+            raise f.fail(self, "epochs", "and train.max_steps are both 0; set a training budget")
+        f.choice(self, "device", DEVICES)
+        f.boolean(self, "amp")
+
+
+@dataclass(frozen=True)
+class RefineConfig(f.Table):
+    """The HD-prior refinement of a ``refine`` run (S+H; MODEL_REFERENCE.md "HD prior").
+
+    ``mae_run``: the MAE pre-training run directory (or its ``checkpoint.pt``) whose MAE weights
+    initialise the refinement head; ``""``: not a refine run. Only a fresh run reads it: the refine
+    run's own checkpoint holds both parts afterwards (it records the path, it never needs it again).
+    ``freeze_sd``: train the MAE head only, the SD model kept fixed in eval mode (the reference's
+    ``freeze_backbone``). ``input``: what the MAE sees of the SD model's segmentation, ``logits`` (the
+    reference code: raw logits) or ``probabilities`` (the paper's text: soft-max over the 4 channels).
+    ``init_sd``: an SD run directory (or checkpoint) whose weights initialise the SD model (the
+    reference's ``modelf_map``); ``""``: the SD model starts from its seeded initialisation.
+    """
+
+    TABLE: ClassVar[str] = "refine"
+
+    mae_run: str = ""
+    freeze_sd: bool = False
+    input: str = "logits"
+    init_sd: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("mae_run", "init_sd"):
+            f.text(self, name, "a path (a string)")
+        f.boolean(self, "freeze_sd")
+        f.choice(self, "input", REFINE_INPUTS)
+        if not self.mae_run and (self.freeze_sd or self.init_sd or self.input != "logits"):
+            what = "freeze_sd" if self.freeze_sd else "init_sd" if self.init_sd else "input"
+            raise f.fail(self, what, "is set but refine.mae_run is not: it applies to refine runs only")
+
+    @property
+    def enabled(self) -> bool:
+        """Whether the run refines with an MAE (``mae_run`` set)."""
+        return bool(self.mae_run)

@@ -1,0 +1,407 @@
+"""Training: :func:`fit` trains (or resumes) a run of any kind in one process, or as one rank of a
+``torchrun`` job. ``pmapnet train`` and ``pmapnet pretrain-mae`` run it; so can a notebook.
+
+What a run is (P-MapNet's recipe, train.py of jike5/P-MapNet, unless stated): Adam (lr 5e-4, weight
+decay 1e-7), StepLR stepped once per epoch (the reference hard-codes step 3, gamma 0.1; here
+``optim.step_size`` / ``optim.gamma``), gradient-norm clipping at 5, the losses of
+:mod:`pmapnet.losses`; float32 on CPU, bfloat16 autocast on CUDA (``train.amp``). The kind of run
+(:mod:`pmapnet.runs.kinds`) decides the model, what it reads and what validation scores.
+
+Seeding: sample order as :mod:`pmapnet.data.sampling` documents; batch norm is synchronised across
+processes (:mod:`pmapnet.engine.distributed`), so a W-process run computes what one process computes up
+to float rounding. Model initialisation, dropout and Python/numpy RNGs are seeded from ``train.seed``;
+per-sample randomness (online SD noise, the observed-BEV simulation, SD dropout, MAE masks) is seeded
+by (seed, epoch, sample index) and so independent of batching, workers and processes. Dropout draws are
+per process: with dropout > 0 a W-process run is a different (equally valid) random draw than a
+one-process run.
+
+Checkpoints (:mod:`pmapnet.runs.checkpoint`) are written at the end of every epoch, every
+``train.checkpoint_every`` steps and when the budget ends, so a resume continues exactly where the run
+stopped. The run directory is :mod:`pmapnet.runs.layout`'s; ``metrics.csv`` is :mod:`.history`'s.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+import shutil
+import sys
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from sdprior.cache import CacheDataset
+
+from .. import registry
+from .._version import __version__
+from ..config import RunConfig
+from ..data import (
+    GlobalBatchSampler,
+    MapDataset,
+    SDInput,
+    ShardSampler,
+    check_compatible,
+    check_same_grid,
+    default_bev_dir,
+    make_loader,
+    open_cache,
+)
+from ..devices import autocast, resolve_device
+from ..errors import DataError, RunError
+from ..models.bev import BEVSource, bev_source_class
+from ..report import epoch_summary
+from ..runs.checkpoint import TrainState, checkpoint_payload, resume_from, rng_state, write_checkpoint
+from ..runs.kinds import RunKind, get_kind, kind_of
+from ..runs.layout import (
+    CHECKPOINT,
+    check_new_run_dir,
+    check_resumable,
+    read_run_info,
+    resolve_config,
+    write_run_config,
+    write_run_info,
+)
+from . import distributed as ddp
+from .history import metrics_row, write_metrics
+from .validate import validate
+
+
+@dataclass
+class TrainResult:
+    """What :func:`fit` did: the run directory, steps done, the loss of each step this call ran
+    (global-batch mean, in order), and the metrics history (all rows of ``metrics.csv``)."""
+
+    run_dir: Path
+    step: int
+    epoch: int
+    losses: list[float] = field(default_factory=list)
+    history: list[dict[str, Any]] = field(default_factory=list)
+    samples_per_s: float = float("nan")
+    finished: bool = False
+    kind: str = "sd"
+
+
+def fit(
+    train_cache: str | Path,
+    val_cache: str | Path,
+    out: str | Path,
+    *,
+    config: RunConfig | str | Path | None = None,
+    overrides: Mapping[str, Any] | None = None,
+    kind: str | None = None,
+    resume: bool = False,
+    bev_source: BEVSource | None = None,
+    train_bev_dir: str | Path | None = None,
+    val_bev_dir: str | Path | None = None,
+    quiet: bool = False,
+    progress: bool | None = None,
+    log: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Train (or ``resume``) the run in ``out`` on ``train_cache``, validating on ``val_cache`` every epoch.
+
+    ``config``: a :class:`~pmapnet.config.RunConfig` or a TOML path (``None``: defaults); ``overrides``:
+    dotted keys over it (``{"model.fusion": "none"}``). With ``resume`` the run continues with its own
+    ``config.toml``; ``config`` and ``overrides`` may repeat it and extend the budget
+    (:func:`pmapnet.runs.layout.resolve_config`). ``kind``: ``"mae-pretrain"`` pre-trains the HD prior's
+    masked autoencoder on the caches' ground truth alone; ``None`` (or ``"sd"`` / ``"refine"``): the
+    SD-prior model, refined by an MAE when ``refine.mae_run`` is set (S+H). ``bev_source``: a
+    :class:`pmapnet.BEVSource` instance to train as the model's BEV source (its class is recorded as
+    ``model.bev_source``, ``module:Class``, so ``pmapnet eval``/``predict`` can build it again: define it
+    in an importable module). ``train_bev_dir`` / ``val_bev_dir``: cached BEV features for a source
+    that requires them (default ``<cache>/bev``). ``progress``: a tqdm bar on stderr (``None``: when
+    stderr is a terminal and not ``quiet``); ``log`` gets the one-line epoch summaries (default stderr,
+    silent when ``quiet``). Every input is checked before anything is written; a run that fails before
+    its first checkpoint leaves no run directory behind.
+    """
+    out = Path(out)
+    overrides = dict(overrides or {})
+    if bev_source is not None:
+        if not isinstance(bev_source, BEVSource):
+            raise TypeError(f"bev_source must be a pmapnet.BEVSource; got {type(bev_source).__name__}")
+        overrides["model.bev_source"] = _source_name(type(bev_source))
+        overrides["model.bev_channels"] = bev_source.channels
+    if resume:
+        check_resumable(out)
+        saved = get_kind(str(read_run_info(out).get("kind", "sd")), str(out))
+        cfg = resolve_config(config, overrides, out, tables=saved.tables)
+    else:
+        check_new_run_dir(out)
+        cfg = resolve_config(config, overrides)
+    run_kind = kind_of(cfg, kind)
+    if resume and saved is not run_kind:
+        raise RunError(f"run {out} is a {saved.name!r} run; continue it with '{saved.command} ... --resume'")
+
+    train_data = _open(train_cache, "training", run_kind)
+    val_data = _open(val_cache, "validation", run_kind)
+    (check_compatible if run_kind.reads_sd else check_same_grid)(train_data, val_data)
+    grid = train_data.grid
+    _check_config_grid(cfg, grid)
+    if run_kind.reads_sd:
+        sd_channels = int(train_data.array_info("sd").shape[0])
+        if cfg.model.sd_channels != sd_channels:
+            if resume:
+                raise DataError(f"run {out} has {cfg.model.sd_channels} SD channels; these caches have {sd_channels}")
+            cfg = cfg.override({"model.sd_channels": sd_channels}, "caches")
+    if not resume:
+        cfg = run_kind.prepare(cfg, grid)
+
+    train_ds, val_ds = _datasets(cfg, run_kind, train_data, val_data, train_bev_dir, val_bev_dir)
+    inputs = {"train_cache": train_ds.describe(), "val_cache": val_ds.describe()}
+    if run_kind.reads_sd and registry.is_plugin(cfg.model.bev_source):
+        cls = type(bev_source) if bev_source is not None else bev_source_class(cfg.model.bev_source)
+        inputs["bev_source"] = {"class": cfg.model.bev_source, "file": registry.source_file(cls)}
+    if resume:
+        _check_same_inputs(out, inputs)
+
+    ctx = ddp.init(resolve_device(cfg.train.device).type)
+    try:
+        return _run(cfg, run_kind, train_ds, val_ds, out, resume, inputs, ctx, bev_source, quiet, progress, log)
+    finally:
+        ddp.shutdown(ctx)
+
+
+def _source_name(cls: type) -> str:
+    """The ``model.bev_source`` value of a source class: its built-in name, else ``module:Class``."""
+    ref = registry.reference(cls)
+    return next((name for name, target in registry.BEV_SOURCES.items() if target == ref), ref)
+
+
+def _open(path: str | Path, role: str, kind: RunKind) -> CacheDataset:
+    """A cache for ``role``; for a kind that reads no SD input without its SD rasters (a cache may lack them)."""
+    cache = open_cache(path, role, why="" if kind.reads_sd else "MAE pre-training learns from it")
+    if not kind.reads_sd:
+        cache = CacheDataset(cache.path, arrays=[a for a in cache.available if a != "sd"], copy=False)
+    return cache
+
+
+def _check_config_grid(cfg: RunConfig, grid: Any) -> None:
+    if cfg.data.range_m is not None and tuple(cfg.data.range_m) != grid.range_m:
+        raise DataError(
+            f"the config is for a {cfg.data.range_m[0]:g}x{cfg.data.range_m[1]:g} m range; the caches are "
+            f"{grid.range_x:g}x{grid.range_y:g} m (set data.range_m, or use caches of that range)"
+        )
+    if cfg.data.resolution is not None and cfg.data.resolution != grid.resolution:
+        raise DataError(
+            f"the config is for {cfg.data.resolution:g} m/px; the caches are {grid.resolution:g} m/px "
+            "(set data.resolution, or use caches of that resolution)"
+        )
+
+
+def _datasets(
+    cfg: RunConfig,
+    kind: RunKind,
+    train_data: CacheDataset,
+    val_data: CacheDataset,
+    train_bev_dir: str | Path | None,
+    val_bev_dir: str | Path | None,
+) -> tuple[MapDataset, MapDataset]:
+    """The training and validation datasets of a run: the SD input the kind reads (with the online
+    noise of ``[data]`` in training), and the cached BEV features its BEV source requires."""
+    if not kind.reads_sd:
+        return MapDataset(train_data, sd=None), MapDataset(val_data, sd=None, role="validation")
+    wants_bev = "bev" in bev_source_class(cfg.model.bev_source).requires
+    noise = cfg.data
+    sd_train = (
+        SDInput("noise", noise.sd_noise_xy_m, noise.sd_noise_yaw_deg, cfg.train.seed)
+        if noise.online_noise
+        else SDInput()
+    )
+    train_ds = MapDataset(
+        train_data,
+        sd_train,
+        bev_dir=(train_bev_dir or default_bev_dir(train_data)) if wants_bev else None,
+        bev_channels=cfg.model.bev_channels,
+    )
+    val_ds = MapDataset(
+        val_data,
+        bev_dir=(val_bev_dir or default_bev_dir(val_data)) if wants_bev else None,
+        bev_channels=cfg.model.bev_channels,
+        role="validation",
+    )
+    return train_ds, val_ds
+
+
+def _check_same_inputs(out: Path, inputs: dict[str, Any]) -> None:
+    before = read_run_info(out).get("inputs", {}).get("train_cache", {})
+    now = inputs["train_cache"]
+    if before.get("samples_sha256") and before.get("samples_sha256") != now.get("samples_sha256"):
+        raise DataError(
+            f"run {out} was trained on another training cache ({before.get('path')}); resume with the same training cache"
+        )
+
+
+def _seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def _silent(line: str) -> None:
+    pass
+
+
+def _bar(show: bool, total: int, state: TrainState) -> Any:
+    if not show:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=f"epoch {state.epoch + 1}", unit=" steps", file=sys.stderr, leave=False)
+
+
+def _versions() -> dict[str, str]:
+    import sdprior
+
+    return {"pmapnet": __version__, "sdprior": sdprior.__version__, "torch": torch.__version__}
+
+
+def _run(
+    cfg: RunConfig,
+    kind: RunKind,
+    train_ds: MapDataset,
+    val_ds: MapDataset,
+    out: Path,
+    resume: bool,
+    inputs: dict[str, Any],
+    ctx: ddp.DistContext,
+    bev_source: BEVSource | None,
+    quiet: bool,
+    progress: bool | None,
+    log: Callable[[str], None] | None,
+) -> TrainResult:
+    from ..losses import PMapNetLoss
+
+    device = resolve_device(cfg.train.device, ctx.local_rank)
+    if cfg.train.threads:
+        torch.set_num_threads(cfg.train.threads)
+    say = log if log is not None else (lambda line: print(line, file=sys.stderr, flush=True))
+    if quiet or not ctx.is_main:
+        say = _silent
+    show_bar = (progress if progress is not None else (not quiet and sys.stderr.isatty())) and ctx.is_main
+
+    _seed_everything(cfg.train.seed)
+    model: Any = kind.build(cfg, train_ds.grid, bev_source)
+    if not resume:
+        kind.init_weights(model, cfg)  # refine: the pre-trained MAE (and the SD run of init_sd)
+    model = ddp.sync_batchnorm(model.to(device), ctx)
+    loss_fn = PMapNetLoss(cfg.loss).to(device)
+    trained = [p for p in model.parameters() if p.requires_grad]  # refine.freeze_sd: the MAE head only
+    optimizer = torch.optim.Adam(trained, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=cfg.optim.step_size, gamma=cfg.optim.gamma)
+    state = TrainState()
+    if resume:
+        state = resume_from(out / CHECKPOINT, model, optimizer, scheduler, ctx.rank, ctx.world_size)
+    elif ctx.rank > 0:
+        torch.manual_seed(cfg.train.seed + ctx.rank)  # own dropout stream per rank; init was rank 0's
+    net: nn.Module = model
+    if ctx.distributed:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            net = nn.parallel.DistributedDataParallel(
+                net,
+                device_ids=[device.index] if device.type == "cuda" else None,
+                find_unused_parameters=True,  # heads without targets in a cache get no gradient
+            )
+
+    sampler = GlobalBatchSampler(len(train_ds), cfg.train.batch_size, ctx.world_size, ctx.rank, cfg.train.seed)
+    val_sampler = ShardSampler(len(val_ds), cfg.train.val_batch_size, ctx.world_size, ctx.rank)
+    pin = device.type == "cuda"
+    loader = make_loader(train_ds, sampler, cfg.train.workers, cfg.train.seed, pin)
+    val_loader = make_loader(val_ds, val_sampler, cfg.train.workers, cfg.train.seed, pin)
+    max_steps = cfg.train.max_steps or math.inf
+    max_epochs = cfg.train.epochs or math.inf
+    result = TrainResult(out, state.step, state.epoch, history=state.history, kind=kind.name)
+    if state.step >= max_steps or state.epoch >= max_epochs:
+        result.finished = True
+        say(
+            f"pmapnet: run {out} is already done ({state.step} steps, {state.epoch} epochs); raise train.epochs or "
+            "train.max_steps"
+        )
+        return result
+
+    def checkpoint() -> None:
+        rng = ddp.all_gather_objects(ctx, rng_state())
+        if ctx.is_main:
+            payload = checkpoint_payload(model, kind.name, cfg, state, optimizer, scheduler, rng, ctx.world_size)
+            write_checkpoint(out / CHECKPOINT, payload)
+
+    created = False
+    if ctx.is_main and not resume:
+        out.mkdir(parents=True, exist_ok=True)
+        created = True
+    ddp.barrier(ctx)
+    wrote_checkpoint = resume
+    try:
+        if ctx.is_main:
+            write_run_config(out, cfg, kind.name, kind.sections)
+            if not resume:
+                write_run_info(out, kind.name, inputs, ctx.world_size, cfg.train.batch_size, _versions())
+        amp = cfg.train.amp and device.type == "cuda"
+        total_rate_samples, total_rate_seconds = 0, 0.0
+        while state.step < max_steps and state.epoch < max_epochs:
+            sampler.set_epoch(state.epoch, skip=state.batch_in_epoch)
+            model.set_epoch(state.epoch)
+            net.train()
+            lr = optimizer.param_groups[0]["lr"]
+            bar = _bar(show_bar, len(sampler), state)
+            tick = time.perf_counter()
+            stopped_early = False
+            for batch in loader:
+                batch = {k: v.to(device, non_blocking=pin) for k, v in batch.items()}
+                with autocast(device, amp):
+                    outputs = net(batch)
+                outputs = {k: v.float() if v.is_floating_point() else v for k, v in outputs.items()}
+                loss, _parts = loss_fn(outputs, batch)
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                if cfg.optim.grad_clip > 0:
+                    nn.utils.clip_grad_norm_(trained, cfg.optim.grad_clip)
+                optimizer.step()
+                value = ddp.mean_over_ranks(ctx, float(loss.detach()))
+                state.step += 1
+                state.batch_in_epoch += 1
+                state.epoch_steps += 1
+                state.epoch_loss_sum += value
+                result.losses.append(value)
+                now = time.perf_counter()
+                state.epoch_seconds += now - tick
+                tick = now
+                rate = state.epoch_steps * cfg.train.batch_size / max(state.epoch_seconds, 1e-9)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{value:.4f}", samples_per_s=f"{rate:.1f}", refresh=False)
+                    bar.update()
+                if cfg.train.checkpoint_every and state.step % cfg.train.checkpoint_every == 0:
+                    checkpoint()
+                    wrote_checkpoint = True
+                if state.step >= max_steps:
+                    stopped_early = state.batch_in_epoch < sampler.batches_per_epoch
+                    break
+            if bar is not None:
+                bar.close()
+            total_rate_samples += state.epoch_steps * cfg.train.batch_size
+            total_rate_seconds += state.epoch_seconds
+            metrics = validate(net, val_loader, kind, val_ds.grid, ctx, device, amp)
+            row = metrics_row(state, metrics, lr, not stopped_early, cfg.train.batch_size)
+            state.history.append(row)
+            say(epoch_summary(row))
+            if not stopped_early:
+                scheduler.step()
+                state.start_epoch()
+            checkpoint()
+            wrote_checkpoint = True
+            if ctx.is_main:
+                write_metrics(out, state.history)
+    except BaseException:
+        if created and not wrote_checkpoint:
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+    result.step, result.epoch, result.history = state.step, state.epoch, state.history
+    result.samples_per_s = total_rate_samples / total_rate_seconds if total_rate_seconds > 0 else float("nan")
+    result.finished = True
+    return result

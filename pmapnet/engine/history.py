@@ -1,0 +1,88 @@
+"""The metrics history of a run: one row per epoch (and one for a final partial epoch), ``metrics.csv``.
+
+Columns: ``epoch`` (1-based), ``step`` (optimizer steps so far), ``complete`` (1 when the epoch ran to its
+end), ``train_loss`` (mean loss of the epoch's steps), ``val_miou``, ``val_iou_<class>``,
+``val_miou_<band>`` (forward-distance bands of sdprior's metrics, e.g. ``0-30``), ``lr``, ``seconds``
+(training time of the epoch, without validation) and ``samples_per_s``. The ``val_*`` scores are those
+of the run's final prediction (``"seg"``): the SD model's (``sd``), the refined one (S+H, ``refine``) or
+the reconstruction of the masked GT (``mae-pretrain``). Extra columns, present when validation reports
+them: ``val_miou_S`` and ``val_iou_S_<class>`` (a refine run's SD model alone, S, from the same forward);
+``val_masked_miou`` and ``val_masked_iou_<class>`` (MAE pre-training: IoU over the pixels the mask zeroed
+in that class's channel, :class:`pmapnet.scoring.MaskedAreaIoU`) and ``val_input_miou`` (the masked input
+scored as a prediction: the baseline a reconstruction must beat).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from pathlib import Path
+from typing import Any
+
+from sdprior.atomicio import write_bytes_atomic
+from sdprior.classes import CLASSES
+
+from ..runs.checkpoint import TrainState
+from ..runs.layout import METRICS
+
+
+def metrics_row(
+    state: TrainState, metrics: dict[str, Any], lr: float, complete: bool, batch_size: int
+) -> dict[str, Any]:
+    """The ``metrics.csv`` row of the epoch ``state`` is in, with validation ``metrics`` (see the module docstring)."""
+    row: dict[str, Any] = {
+        "epoch": state.epoch + 1,
+        "step": state.step,
+        "complete": int(complete),
+        "train_loss": state.epoch_loss_sum / state.epoch_steps if state.epoch_steps else float("nan"),
+        "val_miou": _num(metrics.get("miou")),
+    }
+    for c in CLASSES:
+        row[f"val_iou_{c}"] = _num(metrics.get("iou", {}).get(c))
+    for band, values in (metrics.get("iou_by_band") or {}).items():
+        row[f"val_miou_{band}"] = _num(values.get("mean"))
+    if "S" in metrics:  # refine: the SD model's own prediction
+        row["val_miou_S"] = _num(metrics["S"].get("miou"))
+        for c in CLASSES:
+            row[f"val_iou_S_{c}"] = _num(metrics["S"].get("iou", {}).get(c))
+    if "masked_area" in metrics:  # MAE pre-training: what it filled in, and the masked input's own score
+        row["val_masked_miou"] = _num(metrics["masked_area"].get("miou"))
+        for c in CLASSES:
+            row[f"val_masked_iou_{c}"] = _num(metrics["masked_area"]["iou"].get(c))
+        row["val_input_miou"] = _num(metrics["input"].get("miou"))
+    row["lr"] = lr
+    row["seconds"] = state.epoch_seconds
+    row["samples_per_s"] = (
+        state.epoch_steps * batch_size / state.epoch_seconds if state.epoch_seconds > 0 else float("nan")
+    )
+    return row
+
+
+def _num(value: Any) -> float:
+    return float("nan") if value is None else float(value)
+
+
+def write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
+    """``RUN_DIR/metrics.csv`` from the history rows (atomic; union of columns in first-seen order)."""
+    columns: list[str] = []
+    for row in history:
+        columns += [k for k in row if k not in columns]
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for row in history:
+        writer.writerow({k: _csv_value(row.get(k)) for k in columns})
+    write_bytes_atomic(run_dir / METRICS, buffer.getvalue().encode())
+
+
+def _csv_value(value: Any) -> Any:
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return "" if value is None else value
+
+
+def read_metrics(run_dir: str | Path) -> list[dict[str, str]]:
+    """The rows of a run's ``metrics.csv`` (strings)."""
+    with open(Path(run_dir) / METRICS, newline="") as fh:
+        return list(csv.DictReader(fh))

@@ -1,0 +1,53 @@
+"""BEV sources (:class:`BEVSource`): the built-ins of :data:`pmapnet.registry.BEV_SOURCES` and
+:func:`make_bev_source`, which builds a built-in or a plug-in (``module:Class``) from a model config.
+
+- ``cached`` (:mod:`.cached`): precomputed BEV features, ``batch["bev"]``;
+- ``sd-only`` (:mod:`.sd_only`): a learned constant map (the SD prior alone);
+- ``observed`` (:mod:`.simulated`): a SIMULATION of onboard perception from the ground truth.
+"""
+
+from __future__ import annotations
+
+from sdprior.grid import EgoGrid
+
+from ... import registry
+from ...config import ModelConfig
+from ...errors import PluginError
+from .base import BEVSource, batch_size, check_bev, sample_index
+from .cached import CachedBEV
+from .sd_only import SDOnlyBEV
+from .simulated import SimulatedObservation
+
+
+def bev_source_class(name: str, search: tuple[str, ...] = ()) -> type[BEVSource]:
+    """The :class:`BEVSource` subclass ``name`` refers to (built-in name or ``module:Class``; a plug-in's
+    module is also looked for in the directories ``search``, see :func:`pmapnet.registry.resolve`)."""
+    cls = registry.resolve(registry.BEV_SOURCES, name, search)
+    if not (isinstance(cls, type) and issubclass(cls, BEVSource)):
+        raise PluginError(f"BEV source {name!r} is not a subclass of pmapnet.BEVSource")
+    return cls
+
+
+def make_bev_source(cfg: ModelConfig, grid: EgoGrid) -> BEVSource:
+    """The BEV source named by ``cfg.bev_source`` on ``grid`` (one-line PluginError when it cannot be built)."""
+    cls = bev_source_class(cfg.bev_source)
+    try:
+        source = cls.from_config(cfg, grid)
+    except TypeError as exc:
+        raise PluginError(
+            f"BEV source {cfg.bev_source!r} cannot be built with channels={cfg.bev_channels}, grid=EgoGrid(...) ({exc})"
+        ) from None
+    return source
+
+
+__all__ = [
+    "BEVSource",
+    "CachedBEV",
+    "SDOnlyBEV",
+    "SimulatedObservation",
+    "batch_size",
+    "bev_source_class",
+    "check_bev",
+    "make_bev_source",
+    "sample_index",
+]

@@ -1,0 +1,160 @@
+"""What a run directory is: its files, ``run.json``, the saved configuration, default names, and how a
+configuration is resolved for a fresh run or for ``--resume`` (torch-free).
+
+Run directory layout::
+
+    RUN_DIR/config.toml     the resolved run configuration (the source of truth for the run's config)
+    RUN_DIR/run.json        the run's kind and inputs: caches (path, grid, SD channels, sample digest),
+                            world size, versions (the source of truth for the run's kind)
+    RUN_DIR/checkpoint.pt   the latest checkpoint (:mod:`.checkpoint`; it embeds a copy of both, so that a
+                            checkpoint file alone can be used where a run is expected)
+    RUN_DIR/metrics.csv     one row per epoch (and one for a final partial epoch), :mod:`pmapnet.engine.history`
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from sdprior.atomicio import write_bytes_atomic, write_json_atomic
+
+from ..config import RunConfig, differing_keys, load_config, read_toml, to_toml
+from ..errors import ConfigError, RunError
+
+CHECKPOINT = "checkpoint.pt"
+CONFIG = "config.toml"
+RUN_INFO = "run.json"
+METRICS = "metrics.csv"
+RUN_FORMAT = "pmapnet-run"
+
+#: config keys a resume may change (they do not change what is computed, or they extend the budget)
+RESUMABLE_KEYS = frozenset(
+    {
+        "train.epochs",
+        "train.max_steps",
+        "train.workers",
+        "train.threads",
+        "train.device",
+        "train.checkpoint_every",
+        "train.val_batch_size",
+    }
+)
+
+#: keys a run derives from its inputs rather than from the command (the cache's SD channels; a refine
+#: run's [mae], adopted from its MAE run): a resumed command is not expected to repeat them
+DERIVED_KEYS = ("model.sd_channels",)
+
+
+def read_run_info(run_dir: str | Path) -> dict[str, Any]:
+    """The ``run.json`` of a run directory (``{}`` when it is missing or unreadable: an ``sd`` run)."""
+    path = Path(run_dir) / RUN_INFO
+    try:
+        info = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def write_run_info(run_dir: Path, kind: str, inputs: dict[str, Any], world_size: int, batch_size: int,
+                   versions: dict[str, str]) -> None:  # fmt: skip
+    """Write ``run.json`` (atomically)."""
+    write_json_atomic(
+        run_dir / RUN_INFO,
+        {
+            "format": RUN_FORMAT,
+            "kind": kind,
+            "inputs": inputs,
+            "world_size": world_size,
+            "per_rank_batch_size": batch_size // world_size,
+            "versions": versions,
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        },
+    )
+
+
+def read_run_config(run_dir: str | Path) -> RunConfig:
+    """The run's ``config.toml``."""
+    path = Path(run_dir) / CONFIG
+    if not path.is_file():
+        raise RunError(f"{Path(run_dir)} has no {CONFIG}: it is not a pmapnet run directory")
+    return RunConfig.from_dict(read_toml(path), str(path))
+
+
+def write_run_config(run_dir: Path, cfg: RunConfig, kind: str, sections: tuple[str, ...]) -> None:
+    """Write ``config.toml`` (atomically): the base tables, those ``cfg`` sets, and ``sections`` (the kind's)."""
+    used = cfg.used_sections()
+    used = (*used, *(s for s in sections if s not in used))
+    text = to_toml(cfg, f"pmapnet run configuration (resolved; a {kind!r} run)", used)
+    write_bytes_atomic(run_dir / CONFIG, text.encode())
+
+
+def default_run_dir(name: str) -> Path:
+    """``runs/<name>-<YYYYmmdd-HHMMSS>`` (used when no output directory is given)."""
+    return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def check_new_run_dir(out: Path) -> None:
+    """A fresh run needs an absent or empty directory."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise RunError(f"run directory {out} exists; resume it, or choose another output directory")
+
+
+def check_resumable(out: Path) -> None:
+    """A run to resume has a checkpoint and a config."""
+    if not (out / CHECKPOINT).is_file():
+        what = "does not exist" if not out.exists() else f"has no {CHECKPOINT}"
+        raise RunError(f"nothing to resume: run directory {out} {what}")
+    if not (out / CONFIG).is_file():
+        raise RunError(f"run directory {out} has no {CONFIG}; it cannot be resumed")
+
+
+def resolve_config(
+    config: RunConfig | str | Path | None,
+    overrides: Mapping[str, Any],
+    resume_dir: Path | None = None,
+    derived: tuple[str, ...] = DERIVED_KEYS,
+    tables: tuple[str, ...] | None = None,
+) -> RunConfig:
+    """The configuration of a run: defaults < ``config`` (a RunConfig or a TOML path) < ``overrides``
+    (dotted keys; ``None`` values ignored).
+
+    With ``resume_dir``, the run's own ``config.toml`` is the result, with the :data:`RESUMABLE_KEYS` the
+    command gives (a larger budget, other workers or device). The command may repeat the run's own
+    configuration — the same ``config`` and flags that started it, or its ``config.toml`` — but anything
+    that resolves to another value of another key is refused, naming the keys that differ.
+    ``derived``: keys the run took from its inputs, not compared (the command cannot know them);
+    ``tables``: the tables the run uses (its kind's), the only ones compared (default: all)."""
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if resume_dir is None:
+        base = config if isinstance(config, RunConfig) else load_config(config) if config is not None else RunConfig()
+        return base.override(overrides)
+    saved = read_run_config(resume_dir)
+    if config is None:
+        asked = saved.override(overrides, "the command")
+    else:
+        base = config if isinstance(config, RunConfig) else load_config(config)
+        asked = base.override(overrides)
+        # what the run derived from its inputs is not the command's to repeat
+        asked = asked.override({k: saved.leaves()[k] for k in derived if k in saved.leaves()}, "the run")
+        if saved.refine.enabled:
+            asked = asked.override({"mae": saved.mae.to_dict()}, "the run")
+    paths = {f"refine.{k}": os.path.abspath(v) for k, v in (("mae_run", asked.refine.mae_run),
+                                                            ("init_sd", asked.refine.init_sd)) if v}  # fmt: skip
+    asked = asked.override(paths, "the command")
+    changed = differing_keys(saved, asked, ignore=RESUMABLE_KEYS)
+    if tables is not None:
+        changed = [k for k in changed if k.partition(".")[0] in tables]
+    if changed:
+        before, after = saved.leaves(), asked.leaves()
+        shown = ", ".join(f"{k} = {before.get(k)!r} (asked: {after.get(k)!r})" for k in changed[:4])
+        more = f" and {len(changed) - 4} more" if len(changed) > 4 else ""
+        raise ConfigError(
+            f"run {resume_dir} was trained with {shown}{more}; a resume continues it as it was (drop what changes "
+            "it, or start a new run in another directory)",
+            key=changed[0],
+        )
+    return saved.override({k: v for k, v in asked.leaves().items() if k in RESUMABLE_KEYS}, "the command")
