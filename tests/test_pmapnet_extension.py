@@ -303,3 +303,27 @@ def test_resume_refuses_a_config_file_that_differs(short_run, tmp_path, capsys):
     args[args.index("--config") + 1] = str(other)
     status, _, err = run_pmapnet(capsys, *args, "--resume")
     assert_one_line_error(status, err, "optim.lr = 0.0005 (asked: 0.001)", prog="pmapnet")
+
+
+# -- a damaged run directory -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("damage", "fragment"), [("garble", "run.json is damaged"), ("remove", "has no run.json")])
+def test_a_damaged_or_missing_run_json_is_refused_not_read_as_an_sd_run(
+    short_run, caches, damage, fragment, tmp_path, capsys
+):
+    import shutil
+
+    out, argv = short_run
+    run = tmp_path / "copy"
+    shutil.copytree(out, run)
+    if damage == "garble":
+        (run / "run.json").write_text('{"format": "pmapnet-run", "kind": ')
+    else:
+        (run / "run.json").unlink()
+    status, _, err = run_pmapnet(capsys, "eval", "--run", run, "--cache", caches.val, "--fps-runs", 0, "--no-ap")
+    assert_one_line_error(status, err, fragment, prog="pmapnet")
+    args = [str(a) for a in argv]
+    args[args.index("--out") + 1] = str(run)
+    status, _, err = run_pmapnet(capsys, *args, "--max-steps", 3, "--resume")
+    assert_one_line_error(status, err, fragment, prog="pmapnet")

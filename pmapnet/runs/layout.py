@@ -50,13 +50,17 @@ DERIVED_KEYS = ("model.sd_channels",)
 
 
 def read_run_info(run_dir: str | Path) -> dict[str, Any]:
-    """The ``run.json`` of a run directory (``{}`` when it is missing or unreadable: an ``sd`` run)."""
+    """The ``run.json`` of a run directory; :class:`~pmapnet.errors.RunError` when it is missing or unreadable."""
     path = Path(run_dir) / RUN_INFO
     try:
         info = json.loads(path.read_text())
-    except (OSError, ValueError):
-        return {}
-    return info if isinstance(info, dict) else {}
+    except FileNotFoundError:
+        raise RunError(f"{Path(run_dir)} has no {RUN_INFO}: it is not a pmapnet run directory") from None
+    except (OSError, ValueError) as exc:
+        raise RunError(f"{path} is damaged ({type(exc).__name__}); the run cannot be used") from None
+    if not isinstance(info, dict) or info.get("format", RUN_FORMAT) != RUN_FORMAT:
+        raise RunError(f"{path} is not a pmapnet run.json")
+    return info
 
 
 def write_run_info(run_dir: Path, kind: str, inputs: dict[str, Any], world_size: int, batch_size: int,
