@@ -20,6 +20,7 @@ from pmapnet.config import (  # noqa: E402
     MaskConfig,
 )
 from pmapnet.data import MapDataset  # noqa: E402
+from pmapnet.engine.validate import EVAL_EPOCH  # noqa: E402
 from pmapnet.errors import ConfigError  # noqa: E402
 from pmapnet.losses import PMapNetLoss  # noqa: E402
 from pmapnet.models import (  # noqa: E402
@@ -221,7 +222,7 @@ def test_mae_under_bf16_autocast():
     assert all(torch.isfinite(v.float()).all() for v in out.values())
 
 
-def test_pretrainer_masks_gt_and_is_deterministic_in_eval():
+def test_pretrainer_masks_gt_at_its_epoch_and_validation_uses_an_epoch_no_training_uses():
     model = MAEPretrainer(build_mae(MAE_TINY, SMALL), MaskConfig(ratio=0.5))
     assert model.cfg.mask == MaskConfig(ratio=0.5) and model.grid is model.mae.grid
     batch = sd_batch(3)
@@ -232,9 +233,13 @@ def test_pretrainer_masks_gt_and_is_deterministic_in_eval():
     model.set_epoch(5)
     assert not model(batch)["masked"].equal(out["masked"])  # training: the epoch reseeds
     model.eval()
+    model.set_epoch(EVAL_EPOCH)  # what validation, eval and predict do
     with torch.no_grad():
         a, b = model(batch), model(batch)
-    assert a["masked"].equal(out["masked"]) and a["seg"].equal(b["seg"])  # eval: a fixed epoch
+    assert a["seg"].equal(b["seg"]) and a["masked"].equal(b["masked"])  # deterministic
+    at_eval = mask_map(to_map_channels(batch["gt"]), MaskConfig(ratio=0.5), batch["index"], EVAL_EPOCH)[1]
+    assert a["masked"].equal(at_eval)
+    assert not a["masked"].equal(out["masked"])  # not the masks training epoch 0 drew for the same samples
     assert MAEPretrainer(build_mae(MAE_TINY, SMALL)).cfg.mask == MAE_TINY.mask
 
 

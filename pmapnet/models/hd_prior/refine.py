@@ -31,17 +31,15 @@ from ..sd_prior import PMapNet
 from .mae import MapMAE
 from .masking import mask_map, to_map_channels
 
-#: the epoch at which :class:`MAEPretrainer` draws its masks in eval mode (deterministic validation)
-EVAL_EPOCH = 0
-
 
 class MAEPretrainer(nn.Module):
     """MAE pre-training on GT: ``forward(batch)`` masks ``batch["gt"]`` and reconstructs it.
 
     ``batch``: ``gt`` (B, 3, H, W) 0/1 and ``index`` (B,) int64 (seeds the masks with the epoch). Returns the
     MAE's ``seg`` / ``embedding`` / ``direction``, ``masked`` (B, 4, H, W) bool and ``input`` (the masked map
-    raster the MAE read); see :func:`~.masking.mask_map`. Training draws the masks at the epoch of
-    :meth:`set_epoch`, eval mode at :data:`EVAL_EPOCH`. ``cfg`` is the MAE's config with ``mask`` = the
+    raster the MAE read); see :func:`~.masking.mask_map`. The masks are drawn at the epoch of
+    :meth:`set_epoch`, in training and in eval mode alike (validation, ``pmapnet eval`` and ``predict`` set
+    :data:`pmapnet.engine.validate.EVAL_EPOCH`, an epoch no training uses). ``cfg`` is the MAE's config with ``mask`` = the
     masking used (``mask`` argument, default ``mae.cfg.mask``); ``grid`` is the MAE's grid.
     """
 
@@ -64,13 +62,12 @@ class MAEPretrainer(nn.Module):
         return self.cfg.mask
 
     def set_epoch(self, epoch: int) -> None:
-        """Epoch of the coming training batches: reseeds the masks."""
+        """Epoch of the coming batches: reseeds the masks."""
         self.epoch.fill_(int(epoch))
 
     def forward(self, batch: Mapping[str, Tensor]) -> dict[str, Tensor]:
         x = to_map_channels(batch["gt"])
-        epoch: Tensor | int = self.epoch if self.training else EVAL_EPOCH
-        masked_input, masked = mask_map(x, self.cfg.mask, sample_index(dict(batch)), epoch)
+        masked_input, masked = mask_map(x, self.cfg.mask, sample_index(dict(batch)), self.epoch)
         out = self.mae(masked_input)
         out["masked"] = masked
         out["input"] = masked_input
