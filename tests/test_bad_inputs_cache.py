@@ -187,6 +187,92 @@ CASES = [
         lambda c: ["cache", "verify", c.tmp / "d", "--out", c.tmp / "e"],
         ("'cache verify' takes CACHE_DIR", "--out"),
     ),
+    # -- nuScenes scene selections (--split, --scenes) ----------------------------------------------------
+    Case(
+        "split-unknown",
+        lambda c: nus(c, "--split", "vall"),
+        ("unknown nuScenes split 'vall'", "known: train, val, test, mini_train, mini_val", "--scenes"),
+    ),
+    Case(
+        "split-none-of-its-scenes-in-the-dataroot",  # the fixture's scene names are not official ones
+        lambda c: nus(c, "--split", "mini_val", "--hdmap", "auto"),
+        ("none of the 2 scenes of split 'mini_val' is in", "v1.0-sdprior-fixture, 2 scenes: scene-sdprior-0001"),
+    ),
+    Case("split-and-scenes", lambda c: nus(c, "--split", "val", "--scenes", c.tmp / "s.txt"), ("not allowed with",)),
+    Case(
+        "split-without-dataroot",
+        lambda c: ["cache", "--sdmap", c.boston, "--split", "val", "--out", c.tmp / "c"],
+        ("split 'val' selects scenes of a nuScenes --dataroot: give --dataroot",),
+    ),
+    Case(
+        "split-with-av2-logs",
+        lambda c: ["cache", "--sdmap", c.pit, "--av2-root", AV2_LOG.parent, "--split", "val", "--out", c.tmp / "c"],
+        ("split 'val'", "not Argoverse 2 logs", "give it as --av2-root"),
+    ),
+    Case(
+        "scenes-with-av2-logs",
+        lambda c: ["cache", "--sdmap", c.pit, "--av2-root", AV2_LOG, "--scenes", c.tmp / "s.txt", "--out", c.tmp / "c"],
+        ("s.txt selects scenes of a nuScenes --dataroot, not Argoverse 2 logs",),
+        write("s.txt", "scene-0103\n"),
+    ),
+    Case(
+        "split-with-a-pose-file",
+        lambda c: ["cache", "--sdmap", c.boston, "--poses", c.tmp / "p.csv", "--split", "val", "--out", c.tmp / "c"],
+        ("split 'val'", "--poses is a sample source of its own"),
+        write("p.csv", BOSTON_OUTSIDE_HD),
+    ),
+    Case(
+        "split-with-lane-poses",
+        lambda c: [
+            "cache",
+            "--sdmap",
+            c.pit,
+            "--lane-poses",
+            "10",
+            "--hdmap",
+            AV2_LOG,
+            "--split",
+            "val",
+            "--out",
+            c.tmp / "c",
+        ],
+        ("split 'val'", "--lane-poses is a sample source of its own"),
+    ),
+    Case("scenes-file-missing", lambda c: nus(c, "--scenes", c.tmp / "none.txt"), ("scene list not found",)),
+    Case(
+        "scenes-file-unknown-scenes",
+        lambda c: nus(c, "--scenes", c.tmp / "s.txt"),
+        (
+            "s.txt: 2 of its 3 scenes are not in",
+            "scene-0061 (line 3), scene-sdprior-0003 (line 4)",
+            "1 is a nuScenes train scene (v1.0-trainval)",
+        ),
+        write("s.txt", "# geo split\nscene-sdprior-0001\nscene-0061\nscene-sdprior-0003\n"),
+    ),
+    Case(
+        "scenes-file-names-no-scene",
+        lambda c: nus(c, "--scenes", c.tmp / "s.txt"),
+        ("s.txt names no scene",),
+        write("s.txt", "# nothing yet\n\n"),
+    ),
+    Case(
+        "scenes-file-several-words-a-line",
+        lambda c: nus(c, "--scenes", c.tmp / "s.txt"),
+        ("s.txt:1:", "holds several words", "one scene name or token a line"),
+        write("s.txt", "scene-sdprior-0001, scene-sdprior-0002\n"),
+    ),
+    Case(
+        "scenes-file-not-text",
+        lambda c: nus(c, "--scenes", c.tmp / "s.txt"),
+        ("s.txt is not a UTF-8 text file",),
+        lambda c: (c.tmp / "s.txt").write_bytes(b"\xff\xfe\x00scene"),
+    ),
+    Case("scenes-file-is-a-directory", lambda c: nus(c, "--scenes", c.tmp), ("is a directory",)),
+    Case(
+        "verify-with-split",
+        lambda c: ["cache", "verify", c.tmp / "d", "--split", "val"],
+        ("'cache verify' takes CACHE_DIR", "--split"),
+    ),
     # -- numbers -----------------------------------------------------------------------------------------
     Case("shard-i-not-below-n", lambda c: nus(c, "--shard", "3/2"), ("--shard must be i/n", "3/2")),
     Case("shard-not-a-fraction", lambda c: nus(c, "--shard", "x"), ("--shard must be i/n", "'x'")),

@@ -73,6 +73,8 @@ def test_wheel_carries_every_cli_module_as_sdprior_cli(wheel_names):
 def test_wheel_carries_the_embedded_osm_data_and_no_repository_files(wheel_names):
     assert "sdprior/_data/boston-seaport.osm.pbf" in wheel_names
     assert "sdprior/_data/PROVENANCE.md" in wheel_names
+    assert "sdprior/_data/nuscenes_splits.json" in wheel_names  # the nuScenes devkit's split lists
+    assert "sdprior/_data/make_nuscenes_splits.py" not in wheel_names  # the maintainer script that makes them
     assert not [n for n in wheel_names if n.split("/")[0] in {"tests", "fixtures", "benchmarks", "hatch_build.py"}]
 
 
@@ -184,6 +186,9 @@ def test_unpacked_wheel_runs_the_main_job_from_another_directory(wheel, tmp_path
     probe = "import sdprior, sdprior_cli; print(sdprior.__file__); print(sdprior_cli.__file__)"
     files = subprocess.run([sys.executable, "-c", probe], cwd=work, env=env, capture_output=True, text=True, check=True)
     assert all(Path(line).is_relative_to(site) for line in files.stdout.split()), files.stdout
+    splits = "from sdprior.poses.nuscenes_splits import split_scenes as s; print(len(s('train')), len(s('val')))"
+    counts = subprocess.run([sys.executable, "-c", splits], cwd=work, env=env, capture_output=True, text=True)
+    assert counts.returncode == 0 and counts.stdout.split() == ["700", "150"], counts.stderr  # read from the wheel
     done = subprocess.run(
         [sys.executable, "-m", "sdprior_cli.sdprior", "extract", "--city", "boston-seaport", "--out", "boston.parquet"],
         cwd=work,

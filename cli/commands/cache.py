@@ -1,9 +1,16 @@
 """``sdprior cache``: rasterise every sample of a dataset into a training cache; ``sdprior cache verify``.
 
-Build:  sdprior cache (--sdmap STORE... | --city NAME...) (--dataroot D [--version V] | --av2-root DIR |
-        --poses FILE | --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto [--instances] [--directions]]
+Build:  sdprior cache (--sdmap STORE... | --city NAME...)
+        (--dataroot D [--version V] [--split NAME | --scenes FILE] | --av2-root DIR | --poses FILE |
+        --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto [--instances] [--directions]]
         [--range ...] [--res ...] [--channels ...] [--workers N] [--shard i/n]
 Verify: sdprior cache verify CACHE_DIR [--repair [--workers N]]
+
+--split NAME takes the samples of an official nuScenes split (train, val, test, mini_train, mini_val,
+train_detect, train_track: the devkit's scene lists); scenes of the split the dataroot lacks are skipped
+with a warning, none there is an error. --scenes FILE takes those of the scenes a file lists (one scene
+name or token a line, # comments), e.g. a geographically disjoint split; each must be in the dataroot.
+The manifest records the selection.
 
 A cache belongs to one configuration: a build of another into the same CACHE_DIR is refused at once.
 Builds of the same configuration (the same command twice, or --shard i/n jobs of a cluster) share the
@@ -28,6 +35,9 @@ from sdprior.errors import ConfigError
 
 from .. import raster_args
 
+#: library parameters of this command's messages -> its flags (``split`` is left as the word it is)
+PARAMETER_FLAGS = {"scenes_file": "--scenes"}
+
 HELP = "build (or verify) a training cache of SD priors and HD ground truth"
 DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
 FORMATTER_CLASS = argparse.RawDescriptionHelpFormatter
@@ -41,6 +51,8 @@ _BUILD_ONLY = {
     "av2_root": "--av2-root",
     "poses": "--poses",
     "lane_poses": "--lane-poses",
+    "split": "--split",
+    "scenes": "--scenes",
     "hdmap": "--hdmap",
 }
 
@@ -76,6 +88,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)"
+    )
+    scenes = parser.add_argument_group("nuScenes scenes (with --dataroot)").add_mutually_exclusive_group()
+    scenes.add_argument(
+        "--split",
+        metavar="NAME",
+        help="only the samples of an official nuScenes split: train, val, test, mini_train, mini_val, "
+        "train_detect, train_track (scenes the dataroot lacks are skipped with a warning)",
+    )
+    scenes.add_argument(
+        "--scenes",
+        metavar="FILE",
+        help="only the samples of the scenes FILE lists: one scene name or token a line, blank lines and "
+        "# comments ignored (any other split, e.g. a geographically disjoint one)",
     )
     parser.add_argument(
         "--stride", type=int, default=1, metavar="K", help="with --av2-root: keep every K-th pose (default 1)"
@@ -172,6 +197,8 @@ def run(args: argparse.Namespace) -> int:
         hdmap=args.hdmap,
         seed=args.seed,
         max_samples=args.max_samples,
+        split=args.split,
+        scenes_file=args.scenes,
     )
     samples = raster_args.canonical_cities(selected.samples, args.cities)
     stores = raster_args.stores_from_args(args, samples.unique_cities())
@@ -186,9 +213,16 @@ def run(args: argparse.Namespace) -> int:
         max_samples=args.max_samples,
         max_disk_gb=args.max_disk_gb,
         max_memory_gb=args.max_memory_gb,
+        selection=selected.selection,
     )
+    chosen = selected.selection or {}
+    scenes = ""
+    if chosen.get("scenes") is not None:
+        by = f"split {chosen['split']!r}" if chosen.get("split") else args.scenes
+        n = len(chosen["scenes"])
+        scenes = f" of {n} scene{'s' if n != 1 else ''} ({by})"
     print(
-        f"{args.out}: {summary['samples']} samples in {summary['chunks']} chunks; shard {summary['shard']}: "
+        f"{args.out}: {summary['samples']} samples{scenes} in {summary['chunks']} chunks; shard {summary['shard']}: "
         f"built {summary['built']}, already done {summary['skipped']}"
     )
     return 0

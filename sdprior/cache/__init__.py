@@ -4,7 +4,8 @@
 Layout of a cache directory::
 
     manifest.json                configuration (raster spec, pose noise, chunk size, targets), store and
-                                 HD-map hashes and paths, sample digest, per-array dtype/shape/encoding
+                                 HD-map hashes and paths, sample digest, per-array dtype/shape/encoding,
+                                 and how the samples were selected (``selection``: e.g. a nuScenes split)
     index.parquet                one row per sample: index, sample_id, city, x, y, yaw_deg, hd_source,
                                  chunk, offset
     chunks/sd-00000.npy          (chunk_size, C, H, W) SD priors of samples 0..chunk_size-1

@@ -359,11 +359,15 @@ def build_cache(
     max_samples: int | None = DEFAULT_MAX_SAMPLES,
     max_disk_gb: float | None = None,
     max_memory_gb: float | None = None,
+    selection: Mapping[str, Any] | None = None,
 ) -> BuildSummary:
     """Rasterise every sample into the cache directory ``out``; resumable and self-repairing (rerun it).
 
-    ``samples``: a :class:`PoseSet`, or :class:`CacheSamples` (then its HD sources are used unless
-    ``hd_sources`` is given). ``stores`` maps a city name to its SD-map store (a single store may serve
+    ``samples``: a :class:`PoseSet`, or :class:`CacheSamples` (then its HD sources and selection are used
+    unless ``hd_sources`` / ``selection`` is given). ``selection`` (JSON-ready) says how the samples were
+    chosen (a nuScenes split and its scenes, a scene list...); the manifest records it as ``selection``.
+    It is a record, not configuration: the samples themselves (their digest) decide whether a cache is
+    of this configuration, and a build without a selection keeps the one an existing manifest records. ``stores`` maps a city name to its SD-map store (a single store may serve
     samples of unknown city). ``config`` (default :class:`CacheConfig`\\ ()) says what is drawn.
     ``hd_sources``: per sample, the HD map (nuScenes map-expansion JSON or AV2 log directory) of its
     targets: ``gt``, and ``instances`` / ``directions`` when ``config`` asks for them; ``None``: SD
@@ -385,6 +389,7 @@ def build_cache(
     config = CacheConfig() if config is None else config
     if isinstance(samples, CacheSamples):
         hd_sources = samples.hd_sources if hd_sources is None else hd_sources
+        selection = samples.selection if selection is None else selection
         samples = samples.samples
     workers = positive_int("workers", workers)
     i_shard, n_shard = check_shard(shard)
@@ -434,6 +439,7 @@ def build_cache(
         "chunk_size": config.chunk_size,
         "n_chunks": n_chunks,
         "arrays": {name: info.to_dict() for name, info in arrays.items()},
+        "selection": None if selection is None else dict(selection),
     }
     manifest = json.loads(json.dumps(manifest))  # as it reads back (lists, not tuples)
     job.config_sha256 = configuration_digest(manifest)
@@ -644,6 +650,8 @@ def _check_or_write_manifest(
         problem = manifest_problem(existing)
         if problem:
             raise _unreadable(out, problem)
+        if manifest.get("selection") is None and existing.get("selection") is not None:
+            manifest["selection"] = existing["selection"]  # a library build of the same samples loses no record
         if existing == manifest and index_problem(out, manifest) is None:
             return
     (out / CHUNKS_DIR).mkdir(parents=True, exist_ok=True)
@@ -717,6 +725,7 @@ def repair_cache(
             max_samples=None,
             max_disk_gb=max_disk_gb,
             max_memory_gb=max_memory_gb,
+            selection=manifest.get("selection"),
         )
     except CacheError as exc:
         if "another configuration" in str(exc):

@@ -111,6 +111,15 @@ class CacheDataset:
         ``"unknown"`` for a store without a city serving samples without one)."""
         return {city: Path(info["path"]) for city, info in self.manifest["stores"].items()}
 
+    @property
+    def selection(self) -> dict[str, Any] | None:
+        """How the samples were selected, as the build recorded it (``None`` for a cache built from bare
+        poses, or before caches recorded it): ``source`` (``nuscenes``, ``av2``, ``poses``,
+        ``lane_poses``) and its options -- for nuScenes ``dataroot``, ``version``, ``split`` (with
+        ``split_scenes`` and ``split_source``) or ``scenes_file`` (``path``, ``sha256``), and ``scenes``
+        (the scene names, ``None`` for every scene)."""
+        return self.manifest.get("selection")
+
     def has(self, name: str) -> bool:
         """Whether ``ds[i]`` carries the array ``name`` (it is in the cache and selected by ``arrays``)."""
         return name in self.arrays

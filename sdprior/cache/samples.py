@@ -1,10 +1,12 @@
-"""The samples of a cache and the HD map of each: nuScenes samples, AV2 lidar sweeps, a pose file, or
-poses along an HD map's lanes (:func:`select_samples` picks one source)."""
+"""The samples of a cache and the HD map of each: nuScenes samples (all, an official split or a scene
+list), AV2 lidar sweeps, a pose file, or poses along an HD map's lanes (:func:`select_samples` picks one
+source). Each :class:`CacheSamples` says how it was selected (``selection``, recorded in the manifest)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,10 +27,14 @@ class CacheSamples:
     """What to cache: the samples and, per sample, the HD-map source of its targets (``None``: SD only).
 
     An HD-map source is a nuScenes map-expansion JSON or an AV2 log directory (see :func:`sdprior.load_hdmap`).
+    ``selection`` (JSON-ready, ``None``: not known) says how the samples were chosen -- its ``source``
+    (``nuscenes``, ``av2``, ``poses``, ``lane_poses``) and that source's options, e.g. a nuScenes split
+    and its scenes; :func:`~sdprior.cache.build_cache` records it in the manifest.
     """
 
     samples: PoseSet
     hd_sources: list[str] | None = None
+    selection: dict[str, Any] | None = None
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -38,16 +44,46 @@ def _same_map(samples: PoseSet, hdmap: str | Path | None) -> list[str] | None:
     return None if hdmap is None else [str(hdmap)] * len(samples)
 
 
-def nuscenes_samples(dataroot: str | Path, version: str | None = None, hdmap: str | Path | None = None) -> CacheSamples:
-    """Every sample (LIDAR_TOP key frame) of a nuScenes ``version`` (default: the only one under
-    ``dataroot``). ``hdmap=AUTO``: each sample's location map, ``<dataroot>/maps/expansion/<location>.json``."""
+def nuscenes_samples(
+    dataroot: str | Path,
+    version: str | None = None,
+    hdmap: str | Path | None = None,
+    split: str | None = None,
+    scenes_file: str | Path | None = None,
+) -> CacheSamples:
+    """The samples (LIDAR_TOP key frames) of a nuScenes ``version`` (default: the only one under
+    ``dataroot``): every one, those of the official ``split`` (``train``, ``val``, ``mini_val``...; see
+    :mod:`sdprior.poses.nuscenes_splits`: scenes of the split the dataroot lacks are skipped with a
+    warning, none there is an error), or those of the scenes ``scenes_file`` lists (one name or token a
+    line; every one must be in the dataroot). ``hdmap=AUTO``: each sample's location map,
+    ``<dataroot>/maps/expansion/<location>.json``."""
     from ..hdmap.nuscenes import map_expansion_path
     from ..poses.nuscenes import NuScenesPoses
+    from ..poses.nuscenes_splits import select_scene_list, select_split, split_scenes
 
-    samples = NuScenesPoses(dataroot, version).pose_set()
+    if split is not None and scenes_file is not None:
+        raise ConfigError("give split or scenes_file, not both")
+    if split is not None:
+        split_scenes(split)  # an unknown name before any table is read
+    poses = NuScenesPoses(dataroot, version)
+    selection: dict[str, Any] = {
+        "source": "nuscenes",
+        "dataroot": str(Path(dataroot).absolute()),
+        "version": poses.version,
+        "split": None,
+        "scenes_file": None,
+        "scenes": None,
+    }
+    if split is None and scenes_file is None:
+        samples = poses.pose_set()
+    else:
+        chosen = select_split(poses, split) if split is not None else select_scene_list(poses, str(scenes_file))
+        samples = poses.pose_set(chosen.sample_tokens)
+        selection.update(chosen.to_dict())
     if hdmap == AUTO:
-        return CacheSamples(samples, [str(map_expansion_path(dataroot, str(city))) for city in samples.cities])
-    return CacheSamples(samples, _same_map(samples, hdmap))
+        hd = [str(map_expansion_path(dataroot, str(city))) for city in samples.cities]
+        return CacheSamples(samples, hd, selection)
+    return CacheSamples(samples, _same_map(samples, hdmap), selection)
 
 
 def av2_samples(root: str | Path, stride: int = 1, hdmap: str | Path | None = None) -> CacheSamples:
@@ -64,9 +100,10 @@ def av2_samples(root: str | Path, stride: int = 1, hdmap: str | Path | None = No
         parts.append(part)
         log_dirs += [str(log.log_dir)] * len(part)
     samples = PoseSet.concatenate(parts)
+    selection = {"source": "av2", "root": str(Path(root).absolute()), "stride": stride}
     if hdmap == AUTO:
-        return CacheSamples(samples, log_dirs)
-    return CacheSamples(samples, _same_map(samples, hdmap))
+        return CacheSamples(samples, log_dirs, selection)
+    return CacheSamples(samples, _same_map(samples, hdmap), selection)
 
 
 def pose_file_samples(pose_file: str | Path, hdmap: str | Path | None = None) -> CacheSamples:
@@ -78,7 +115,9 @@ def pose_file_samples(pose_file: str | Path, hdmap: str | Path | None = None) ->
             "hdmap 'auto' (each sample's own map) needs nuScenes or AV2 samples; give the HD map of the pose file"
         )
     samples = read_pose_file(pose_file)
-    return CacheSamples(samples, _same_map(samples, hdmap))
+    return CacheSamples(
+        samples, _same_map(samples, hdmap), {"source": "poses", "path": str(Path(pose_file).absolute())}
+    )
 
 
 def lane_samples(
@@ -103,7 +142,13 @@ def lane_samples(
     poses = sample_lane_poses(loaded, spacing_m=lane_spacing_m, seed=seed)
     ids = [f"lane{i:06d}" for i in range(len(poses))]
     samples = PoseSet(np.asarray(poses, dtype=np.float64).reshape(-1, 3), [loaded.city] * len(poses), ids)
-    return CacheSamples(samples, _same_map(samples, hdmap))
+    selection = {
+        "source": "lane_poses",
+        "hdmap": str(Path(hdmap).absolute()),
+        "spacing_m": lane_spacing_m,
+        "seed": seed,
+    }
+    return CacheSamples(samples, _same_map(samples, hdmap), selection)
 
 
 def select_samples(
@@ -117,13 +162,17 @@ def select_samples(
     hdmap: str | Path | None = None,
     seed: int = 0,
     max_samples: int | None = DEFAULT_MAX_SAMPLES,
+    split: str | None = None,
+    scenes_file: str | Path | None = None,
 ) -> CacheSamples:
     """The samples of exactly one source (``dataroot``, ``av2_root``, ``pose_file`` or ``lane_spacing_m``)
     with the HD map of each: ``hdmap`` (a source for every sample), :data:`AUTO` or ``None`` (SD only).
 
     See :func:`nuscenes_samples`, :func:`av2_samples`, :func:`pose_file_samples`, :func:`lane_samples`;
     ``lane_spacing_m`` needs ``hdmap`` and uses ``seed`` for its start offsets; more than
-    ``max_samples`` lane poses are refused before they are made.
+    ``max_samples`` lane poses are refused before they are made. ``split`` (an official nuScenes split)
+    or ``scenes_file`` (a scene list) narrows ``dataroot`` to some of its scenes; they go with no other
+    source (an Argoverse 2 split is a directory: give it as ``av2_root``).
     """
     given = {
         "dataroot": dataroot,
@@ -134,10 +183,11 @@ def select_samples(
     sources = [name for name, value in given.items() if value is not None and value != ""]
     if len(sources) > 1:
         raise ConfigError(f"give one sample source, not several ({', '.join(sources)})")
+    _check_scene_selection(sources, split, scenes_file)
     if not sources:
         raise ConfigError("no samples: give dataroot, av2_root, pose_file or lane_spacing_m")
     if dataroot:
-        return nuscenes_samples(dataroot, version, hdmap)
+        return nuscenes_samples(dataroot, version, hdmap, split, scenes_file)
     if av2_root:
         return av2_samples(av2_root, stride, hdmap)
     if pose_file:
@@ -146,3 +196,24 @@ def select_samples(
         raise ConfigError("lane_spacing_m needs hdmap: the HD map whose lanes to sample")
     assert lane_spacing_m is not None
     return lane_samples(hdmap, lane_spacing_m, seed, max_samples)
+
+
+def _check_scene_selection(sources: list[str], split: str | None, scenes_file: str | Path | None) -> None:
+    """``split`` / ``scenes_file`` select scenes of a nuScenes dataroot: refused with any other source."""
+    if split is not None and scenes_file is not None:
+        raise ConfigError("give split or scenes_file, not both")
+    if split is None and scenes_file is None:
+        return
+    what = f"split {split!r}" if split is not None else f"the scene list {scenes_file}"
+    if not sources:
+        raise ConfigError(f"{what} selects scenes of a nuScenes dataroot: give dataroot")
+    if sources == ["av2_root"]:
+        raise ConfigError(
+            f"{what} selects scenes of a nuScenes dataroot, not Argoverse 2 logs: an Argoverse 2 split is a "
+            "directory, give it as av2_root (e.g. av2/sensor/val)"
+        )
+    if sources != ["dataroot"]:
+        raise ConfigError(
+            f"{what} selects scenes of a nuScenes dataroot; {sources[0]} is a sample source of its own: "
+            "give one of them"
+        )

@@ -33,7 +33,7 @@ from .quaternion import quaternion_norms, yaw_deg_from_quaternion
 TABLES = ("sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor", "scene", "log")
 DEFAULT_CHANNEL = "LIDAR_TOP"
 
-_INDEX_FORMAT = 1
+_INDEX_FORMAT = 2  # 2: scene tokens
 _OK, _NO_KEY_FRAME, _NO_EGO_POSE = 0, 1, 2
 
 
@@ -50,6 +50,7 @@ class _Index:
     status: np.ndarray  # (N,) int8
     scene: np.ndarray  # (N,) int32, into scene_names
     scene_names: np.ndarray  # (S,) str
+    scene_tokens: np.ndarray  # (S,) str
     scene_location: np.ndarray  # (S,) int32, into locations
     locations: np.ndarray  # (L,) str
 
@@ -119,6 +120,22 @@ class NuScenesPoses:
     def scene_names(self) -> list[str]:
         """Scene names in scene.json order."""
         return self._index.scene_names.tolist()
+
+    def scene_tokens(self) -> list[str]:
+        """Scene tokens in scene.json order (those of :meth:`scene_names`)."""
+        return self._index.scene_tokens.tolist()
+
+    def scenes_sample_tokens(self, scenes: Iterable[str]) -> list[str]:
+        """The sample tokens of several scenes (by name), in scene order (scene.json order, then timestamp),
+        whatever the order of ``scenes``; :class:`DatasetError` for a name not in this version."""
+        index = self._index
+        position = {name: i for i, name in enumerate(index.scene_names.tolist())}
+        wanted = []
+        for scene in scenes:
+            if scene not in position:
+                self.sample_tokens(scene)  # raises, naming the scenes there are
+            wanted.append(position[scene])
+        return index.tokens[np.isin(index.scene, np.asarray(wanted, dtype=np.int32))].tolist()
 
     def sample_tokens(self, scene: str | None = None) -> list[str]:
         """All sample tokens in scene order (scene.json order, then timestamp), or those of one scene (by name)."""
@@ -332,6 +349,7 @@ def _build_index(table_dir: Path, channel: str) -> _Index:
         status=status,
         scene=np.array([s[0] for s in samples], dtype=np.int32),
         scene_names=np.array([name for _, name, _ in scene_rows], dtype=str).reshape(-1),
+        scene_tokens=np.array([token for token, _, _ in scene_rows], dtype=str).reshape(-1),
         scene_location=np.array(scene_location, dtype=np.int32),
         locations=np.array(locations, dtype=str).reshape(-1),
     )
