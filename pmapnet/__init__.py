@@ -1,7 +1,7 @@
 """pmapnet: P-MapNet's SD-prior model and HD-map prior as a thin PyTorch package, trained and evaluated
 on sdprior caches.
 
-Command line: ``pmapnet train | pretrain-mae | eval | predict | bench`` (:mod:`pmapnet.cli`). Library,
+Command line: ``pmapnet train | pretrain-mae | eval | predict | bench | export`` (:mod:`pmapnet.cli`). Library,
 one layer on the next (``docs/architecture.md``):
 
 - :mod:`pmapnet.config` — the run configuration (TOML tables, validation; torch-free);
@@ -12,8 +12,8 @@ one layer on the next (``docs/architecture.md``):
 - :mod:`pmapnet.runs` — run directories, the checkpoint format, run kinds (``sd``, ``mae-pretrain``,
   ``refine``);
 - :mod:`pmapnet.engine` — the training loop, validation, metrics history, distributed training;
-- :mod:`pmapnet.evaluate`, :mod:`pmapnet.predict`, :mod:`pmapnet.bench` — what the other commands run;
-  :mod:`pmapnet.report` formats results.
+- :mod:`pmapnet.evaluate`, :mod:`pmapnet.predict`, :mod:`pmapnet.bench`, :mod:`pmapnet.export` — what the
+  other commands run; :mod:`pmapnet.report` formats results.
 
 At the top level: :class:`BEVSource` (subclass it for your own encoder) and :func:`fit` (train a run from
 a config, optionally with a BEV source instance, e.g. in a notebook). They are imported on first use, so

@@ -8,8 +8,10 @@ that flag, :mod:`pmapnet.cli.args`) and exits with status 2, never with a traceb
 
 Which to raise: a bad configuration value or combination → :class:`ConfigError`; a cache, BEV feature
 set or batch the model cannot use → :class:`DataError`; a run directory or checkpoint that cannot be
-used → :class:`RunError`; a plug-in (``module:Class``) that cannot be imported or breaks its contract
-→ :class:`PluginError`. Programming errors (wrong types passed from Python) stay ``TypeError``.
+used → :class:`RunError`; a training whose loss or gradients stop being finite → :class:`DivergedError`;
+a training stopped by SIGINT / SIGTERM (after saving a checkpoint) → :class:`Interrupted`; a plug-in (``module:Class``) that cannot be imported or breaks its contract
+→ :class:`PluginError`; a run model that cannot be exported for deployment (``pmapnet export``) →
+:class:`ExportError`. Programming errors (wrong types passed from Python) stay ``TypeError``.
 """
 
 from __future__ import annotations
@@ -43,3 +45,22 @@ class RunError(PMapNetError):
 
 class PluginError(PMapNetError):
     """A plug-in BEV source or fusion (``module:Class``) that cannot be imported or breaks its contract."""
+
+
+class DivergedError(PMapNetError):
+    """Training diverged: a non-finite loss or gradient norm (the last good checkpoint is kept), or a run
+    whose outputs are not finite."""
+
+
+class Interrupted(PMapNetError):
+    """A training stopped by a signal after writing a checkpoint at its current step; ``signal_name`` is
+    ``SIGINT`` or ``SIGTERM`` (the command exits 130 or 143)."""
+
+    def __init__(self, message: str, signal_name: str) -> None:
+        super().__init__(message)
+        self.signal_name = signal_name
+
+
+class ExportError(PMapNetError):
+    """A run model that cannot be exported: the exporter is missing or fails, or its program does not
+    reproduce the model (``pmapnet export``, :mod:`pmapnet.export`)."""

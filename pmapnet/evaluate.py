@@ -57,9 +57,10 @@ from sdprior.grid import EgoGrid
 from . import registry
 from .config import RunConfig
 from .data import MapDataset, SDInput, ShardSampler, default_bev_dir, grid_text, open_cache
+from .data.checks import check_sd_coverage, verify_caches
 from .devices import autocast, resolve_device
 from .engine.validate import EVAL_EPOCH
-from .errors import ConfigError, DataError, RunError
+from .errors import ConfigError, DataError, DivergedError, RunError
 from .models.bev import bev_source_class
 from .runs.kinds import KINDS, RunKind, open_run
 from .runs.layout import read_run_info
@@ -135,9 +136,11 @@ def eval_dataset(
     shift: tuple[float, float, float] = (0.0, 0.0, 0.0),
     bev_dir: str | Path | None = None,
     require_gt: bool = True,
+    verify: bool = True,
 ) -> MapDataset:
     """The dataset ``run`` is evaluated on: ``cache`` checked against the run (grid, SD channels; a kind
-    that reads no SD input only needs the grid and ``gt``)."""
+    that reads no SD input only needs the grid and ``gt``), its chunks against its manifest (``verify``),
+    and the SD input's coverage (one that misses the map is refused, :func:`pmapnet.data.checks.check_sd_coverage`)."""
     if sd not in EVAL_SD_MODES:
         raise ConfigError(f"sd: unknown value {sd!r}; use one of: {', '.join(EVAL_SD_MODES)}", key="sd")
     if sd != "shifted" and any(shift):
@@ -158,6 +161,8 @@ def eval_dataset(
             f"the {run.config.model.bev_source} BEV source reads it (a simulation from the ground truth)",
         )
     data = open_cache(cache, "evaluation", require_gt=require_gt, why=why)
+    if verify:
+        verify_caches((data, "evaluation"))
     if data.grid != run.grid:
         raise DataError(
             f"cache {cache} is {grid_text(data.grid)}; run {run.run_dir} was trained on {grid_text(run.grid)}"
@@ -171,7 +176,13 @@ def eval_dataset(
             )
     mode = {"cached": SDInput(), "none": SDInput("none"), "shifted": SDInput("shifted", shift=shift)}[sd]
     wants_bev = kind.reads_sd and "bev" in run.requires()
-    return MapDataset(
+    if bev_dir is not None and not wants_bev:
+        raise ConfigError(
+            f"bev_dir is given but run {run.run_dir}'s BEV source ({run.config.model.bev_source}) reads no cached "
+            "BEV features (they would be ignored)",
+            key="bev_dir",
+        )
+    dataset = MapDataset(
         data,
         mode if kind.reads_sd else None,
         bev_dir=(bev_dir or default_bev_dir(data)) if wants_bev else None,
@@ -179,6 +190,13 @@ def eval_dataset(
         require_gt=require_gt,
         role="evaluation",
     )
+    if kind.reads_sd and sd == "shifted" and _uses_sd(run):
+        check_sd_coverage(dataset, "evaluation", f"the shift {tuple(shift)} (dx m, dy m, dyaw deg)", EVAL_EPOCH)
+    return dataset
+
+
+def _uses_sd(run: LoadedRun) -> bool:
+    return bool(getattr(getattr(run.model, "sd_model", run.model), "uses_sd", False))
 
 
 def iter_outputs(
@@ -200,7 +218,15 @@ def iter_outputs(
             on_device = {k: v.to(run.device) for k, v in batch.items()}
             with autocast(run.device, amp):
                 outputs = run.model(on_device)
-            yield batch, {k: v.float().cpu() for k, v in outputs.items()}
+            outputs = {k: v.float().cpu() for k, v in outputs.items()}
+            for key in ("seg", "sd_seg"):
+                if key in outputs and not bool(torch.isfinite(outputs[key]).all()):
+                    first = int(batch["index"][~torch.isfinite(outputs[key]).flatten(1).all(dim=1)][0])
+                    raise DivergedError(
+                        f"run {run.run_dir}'s {key} output is not finite (sample {first} of {dataset.cache.path}); "
+                        "its weights have diverged: retrain from an earlier checkpoint"
+                    )
+            yield batch, outputs
 
 
 def measure_fps(
@@ -245,6 +271,7 @@ def evaluate_run(
     ap: bool = True,
     workers: int = 0,
     realism: bool = False,
+    verify: bool = True,
 ) -> dict[str, Any]:
     """``pmapnet eval``: the ``sdprior eval-rasters --json`` object of the run's predictions on ``cache``
     plus ``fps`` (None when ``fps_runs`` is 0) and ``sd_mode`` (and ``sd_shift`` for ``shifted``).
@@ -253,7 +280,7 @@ def evaluate_run(
     scores of its reconstruction of masked GT (see the module docstring). ``realism``: pass
     ``realism=True`` to sdprior's Evaluator (its result gains ``"realism"``)."""
     run = load_run(run_dir, device)
-    dataset = eval_dataset(run, cache, sd, shift, bev_dir)
+    dataset = eval_dataset(run, cache, sd, shift, bev_dir, verify=verify)
     scores = run.kind.scores(run.grid, ap=ap, realism=realism)
     for batch, outputs in iter_outputs(run, dataset, batch_size, workers):
         scores.update(outputs, batch)

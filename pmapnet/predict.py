@@ -21,6 +21,7 @@ reconstruction of masked ground truth).
 from __future__ import annotations
 
 import os
+import shutil
 from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
@@ -31,6 +32,7 @@ from sdprior.atomicio import atomic_path, write_json_atomic
 from sdprior.classes import CLASSES
 from sdprior.errors import OutputError
 
+from .errors import ConfigError
 from .evaluate import eval_dataset, iter_outputs, load_run
 from .runs.kinds import KINDS
 from .scoring import predictions
@@ -51,17 +53,22 @@ def predict_run(
     bev_dir: str | Path | None = None,
     sd: str = "cached",
     shift: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    verify: bool = True,
 ) -> dict[str, Any]:
     """Write ``pred.npy`` (a refine run: S+H, and ``pred_S.npy``: S) and with ``png`` up to ``png_limit``
     pictures (None = all) for ``cache`` into ``out``; returns the ``predict.json`` object. The cache needs
-    no ground truth (its panel is then empty). An MAE pre-training run is refused (RunError)."""
+    no ground truth (its panel is then empty). An MAE pre-training run is refused (RunError).
+    ``verify``: check the cache's chunks against its manifest first. Space for the arrays is reserved
+    before they are written (a full disk is a one-line error, never a crash in the middle)."""
     out = Path(out)
+    if png_limit is not None and not png:
+        raise ConfigError(f"png_limit = {png_limit} is given but png is not: no picture is written", key="png_limit")
     if out.exists() and not out.is_dir():
         raise OutputError(f"{out} is a file; --out is a directory")
     hint = " ('pmapnet eval' scores a pre-training run's reconstruction of masked GT)"
     predicting = tuple(name for name, kind in KINDS.items() if kind.predicts)
     run = load_run(run_dir, device, kinds=predicting, command="predict", hint=hint)
-    dataset = eval_dataset(run, cache, sd, shift, bev_dir, require_gt=False)
+    dataset = eval_dataset(run, cache, sd, shift, bev_dir, require_gt=False, verify=verify)
     n = len(dataset)
     h, w = run.grid.shape
     # file -> output key of its segmentation logits (pred.npy: the run's final prediction, S+H if refined)
@@ -72,9 +79,7 @@ def predict_run(
     shape = (n, len(PRED_CHANNELS), h, w)
     with ExitStack() as stack:
         tmps = {name: stack.enter_context(atomic_path(out / name, suffix=".npy")) for name in files}
-        arrays = {
-            name: np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape) for name, tmp in tmps.items()
-        }
+        arrays = {name: _reserved_memmap(tmp, out / name, shape) for name, tmp in tmps.items()}
         start = 0
         for batch, outputs in iter_outputs(run, dataset, batch_size):
             probs = {name: predictions(outputs[key]) for name, key in files.items()}
@@ -119,6 +124,25 @@ def predict_run(
     info["sample_ids"] = list(dataset.cache.sample_ids)
     write_json_atomic(out / "predict.json", info)
     return info
+
+
+def _reserved_memmap(tmp: Path, target: Path, shape: tuple[int, ...]) -> np.memmap:
+    """An .npy memory map of float16 ``shape`` at ``tmp`` whose disk blocks are allocated up front: on a full
+    disk writing through a memory map dies by SIGBUS, so the space is claimed (posix_fallocate) first and a
+    lack of it is a one-line OutputError."""
+    array = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=shape)
+    size = os.path.getsize(tmp)
+    try:
+        with open(tmp, "rb+") as fh:
+            if hasattr(os, "posix_fallocate"):
+                os.posix_fallocate(fh.fileno(), 0, size)
+    except OSError as exc:
+        del array
+        free = shutil.disk_usage(tmp.parent).free
+        raise OutputError(
+            f"cannot write {target}: {exc.strerror or exc} (it needs {size / 2**20:,.1f} MB, {free / 2**20:,.1f} MB free)"
+        ) from None
+    return array
 
 
 def _pred_info(name: str, shape: tuple[int, ...], what: str | None) -> dict[str, Any]:

@@ -4,7 +4,8 @@
 - :func:`train_summary`: the line ``pmapnet train`` / ``pretrain-mae`` print at the end;
 - :func:`format_result`: ``pmapnet eval``'s tables (a refine run's S and S+H side by side, an MAE
   pre-training run's masked-area rows);
-- :func:`bench_summary`: ``pmapnet bench``'s line.
+- :func:`bench_summary`: ``pmapnet bench``'s line;
+- :func:`export_summary`: ``pmapnet export``'s lines.
 
 What each shows follows from the keys present in the result (``val_miou_S`` for a refine run...), so a
 new run kind that reports the same keys reads the same.
@@ -190,3 +191,22 @@ def bench_summary(result: dict[str, Any]) -> str:
     else:
         what = f"{result.get('fusion')} / {result.get('variant')}, C = {result.get('bev_channels')}"
     return f"{what}, {where}: {cost}"
+
+
+def export_summary(out: Any, info: dict[str, Any]) -> str:
+    """``pmapnet export``'s lines for a :func:`pmapnet.export.export_run` sidecar object written for ``out``."""
+
+    def specs(items: list[dict[str, Any]]) -> str:
+        return ", ".join(f"{s['name']} ({'x'.join(str(v) for v in s['shape'])})" for s in items)
+
+    what = "torch.export program" if info["program"] == "torch-export" else "ONNX model"
+    check = info["check"]
+    return (
+        f"{out}: {what} of the {info['kind']} run {info['run']} (step {info['step']}) on {info['device']}, "
+        f"exported in {info['export_seconds']:.1f} s\n"
+        f"  inputs  {specs(info['inputs'])}\n"
+        f"  outputs {specs(info['outputs'])}\n"
+        f"  BEV source {info['bev_source']['name']}: {info['bev_source']['note']}\n"
+        f"  check: reloaded, max abs difference {check['max_abs_diff_all']:.3g} (tolerance {check['tolerance']}); "
+        f"signature in {out}.json"
+    )

@@ -117,7 +117,7 @@ def test_train_refusals(caches, tiny_config, tmp_path, capsys, change, fragments
 def test_train_refuses_an_existing_run(caches, tiny_config, run_dir, capsys):
     before = sorted(p.name for p in run_dir.iterdir())
     status, _, err = run_pmapnet(capsys, *_train_args(caches, tiny_config, run_dir))
-    assert_one_line_error(status, err, "exists; resume it, or choose another output directory", prog="pmapnet")
+    assert_one_line_error(status, err, "holds a run; resume it, or choose another output directory", prog="pmapnet")
     status, _, err = run_pmapnet(
         capsys, "train", "--train-cache", caches.train, "--val-cache", caches.val, "--out", run_dir, "--resume",
         "--bev", "sd-only",

@@ -302,7 +302,7 @@ def test_resume_refuses_a_config_file_that_differs(short_run, tmp_path, capsys):
     args = [str(a) for a in argv]
     args[args.index("--config") + 1] = str(other)
     status, _, err = run_pmapnet(capsys, *args, "--resume")
-    assert_one_line_error(status, err, "optim.lr = 0.0005 (asked: 0.001)", prog="pmapnet")
+    assert_one_line_error(status, err, "optim.lr (--lr) = 0.0005 (asked: 0.001)", prog="pmapnet")
 
 
 # -- a damaged run directory -------------------------------------------------------------------------------

@@ -91,7 +91,13 @@ def test_mae_and_refine_tables():
 
 
 def test_pretrain_writes_the_run(pretrain_run, caches):
-    assert {p.name for p in pretrain_run.iterdir()} == {"config.toml", "run.json", "checkpoint.pt", "metrics.csv"}
+    assert {p.name for p in pretrain_run.iterdir()} == {
+        "config.toml",
+        "run.json",
+        "checkpoint.pt",
+        "metrics.csv",
+        "steps.csv",
+    }
     assert run_kind(pretrain_run) == "mae-pretrain"
     info = json.loads((pretrain_run / "run.json").read_text())
     assert info["inputs"]["train_cache"]["sd_channels"] == 0  # no SD raster read

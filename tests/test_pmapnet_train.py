@@ -222,16 +222,16 @@ def test_run_directory_rules(caches, tmp_path):
     cfg = tiny(**{"train.max_steps": 1, "train.epochs": 0})
     out = tmp_path / "run"
     quiet_train(caches.train, caches.val, out, config=cfg)
-    assert {p.name for p in out.iterdir()} == {"config.toml", "run.json", "checkpoint.pt", "metrics.csv"}
+    assert {p.name for p in out.iterdir()} == {"config.toml", "run.json", "checkpoint.pt", "metrics.csv", "steps.csv"}
     saved = RunConfig.from_dict(read_toml(out / "config.toml"))
     assert saved == cfg  # sd_channels (1) already matched the cache
-    with pytest.raises(RunError, match="exists; resume it, or choose another output directory"):
+    with pytest.raises(RunError, match="holds a run; resume it, or choose another output directory"):
         quiet_train(caches.train, caches.val, out, config=cfg)
     with pytest.raises(RunError, match="nothing to resume"):
         quiet_train(caches.train, caches.val, tmp_path / "other", resume=True)
     with pytest.raises(ConfigError, match="trained with model.fusion = 'cross-attn'"):
         quiet_train(caches.train, caches.val, out, resume=True, overrides={"model.fusion": "none"})
-    with pytest.raises(DataError, match="another training cache"):
+    with pytest.raises(DataError, match="holds other samples; resume with the same training cache"):
         quiet_train(caches.val, caches.val, out, resume=True, overrides={"train.max_steps": 2})
     with pytest.raises(DataError, match="the config is for a 120x60 m range"):
         quiet_train(caches.train, caches.val, tmp_path / "r2", config=cfg.override({"data.range_m": [120, 60]}))

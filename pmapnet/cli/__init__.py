@@ -26,7 +26,7 @@ from sdprior.errors import SdpriorError, first_line
 from .. import registry
 from .._version import __version__
 from ..config import MASK_MODES, REFINE_INPUTS, VARIANTS
-from ..errors import ConfigError, PMapNetError
+from ..errors import ConfigError, Interrupted, PMapNetError
 from . import args as a
 
 #: how to install what the commands need (PyTorch)
@@ -146,6 +146,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=a.integer(1), default=20, metavar="N", help="timed runs (median; default 20)")
     p.add_argument("--json", action="store_true", help="print a JSON object")
     p.set_defaults(func=_bench)
+
+    p = sub.add_parser(
+        "export",
+        help="export a run's model for deployment (torch.export .pt2 or ONNX)",
+        description="Export the model of an 'sd' or 'refine' run (an MAE pre-training run is refused) as a program "
+        "with plain float32 tensor inputs and outputs: a torch.export program (FILE.pt2, torch.export.save) or, "
+        "with the optional ONNX packages (pip install 'sdprior[export]'), an ONNX model (FILE.onnx). Inputs: the "
+        "BEV features 'bev' (cached source), the class raster 'observation' that the observed source's conv stem "
+        "lifts (its simulation from ground truth is not exported) or nothing (sd-only), then the SD raster 'sd'; "
+        "outputs seg, embedding, direction (a refine run: S+H, then sd_seg, sd_embedding, sd_direction). "
+        "FILE.json beside it records the signature. The command reloads the written program and compares it "
+        "with the run's model on a seeded batch; beyond the tolerance nothing is written.",
+    )
+    p.add_argument("--run", required=True, metavar="RUN_DIR", help="a run directory of 'pmapnet train' (sd or refine)")
+    p.add_argument("--out", required=True, metavar="FILE", help="the program: FILE.pt2 or FILE.onnx (and FILE.json)")
+    p.add_argument("--format", choices=("torch-export", "onnx"), default="torch-export", help="default torch-export")
+    p.add_argument("--batch-size", type=a.integer(1), default=1, metavar="B", help="fixed batch size (default 1)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="device of the program (default cpu)")
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser(
+        "import-checkpoint",
+        help="make a run of an original P-MapNet checkpoint (jike5/P-MapNet)",
+        description="Map the state dict of an original P-MapNet checkpoint (PMapNet_SD, PMapNet_HD or its MAE "
+        "pre-training model, saved with or without nn.DataParallel) onto pmapnet's reference model and write "
+        "it as a run directory, for 'pmapnet eval' / 'predict' or as the SD run of 'train --init-sd'. Parts "
+        "pmapnet does not have (P-MapNet's camera encoder and LiDAR PointPillars) are reported, one line each; "
+        "the run's BEV source is the configuration's model.bev_source, 'cached' when the file does not set it. "
+        "--config gives the model's sizes ([model], [mae]) and its grid ([data] range_m and resolution).",
+    )
+    p.add_argument("checkpoint", metavar="P_MAPNET.pth", help="P-MapNet's torch.save(model.state_dict()) file")
+    p.add_argument(
+        "--config", required=True, metavar="FILE.toml", help="run configuration of the checkpoint's model and grid"
+    )
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run directory to write (absent or empty)")
+    p.add_argument(
+        "--kind",
+        choices=("sd", "refine", "mae-pretrain"),
+        help="run kind (default: PMapNet_SD -> sd, PMapNet_HD -> refine, the MAE alone -> mae-pretrain)",
+    )
+    p.set_defaults(func=_import_checkpoint)
     return parser
 
 
@@ -165,6 +206,34 @@ def _loop(p: argparse.ArgumentParser, seeded: str) -> None:
     p.add_argument("--threads", type=a.integer(1), metavar="N", help="torch CPU threads (train.threads)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="train.device (default auto)")
     p.add_argument("--checkpoint-every", type=a.integer(1), metavar="N", help="also checkpoint every N steps")
+    p.add_argument("--lr", type=a.number(0.0, strict=True), metavar="LR", help="learning rate (optim.lr)")
+    p.add_argument(
+        "--amp", action=argparse.BooleanOptionalAction, default=None, help="bfloat16 autocast on CUDA (train.amp)"
+    )
+    p.add_argument(
+        "--set",
+        action="append",
+        type=a.assignment,
+        metavar="SECTION.KEY=VALUE",
+        help="set any config key, e.g. --set optim.weight_decay=1e-4 --set model.observed.occluders=0 (repeatable)",
+    )
+    p.add_argument(
+        "--checkpoint-minutes",
+        type=a.number(),
+        metavar="M",
+        help="also checkpoint every M minutes (train.checkpoint_minutes; default 10, 0: off)",
+    )
+    _no_verify(p)
+
+
+def _no_verify(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--no-verify",
+        dest="verify",
+        action="store_false",
+        default=None,
+        help="skip checking the caches' chunks against their manifests (data.verify)",
+    )
 
 
 def _run_args(p: argparse.ArgumentParser) -> None:
@@ -173,6 +242,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bev-dir", metavar="DIR", help="cached BEV features (cached source; default <cache>/bev)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto")
     p.add_argument("--batch-size", type=a.integer(1), default=4, metavar="B", help="samples per forward (default 4)")
+    _no_verify(p)
 
 
 _DOC = {
@@ -274,6 +344,7 @@ def _eval(args: argparse.Namespace) -> int:
         fps_runs=args.fps_runs,
         ap=not args.no_ap,
         realism=args.realism,
+        verify=args.verify is not False,
     )
     print(json.dumps(result, indent=2) if args.json else format_result(result))
     return 0
@@ -291,6 +362,7 @@ def _predict(args: argparse.Namespace) -> int:
         device=args.device,
         batch_size=args.batch_size,
         bev_dir=args.bev_dir,
+        verify=args.verify is not False,
     )
     shape = "x".join(str(v) for v in info["pred"]["shape"])
     pictures = f", {info['png']} PNGs in {os.path.join(args.out, 'png')}" if args.png else ""
@@ -320,6 +392,27 @@ def _bench(args: argparse.Namespace) -> int:
         changes = {"fusion": args.fusion, "variant": args.variant, "bev_channels": args.bev_channels}
         result = bench(cfg.override({f"model.{k}": v for k, v in changes.items()}).model, grid, **options)
     print(json.dumps(result, indent=2) if args.json else bench_summary(result))
+    return 0
+
+
+def _import_checkpoint(args: argparse.Namespace) -> int:
+    from ..convert import import_checkpoint
+
+    try:
+        result = import_checkpoint(args.checkpoint, args.out, config=args.config, kind=args.kind)
+    except PMapNetError as exc:  # shown as it is: no flag of this command sets a config key
+        return _error(first_line(exc))
+    for line in result.lines():
+        print(line)
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from ..export import export_run
+    from ..report import export_summary
+
+    info = export_run(args.run, args.out, format=args.format, batch_size=args.batch_size, device=args.device)
+    print(export_summary(args.out, info))
     return 0
 
 
@@ -372,6 +465,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         _require_torch()
         return int(args.func(args) or 0)
+    except Interrupted as exc:  # a checkpoint was written; the shell's codes for SIGINT and SIGTERM
+        if _is_main():
+            print(f"pmapnet: {first_line(exc)}", file=sys.stderr)
+        return 143 if exc.signal_name == "SIGTERM" else 130
     except ConfigError as exc:
         return _error(a.flag_message(first_line(exc), getattr(args, "command", None), exc.key))
     except PMapNetError as exc:

@@ -7,7 +7,15 @@ from __future__ import annotations
 import argparse
 import math
 import re
+import sys
 from typing import Any
+
+from ..errors import ConfigError
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 #: per command, the flags that set run-configuration keys: argparse dest -> (flag, the keys it sets)
 CONFIG_FLAGS: dict[str, dict[str, tuple[str, tuple[str, ...]]]] = {
@@ -38,6 +46,10 @@ LOOP_FLAGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "threads": ("--threads", ("train.threads",)),
     "device": ("--device", ("train.device",)),
     "checkpoint_every": ("--checkpoint-every", ("train.checkpoint_every",)),
+    "checkpoint_minutes": ("--checkpoint-minutes", ("train.checkpoint_minutes",)),
+    "verify": ("--no-verify", ("data.verify",)),
+    "lr": ("--lr", ("optim.lr",)),
+    "amp": ("--amp/--no-amp", ("train.amp",)),
     "epochs": ("--epochs", ("train.epochs",)),
     "max_steps": ("--max-steps", ("train.max_steps",)),
 }
@@ -51,12 +63,17 @@ PARAMETER_FLAGS: dict[str, str] = {
     "sd": "--sd",
     "shift": "--shift-m/--shift-yaw",
     "device": "--device",
+    "train_bev_dir": "--train-bev",
+    "val_bev_dir": "--val-bev",
+    "bev_dir": "--bev-dir",
+    "png_limit": "--png-limit",
 }
 
 
 def overrides(command: str, args: argparse.Namespace) -> dict[str, Any]:
-    """The dotted config overrides the given flags of ``command`` set (flags not given are left out).
-    A budget flag sets one budget and clears the other (``--epochs N``: ``train.max_steps = 0``)."""
+    """The dotted config overrides the given flags of ``command`` set (flags not given are left out), then
+    each ``--set KEY=VALUE``. A budget flag sets one budget and clears the other (``--epochs N``:
+    ``train.max_steps = 0``). A key that a flag and a ``--set`` give different values is refused."""
     out: dict[str, Any] = {}
     for dest, (_, keys) in CONFIG_FLAGS[command].items():
         value = getattr(args, dest, None)
@@ -66,7 +83,26 @@ def overrides(command: str, args: argparse.Namespace) -> dict[str, Any]:
         out["train.max_steps"] = 0
     if getattr(args, "max_steps", None) is not None:
         out["train.epochs"] = 0
+    for key, value in getattr(args, "set", None) or []:
+        if key in out and out[key] != value:
+            raise ConfigError(f"--set {key}={value!r} contradicts another flag that sets {key} = {out[key]!r}", key=key)
+        out[key] = value
     return out
+
+
+def assignment(text: str) -> tuple[str, Any]:
+    """An argparse type: ``section.key=value`` (``--set``), the value read as a TOML value (``3``, ``1e-3``,
+    ``true``, ``[120, 60]``, ``"x"``) or, when it is not one, as a string (``fusion=none``); the config's
+    schema then validates it."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not re.fullmatch(r"[a-z_]+(\.[a-z_]+)+", key):
+        raise argparse.ArgumentTypeError(f"expected SECTION.KEY=VALUE (e.g. optim.lr=1e-3); got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    return key, value
 
 
 def flag_message(message: str, command: str | None, key: str | None = None) -> str:
@@ -87,7 +123,7 @@ def flag_message(message: str, command: str | None, key: str | None = None) -> s
 
 
 #: sdprior's parameter names in its messages (distinctive words: replaced wherever they stand)
-_SDPRIOR_PARAMETER = re.compile(r"\b(range_m|resolution)\b")
+_SDPRIOR_PARAMETER = re.compile(r"(?<![\w.])(range_m|resolution)\b")
 
 
 # -- argument types ------------------------------------------------------------------------------------

@@ -24,7 +24,9 @@ class DataConfig(f.Table):
     (0 = the cached SD rasters as they are): each epoch every training sample's SD raster is drawn again
     from the cache's SD-map store at its pose perturbed by fresh Gaussian noise of these standard
     deviations (ego-frame metres, degrees; seed ``train.seed + epoch``, see :class:`sdprior.PoseNoise`).
-    Validation always uses the cached rasters.
+    Validation always uses the cached rasters. ``verify``: check every chunk of the caches a run or an
+    evaluation reads against its manifest's sha256 when it opens them (``sdprior cache verify``; about
+    0.75 s per 640 MB), so a damaged chunk of the right size is refused instead of trained on.
     """
 
     TABLE: ClassVar[str] = "data"
@@ -33,6 +35,7 @@ class DataConfig(f.Table):
     resolution: float | None = None
     sd_noise_xy_m: float = 0.0
     sd_noise_yaw_deg: float = 0.0
+    verify: bool = True
 
     def __post_init__(self) -> None:
         if self.range_m is not None:
@@ -44,6 +47,7 @@ class DataConfig(f.Table):
             f.setfield(self, "resolution", f.positive_float(self, "resolution"))
         f.setfield(self, "sd_noise_xy_m", f.non_negative_float(self, "sd_noise_xy_m"))
         f.setfield(self, "sd_noise_yaw_deg", f.non_negative_float(self, "sd_noise_yaw_deg"))
+        f.boolean(self, "verify")
 
     @property
     def online_noise(self) -> bool:
@@ -85,8 +89,12 @@ class TrainConfig(f.Table):
     (0 = no limit; not both 0). ``batch_size`` is the GLOBAL batch: with ``W`` distributed processes each
     takes ``batch_size / W`` samples a step (it must divide), so a run gives the same result on any
     number of processes. ``val_batch_size``: samples per forward in validation (per process).
-    ``checkpoint_every``: also checkpoint every N steps (0: only at the end of each epoch).
-    ``workers``: DataLoader worker processes (0: load in the training process). ``threads``: torch CPU
+    ``checkpoint_every``: also checkpoint every N steps (0: only at the end of each epoch);
+    ``checkpoint_minutes``: also checkpoint when this many minutes have passed since the last checkpoint
+    (0: off), so that a crash in a long first epoch does not lose it. A SIGINT or SIGTERM checkpoints
+    the current step before the run stops.
+    ``log_every``: a row of ``steps.csv`` every N steps (loss and its terms, gradient norm, lr, speed;
+    0: none). ``workers``: DataLoader worker processes (0: load in the training process). ``threads``: torch CPU
     threads (0: torch's default). ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
     ``amp``: bfloat16 autocast on CUDA (ignored on CPU, which trains in float32).
     """
@@ -99,16 +107,19 @@ class TrainConfig(f.Table):
     val_batch_size: int = 4
     seed: int = 0
     checkpoint_every: int = 0
+    checkpoint_minutes: float = 10.0
+    log_every: int = 10
     workers: int = 0
     threads: int = 0
     device: str = "auto"
     amp: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "max_steps", "seed", "checkpoint_every", "workers", "threads"):
+        for name in ("epochs", "max_steps", "seed", "checkpoint_every", "log_every", "workers", "threads"):
             f.setfield(self, name, f.non_negative_int(self, name))
         for name in ("batch_size", "val_batch_size"):
             f.setfield(self, name, f.positive_int(self, name))
+        f.setfield(self, "checkpoint_minutes", f.non_negative_float(self, "checkpoint_minutes"))
         if self.epochs == 0 and self.max_steps == 0:
             raise f.fail(self, "epochs", "and train.max_steps are both 0; set a training budget")
         f.choice(self, "device", DEVICES)

@@ -227,6 +227,11 @@ class MapDataset(Dataset):
         return item
 
     # -- SD input ---------------------------------------------------------------------------------------
+    def sd_raster(self, index: int, epoch: int = 0) -> torch.Tensor:
+        """The SD input (C_sd, H, W) float32 of sample ``index`` at ``epoch``, as ``ds[(epoch, index)]`` gives it."""
+        raw = self.cache[int(index)]
+        return self._sd(raw, int(raw["index"]), int(epoch))
+
     def _sd(self, raw: dict[str, Any], index: int, epoch: int) -> torch.Tensor:
         sd = self.sd
         if sd is None:  # pragma: no cover - __getitem__ only calls this with an SD input
@@ -295,7 +300,7 @@ class MapDataset(Dataset):
         return torch.from_numpy(np.array(array, dtype=np.float32))
 
     def describe(self) -> dict[str, Any]:
-        """JSON-ready facts of the cache (recorded in a run)."""
+        """JSON-ready facts of the cache and of the inputs read with it (recorded in a run)."""
         return {
             "path": str(self.cache.path.resolve()),
             "samples": len(self),
@@ -304,6 +309,7 @@ class MapDataset(Dataset):
             "sd_channels": self.sd_channels,
             "sd_mode": self.spec.channels,
             "arrays": list(self.cache.available),
+            "bev_dir": str(self.bev_dir.resolve()) if self.bev_dir is not None else None,
         }
 
 

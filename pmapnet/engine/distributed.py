@@ -51,6 +51,14 @@ def env_world_size() -> int:
         return 1
 
 
+def env_rank() -> int:
+    """RANK from torchrun's environment (0 without it)."""
+    try:
+        return max(0, int(os.environ.get("RANK", "0")))
+    except ValueError:
+        return 0
+
+
 def init(device_type: str) -> DistContext:
     """Join the process group torchrun describes (``nccl`` for ``cuda``, else ``gloo``); one process: no-op."""
     world = env_world_size()
@@ -93,13 +101,6 @@ def merged(ctx: DistContext, accumulator: Any) -> Any:
     for other in gathered[1:]:
         total.merge(other)
     return total
-
-
-def mean_over_ranks(ctx: DistContext, value: float) -> float:
-    """The mean of a float over the ranks."""
-    if not ctx.distributed:
-        return float(value)
-    return float(sum(all_gather_objects(ctx, float(value))) / ctx.world_size)
 
 
 class SyncBatchNorm2d(nn.BatchNorm2d):

@@ -22,6 +22,7 @@ stopped. The run directory is :mod:`pmapnet.runs.layout`'s; ``metrics.csv`` is :
 
 from __future__ import annotations
 
+import contextlib
 import math
 import random
 import shutil
@@ -53,8 +54,9 @@ from ..data import (
     make_loader,
     open_cache,
 )
+from ..data.checks import check_sd_coverage, verify_caches
 from ..devices import autocast, resolve_device
-from ..errors import DataError, RunError
+from ..errors import ConfigError, DataError, DivergedError, Interrupted, RunError
 from ..models.bev import BEVSource, bev_source_class
 from ..report import epoch_summary
 from ..runs.checkpoint import TrainState, checkpoint_payload, resume_from, rng_state, write_checkpoint
@@ -68,8 +70,10 @@ from ..runs.layout import (
     write_run_config,
     write_run_info,
 )
+from ..runs.lock import RunLock
 from . import distributed as ddp
-from .history import metrics_row, write_metrics
+from .history import StepLog, metrics_row, write_metrics
+from .signals import StopRequests
 from .validate import validate
 
 
@@ -129,17 +133,57 @@ def fit(
         overrides["model.bev_channels"] = bev_source.channels
     if resume:
         check_resumable(out)
+    else:
+        check_new_run_dir(out)
+    created = not out.exists()
+    lock = RunLock.acquire(out) if ddp.env_rank() == 0 else None  # one training per run directory
+    try:
+        return _fit(train_cache, val_cache, out, config, overrides, kind, resume, bev_source, (train_bev_dir, val_bev_dir),
+                    quiet, progress, log)  # fmt: skip
+    except BaseException:
+        if created and lock is not None and not (out / CHECKPOINT).exists():
+            shutil.rmtree(out, ignore_errors=True)  # a run that failed before its first checkpoint leaves nothing
+        raise
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def _fit(
+    train_cache: str | Path,
+    val_cache: str | Path,
+    out: Path,
+    config: RunConfig | str | Path | None,
+    overrides: dict[str, Any],
+    kind: str | None,
+    resume: bool,
+    bev_source: BEVSource | None,
+    bev_dirs: tuple[str | Path | None, str | Path | None],
+    quiet: bool,
+    progress: bool | None,
+    log: Callable[[str], None] | None,
+) -> TrainResult:
+    if resume:
         saved = get_kind(str(read_run_info(out).get("kind", "sd")), str(out))
         cfg = resolve_config(config, overrides, out, tables=saved.tables)
     else:
-        check_new_run_dir(out)
         cfg = resolve_config(config, overrides)
     run_kind = kind_of(cfg, kind)
     if resume and saved is not run_kind:
         raise RunError(f"run {out} is a {saved.name!r} run; continue it with '{saved.command} ... --resume'")
+    # the batch / world-size rule before any process group starts
+    world = ddp.env_world_size()
+    if cfg.train.batch_size % world:
+        raise ConfigError(
+            f"train.batch_size {cfg.train.batch_size} is the global batch; it must be a multiple of the {world} "
+            "processes",
+            key="train.batch_size",
+        )
 
     train_data = _open(train_cache, "training", run_kind)
     val_data = _open(val_cache, "validation", run_kind)
+    if cfg.data.verify:
+        verify_caches((train_data, "training"), (val_data, "validation"))
     (check_compatible if run_kind.reads_sd else check_same_grid)(train_data, val_data)
     grid = train_data.grid
     _check_config_grid(cfg, grid)
@@ -152,13 +196,16 @@ def fit(
     if not resume:
         cfg = run_kind.prepare(cfg, grid)
 
-    train_ds, val_ds = _datasets(cfg, run_kind, train_data, val_data, train_bev_dir, val_bev_dir)
+    train_ds, val_ds = _datasets(cfg, run_kind, train_data, val_data, *bev_dirs)
     inputs = {"train_cache": train_ds.describe(), "val_cache": val_ds.describe()}
     if run_kind.reads_sd and registry.is_plugin(cfg.model.bev_source):
         cls = type(bev_source) if bev_source is not None else bev_source_class(cfg.model.bev_source)
         inputs["bev_source"] = {"class": cfg.model.bev_source, "file": registry.source_file(cls)}
     if resume:
         _check_same_inputs(out, inputs)
+    if run_kind.reads_sd and cfg.model.uses_sd and cfg.data.online_noise:
+        noise = f"the online SD noise (data.sd_noise_xy_m = {cfg.data.sd_noise_xy_m:g}, data.sd_noise_yaw_deg = {cfg.data.sd_noise_yaw_deg:g})"
+        check_sd_coverage(train_ds, "training", noise)
 
     ctx = ddp.init(resolve_device(cfg.train.device).type)
     try:
@@ -204,9 +251,17 @@ def _datasets(
 ) -> tuple[MapDataset, MapDataset]:
     """The training and validation datasets of a run: the SD input the kind reads (with the online
     noise of ``[data]`` in training), and the cached BEV features its BEV source requires."""
+    wants_bev = kind.reads_sd and "bev" in bev_source_class(cfg.model.bev_source).requires
+    for name, given in (("train_bev_dir", train_bev_dir), ("val_bev_dir", val_bev_dir)):
+        if given is not None and not wants_bev:
+            source = cfg.model.bev_source if kind.reads_sd else f"of a {kind.name} run (none)"
+            raise ConfigError(
+                f"{name} is given but the BEV source {source} reads no cached BEV features (they would be "
+                "ignored); train with model.bev_source 'cached' (or a source that requires 'bev') to use them",
+                key=name,
+            )
     if not kind.reads_sd:
         return MapDataset(train_data, sd=None), MapDataset(val_data, sd=None, role="validation")
-    wants_bev = "bev" in bev_source_class(cfg.model.bev_source).requires
     noise = cfg.data
     sd_train = (
         SDInput("noise", noise.sd_noise_xy_m, noise.sd_noise_yaw_deg, cfg.train.seed)
@@ -229,12 +284,15 @@ def _datasets(
 
 
 def _check_same_inputs(out: Path, inputs: dict[str, Any]) -> None:
-    before = read_run_info(out).get("inputs", {}).get("train_cache", {})
-    now = inputs["train_cache"]
-    if before.get("samples_sha256") and before.get("samples_sha256") != now.get("samples_sha256"):
-        raise DataError(
-            f"run {out} was trained on another training cache ({before.get('path')}); resume with the same training cache"
-        )
+    """A resumed run reads the caches it started with (metrics.csv must not mix two validation sets)."""
+    recorded = read_run_info(out).get("inputs", {})
+    for key, role in (("train_cache", "training"), ("val_cache", "validation")):
+        before, now = recorded.get(key, {}), inputs[key]
+        if before.get("samples_sha256") and before.get("samples_sha256") != now.get("samples_sha256"):
+            raise DataError(
+                f"run {out} was {'trained' if key == 'train_cache' else 'validated'} on {before.get('path')}; this "
+                f"{role} cache ({now.get('path')}) holds other samples; resume with the same {role} cache"
+            )
 
 
 def _seed_everything(seed: int) -> None:
@@ -253,6 +311,14 @@ def _bar(show: bool, total: int, state: TrainState) -> Any:
     from tqdm import tqdm
 
     return tqdm(total=total, desc=f"epoch {state.epoch + 1}", unit=" steps", file=sys.stderr, leave=False)
+
+
+def _interrupted(signal_name: str, step: int, out: Path) -> Interrupted:
+    return Interrupted(
+        f"stopped by {signal_name} at step {step}; checkpoint saved in {out} (the same command plus --resume "
+        "continues it)",
+        signal_name,
+    )
 
 
 def _versions() -> dict[str, str]:
@@ -325,25 +391,35 @@ def _run(
         )
         return result
 
+    # the step of the last checkpoint written or read (None: none yet) and when it was written
+    last_checkpoint: dict[str, Any] = {"step": state.step if resume else None, "time": time.monotonic()}
+
     def checkpoint() -> None:
+        bad = next((name for name, p in model.named_parameters() if not bool(torch.isfinite(p).all())), None)
+        if bad is not None:  # never replace a good checkpoint with non-finite weights
+            raise DivergedError(f"training diverged by step {state.step}: parameter {bad} is not finite; {_kept()}")
         rng = ddp.all_gather_objects(ctx, rng_state())
         if ctx.is_main:
             payload = checkpoint_payload(model, kind.name, cfg, state, optimizer, scheduler, rng, ctx.world_size)
             write_checkpoint(out / CHECKPOINT, payload)
+        last_checkpoint.update(step=state.step, time=time.monotonic())
 
-    created = False
-    if ctx.is_main and not resume:
-        out.mkdir(parents=True, exist_ok=True)
-        created = True
+    def _kept() -> str:
+        step = last_checkpoint["step"]
+        return "no checkpoint was written" if step is None else f"the last checkpoint (step {step}) is kept"
+
+    if ctx.is_main:
+        if not resume:
+            out.mkdir(parents=True, exist_ok=True)
+        write_run_config(out, cfg, kind.name, kind.sections)
+        if not resume:
+            write_run_info(out, kind.name, inputs, ctx.world_size, cfg.train.batch_size, _versions())
     ddp.barrier(ctx)
-    wrote_checkpoint = resume
-    try:
-        if ctx.is_main:
-            write_run_config(out, cfg, kind.name, kind.sections)
-            if not resume:
-                write_run_info(out, kind.name, inputs, ctx.world_size, cfg.train.batch_size, _versions())
-        amp = cfg.train.amp and device.type == "cuda"
-        total_rate_samples, total_rate_seconds = 0, 0.0
+    steps_log = StepLog(out, cfg.train.log_every if ctx.is_main else 0, state.step if resume else None)
+    amp = cfg.train.amp and device.type == "cuda"
+    every_s = cfg.train.checkpoint_minutes * 60.0
+    total_rate_samples, total_rate_seconds = 0, 0.0
+    with StopRequests() as stop, contextlib.closing(steps_log):
         while state.step < max_steps and state.epoch < max_epochs:
             sampler.set_epoch(state.epoch, skip=state.batch_in_epoch)
             model.set_epoch(state.epoch)
@@ -357,13 +433,22 @@ def _run(
                 with autocast(device, amp):
                     outputs = net(batch)
                 outputs = {k: v.float() if v.is_floating_point() else v for k, v in outputs.items()}
-                loss, _parts = loss_fn(outputs, batch)
+                loss, terms = loss_fn(outputs, batch)
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
-                if cfg.optim.grad_clip > 0:
-                    nn.utils.clip_grad_norm_(trained, cfg.optim.grad_clip)
+                # the gradient norm before clipping (max_norm inf multiplies by 1: the same gradients)
+                norm = nn.utils.clip_grad_norm_(trained, cfg.optim.grad_clip if cfg.optim.grad_clip > 0 else math.inf)
+                due = every_s > 0 and time.monotonic() - last_checkpoint["time"] >= every_s
+                # one gather a step: every rank's loss and signal, rank 0's clock (all ranks decide alike)
+                shared = ddp.all_gather_objects(ctx, (float(loss.detach()), stop.signal_name, due))
+                value = shared[0][0] if len(shared) == 1 else sum(v for v, _, _ in shared) / ctx.world_size
+                grad_norm = float(norm)
+                if not (math.isfinite(value) and math.isfinite(grad_norm)):
+                    raise DivergedError(
+                        f"training diverged at step {state.step + 1}: loss {value:g}, gradient norm {grad_norm:g} "
+                        f"(not applied; {_kept()}); lower optim.lr or check the inputs"
+                    )
                 optimizer.step()
-                value = ddp.mean_over_ranks(ctx, float(loss.detach()))
                 state.step += 1
                 state.batch_in_epoch += 1
                 state.epoch_steps += 1
@@ -376,9 +461,19 @@ def _run(
                 if bar is not None:
                     bar.set_postfix(loss=f"{value:.4f}", samples_per_s=f"{rate:.1f}", refresh=False)
                     bar.update()
-                if cfg.train.checkpoint_every and state.step % cfg.train.checkpoint_every == 0:
+                parts = {k: v for k, v in terms.items() if k != "loss"}
+                steps_log.log(state.step, state.epoch + 1, value, parts, grad_norm, lr, rate)
+                signalled = next((name for _, name, _ in shared if name), None)
+                if (
+                    signalled
+                    or shared[0][2]
+                    or (cfg.train.checkpoint_every and state.step % cfg.train.checkpoint_every == 0)
+                ):
                     checkpoint()
-                    wrote_checkpoint = True
+                if signalled:
+                    if bar is not None:
+                        bar.close()
+                    raise _interrupted(signalled, state.step, out)
                 if state.step >= max_steps:
                     stopped_early = state.batch_in_epoch < sampler.batches_per_epoch
                     break
@@ -394,13 +489,11 @@ def _run(
                 scheduler.step()
                 state.start_epoch()
             checkpoint()
-            wrote_checkpoint = True
             if ctx.is_main:
                 write_metrics(out, state.history)
-    except BaseException:
-        if created and not wrote_checkpoint:
-            shutil.rmtree(out, ignore_errors=True)
-        raise
+            signalled = next((name for name in ddp.all_gather_objects(ctx, stop.signal_name) if name), None)
+            if signalled:  # it came during validation: the epoch's checkpoint is written
+                raise _interrupted(signalled, state.step, out)
     result.step, result.epoch, result.history = state.step, state.epoch, state.history
     result.samples_per_s = total_rate_samples / total_rate_seconds if total_rate_seconds > 0 else float("nan")
     result.finished = True

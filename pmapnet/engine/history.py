@@ -1,4 +1,5 @@
-"""The metrics history of a run: one row per epoch (and one for a final partial epoch), ``metrics.csv``.
+"""The metrics history of a run: one row per epoch (and one for a final partial epoch), ``metrics.csv``;
+and the per-step log, ``steps.csv`` (:class:`StepLog`).
 
 Columns: ``epoch`` (1-based), ``step`` (optimizer steps so far), ``complete`` (1 when the epoch ran to its
 end), ``train_loss`` (mean loss of the epoch's steps), ``val_miou``, ``val_iou_<class>``,
@@ -24,7 +25,7 @@ from sdprior.atomicio import write_bytes_atomic
 from sdprior.classes import CLASSES
 
 from ..runs.checkpoint import TrainState
-from ..runs.layout import METRICS
+from ..runs.layout import METRICS, STEPS
 
 
 def metrics_row(
@@ -85,4 +86,54 @@ def _csv_value(value: Any) -> Any:
 def read_metrics(run_dir: str | Path) -> list[dict[str, str]]:
     """The rows of a run's ``metrics.csv`` (strings)."""
     with open(Path(run_dir) / METRICS, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+#: the columns of ``steps.csv``
+STEP_COLUMNS = ("step", "epoch", "loss", "seg", "var", "dist", "direction", "grad_norm", "lr", "samples_per_s")
+
+
+class StepLog:
+    """``RUN_DIR/steps.csv``: every ``every`` optimizer steps one row — ``step``, ``epoch`` (1-based),
+    ``loss`` (the global batch's, as ``metrics.csv`` averages it), its terms ``seg``, ``var``, ``dist``,
+    ``direction`` (rank 0's batch share; empty when a term is off), ``grad_norm`` (before clipping),
+    ``lr`` and ``samples_per_s`` (of the epoch so far) — to plot while a long epoch runs. Rows are
+    appended and flushed as they come; a resume first drops the rows past its checkpoint's step (a
+    killed run may have logged steps it never checkpointed), so the file is the run's exact history."""
+
+    def __init__(self, run_dir: Path, every: int, resume_step: int | None) -> None:
+        self.path = run_dir / STEPS
+        self.every = int(every)
+        self._fh: Any = None
+        if self.every <= 0:
+            return
+        kept: list[str] = []
+        if resume_step is not None and self.path.is_file():
+            with open(self.path, newline="") as fh:
+                reader = csv.reader(fh)
+                header = next(reader, None)
+                if header == list(STEP_COLUMNS):
+                    kept = [",".join(r) for r in reader if r and r[0].isdigit() and int(r[0]) <= resume_step]
+        write_bytes_atomic(self.path, ("\n".join([",".join(STEP_COLUMNS), *kept]) + "\n").encode())
+        self._fh = open(self.path, "a", newline="")  # noqa: SIM115 - held open for the run's life
+
+    def log(self, step: int, epoch: int, loss: float, terms: dict[str, float], grad_norm: float, lr: float,
+            samples_per_s: float) -> None:  # fmt: skip
+        """Append the row of ``step`` if it is one to log."""
+        if self._fh is None or step % self.every:
+            return
+        values = {"step": step, "epoch": epoch, "loss": loss, **terms, "grad_norm": grad_norm, "lr": lr,
+                  "samples_per_s": samples_per_s}  # fmt: skip
+        self._fh.write(",".join(str(_csv_value(values.get(c))) for c in STEP_COLUMNS) + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def read_steps(run_dir: str | Path) -> list[dict[str, str]]:
+    """The rows of a run's ``steps.csv`` (strings)."""
+    with open(Path(run_dir) / STEPS, newline="") as fh:
         return list(csv.DictReader(fh))

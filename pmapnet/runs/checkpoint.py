@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import random
+import shutil
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,7 +31,7 @@ import torch
 from torch import nn
 
 from sdprior.atomicio import atomic_path
-from sdprior.errors import first_line
+from sdprior.errors import OutputError, first_line
 from sdprior.grid import EgoGrid
 
 from ..config import RunConfig
@@ -118,9 +119,14 @@ def checkpoint_payload(
 
 
 def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """Save a checkpoint dict atomically."""
-    with atomic_path(path, suffix=".pt") as tmp:
-        torch.save(payload, tmp)
+    """Save a checkpoint dict atomically; a full or read-only disk is a one-line OutputError (the
+    temporary file removed, the previous checkpoint untouched)."""
+    try:
+        with atomic_path(path, suffix=".pt") as tmp:
+            torch.save(payload, tmp)
+    except RuntimeError as exc:  # torch's file writer reports ENOSPC / EROFS as a RuntimeError
+        free = shutil.disk_usage(path.parent).free / 2**20 if path.parent.exists() else 0.0
+        raise OutputError(f"cannot write {path}: {first_line(exc)} ({free:,.1f} MB free)") from None
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:

@@ -9,6 +9,7 @@ Run directory layout::
     RUN_DIR/checkpoint.pt   the latest checkpoint (:mod:`.checkpoint`; it embeds a copy of both, so that a
                             checkpoint file alone can be used where a run is expected)
     RUN_DIR/metrics.csv     one row per epoch (and one for a final partial epoch), :mod:`pmapnet.engine.history`
+    RUN_DIR/steps.csv       one row every ``train.log_every`` steps: loss and its terms, gradient norm, lr, speed
 """
 
 from __future__ import annotations
@@ -29,7 +30,11 @@ CHECKPOINT = "checkpoint.pt"
 CONFIG = "config.toml"
 RUN_INFO = "run.json"
 METRICS = "metrics.csv"
+STEPS = "steps.csv"
 RUN_FORMAT = "pmapnet-run"
+#: the files a run writes (their atomic temporaries are ``.<name>.<random><suffix>``), and its lock
+RUN_FILES = (CHECKPOINT, CONFIG, RUN_INFO, METRICS, STEPS)
+LOCK_NAME = ".lock"
 
 #: config keys a resume may change (they do not change what is computed, or they extend the budget)
 RESUMABLE_KEYS = frozenset(
@@ -40,7 +45,10 @@ RESUMABLE_KEYS = frozenset(
         "train.threads",
         "train.device",
         "train.checkpoint_every",
+        "train.checkpoint_minutes",
+        "train.log_every",
         "train.val_batch_size",
+        "data.verify",
     }
 )
 
@@ -101,10 +109,20 @@ def default_run_dir(name: str) -> Path:
     return Path("runs") / f"{name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def is_abandoned(run_dir: Path) -> bool:
+    """Whether ``run_dir`` holds only what a run that never wrote a checkpoint leaves (its own files, the
+    lock, temporaries): a fresh run may reuse it."""
+    if (run_dir / CHECKPOINT).exists():
+        return False
+    own = {*RUN_FILES, LOCK_NAME}
+    return all(p.name in own or any(p.name.startswith(f".{n}.") for n in RUN_FILES) for p in run_dir.iterdir())
+
+
 def check_new_run_dir(out: Path) -> None:
-    """A fresh run needs an absent or empty directory."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise RunError(f"run directory {out} exists; resume it, or choose another output directory")
+    """A fresh run needs an absent or empty directory, or one a run left before its first checkpoint."""
+    if out.exists() and (not out.is_dir() or not is_abandoned(out)):
+        what = "holds a run" if (out / CHECKPOINT).exists() else "exists and holds other files"
+        raise RunError(f"run directory {out} {what}; resume it, or choose another output directory")
 
 
 def check_resumable(out: Path) -> None:
