@@ -1,0 +1,750 @@
+"""Import a checkpoint of the ORIGINAL P-MapNet (jike5/P-MapNet) as a pmapnet run: ``pmapnet import-checkpoint``
+(:func:`import_checkpoint`).
+
+P-MapNet saves ``model.state_dict()`` of its model wrapped in ``nn.DataParallel`` (train.py; every name
+prefixed ``module.``, removed here when all names carry it). Three of its models are read:
+
+- ``PMapNet_SD`` (model/pmapnet_sd.py; ``pmapnet_sd`` C+L and ``pmapnet_sd_cam``): the SD-prior model.
+  It becomes an ``sd`` run (:class:`~pmapnet.models.PMapNet`, ``variant = "reference"``).
+- ``PMapNet_HD`` (model/pmapnet_hd.py; ``pmapnet_hd``, ``_cam``, ``hd16`` / ``hd32``): ``PMapNet_SD``'s
+  modules plus ``mae_head`` (model/utils/map_mae_head.py ``MapVisionTransformer``). It becomes a
+  ``refine`` run (:class:`~pmapnet.models.RefinedPMapNet`: ``sd_model.*`` and ``mae.*``), or with
+  ``kind="sd"`` its SD part only, or with ``kind="mae-pretrain"`` its MAE head only (so
+  ``pmapnet train --refine RUN --init-sd SD_RUN`` fine-tunes both, as P-MapNet's ``modelf_map`` /
+  ``modelf_mae``).
+- its MAE pre-training model (``hdmapnet_pretrain``: ``MapVisionTransformer`` alone): an
+  ``mae-pretrain`` run.
+
+The kind defaults to the checkpoint's model (SD → ``sd``, HD → ``refine``, MAE alone → ``mae-pretrain``).
+
+The mapping (P-MapNet name → ours) is the table of :class:`Rule` rows below: :data:`SD_MODEL`
+(``PMapNet_SD`` → ``PMapNet``), :data:`MAE_HEAD` (``MapVisionTransformer`` → ``MapMAE``), both ending in
+:data:`BEV_ENCODE` (``BevEncode`` → ``ReferenceDecoder``). ``{x}`` stands for one dotted segment,
+``{x*}`` for one or more. Every tensor is copied as it is, except ``pos_embed``: timm's
+(1, N + 1, D) table, of which P-MapNet's forward adds ``pos_embed[:, :-1]`` to the N tokens (so it is
+the LAST row that goes unused, not the class token's first row); ours is (1, N, D) = that slice.
+
+Not imported, and REPORTED (counted by prefix in the command's output and in ``run.json``), never
+dropped silently: P-MapNet's camera encoder (``camencode.*``: EfficientNet-B0 + Up; ``view_fusion.*``:
+the per-camera MLP view transformer; its IPM holds no tensors) and LiDAR encoder (``pp.*``:
+PointPillars) — pmapnet has neither: its BEV map comes from ``model.bev_source`` — and what
+P-MapNet's forward never reads: timm's own ``patch_embed.*`` (the MAE uses ``map_patch_embed``), the
+classifier ``head.*``, ``cls_token`` and the last ``pos_embed`` row; plus the part of a ``PMapNet_HD``
+checkpoint that the chosen kind does not hold. Any other name is an error (not a P-MapNet checkpoint, or
+another version of it).
+
+The BEV source: P-MapNet's is its camera + LiDAR encoder, which pmapnet lacks, so the run's
+``model.bev_source`` is the configuration's when the configuration FILE sets it, else ``"cached"``: the
+source through which P-MapNet's own fused BEV features (C+L: 192 channels; camera only: 64), computed
+with P-MapNet's code and cached (:mod:`pmapnet.data.dataset`), reach the imported weights unchanged. A
+source with parameters of its own (``observed``'s stem, a plug-in) keeps its seeded initialisation and
+is reported as initialised fresh; every other key of our model must come from the checkpoint (an error
+naming the first missing P-MapNet names otherwise). A :class:`~pmapnet.config.RunConfig` passed from
+Python is taken as it is.
+
+The configuration must describe P-MapNet's structure: ``model.fusion = "cross-attn"``,
+``model.variant`` and ``mae.variant`` ``"reference"``, ``model.heads = 8`` and ``mae.heads = 12`` (fixed
+in P-MapNet's code, not visible in the weights), and the grid (``data.range_m``, ``data.resolution``:
+a P-MapNet checkpoint does not record it; its 60 m and 120 m models are 200 x 400 px). Sizes the weights
+do fix (``model.bev_channels``, ``d_model``, ``layers``, ``mae.vit_dim``, ``depth``...) are checked
+against them: a mismatch is one line naming the config keys to set and the checkpoint's values
+(:func:`checkpoint_sizes`).
+
+Verified against P-MapNet's code at commit b8b4cf2295ee75826046eef9cfa12b107fb43619 (the one
+../shared/MODEL_REFERENCE.md describes), how: ``fixtures/pmapnet/make_pmapnet_keys.py`` instantiates
+P-MapNet's OWN classes (``get_model`` of its model/__init__.py, with torchvision's resnet18, timm 0.9.12,
+efficientnet_pytorch) and writes their ``state_dict()`` names, shapes and dtypes to
+``fixtures/pmapnet/*.json``; tests/test_pmapnet_convert.py checks on those lists that every key of our
+reference model receives exactly one P-MapNet key of the same shape and that nothing else is left
+unreported: ``pmapnet_sd`` (C+L, 702 keys): 220 mapped, 11,628,505 parameters (P-MapNet's post-BEV
+count), camera encoder 396 keys and LiDAR 86 keys reported; ``pmapnet_sd_cam`` (616 keys): 220 mapped,
+8,465,369 parameters; ``pmapnet_hd`` (1,016 keys): 529 mapped (the MAE's 115,739,705 parameters), 5
+unused keys reported with the last ``pos_embed`` row (967,912 values, as MODEL_REFERENCE.md counts
+them). On seeded random tensors at those shapes it checks that each table row carries the tensor of the
+right key (value equality) and that the imported runs evaluate with ``pmapnet eval``. That the two
+models compute the same function from the same tensors was RUN once (``fixtures/pmapnet/compare_forward.py``,
+by hand: it needs P-MapNet's code): P-MapNet's ``PMapNet_HD`` (C+L, ``vit_base_patch8``) on a 40 x 80 px
+canvas with seeded random weights, its forward after the BEV map copied from ``PMapNet_HD.forward``, CPU,
+batch 2, against the imported ``refine`` run's ``forward_post_bev`` and MAE: all six heads (S and S+H)
+agree to 9e-7 of their largest value (float32 rounding). Only the camera / LiDAR encoders, which are not
+imported, were not run (P-MapNet's need CUDA and sensor inputs).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sdprior.errors import SdpriorError, first_line
+from sdprior.grid import EgoGrid
+
+from . import registry
+from ._version import __version__
+from .config import RunConfig, load_config, read_toml
+from .errors import ConfigError, PMapNetError, RunError
+from .runs.checkpoint import CHECKPOINT_FORMAT, checkpoint_payload, write_checkpoint
+from .runs.kinds import KINDS
+from .runs.layout import CHECKPOINT, check_new_run_dir, write_run_config, write_run_info
+
+#: the run kinds a P-MapNet checkpoint can become
+IMPORT_KINDS = ("sd", "refine", "mae-pretrain")
+
+# -- the mapping -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One row of the table: P-MapNet's name pattern ``source`` → ours ``target``; ``transform`` names
+    what is done to the tensor (``""``: copied as it is; ``"drop-last-token"``: ``t[:, :-1]``)."""
+
+    source: str
+    target: str
+    transform: str = ""
+
+    def to_target(self, name: str) -> str | None:
+        """Our name for P-MapNet's ``name`` (None when the row does not match it)."""
+        return _translate(self.source, self.target, name)
+
+    def to_source(self, name: str) -> str | None:
+        """P-MapNet's name for our ``name`` (None when the row does not match it)."""
+        return _translate(self.target, self.source, name)
+
+
+_FIELD = re.compile(r"\{(\w+)(\*?)\}")
+
+
+@functools.cache
+def _pattern(template: str) -> re.Pattern[str]:
+    parts, pos = [], 0
+    for m in _FIELD.finditer(template):
+        parts.append(re.escape(template[pos : m.start()]))
+        parts.append(f"(?P<{m.group(1)}>{'.+' if m.group(2) else '[^.]+'})")
+        pos = m.end()
+    parts.append(re.escape(template[pos:]))
+    return re.compile("".join(parts))
+
+
+def _translate(pattern: str, template: str, name: str) -> str | None:
+    m = _pattern(pattern).fullmatch(name)
+    if m is None:
+        return None
+    return _FIELD.sub(lambda f: m.group(f.group(1)), template)
+
+
+def _nest(source_prefix: str, target_prefix: str, rows: Iterable[Rule]) -> tuple[Rule, ...]:
+    return tuple(Rule(source_prefix + r.source, target_prefix + r.target, r.transform) for r in rows)
+
+
+#: P-MapNet's ``BevEncode`` (model/utils/base.py: torchvision resnet18's conv1 replaced, bn1, layer1-3;
+#: ``up1`` = Up: Upsample, conv 0 + BN 1 + ReLU, conv 3 + BN 4 + ReLU; ``up2`` = Upsample 0, conv 1 + BN 2
+#: + ReLU 3, conv 4; ``_embedded`` and ``_direction`` the same) → our ReferenceDecoder
+#: (pmapnet/models/decoder.py: ``stem``, ``trunk``, ``heads.0`` seg / ``.1`` embedding / ``.2`` direction)
+BEV_ENCODE: tuple[Rule, ...] = (
+    Rule("conv1.weight", "stem.0.weight"),
+    Rule("bn1.{leaf}", "stem.1.{leaf}"),
+    Rule("layer{n}.{rest*}", "trunk.layer{n}.{rest*}"),
+    Rule("up1.conv.0.{leaf}", "heads.0.up1.conv.0.0.{leaf}"),
+    Rule("up1.conv.1.{leaf}", "heads.0.up1.conv.0.1.{leaf}"),
+    Rule("up1.conv.3.{leaf}", "heads.0.up1.conv.1.0.{leaf}"),
+    Rule("up1.conv.4.{leaf}", "heads.0.up1.conv.1.1.{leaf}"),
+    Rule("up2.1.{leaf}", "heads.0.conv.0.{leaf}"),
+    Rule("up2.2.{leaf}", "heads.0.conv.1.{leaf}"),
+    Rule("up2.4.{leaf}", "heads.0.out.{leaf}"),
+    Rule("up1_embedded.conv.0.{leaf}", "heads.1.up1.conv.0.0.{leaf}"),
+    Rule("up1_embedded.conv.1.{leaf}", "heads.1.up1.conv.0.1.{leaf}"),
+    Rule("up1_embedded.conv.3.{leaf}", "heads.1.up1.conv.1.0.{leaf}"),
+    Rule("up1_embedded.conv.4.{leaf}", "heads.1.up1.conv.1.1.{leaf}"),
+    Rule("up2_embedded.1.{leaf}", "heads.1.conv.0.{leaf}"),
+    Rule("up2_embedded.2.{leaf}", "heads.1.conv.1.{leaf}"),
+    Rule("up2_embedded.4.{leaf}", "heads.1.out.{leaf}"),
+    Rule("up1_direction.conv.0.{leaf}", "heads.2.up1.conv.0.0.{leaf}"),
+    Rule("up1_direction.conv.1.{leaf}", "heads.2.up1.conv.0.1.{leaf}"),
+    Rule("up1_direction.conv.3.{leaf}", "heads.2.up1.conv.1.0.{leaf}"),
+    Rule("up1_direction.conv.4.{leaf}", "heads.2.up1.conv.1.1.{leaf}"),
+    Rule("up2_direction.1.{leaf}", "heads.2.conv.0.{leaf}"),
+    Rule("up2_direction.2.{leaf}", "heads.2.conv.1.{leaf}"),
+    Rule("up2_direction.4.{leaf}", "heads.2.out.{leaf}"),
+)
+
+#: P-MapNet's ``PMapNet_SD`` (model/pmapnet_sd.py; conv_osm / conv_bev / conv_up: conv 0, ReLU 1, conv 2,
+#: ReLU 3, conv 4 + BN 5; SDMapCrossAttn of model/utils/sdmap_cross_attn.py) → our PMapNet with the
+#: ``cross-attn`` fusion (pmapnet/models/fusion/cross_attn.py + blocks.py: the same Sequential indices)
+SD_MODEL: tuple[Rule, ...] = (
+    Rule("conv_osm.{i}.{leaf}", "post_bev.sd_encoder.{i}.{leaf}"),
+    Rule("conv_bev.{i}.{leaf}", "post_bev.bev_encoder.{i}.{leaf}"),
+    Rule("input_proj.{leaf}", "post_bev.input_proj.{leaf}"),
+    Rule("sdmap_crossattn.layers.{n}.self_attn.{rest*}", "post_bev.attention.layers.{n}.self_attn.{rest*}"),
+    Rule("sdmap_crossattn.layers.{n}.multihead_attn.{rest*}", "post_bev.attention.layers.{n}.cross_attn.{rest*}"),
+    Rule("sdmap_crossattn.layers.{n}.linear1.{leaf}", "post_bev.attention.layers.{n}.linear1.{leaf}"),
+    Rule("sdmap_crossattn.layers.{n}.linear2.{leaf}", "post_bev.attention.layers.{n}.linear2.{leaf}"),
+    Rule("sdmap_crossattn.layers.{n}.norm1.{leaf}", "post_bev.attention.layers.{n}.norm1.{leaf}"),
+    Rule("sdmap_crossattn.layers.{n}.norm2.{leaf}", "post_bev.attention.layers.{n}.norm2.{leaf}"),
+    Rule("sdmap_crossattn.layers.{n}.norm3.{leaf}", "post_bev.attention.layers.{n}.norm3.{leaf}"),
+    Rule("sdmap_crossattn.norm.{leaf}", "post_bev.attention.norm.{leaf}"),
+    Rule("conv_up.{i}.{leaf}", "post_bev.up.{i}.{leaf}"),
+    *_nest("bevencode.", "post_bev.decoder.", BEV_ENCODE),
+)
+
+#: P-MapNet's ``MapVisionTransformer`` (model/utils/map_mae_head.py, a timm 0.9.12 VisionTransformer:
+#: blocks of norm1, attn.qkv, attn.proj, norm2, mlp.fc1, mlp.fc2; conv_up = ConvT 0, ConvT 1, Upsample 2,
+#: ConvBNReLU 3 without ReLU; bev_head = BevEncode) → our MapMAE (pmapnet/models/hd_prior/mae.py, reference)
+MAE_HEAD: tuple[Rule, ...] = (
+    Rule("map_patch_embed.proj.{leaf}", "patch_embed.{leaf}"),
+    Rule("pos_embed", "pos_embed", "drop-last-token"),
+    Rule("blocks.{n}.norm1.{leaf}", "blocks.{n}.norm1.{leaf}"),
+    Rule("blocks.{n}.attn.qkv.{leaf}", "blocks.{n}.attn.qkv.{leaf}"),
+    Rule("blocks.{n}.attn.proj.{leaf}", "blocks.{n}.attn.proj.{leaf}"),
+    Rule("blocks.{n}.norm2.{leaf}", "blocks.{n}.norm2.{leaf}"),
+    Rule("blocks.{n}.mlp.fc1.{leaf}", "blocks.{n}.mlp.0.{leaf}"),
+    Rule("blocks.{n}.mlp.fc2.{leaf}", "blocks.{n}.mlp.3.{leaf}"),
+    Rule("norm.{leaf}", "norm.{leaf}"),
+    Rule("conv_up.0.{leaf}", "up.0.{leaf}"),
+    Rule("conv_up.1.{leaf}", "up.1.{leaf}"),
+    Rule("conv_up.3.conv.weight", "proj.weight"),
+    Rule("conv_up.3.bn.{leaf}", "proj_bn.{leaf}"),
+    *_nest("bev_head.", "decoder.", BEV_ENCODE),
+)
+
+#: the name prefixes of PMapNet_SD's post-BEV modules (what SD_MODEL maps)
+SD_PREFIXES = ("conv_osm.", "conv_bev.", "input_proj.", "sdmap_crossattn.", "conv_up.", "bevencode.")
+
+
+@dataclass(frozen=True)
+class Part:
+    """A part of P-MapNet's checkpoint that is not imported: its name, what it is, its name prefixes
+    (``"x."``) or exact names."""
+
+    name: str
+    what: str
+    prefixes: tuple[str, ...]
+
+    def holds(self, key: str) -> bool:
+        return any(key.startswith(p) if p.endswith(".") else key == p for p in self.prefixes)
+
+
+CAMERA = Part(
+    "camera encoder",
+    "EfficientNet-B0 image encoder and per-camera MLP view transformer; pmapnet has none, its BEV map comes "
+    "from model.bev_source",
+    ("camencode.", "view_fusion."),
+)
+LIDAR = Part("LiDAR encoder", "PointPillars; pmapnet has none, its BEV map comes from model.bev_source", ("pp.",))
+
+
+def _unused(mae: str) -> Part:
+    return Part(
+        "unused",
+        "never read by P-MapNet's forward: timm's own patch embedding and classifier, the class token "
+        "(and the last pos_embed row)",
+        (f"{mae}patch_embed.", f"{mae}head.", f"{mae}cls_token", f"{mae}fc_norm."),
+    )
+
+
+# -- what a checkpoint is -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Which P-MapNet model a state dict holds: ``model`` (``PMapNet_SD``, ``PMapNet_HD``,
+    ``MapVisionTransformer``), whether it has the SD model, and the prefix of its MAE (None: no MAE)."""
+
+    model: str
+    has_sd: bool
+    mae_prefix: str | None
+
+
+def detect(state: Mapping[str, Any], source: str = "checkpoint") -> Layout:
+    """The P-MapNet model of a state dict (names without ``module.``); one-line RunError for another model."""
+    has_sd = any(k.startswith(p) for k in state for p in ("conv_osm.", "sdmap_crossattn."))
+    if has_sd and "mae_head.map_patch_embed.proj.weight" in state:
+        return Layout("PMapNet_HD", True, "mae_head.")
+    if has_sd:
+        return Layout("PMapNet_SD", True, None)
+    if "map_patch_embed.proj.weight" in state and any(k.startswith("bev_head.") for k in state):
+        return Layout("MapVisionTransformer", False, "")
+    shown = ", ".join(list(state)[:3])
+    raise RunError(
+        f"{source} is not a P-MapNet PMapNet_SD / PMapNet_HD / MAE pre-training state dict (it has no conv_osm, "
+        f"sdmap_crossattn or map_patch_embed weights; its first keys: {shown})"
+    )
+
+
+def tables(kind: str, layout: Layout, source: str = "checkpoint") -> tuple[tuple[Rule, ...], tuple[Part, ...]]:
+    """The rules that map a ``layout`` checkpoint onto a run of ``kind``, and the parts not imported."""
+    mae = layout.mae_prefix
+    not_imported = [CAMERA, LIDAR]
+    if mae is not None and kind != "sd":
+        not_imported.append(_unused(mae))
+    if kind in ("sd", "refine") and not layout.has_sd:
+        raise RunError(
+            f"{source} is P-MapNet's MAE pre-training model (no SD-prior model): import it as an 'mae-pretrain' run"
+        )
+    if kind == "sd":
+        if mae is not None:
+            not_imported.append(Part("HD prior", "the MAE head; an import as a 'refine' run holds it", (mae,)))
+        return SD_MODEL, tuple(not_imported)
+    if mae is None:
+        raise RunError(
+            f"{source} is P-MapNet's PMapNet_SD (no MAE head, mae_head.*): a {kind!r} run needs PMapNet_HD's; "
+            "import it as an 'sd' run"
+        )
+    if kind == "mae-pretrain":
+        if layout.has_sd:
+            not_imported.append(Part("SD-prior model", "an import as an 'sd' or 'refine' run holds it", SD_PREFIXES))
+        return _nest(mae, "mae.", MAE_HEAD), tuple(not_imported)
+    if kind == "refine":
+        return _nest("", "sd_model.", SD_MODEL) + _nest(mae, "mae.", MAE_HEAD), tuple(not_imported)
+    raise ConfigError(f"kind: unknown value {kind!r}; use one of: {', '.join(IMPORT_KINDS)}", key="kind")
+
+
+def default_kind(layout: Layout) -> str:
+    """The run kind of a checkpoint when none is asked for."""
+    if not layout.has_sd:
+        return "mae-pretrain"
+    return "sd" if layout.mae_prefix is None else "refine"
+
+
+def _count(prefix: str, state: Mapping[str, Any], pattern: str) -> int | None:
+    """The number of distinct integers ``n`` in names ``prefix + pattern.format(n)...`` (None: none)."""
+    rx = re.compile(re.escape(prefix) + pattern)
+    found = {int(m.group(1)) for k in state if (m := rx.match(k))}
+    return len(found) or None
+
+
+def checkpoint_sizes(state: Mapping[str, Any], layout: Layout) -> dict[str, Any]:
+    """The config values a P-MapNet state dict fixes (dotted keys: ``model.bev_channels``, ``mae.vit_dim``...),
+    as far as its shapes tell them (what is absent is left out)."""
+    shapes = {k: tuple(v.shape) for k, v in state.items() if hasattr(v, "shape")}
+    sizes: dict[str, Any] = {}
+
+    def dim(key: str, name: str, axis: int, offset: int = 0) -> None:
+        shape = shapes.get(name)
+        if shape is not None and len(shape) > axis:
+            sizes[key] = int(shape[axis]) + offset
+
+    def decoder(table: str, prefix: str) -> None:
+        dim(f"{table}.decoder_width", f"{prefix}conv1.weight", 0)
+        blocks = _count(prefix, shapes, r"layer1\.(\d+)\.")
+        if blocks:
+            sizes[f"{table}.decoder_blocks"] = blocks
+        dim(f"{table}.n_classes", f"{prefix}up2.4.weight", 0, -1)
+        dim(f"{table}.instance_dim", f"{prefix}up2_embedded.4.weight", 0)
+        dim(f"{table}.n_direction", f"{prefix}up2_direction.4.weight", 0)
+
+    if layout.has_sd:
+        dim("model.bev_channels", "conv_bev.0.weight", 0)
+        dim("model.sd_channels", "conv_osm.0.weight", 1)
+        dim("model.sd_hidden", "conv_osm.0.weight", 0)
+        dim("model.d_model", "input_proj.weight", 0)
+        dim("model.ffn", "sdmap_crossattn.layers.0.linear1.weight", 0)
+        layers = _count("", shapes, r"sdmap_crossattn\.layers\.(\d+)\.")
+        if layers:
+            sizes["model.layers"] = layers
+        convs = sum(1 for k, s in shapes.items() if k.startswith("conv_bev.") and k.endswith(".weight") and len(s) == 4)
+        if convs:
+            sizes["model.downsample"] = 2**convs
+        decoder("model", "bevencode.")
+    if layout.mae_prefix is not None:
+        mae = layout.mae_prefix
+        dim("mae.vit_dim", f"{mae}map_patch_embed.proj.weight", 0)
+        dim("mae.patch", f"{mae}map_patch_embed.proj.weight", 2)
+        depth = _count(mae, shapes, r"blocks\.(\d+)\.")
+        if depth:
+            sizes["mae.depth"] = depth
+        hidden, width = shapes.get(f"{mae}blocks.0.mlp.fc1.weight"), sizes.get("mae.vit_dim")
+        if hidden and width:
+            sizes["mae.mlp_ratio"] = hidden[0] / width
+        if depth:
+            sizes["mae.qkv_bias"] = f"{mae}blocks.0.attn.qkv.bias" in shapes
+        decoder("mae", f"{mae}bev_head.")
+    return sizes
+
+
+# -- the plan: what goes where, on shapes ------------------------------------------------------------------------
+
+
+@dataclass
+class PartCount:
+    """A part of the checkpoint (or of our model) that was not imported, counted."""
+
+    name: str
+    what: str
+    prefixes: list[str]
+    keys: int = 0
+    values: int = 0
+
+    def line(self, verb: str) -> str:
+        names = ", ".join(p + "*" if p.endswith(".") else p for p in self.prefixes)
+        return f"{verb}: {self.name} ({names}): {self.keys} keys, {self.values:,} values; {self.what}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"part": self.name, "prefixes": self.prefixes, "keys": self.keys, "values": self.values}
+
+
+@dataclass
+class Plan:
+    """What an import does: ``pairs`` (our name → (P-MapNet's name, transform)), the parts of the
+    checkpoint not imported, our keys initialised fresh, and the counts."""
+
+    pairs: dict[str, tuple[str, str]]
+    not_imported: list[PartCount]
+    fresh: list[PartCount]
+    source_keys: int
+    mapped_values: int = 0
+
+    @property
+    def mapped_keys(self) -> int:
+        return len(self.pairs)
+
+
+def _numel(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n
+
+
+def _shape(shape: tuple[int, ...], transform: str) -> tuple[int, ...]:
+    if transform == "drop-last-token":
+        return (shape[0], shape[1] - 1, *shape[2:]) if len(shape) >= 2 else shape
+    return shape
+
+
+def _apply(tensor: torch.Tensor, transform: str) -> torch.Tensor:
+    return tensor[:, :-1] if transform == "drop-last-token" else tensor
+
+
+def _names(names: list[str], limit: int = 3) -> str:
+    more = f" (and {len(names) - limit} more)" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def plan(
+    source_shapes: Mapping[str, tuple[int, ...]],
+    target_shapes: Mapping[str, tuple[int, ...]],
+    rules: tuple[Rule, ...],
+    parts: tuple[Part, ...],
+    fresh_prefixes: tuple[str, ...] = (),
+    source: str = "checkpoint",
+    sizes: Mapping[str, Any] | None = None,
+    config: Mapping[str, Any] | None = None,
+) -> Plan:
+    """Map P-MapNet's names and shapes onto ours (no tensors are touched).
+
+    Every source name is mapped by exactly one rule or belongs to a ``part`` (else: RunError, not a
+    P-MapNet state dict of this version); every target name is mapped, or starts with one of
+    ``fresh_prefixes``; shapes agree after the rule's transform. A mismatch is one line: when the
+    checkpoint's ``sizes`` (:func:`checkpoint_sizes`) differ from the ``config`` values (dotted keys),
+    a ConfigError naming those keys and the checkpoint's values, else a RunError naming the first keys.
+    """
+
+    def misfit(detail: str) -> PMapNetError:
+        differ = [k for k, v in (sizes or {}).items() if config is not None and k in config and config[k] != v]
+        if differ:
+            shown = ", ".join(f"{k} = {sizes[k]!r} (the configuration: {config[k]!r})" for k in differ[:4])  # type: ignore[index]
+            more = f" and {len(differ) - 4} more" if len(differ) > 4 else ""
+            return ConfigError(
+                f"{source} does not fit this configuration: the checkpoint has {shown}{more}; set these in the "
+                f"configuration ({detail})",
+                key=differ[0],
+            )
+        return RunError(f"{source} does not fit this configuration: {detail}")
+
+    pairs: dict[str, tuple[str, str]] = {}
+    counts = [PartCount(p.name, p.what, []) for p in parts]
+    unknown: list[str] = []
+    no_target: list[str] = []
+    wrong: list[str] = []
+    mapped_values = 0
+    for name, shape in source_shapes.items():
+        part = next((i for i, p in enumerate(parts) if p.holds(name)), None)
+        if part is not None:
+            c = counts[part]
+            prefix = next(p for p in parts[part].prefixes if (name.startswith(p) if p.endswith(".") else name == p))
+            if prefix not in c.prefixes:
+                c.prefixes.append(prefix)
+            c.keys += 1
+            c.values += _numel(shape)
+            continue
+        matches = [(r, t) for r in rules if (t := r.to_target(name)) is not None]
+        if not matches:
+            unknown.append(name)
+            continue
+        rule, target = matches[0]
+        if target not in target_shapes:
+            no_target.append(f"{name} (ours: {target})")
+            continue
+        want, got = tuple(target_shapes[target]), _shape(tuple(shape), rule.transform)
+        if want != got:
+            wrong.append(f"{name} is {got}, ours {target} {want}")
+            continue
+        if target in pairs:
+            raise RunError(f"{source}: {pairs[target][0]} and {name} both map to {target}")
+        pairs[target] = (name, rule.transform)
+        mapped_values += _numel(got)
+        if rule.transform == "drop-last-token" and counts:
+            unused = next((c for c in counts if c.name == "unused"), None)
+            if unused is not None:
+                unused.values += _numel(tuple(shape)) - _numel(got)
+    if unknown:
+        raise RunError(
+            f"{source} holds {len(unknown)} keys that P-MapNet's models do not have: {_names(unknown)}; it is not a "
+            "P-MapNet checkpoint of jike5/P-MapNet's code"
+        )
+    missing = [t for t in target_shapes if t not in pairs and not t.startswith(fresh_prefixes)]
+    if no_target:
+        raise misfit(f"{len(no_target)} of its keys have no place in this model: {_names(no_target, 2)}")
+    if wrong:
+        raise misfit(f"{len(wrong)} shapes differ: {_names(wrong, 2)}")
+    if missing:
+        theirs = []
+        for t in missing:
+            back = next((s for r in rules if (s := r.to_source(t)) is not None), None)
+            theirs.append(back or t)
+        raise misfit(f"it lacks {len(missing)} keys that this model needs: {_names(theirs)}")
+    fresh: list[PartCount] = []
+    for prefix in fresh_prefixes:
+        keys = [t for t in target_shapes if t.startswith(prefix)]
+        if keys:
+            values = sum(_numel(tuple(target_shapes[t])) for t in keys)
+            what = "not in P-MapNet's checkpoint (the configuration's BEV source): seeded initialisation"
+            fresh.append(PartCount("BEV source", what, [prefix], len(keys), values))
+    return Plan(pairs, [c for c in counts if c.keys], fresh, len(source_shapes), mapped_values)
+
+
+# -- reading a P-MapNet checkpoint ------------------------------------------------------------------------------
+
+
+def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], bool]:
+    """The state dict saved in ``path`` (on the CPU) and whether it was saved from ``nn.DataParallel``
+    (``module.`` removed); one-line RunError when it is not a state dict."""
+    path = Path(path)
+    if not path.is_file():
+        raise RunError(f"checkpoint not found: {path}" if not path.exists() else f"{path} is not a file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many kinds for a damaged or foreign file
+        raise RunError(
+            f"{path} is not a readable state dict ({type(exc).__name__}: {first_line(exc)[:120]}); P-MapNet saves "
+            "torch.save(model.state_dict())"
+        ) from None
+    if not isinstance(state, Mapping):
+        raise RunError(f"{path} holds a {type(state).__name__}, not a state dict (a mapping of names to tensors)")
+    if state.get("format") == CHECKPOINT_FORMAT:
+        raise RunError(f"{path} is a pmapnet checkpoint already; use it (or its run directory) as it is")
+    if not state:
+        raise RunError(f"{path} is an empty state dict")
+    bad = next(((k, v) for k, v in state.items() if not isinstance(k, str) or not isinstance(v, torch.Tensor)), None)
+    if bad is not None:
+        raise RunError(
+            f"{path} is not a state dict: the value of {bad[0]!r} is not a tensor ({type(bad[1]).__name__}); "
+            "P-MapNet saves model.state_dict() alone"
+        )
+    parallel = all(k.startswith("module.") for k in state)
+    if parallel:
+        state = {k[len("module.") :]: v for k, v in state.items()}
+    return dict(state), parallel
+
+
+# -- the import ---------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ImportResult:
+    """What :func:`import_checkpoint` wrote: the run directory, its kind, the P-MapNet model it came from,
+    the plan (counts, parts not imported, fresh keys) and the run's configuration."""
+
+    run_dir: Path
+    kind: str
+    model: str
+    plan: Plan
+    config: RunConfig
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def lines(self) -> list[str]:
+        """The command's output: one line per part not imported or initialised fresh, then a summary."""
+        out = [c.line("not imported") for c in self.plan.not_imported]
+        out += [c.line("initialised fresh") for c in self.plan.fresh]
+        p = self.plan
+        bev = self.config.model.bev_source if self.kind != "mae-pretrain" else None
+        source = f"; model.bev_source = {bev!r}" if bev is not None else ""
+        out.append(
+            f"{self.run_dir}: {self.kind!r} run imported from P-MapNet's {self.model}: {p.mapped_keys} of "
+            f"{p.source_keys} keys mapped ({p.mapped_values:,} values){source}; evaluate it with "
+            f"'pmapnet eval --run {self.run_dir} --cache CACHE'"
+        )
+        return out
+
+
+REQUIRED: dict[str, tuple[tuple[str, Any, str], ...]] = {
+    "sd": (
+        ("model.fusion", "cross-attn", "P-MapNet's SD fusion"),
+        ("model.variant", "reference", "P-MapNet's structure"),
+        ("model.heads", 8, "P-MapNet's SDMapCrossAttn has nhead = 8; the weights do not record it"),
+    ),
+    "mae-pretrain": (
+        ("mae.variant", "reference", "P-MapNet's structure"),
+        ("mae.heads", 12, "P-MapNet's vit_base_patch8/16/32 have num_heads = 12; the weights do not record it"),
+    ),
+}
+REQUIRED["refine"] = REQUIRED["sd"] + REQUIRED["mae-pretrain"]
+
+
+def _resolve_config(config: RunConfig | str | Path | None) -> RunConfig:
+    """The configuration: a RunConfig as it is; a TOML file (or none) with ``model.bev_source`` =
+    ``"cached"`` unless the file sets it."""
+    if isinstance(config, RunConfig):
+        return config
+    if config is None:
+        return RunConfig().override({"model.bev_source": "cached"}, "import")
+    cfg = load_config(config)
+    if "bev_source" not in (read_toml(config).get("model") or {}):
+        cfg = cfg.override({"model.bev_source": "cached"}, str(config))
+    return cfg
+
+
+def _check_config(cfg: RunConfig, kind: str) -> EgoGrid:
+    for key, value, why in REQUIRED[kind]:
+        have = cfg.leaves()[key]
+        if have != value:
+            raise ConfigError(f"{key} is {have!r}; a P-MapNet checkpoint needs {key} = {value!r} ({why})", key=key)
+    if cfg.data.range_m is None or cfg.data.resolution is None:
+        key = "data.range_m" if cfg.data.range_m is None else "data.resolution"
+        raise ConfigError(
+            f"{key} is not set: a P-MapNet checkpoint does not record its grid; set data.range_m and "
+            "data.resolution (P-MapNet's 120 m models: [120.0, 60.0] and 0.3)",
+            key=key,
+        )
+    try:
+        return EgoGrid.make(cfg.data.range_m, cfg.data.resolution)
+    except SdpriorError as exc:
+        raise ConfigError(
+            f"the grid of data.range_m and data.resolution: {first_line(exc)}", key="data.range_m"
+        ) from None
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(functools.partial(fh.read, 1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _versions() -> dict[str, str]:
+    import sdprior
+
+    return {"pmapnet": __version__, "sdprior": sdprior.__version__, "torch": torch.__version__}
+
+
+def import_checkpoint(
+    checkpoint: str | Path,
+    out: str | Path,
+    config: RunConfig | str | Path | None = None,
+    kind: str | None = None,
+    log: Callable[[str], None] | None = None,
+) -> ImportResult:
+    """Write the run directory ``out`` (``config.toml``, ``run.json``, ``checkpoint.pt``: weights only) of
+    the P-MapNet checkpoint ``checkpoint`` (see the module docstring), a run of ``kind`` (``sd``,
+    ``refine``, ``mae-pretrain``; default: the checkpoint's model's) with the configuration ``config``
+    (a RunConfig, or a TOML file: its tables as in ``pmapnet train``; [model] / [mae] must describe the
+    checkpoint's model and [data] its grid). ``out`` is written atomically: a failure leaves nothing.
+    ``log`` gets the output lines. One-line :class:`~pmapnet.errors.PMapNetError` for every misfit."""
+    checkpoint, out = Path(checkpoint), Path(out)
+    if kind is not None and kind not in IMPORT_KINDS:
+        raise ConfigError(f"kind: unknown value {kind!r}; use one of: {', '.join(IMPORT_KINDS)}", key="kind")
+    _check_out(out)
+    cfg = _resolve_config(config)
+    state, parallel = read_state_dict(checkpoint)
+    layout = detect(state, str(checkpoint))
+    kind = kind or default_kind(layout)
+    rules, parts = tables(kind, layout, str(checkpoint))
+    if kind == "refine" and not cfg.refine.mae_run:  # the MAE's weights come from this checkpoint
+        cfg = cfg.override({"refine.mae_run": os.path.abspath(checkpoint)}, "import")
+    elif kind != "refine" and cfg.refine.enabled:
+        raise ConfigError(
+            f"refine.mae_run is set: the configuration describes a 'refine' run, not an {kind!r} run (drop [refine])",
+            key="refine.mae_run",
+        )
+    grid = _check_config(cfg, kind)
+    inputs: dict[str, Any] = {}
+    if kind != "mae-pretrain" and registry.is_plugin(cfg.model.bev_source):
+        from .models.bev import bev_source_class
+
+        file = registry.source_file(bev_source_class(cfg.model.bev_source))
+        inputs["bev_source"] = {"class": cfg.model.bev_source, "file": file}
+    model = KINDS[kind].build(cfg, grid)
+    target = model.state_dict()
+    fresh = {"sd": ("bev_source.",), "refine": ("sd_model.bev_source.",), "mae-pretrain": ()}[kind]
+    tables_used = {"sd": ("model.",), "refine": ("model.", "mae."), "mae-pretrain": ("mae.",)}[kind]
+    sizes = {k: v for k, v in checkpoint_sizes(state, layout).items() if k.startswith(tables_used)}
+    result_plan = plan(
+        {k: tuple(v.shape) for k, v in state.items()},
+        {k: tuple(v.shape) for k, v in target.items()},
+        rules,
+        parts,
+        fresh,
+        str(checkpoint),
+        sizes,
+        cfg.leaves(),
+    )
+    mapped = {ours: _apply(state[theirs], transform) for ours, (theirs, transform) in result_plan.pairs.items()}
+    missing, unexpected = model.load_state_dict(mapped, strict=False)
+    if unexpected or any(not k.startswith(fresh) for k in missing):  # plan() made sure of this
+        raise RunError(f"{checkpoint}: internal mapping error ({_names(list(unexpected) + list(missing))})")
+    del state, mapped
+
+    info: dict[str, Any] = {
+        "path": os.path.abspath(checkpoint),
+        "sha256": _sha256(checkpoint),
+        "model": layout.model,
+        "data_parallel": parallel,
+        "keys": result_plan.source_keys,
+        "mapped_keys": result_plan.mapped_keys,
+        "mapped_values": result_plan.mapped_values,
+        "not_imported": [c.to_dict() for c in result_plan.not_imported],
+        "fresh": [c.to_dict() for c in result_plan.fresh],
+        "sizes": sizes,
+    }
+    inputs = {"imported": info, **inputs}
+    _write_run(out, cfg, kind, model, inputs)
+    result = ImportResult(out, kind, layout.model, result_plan, cfg, info)
+    for line in result.lines():
+        (log or (lambda _: None))(line)
+    return result
+
+
+def _check_out(out: Path) -> None:
+    """An import writes a new run directory: ``out`` absent or an empty directory."""
+    check_new_run_dir(out)
+    if out.is_dir() and any(out.iterdir()):
+        raise RunError(f"run directory {out} is not empty; choose another output directory")
+
+
+def _write_run(out: Path, cfg: RunConfig, kind: str, model: torch.nn.Module, inputs: dict[str, Any]) -> None:
+    """The run directory, built beside ``out`` and renamed into place (an empty ``out`` is replaced)."""
+    parent = out.parent if str(out.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=parent))
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o777 & ~umask)
+        write_run_config(tmp, cfg, kind, KINDS[kind].sections)
+        write_run_info(tmp, kind, inputs, 1, cfg.train.batch_size, _versions())
+        write_checkpoint(tmp / CHECKPOINT, checkpoint_payload(model, kind, cfg))
+        _check_out(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
