@@ -64,7 +64,7 @@ def predict_run(
     if png_limit is not None and not png:
         raise ConfigError(f"png_limit = {png_limit} is given but png is not: no picture is written", key="png_limit")
     if out.exists() and not out.is_dir():
-        raise OutputError(f"{out} is a file; --out is a directory")
+        raise OutputError(f"{out} is a file; the prediction output is a directory")
     hint = " ('pmapnet eval' scores a pre-training run's reconstruction of masked GT)"
     predicting = tuple(name for name, kind in KINDS.items() if kind.predicts)
     run = load_run(run_dir, device, kinds=predicting, command="predict", hint=hint)

@@ -64,18 +64,43 @@ def rows(run):
 # -- silent wrong results, now refused ----------------------------------------------------------------------
 
 
+#: a BEV source whose first training forward waits until the file named by env HOLD_UNTIL exists: a run
+#: that holds its directory for as long as a test needs
+HOLDER = """
+import os
+import time
+
+from pmapnet.models.bev.simulated import SimulatedObservation
+
+
+class Holding(SimulatedObservation):
+    def forward_with_extras(self, batch):
+        release = os.environ.get("HOLD_UNTIL")
+        while self.training and release and not os.path.exists(release):
+            time.sleep(0.02)
+        return super().forward_with_extras(batch)
+"""
+
+
 def test_two_trainings_into_one_directory_the_second_is_refused(caches, config, tmp_path):
-    out = tmp_path / "run"
-    argv = [sys.executable, "-m", "pmapnet", *map(str, train_args(caches, config, out, "--max-steps", 40))]
-    first = subprocess.Popen(argv, cwd=REPO, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 60
-    while not (out / ".lock").exists() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    second = subprocess.run(argv, cwd=REPO, capture_output=True, text=True)
+    (tmp_path / "holder.py").write_text(textwrap.dedent(HOLDER))
+    out, release = tmp_path / "run", tmp_path / "release"
+    argv = [sys.executable, "-m", "pmapnet", *map(str, train_args(caches, config, out, "--max-steps", 2, "--bev",
+            "holder:Holding"))]  # fmt: skip
+    env = {**os.environ, "PYTHONPATH": f"{tmp_path}{os.pathsep}{REPO}", "HOLD_UNTIL": str(release)}
+    first = subprocess.Popen(argv, cwd=REPO, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / "run.json").exists() and time.monotonic() < deadline:  # the first is training
+            time.sleep(0.02)
+        second = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, env=env)
+    finally:
+        release.write_text("go")
     first_err = first.communicate(timeout=300)[1]
     assert first.returncode == 0, first_err
-    assert_one_line_error(second.returncode, second.stderr, "is in use by another pmapnet training", prog="pmapnet")
-    assert read_metrics(out)[-1]["step"] == "40" and not (out / ".lock").exists()
+    assert_one_line_error(second.returncode, second.stderr, "is in use by another pmapnet training (process",
+                          prog="pmapnet")  # fmt: skip
+    assert read_metrics(out)[-1]["step"] == "2" and not (out / ".lock").exists()
 
 
 def test_bev_features_a_source_would_ignore_are_refused(caches, config, tmp_path, capsys):

@@ -131,13 +131,16 @@ def fit(
             raise TypeError(f"bev_source must be a pmapnet.BEVSource; got {type(bev_source).__name__}")
         overrides["model.bev_source"] = _source_name(type(bev_source))
         overrides["model.bev_channels"] = bev_source.channels
-    if resume:
-        check_resumable(out)
-    else:
-        check_new_run_dir(out)
+    if resume and not out.is_dir():
+        check_resumable(out)  # nothing to resume: refused before the lock would create the directory
     created = not out.exists()
     lock = RunLock.acquire(out) if ddp.env_rank() == 0 else None  # one training per run directory
     try:
+        # under the lock: a second training into this directory is refused as in use, whatever the first did
+        if resume:
+            check_resumable(out)
+        else:
+            check_new_run_dir(out)
         return _fit(train_cache, val_cache, out, config, overrides, kind, resume, bev_source, (train_bev_dir, val_bev_dir),
                     quiet, progress, log)  # fmt: skip
     except BaseException:
