@@ -45,6 +45,8 @@ def test_two_processes_equal_one(caches, tmp_path):
     done = subprocess.run([str(c) for c in command], env=env, capture_output=True, text=True, timeout=180)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.count("run ") == 1  # only rank 0 prints
+    # no Python warning a user must learn to ignore (torch 2.13 deprecates the autograd-aware all_reduce)
+    assert "pmapnet: warning" not in done.stderr, done.stderr[-3000:]
 
     a = read_checkpoint(tmp_path / "one" / "checkpoint.pt")
     b = read_checkpoint(tmp_path / "two" / "checkpoint.pt")

@@ -16,6 +16,7 @@ backward are those of one batch-norm over the global batch.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -119,7 +120,11 @@ class SyncBatchNorm2d(nn.BatchNorm2d):
         x64 = x.double()
         count = torch.full((1,), x.numel() / c, dtype=torch.float64, device=x.device)
         stats = torch.cat([count, x64.sum(dim=(0, 2, 3)), (x64 * x64).sum(dim=(0, 2, 3))])
-        stats = all_reduce(stats)  # sum over ranks, gradients flow back to every rank
+        with warnings.catch_warnings():
+            # torch 2.13 deprecates it in favour of the functional collectives; it is the all-reduce whose
+            # gradient flows back to every rank, which this needs, so it stays, without the per-step warning
+            warnings.filterwarnings("ignore", message=r".*all_reduce is deprecated")
+            stats = all_reduce(stats)  # sum over ranks, gradients flow back to every rank
         n = stats[0]
         mean = stats[1 : c + 1] / n
         var = (stats[c + 1 :] / n - mean * mean).clamp_min(0.0)
