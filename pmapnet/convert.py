@@ -73,7 +73,6 @@ imported, were not run (P-MapNet's need CUDA and sensor inputs).
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 import re
 import shutil
@@ -87,12 +86,12 @@ import torch
 
 from sdprior.errors import SdpriorError, first_line
 from sdprior.grid import EgoGrid
+from sdprior.store import file_sha256
 
 from . import registry
-from ._version import __version__
 from .config import RunConfig, load_config, read_toml
 from .errors import ConfigError, PMapNetError, RunError
-from .runs.checkpoint import CHECKPOINT_FORMAT, checkpoint_payload, write_checkpoint
+from .runs.checkpoint import CHECKPOINT_FORMAT, checkpoint_payload, software_versions, write_checkpoint
 from .runs.kinds import KINDS
 from .runs.layout import CHECKPOINT, check_new_run_dir, write_run_config, write_run_info
 
@@ -633,20 +632,6 @@ def _check_config(cfg: RunConfig, kind: str) -> EgoGrid:
         ) from None
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(functools.partial(fh.read, 1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-def _versions() -> dict[str, str]:
-    import sdprior
-
-    return {"pmapnet": __version__, "sdprior": sdprior.__version__, "torch": torch.__version__}
-
-
 def import_checkpoint(
     checkpoint: str | Path,
     out: str | Path,
@@ -706,7 +691,7 @@ def import_checkpoint(
 
     info: dict[str, Any] = {
         "path": os.path.abspath(checkpoint),
-        "sha256": _sha256(checkpoint),
+        "sha256": file_sha256(checkpoint),
         "model": layout.model,
         "data_parallel": parallel,
         "keys": result_plan.source_keys,
@@ -741,7 +726,7 @@ def _write_run(out: Path, cfg: RunConfig, kind: str, model: torch.nn.Module, inp
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)
         write_run_config(tmp, cfg, kind, KINDS[kind].sections)
-        write_run_info(tmp, kind, inputs, 1, cfg.train.batch_size, _versions())
+        write_run_info(tmp, kind, inputs, 1, cfg.train.batch_size, software_versions())
         write_checkpoint(tmp / CHECKPOINT, checkpoint_payload(model, kind, cfg))
         _check_out(out)
         os.replace(tmp, out)

@@ -41,7 +41,6 @@ from torch import nn
 from sdprior.cache import CacheDataset
 
 from .. import registry
-from .._version import __version__
 from ..config import RunConfig
 from ..data import (
     GlobalBatchSampler,
@@ -59,7 +58,14 @@ from ..devices import autocast, resolve_device
 from ..errors import ConfigError, DataError, DivergedError, Interrupted, RunError
 from ..models.bev import BEVSource, bev_source_class
 from ..report import epoch_summary
-from ..runs.checkpoint import TrainState, checkpoint_payload, resume_from, rng_state, write_checkpoint
+from ..runs.checkpoint import (
+    TrainState,
+    checkpoint_payload,
+    resume_from,
+    rng_state,
+    software_versions,
+    write_checkpoint,
+)
 from ..runs.kinds import RunKind, get_kind, kind_of
 from ..runs.layout import (
     CHECKPOINT,
@@ -324,12 +330,6 @@ def _interrupted(signal_name: str, step: int, out: Path) -> Interrupted:
     )
 
 
-def _versions() -> dict[str, str]:
-    import sdprior
-
-    return {"pmapnet": __version__, "sdprior": sdprior.__version__, "torch": torch.__version__}
-
-
 def _run(
     cfg: RunConfig,
     kind: RunKind,
@@ -416,7 +416,7 @@ def _run(
             out.mkdir(parents=True, exist_ok=True)
         write_run_config(out, cfg, kind.name, kind.sections)
         if not resume:
-            write_run_info(out, kind.name, inputs, ctx.world_size, cfg.train.batch_size, _versions())
+            write_run_info(out, kind.name, inputs, ctx.world_size, cfg.train.batch_size, software_versions())
     ddp.barrier(ctx)
     steps_log = StepLog(out, cfg.train.log_every if ctx.is_main else 0, state.step if resume else None)
     amp = cfg.train.amp and device.type == "cuda"

@@ -63,6 +63,15 @@ class TrainState:
         self.epoch_loss_sum, self.epoch_steps, self.epoch_seconds = 0.0, 0, 0.0
 
 
+def software_versions() -> dict[str, str]:
+    """The versions a run records in ``run.json``: pmapnet, sdprior, torch."""
+    import sdprior
+
+    from .._version import __version__
+
+    return {"pmapnet": __version__, "sdprior": sdprior.__version__, "torch": torch.__version__}
+
+
 def rng_state() -> dict[str, Any]:
     """This process's RNG states (torch, numpy, python; cuda when initialised), picklable for a checkpoint."""
     np_state: Any = np.random.get_state(legacy=True)
