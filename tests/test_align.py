@@ -314,7 +314,9 @@ def test_png(av2_hd, pit_sdmap, tmp_path):
     assert img.shape[0] == one.shape[0] and img.shape[1] == 2 * one.shape[1]
     left, right = img[:, : one.shape[1]], img[:, one.shape[1] :]
     assert np.array_equal(left, one)  # the before panel does not depend on the fit
-    # the SD lines themselves are drawn (the legend's sample line alone is 25 x 2 pixels)
+    # the SD lines themselves are drawn (the legend's sample line alone is 25 x 2 pixels); the map area is
+    # below the title bar (28 px) and above the legend and scale bar (white text, as light as the SD lines)
+    left, right = left[28:-100], right[28:-100]
     assert _near_colour(left, _SD_BEFORE).sum() > 2000 and _near_colour(right, _SD_AFTER).sum() > 2000
     assert _near_colour(right, _SD_BEFORE).sum() < 100  # the after panel shows the moved lines only
     assert sorted(p.name for p in tmp_path.iterdir()) == ["align.png", "one.png"]

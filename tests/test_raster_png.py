@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 from conftest import assert_no_leftovers
 
+from sdprior.classes import CLASSES
 from sdprior.errors import ConfigError
 from sdprior.grid import EgoGrid
 from sdprior.raster import rasterize, save_raster_png
+from sdprior.raster.colours import BACKGROUND_BGR, HD_CLASS_BGR, SD_CATEGORY_BGR
 from sdprior.raster.png import render_sample
 from sdprior.store import SDMap
 
@@ -25,9 +27,11 @@ def left_road_map() -> SDMap:
     )
 
 
-def assert_shows_first_sample(image: np.ndarray, raster: np.ndarray, overlay: np.ndarray | None = None) -> None:
+def assert_shows_first_sample(
+    image: np.ndarray, raster: np.ndarray, overlay: np.ndarray | None = None, overlay_names: list[str] | None = None
+) -> None:
     """The saved picture holds the first sample's rendering (all but the decorations drawn over it)."""
-    expected = render_sample(raster, overlay, scale=2)  # 400 x 200 px patches are drawn at scale 2
+    expected = render_sample(raster, overlay, scale=2, top_names=overlay_names)  # 400 x 200 px patches: scale 2
     row, col = FIRST_TILE_AT
     shown = image[row : row + expected.shape[0], col : col + expected.shape[1]]
     assert shown.shape == expected.shape
@@ -49,8 +53,8 @@ def test_picture_orientation_left_up_forward_right():
     raster = rasterize(left_road_map(), [0.0, 0.0, 0.0], channels="category")[0]
     picture = render_sample(raster, scale=2)
     assert picture.shape == (400, 800, 3)
-    road = np.all(picture == (235, 235, 235), axis=2)  # road colour
-    link = np.all(picture == (255, 200, 0), axis=2)  # link colour
+    road = np.all(picture == SD_CATEGORY_BGR["road"], axis=2)
+    link = np.all(picture == SD_CATEGORY_BGR["link"], axis=2)
     assert np.flatnonzero(road.any(axis=1)).max() < 200  # the road 15 m to the left is in the upper half
     assert np.flatnonzero(link.any(axis=0)).min() > 400  # the road 40 m ahead is in the right half
 
@@ -65,7 +69,7 @@ def test_grid_overlay_and_other_modes(tmp_path):
         str(save_raster_png(tmp_path / "grid.png", base, poses, overlay=overlay, overlay_names=["noisy"]))
     )
     assert three.shape[0] > one.shape[0]  # a grid of several samples
-    assert_shows_first_sample(three, base[0], overlay[0])
+    assert_shows_first_sample(three, base[0], overlay[0], ["noisy"])
     for channels in ("distance", "direction"):
         rasters = rasterize(sdmap, poses, channels=channels)
         picture = cv2.imread(str(save_raster_png(tmp_path / f"{channels}.png", rasters, poses)))
@@ -79,6 +83,20 @@ def test_grid_overlay_and_other_modes(tmp_path):
         else:  # line pixels coloured by orientation, the rest background
             assert np.array_equal((tile != (40, 40, 40)).any(axis=2)[::-1], rasters[0].any(axis=0))
             assert len(np.unique(tile.reshape(-1, 3), axis=0)) >= 3  # two orientations + background
+
+
+def test_one_colour_key_whatever_the_role():
+    """A class has its key colour as the base raster and as an overlay (over an empty base)."""
+    hd = np.zeros((3, 20, 40), np.uint8)
+    hd[0, 5, 5] = hd[1, 10, 10] = hd[2, 15, 15] = 1
+    empty = np.zeros((4, 20, 40), np.uint8)
+    as_base = render_sample(hd)[::-1]
+    as_overlay = render_sample(empty, hd)[::-1]
+    for c, name in enumerate(CLASSES):
+        row, col = 5 + 5 * c, 5 + 5 * c
+        assert tuple(as_base[row, col]) == HD_CLASS_BGR[name]
+        expected = (0.3 * np.array(BACKGROUND_BGR) + 0.7 * np.array(HD_CLASS_BGR[name])).astype(np.uint8)
+        assert tuple(as_overlay[row, col]) == tuple(expected)
 
 
 def test_png_errors(tmp_path):

@@ -10,17 +10,16 @@ import numpy as np
 from ..atomicio import check_writable, write_bytes_atomic
 from ..errors import OutputError
 from ..hdmap.model import HDMap
+from ..raster import colours
 from .core import AlignmentReport
 
-# BGR colours
-_HD_STYLE = (
-    ("boundary", (150, 150, 150), "HD boundary"),
-    ("divider", (80, 170, 240), "HD divider"),
-    ("ped_crossing", (200, 160, 230), "HD ped crossing"),
-)
-_LANE = (230, 200, 140)
-_SD_BEFORE = (40, 40, 220)
-_SD_AFTER = (40, 160, 40)
+# the one colour key of every picture (sdprior.raster.colours), on its dark background
+_HD_STYLE = tuple((name, colours.HD_CLASS_BGR[name], f"HD {name.replace('_', ' ')}") for name in colours.HD_CLASS_BGR)
+_LANE = (110, 110, 110)  # HD lane centre lines: dim, under everything else
+_SD_BEFORE = colours.SD_BGR
+_SD_AFTER = colours.SD_ALIGNED_BGR
+_BACKGROUND = colours.BACKGROUND_BGR
+_TEXT = colours.TEXT_BGR
 
 
 def render_alignment_png(
@@ -44,7 +43,7 @@ def render_alignment_png(
         if pts:
             cv2.polylines(img, pts, False, colour, thickness, cv2.LINE_AA, shift=2)
 
-    base = np.full((height, width, 3), 255, np.uint8)
+    base = np.full((height, width, 3), _BACKGROUND, np.uint8)
     polylines(base, hdmap.lane_centerlines, _LANE, 1)
     for name, colour, _ in _HD_STYLE:
         polylines(base, hdmap.class_lines.get(name, []), colour, 1)
@@ -67,7 +66,7 @@ def render_alignment_png(
             f"(tx {t.tx:+.2f} m, ty {t.ty:+.2f} m, rot {t.rotation_deg:+.3f} deg, s {t.scale:.4f})"
         )
         panels.append(_decorate(panel, title, _SD_AFTER, scale))
-    image = np.hstack([np.pad(p, ((0, 0), (0, 8), (0, 0)), constant_values=255) for p in panels])
+    image = np.hstack([np.pad(p, ((0, 0), (0, 8), (0, 0)), constant_values=20) for p in panels])
     ok, blob = cv2.imencode(".png", image)
     if not ok:  # pragma: no cover - OpenCV fails only on absurd sizes
         raise OutputError(f"cannot encode {out} as PNG")
@@ -80,27 +79,27 @@ def _decorate(img: np.ndarray, title: str, sd_colour: tuple[int, int, int], scal
 
     font = cv2.FONT_HERSHEY_SIMPLEX
     width = img.shape[1]
-    bar = np.full((28, width, 3), 255, np.uint8)
-    cv2.putText(bar, title, (6, 19), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    bar = np.full((28, width, 3), 20, np.uint8)
+    cv2.putText(bar, title, (6, 19), font, 0.5, _TEXT, 1, cv2.LINE_AA)
     img = np.vstack([bar, img])
     entries = [("SD centre lines", sd_colour), ("HD lane centre lines", _LANE)] + [
         (label, c) for _, c, label in _HD_STYLE
     ]
     x0, y0 = 8, img.shape[0] - 8 - 16 * len(entries)
-    cv2.rectangle(img, (x0 - 4, y0 - 14), (x0 + 190, img.shape[0] - 6), (255, 255, 255), -1)
+    cv2.rectangle(img, (x0 - 4, y0 - 14), (x0 + 190, img.shape[0] - 6), (20, 20, 20), -1)
     cv2.rectangle(img, (x0 - 4, y0 - 14), (x0 + 190, img.shape[0] - 6), (120, 120, 120), 1)
     for i, (label, colour) in enumerate(entries):
         y = y0 + 16 * i
         cv2.line(img, (x0, y - 4), (x0 + 24, y - 4), colour, 2, cv2.LINE_AA)
-        cv2.putText(img, label, (x0 + 32, y), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, label, (x0 + 32, y), font, 0.4, _TEXT, 1, cv2.LINE_AA)
     metres = _nice_length(width / scale / 5)
     px = int(round(metres * scale))
     xr, yb = img.shape[1] - 12, img.shape[0] - 14
-    cv2.rectangle(img, (xr - px - 6, yb - 20), (xr + 6, yb + 8), (255, 255, 255), -1)
-    cv2.line(img, (xr - px, yb), (xr, yb), (0, 0, 0), 2)
+    cv2.rectangle(img, (xr - px - 6, yb - 20), (xr + 6, yb + 8), (20, 20, 20), -1)
+    cv2.line(img, (xr - px, yb), (xr, yb), _TEXT, 2)
     for x in (xr - px, xr):
-        cv2.line(img, (x, yb - 5), (x, yb + 5), (0, 0, 0), 2)
-    cv2.putText(img, f"{metres:g} m", (xr - px, yb - 8), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.line(img, (x, yb - 5), (x, yb + 5), _TEXT, 2)
+    cv2.putText(img, f"{metres:g} m", (xr - px, yb - 8), font, 0.45, _TEXT, 1, cv2.LINE_AA)
     return img
 
 

@@ -21,14 +21,15 @@ from ..classes import CLASSES
 from ..errors import ConfigError, OutputError
 from ..grid import EgoGrid
 from ..osm.categories import CATEGORIES
+from . import colours
 from .options import resolve_grid
 
-# BGR colours
-_BASE_PALETTE = [(235, 235, 235), (255, 200, 0), (80, 220, 80), (200, 120, 255), (0, 200, 255), (255, 100, 100)]
-_OVERLAY_PALETTE = [(0, 140, 255), (255, 60, 255), (60, 60, 255), (120, 255, 120), (255, 120, 0)]
-_EGO_COLOUR = (0, 255, 255)
-_BACKGROUND = (40, 40, 40)
-_TEXT = (255, 255, 255)
+# colours: the one key of every picture (sdprior.raster.colours), by channel name
+_EGO_COLOUR = colours.EGO_BGR
+_BACKGROUND = colours.BACKGROUND_BGR
+_TEXT = colours.TEXT_BGR
+# at most this many 0/1 channels get one colour each; more (direction classes) are coloured by orientation
+_MAX_NAMED_CHANNELS = 6
 _FONT = 0  # cv2.FONT_HERSHEY_SIMPLEX (cv2 is imported where it draws)
 _MAX_SAMPLES = 8
 
@@ -78,9 +79,10 @@ def save_raster_png(
 
     scale = max(1, int(round(720 / grid.width)))
     base_names = _default_names(base.shape[1], channel_names)
+    top_names = _default_names(top.shape[1], overlay_names, overlay=True) if top is not None else None
     tiles = []
     for k in range(n):
-        tile = render_sample(base[k], None if top is None else top[k], scale)
+        tile = render_sample(base[k], None if top is None else top[k], scale, base_names, top_names)
         label = f"sample {k}"
         if pose_array is not None and k < len(pose_array):
             x, y, yaw = pose_array[k]
@@ -89,13 +91,7 @@ def save_raster_png(
 
     columns = 1 if tiles[0].shape[1] >= 800 or n == 1 else 2
     sheet = _grid(tiles, columns)
-    legend = _legend(
-        base,
-        base_names,
-        top,
-        _default_names(top.shape[1], overlay_names, overlay=True) if top is not None else None,
-        sheet.shape[1],
-    )
+    legend = _legend(base, base_names, top, top_names, sheet.shape[1])
     header = _text_strip(
         title
         or f"ego rasters {grid.range_x:g} x {grid.range_y:g} m @ {grid.resolution:g} m/px ({n} of {len(base)} samples)",
@@ -137,18 +133,12 @@ def _default_names(channels: int, names: Sequence[str] | None, overlay: bool = F
     return [f"channel {c}" for c in range(channels)]
 
 
-def _palette(channels: int, overlay: bool) -> list[tuple[int, int, int]]:
-    import cv2
-
-    fixed = _OVERLAY_PALETTE if overlay else _BASE_PALETTE
-    if channels <= len(fixed):
-        return fixed[:channels]
-    # many channels (direction classes): hue wheel, class k -> hue k/channels of the circle
-    hsv = np.array([[[int(180 * c / channels), 255, 255] for c in range(channels)]], dtype=np.uint8)
-    return [(int(b), int(g), int(r)) for b, g, r in cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[0]]
+def _palette(names: Sequence[str]) -> list[tuple[int, int, int]]:
+    """The colour key's colour of each named channel (:func:`sdprior.raster.colours.colours_for`)."""
+    return colours.colours_for(names)
 
 
-def _colourise(raster: np.ndarray, overlay: bool) -> tuple[np.ndarray, np.ndarray]:
+def _colourise(raster: np.ndarray, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     """(H, W, 3) colour image and (H, W) bool lit mask of one (C, H, W) sample."""
     import cv2
 
@@ -159,29 +149,37 @@ def _colourise(raster: np.ndarray, overlay: bool) -> tuple[np.ndarray, np.ndarra
         return cv2.applyColorMap(heat, cv2.COLORMAP_INFERNO), np.ones(values.shape, dtype=bool)
     lit = raster > 0
     count = lit.sum(axis=0)
-    if raster.shape[0] > len(_BASE_PALETTE):
+    if raster.shape[0] > _MAX_NAMED_CHANNELS:
         # direction classes (both headings marked): hue = orientation, i.e. first lit class mod C/2
         half = max(1, raster.shape[0] // 2)
         hue = (np.argmax(lit, axis=0) % half) * 180 // half
         hsv = np.stack((hue, np.full_like(hue, 255), np.full_like(hue, 255)), axis=-1).astype(np.uint8)
         return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR), count > 0
-    colours = np.array(_palette(raster.shape[0], overlay), dtype=np.float64)
-    mixed = np.tensordot(lit.transpose(1, 2, 0).astype(np.float64), colours, axes=1)
+    palette = np.array(_palette(names), dtype=np.float64)
+    mixed = np.tensordot(lit.transpose(1, 2, 0).astype(np.float64), palette, axes=1)
     image = np.where(count[..., None] > 0, mixed / np.maximum(count, 1)[..., None], 0)
     return image.astype(np.uint8), count > 0
 
 
-def render_sample(base: np.ndarray, top: np.ndarray | None = None, scale: int = 1) -> np.ndarray:
+def render_sample(
+    base: np.ndarray,
+    top: np.ndarray | None = None,
+    scale: int = 1,
+    base_names: Sequence[str] | None = None,
+    top_names: Sequence[str] | None = None,
+) -> np.ndarray:
     """(H·scale, W·scale, 3) BGR picture of one (C, H, W) sample (and overlay), without decorations.
 
-    Rows are flipped so that the ego's left (+y) is up and forward (+x) is to the right.
+    Channels are coloured by name with the one colour key (:mod:`sdprior.raster.colours`); the names
+    default by channel count (1: the SD centre line / the HD map as an overlay, 3: the HD classes, 4: the
+    SD categories). Rows are flipped so that the ego's left (+y) is up and forward (+x) is to the right.
     """
     import cv2
 
-    image, lit = _colourise(base, overlay=False)
+    image, lit = _colourise(base, _default_names(base.shape[0], base_names))
     canvas = np.where(lit[..., None], image, np.array(_BACKGROUND, dtype=np.uint8)).astype(np.uint8)
     if top is not None:
-        over, over_lit = _colourise(top, overlay=True)
+        over, over_lit = _colourise(top, _default_names(top.shape[0], top_names, overlay=True))
         blended = (0.3 * canvas + 0.7 * over).astype(np.uint8)
         canvas = np.where(over_lit[..., None], blended, canvas)
     canvas = canvas[::-1]  # row grows to the left (+y): flip so that left is up
@@ -258,14 +256,14 @@ def _legend(
         entries.append(
             ((255, 255, 255), f"distance heat map: bright = on a line, dark = {float(base.max()):g} m or more")
         )
-    elif base.shape[1] > len(_BASE_PALETTE):
+    elif base.shape[1] > _MAX_NAMED_CHANNELS:
         entries.append(
             ((255, 255, 255), f"{base.shape[1]} direction classes: hue = line orientation (heading mod 180 deg)")
         )
     else:
-        entries += list(zip(_palette(base.shape[1], False), base_names))
+        entries += list(zip(_palette(base_names), base_names))
     if top is not None and top_names is not None:
-        entries += [(colour, f"{name} (overlay)") for colour, name in zip(_palette(top.shape[1], True), top_names)]
+        entries += [(colour, f"{name} (overlay)") for colour, name in zip(_palette(top_names), top_names)]
     entries.append((_EGO_COLOUR, "ego vehicle (box at the centre), arrow = heading"))
     rows: list[list[tuple[tuple[int, int, int], str]]] = [[]]
     x = 10
