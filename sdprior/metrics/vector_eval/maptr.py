@@ -1,0 +1,190 @@
+"""MapTR's vector AP, step by step as its code does it (MapTR ``a6872d8``; ``mu/`` =
+``projects/mmdet3d_plugin/datasets/map_utils/``, ``nmd`` = ``.../datasets/nuscenes_map_dataset.py``).
+
+1. Patch ``range_m = (X, Y)`` centred on the ego (nmd:929-932: 60 x 30 m). Ego (x fwd, y left) versus
+   MapTR's LiDAR frame (x right, y fwd) is a rotation: distances, hence AP, are unchanged.
+2. GT: every GT row (a map line) cut to the patch, one instance per part (nmd:837, 616-628).
+   PRED: as given, never clipped (nmd:1289-1303).
+3. Every line, PRED and GT, resampled to :data:`NUM_POINTS` = 100 points evenly spaced along it, end
+   points kept (``np.linspace(0, L, 100)`` + ``interpolate``, mu/mean_ap.py:96-98, 122-124).
+4. Pre-filter: a pair is scored only when its two 100-point lines, each buffered by :data:`BUFFER_M`
+   = 2 m with flat caps and mitre joins, intersect (mu/tpfp_chamfer.py:25-49); other pairs score -100.
+5. Score = -(mean pred->gt nearest distance + mean gt->pred nearest distance) / 2 (tpfp_chamfer:53-59).
+6. Per frame and class, per threshold: predictions by descending score (tpfp.py:65); each takes its best
+   GT (arg-max score, first on ties); TP iff that score >= -threshold (inclusive) and that GT is still
+   uncovered, else FP; no fallback to a second-best GT (tpfp.py:61-79). A frame without GT: all FP.
+7. Per class over the whole dataset: every prediction ranked by ``np.argsort(-score)``, cumulative TP/FP
+   (float32), recall = TP / max(num_gt, eps), precision = TP / max(TP + FP, eps), AP = VOC area under the
+   precision envelope (mu/mean_ap.py:14-58, 283-301), stored as float32.
+8. Thresholds 0.5 / 1.0 / 1.5 m; mAP = mean over the 3 classes and 3 thresholds, a class without GT
+   counting with AP 0 (nmd:1397-1421).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import shapely
+
+from ...classes import CLASSES
+from .inputs import EvalInputs, Lines, clip_parts, interpolate
+
+#: points every line is resampled to (``num_fixed_sample_pts``, mu/mean_ap.py:147)
+NUM_POINTS = 100
+#: buffer of the pre-filter, metres (``linewidth=2.``, mu/tpfp.py:59)
+BUFFER_M = 2.0
+#: score of a pair that fails the pre-filter (tpfp_chamfer.py:40)
+NO_OVERLAP = -100.0
+#: pairs whose Chamfer distance is computed at once (memory: chunk x 100 x 100 float64)
+_CHUNK = 256
+
+
+def resample_fixed(lines: Lines, n: int = NUM_POINTS) -> np.ndarray:
+    """(L, n, 2): each line at ``np.linspace(0, length, n)`` (MapTR's resampling)."""
+    if not len(lines):
+        return np.zeros((0, n, 2))
+    lengths = lines.lengths()
+    distances = np.linspace(0.0, lengths, n, axis=-1)  # row k: np.linspace(0, L_k, n), bit for bit
+    owner = np.repeat(np.arange(len(lines)), n)
+    return interpolate(lines, distances.reshape(-1), owner).reshape(len(lines), n, 2)
+
+
+def _pairs(pred_frame: np.ndarray, gt_frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every (pred, gt) index pair of the same frame."""
+    order_p, order_g = np.argsort(pred_frame, kind="stable"), np.argsort(gt_frame, kind="stable")
+    frames = np.union1d(pred_frame, gt_frame)
+    cp = np.searchsorted(pred_frame[order_p], frames, side="right") - np.searchsorted(pred_frame[order_p], frames)
+    cg = np.searchsorted(gt_frame[order_g], frames, side="right") - np.searchsorted(gt_frame[order_g], frames)
+    sp = np.searchsorted(pred_frame[order_p], frames)
+    sg = np.searchsorted(gt_frame[order_g], frames)
+    n = cp * cg
+    total = int(n.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    which = np.repeat(np.arange(len(frames)), n)
+    local = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
+    i = sp[which] + local // cg[which]
+    j = sg[which] + local % cg[which]
+    return order_p[i], order_g[j]
+
+
+def chamfer_pairs(pred_pts: np.ndarray, gt_pts: np.ndarray, pi: np.ndarray, gj: np.ndarray) -> np.ndarray:
+    """(mean pred->gt + mean gt->pred) / 2 nearest-point distances of the pairs, metres (as scipy's cdist:
+    the square root of the summed squared differences)."""
+    out = np.empty(len(pi))
+    for s in range(0, len(pi), _CHUNK):
+        a, b = pred_pts[pi[s : s + _CHUNK]], gt_pts[gj[s : s + _CHUNK]]
+        diff = a[:, :, None, :] - b[:, None, :, :]
+        dist = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
+        out[s : s + _CHUNK] = (dist.min(axis=2).mean(axis=1) + dist.min(axis=1).mean(axis=1)) / 2
+    return out
+
+
+def _buffers(points: np.ndarray) -> np.ndarray:
+    lines = shapely.linestrings(points.reshape(-1, 2), indices=np.repeat(np.arange(len(points)), points.shape[1]))
+    buffers = shapely.buffer(lines, BUFFER_M, cap_style="flat", join_style="mitre")
+    shapely.prepare(buffers)
+    return np.asarray(buffers, dtype=object)
+
+
+def best_gt(pred: Lines, gt: Lines) -> tuple[np.ndarray, np.ndarray]:
+    """Per prediction: the score of its best GT of the same frame (NO_OVERLAP when none passes the
+    pre-filter or the frame has no GT) and that GT's index (-1 when the frame has no GT).
+
+    Best = arg-max score, the first GT (in GT order) on ties, as ``np.argmax`` gives it."""
+    n = len(pred)
+    best = np.full(n, NO_OVERLAP)
+    arg = np.full(n, -1, dtype=np.int64)
+    if not n or not len(gt):
+        return best, arg
+    pts_p, pts_g = resample_fixed(pred), resample_fixed(gt)
+    pi, gj = _pairs(pred.frame, gt.frame)
+    if not len(pi):
+        return best, arg
+    # with no pair passing the pre-filter, argmax of an all -100 row is its frame's first GT
+    first_gt = np.full(int(max(pred.frame.max(), gt.frame.max())) + 1, -1, dtype=np.int64)
+    order = np.argsort(gt.frame, kind="stable")
+    firsts = np.unique(gt.frame[order], return_index=True)
+    first_gt[firsts[0]] = order[firsts[1]]
+    arg = first_gt[pred.frame]
+    buf_p, buf_g = _buffers(pts_p), _buffers(pts_g)
+    bp, bg = shapely.bounds(buf_p), shapely.bounds(buf_g)
+    near = (bp[pi, 0] <= bg[gj, 2]) & (bg[gj, 0] <= bp[pi, 2]) & (bp[pi, 1] <= bg[gj, 3]) & (bg[gj, 1] <= bp[pi, 3])
+    pi, gj = pi[near], gj[near]
+    hit = shapely.intersects(buf_p[pi], buf_g[gj])
+    pi, gj = pi[hit], gj[hit]
+    if not len(pi):
+        return best, arg
+    score = -chamfer_pairs(pts_p, pts_g, pi, gj)
+    # per prediction the highest score, the lowest GT index among equal ones; GT indices of a frame
+    # are in GT order, so the lowest index is np.argmax's first
+    order = np.lexsort((gj, -score, pi))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = pi[order][1:] != pi[order][:-1]
+    chosen = order[first]
+    better = score[chosen] > NO_OVERLAP  # a real score always beats the -100 of the pairs not scored
+    best[pi[chosen][better]] = score[chosen][better]
+    arg[pi[chosen][better]] = gj[chosen][better]
+    return best, arg
+
+
+def tp_flags(pred: Lines, best: np.ndarray, arg: np.ndarray, threshold: float) -> np.ndarray:
+    """(L,) float32 1/0: TP of each prediction at ``threshold`` (step 6), in prediction order."""
+    tp = np.zeros(len(pred), dtype=np.float32)
+    if not len(pred):
+        return tp
+    # the order MapTR visits a frame's predictions in: np.argsort(-scores) of that frame's (class's) rows
+    visit = np.empty(len(pred), dtype=np.int64)
+    order = np.argsort(pred.frame, kind="stable")
+    frames, starts = np.unique(pred.frame[order], return_index=True)
+    bounds = np.append(starts, len(order))
+    for k in range(len(frames)):
+        rows = order[bounds[k] : bounds[k + 1]]
+        visit[bounds[k] : bounds[k + 1]] = rows[np.argsort(-pred.score[rows])]
+    ok = (best[visit] >= -threshold) & (arg[visit] >= 0)
+    cand = visit[ok]
+    # the first qualifying prediction of each GT (in visiting order) covers it; the others are FP
+    _, first = np.unique(arg[cand], return_index=True)
+    tp[cand[first]] = 1.0
+    return tp
+
+
+def voc_area_ap(scores: np.ndarray, tp: np.ndarray, num_gts: int) -> float:
+    """MapTR's ``eval_map`` + ``average_precision(mode='area')`` for one class and threshold."""
+    sort = np.argsort(-scores)
+    tp_s = np.cumsum(tp[sort], dtype=np.float32)
+    fp_s = np.cumsum((1.0 - tp[sort]).astype(np.float32), dtype=np.float32)
+    eps = np.finfo(np.float32).eps
+    recalls = tp_s / np.maximum(np.float64(num_gts), eps)
+    precisions = tp_s / np.maximum(tp_s + fp_s, eps)
+    mrec = np.concatenate(([0.0], recalls, [1.0]))
+    mpre = np.concatenate(([0.0], precisions.astype(np.float64), [0.0]))
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    ind = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(np.float32(np.sum((mrec[ind + 1] - mrec[ind]) * mpre[ind + 1])))
+
+
+def evaluate_maptr(
+    data: EvalInputs, range_m: tuple[float, float], thresholds: Sequence[float]
+) -> tuple[dict[str, dict[str, float]], float, dict[str, dict[str, int]]]:
+    """AP per class and threshold, mAP and the instance counts, under MapTR's protocol."""
+    hx, hy = 0.5 * range_m[0], 0.5 * range_m[1]
+    gt_parts, _ = clip_parts(data.gt, (-hx, -hy, hx, hy))
+    ap: dict[str, dict[str, float]] = {}
+    counts: dict[str, dict[str, int]] = {}
+    table = np.zeros((len(thresholds), len(CLASSES)), dtype=np.float32)
+    for c, name in enumerate(CLASSES):
+        pred = data.pred.select(data.pred.label == c)
+        gt = gt_parts.select(gt_parts.label == c)
+        best, arg = best_gt(pred, gt)
+        # dataset order: frames in GT's sample order, rows in file order within a frame
+        order = np.lexsort((pred.row, pred.frame))
+        ap[name] = {}
+        for t, threshold in enumerate(thresholds):
+            tp = tp_flags(pred, best, arg, threshold)
+            value = voc_area_ap(pred.score[order], tp[order], len(gt))
+            table[t, c] = value
+            ap[name][f"{float(threshold)}"] = value
+        counts[name] = {"pred": len(pred), "gt": len(gt)}
+    return ap, float(table.mean(axis=0).mean()), counts

@@ -1,0 +1,401 @@
+"""P-MapNet's vector AP, step by step as its code does it (P-MapNet ``b8b4cf2``: ``rasterize.py`` =
+``data_osm/rasterize.py``, ``AP.py`` = ``tools/evaluation/AP.py``), and :data:`FIXED`, the same protocol
+with each step that is a bug corrected (``--protocol pmapnet-fixed``).
+
+1. Canvas ``(int(Y / r), int(X / r))`` at resolution ``r`` (60 x 30 m: 0.15 m, 200 x 400 px;
+   ``config/nusc/sd_prior/sd_60m.py``), line thickness 5 px.
+2. GT rows cut to the patch, one vector per part, resampled every 1 m from the start with
+   ``np.arange(0, L, 1)`` (``data_osm/vector_map.py:278-294``): the last < 1 m is lost and a part shorter
+   than 1 m (one point) vanishes (``pts_num >= 2``, rasterize.py:229). PRED rows as given.
+3. Per frame, per class in class order, rows in file order (rasterize.py:43-69, 222-240): cut to the
+   patch; a non-empty cut appends the row's confidence; each part is drawn with ``cv2.polylines`` at
+   pixel ``int32((x + X/2) * (W/X)), int32((y + Y/2) * (H/Y))`` (truncation), id = a counter over all
+   classes of the frame, into a uint8 mask (ids saturate at 255, later lines overwrite earlier ones).
+4. Confidence of id ``k`` = the k-th appended confidence (padding -1 up to 300, dataset.py:41): one
+   confidence per *line* but one id per *part*, so after a line cut into two parts every later id takes
+   the next line's confidence.
+5. Instances: each id of a class mask; its points are its pixels x r, float32 (AP.py:5-20).
+6. CD(pred, gt) = min(mean over pred pixels of the distance to the nearest GT pixel, threshold)
+   (one-directional, chamfer_distance.py:4-20); IoU = pixel IoU (AP.py:58-68; a 600 x 800 canvas).
+7. Matching per threshold (AP.py:70-90): repeatedly the smallest CD (first in row-major order); stop
+   when it is >= threshold; a match when IoU >= 0.1; either way the row and the column are blanked.
+8. List: matches, then unmatched predictions (FP) by id; sorted by confidence **ascending**, stably
+   (AP.py:92-108, 173-203); precision TP / (TP + FP), recall TP / num_gt (float32; NaN without GT).
+9. Recall-sorted envelope, AP = mean over ``torch.linspace(0.1, 1, 10)`` (float32) of the precision at
+   the first recall >= r, else 0 (AP.py:206-225).
+10. Per frame and class (skipped when neither side has an instance), AP summed in float32 and divided by
+    the count of frames (AP.py:113-143, evaluate_json.py:68); a class absent everywhere is NaN.
+
+What our code cannot reproduce digit for digit, and why: distances are exact Euclidean distances
+(OpenCV's exact distance transform, float32) where ``torch.cdist`` uses a float32 matrix-product form
+above 25 points whose rounding (~1e-2 m at 60 m coordinates) depends on the GPU's BLAS; a line cut into
+a collection of lines and points (touching a patch corner) has its lines drawn, where P-MapNet's code
+fails.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ...classes import CLASSES
+from ...errors import ConfigError
+from .inputs import EvalInputs, Lines, VectorEvalWarning, clip_parts, interpolate, lines_from_arrays
+
+#: ``torch.linspace(0.1, 1, 10)`` as float32 values (evaluate_json.py:14): the 7th is 0.70000005
+SAMPLED_RECALLS = np.array(
+    [
+        float.fromhex(h)
+        for h in (
+            "0x1.99999ap-4",
+            "0x1.999998p-3",
+            "0x1.333332p-2",
+            "0x1.999998p-2",
+            "0x1.fffffep-2",
+            "0x1.333334p-1",
+            "0x1.666668p-1",
+            "0x1.99999ap-1",
+            "0x1.ccccccp-1",
+            "0x1.0p+0",
+        )
+    ],
+    dtype=np.float32,
+)
+#: P-MapNet's hard-coded IoU canvas (AP.py:60): a larger canvas fails in its code
+IOU_CANVAS = (600, 800)
+
+
+@dataclass(frozen=True)
+class PMapNetOptions:
+    """One variant of the protocol. :data:`FAITHFUL` is P-MapNet's code; :data:`FIXED` corrects its bugs:
+
+    ``gt_resample_m``     GT resampled every 1 m from the start, the last < 1 m lost (fixed: None, as given)
+    ``uint8_ids``         instance ids saturate at 255 (fixed: no limit)
+    ``overwrite``         later lines overwrite earlier ones in the mask (fixed: each instance keeps its pixels)
+    ``line_confidence``   one confidence per line, ids per part (fixed: each part gets its line's score)
+    ``blank_failed_gate`` a pair with CD < threshold failing the IoU gate still blanks its row and column
+                          (fixed: such a pair is no candidate; both stay available)
+    ``ascending``         PR curve over confidences in ascending order (fixed: descending)
+    ``float32_recalls``   recalls sampled at float32 linspace values (fixed: exactly k/10)
+    """
+
+    name: str
+    gt_resample_m: float | None = 1.0
+    uint8_ids: bool = True
+    overwrite: bool = True
+    line_confidence: bool = True
+    blank_failed_gate: bool = True
+    ascending: bool = True
+    float32_recalls: bool = True
+    thickness_px: int = 5
+    iou_gate: float = 0.1
+    max_line_count: int = 300
+
+
+FAITHFUL = PMapNetOptions("pmapnet")
+FIXED = PMapNetOptions(
+    "pmapnet-fixed",
+    gt_resample_m=None,
+    uint8_ids=False,
+    overwrite=False,
+    line_confidence=False,
+    blank_failed_gate=False,
+    ascending=False,
+    float32_recalls=False,
+)
+
+
+def canvas_shape(range_m: tuple[float, float], resolution: float) -> tuple[int, int]:
+    """(H, W) = (int(Y / r), int(X / r)), P-MapNet's canvas (data_osm/dataset.py:23-31)."""
+    h, w = int(range_m[1] / resolution), int(range_m[0] / resolution)
+    if h < 1 or w < 1:
+        raise ConfigError(f"resolution {resolution:g} m is coarser than the patch range_m {range_m}")
+    return h, w
+
+
+def resample_step(lines: Lines, step: float) -> Lines:
+    """Each line at ``np.arange(0, L, step)`` (P-MapNet's GT sampling); lines left with < 2 points go."""
+    lengths = lines.lengths()
+    n = np.ceil(np.maximum(lengths, 0.0) / step).astype(np.int64)
+    n = np.where(lengths > 0, n, 0)
+    # np.arange(0, L, step) has ceil(L / step) values k * step; the last is < L
+    owner = np.repeat(np.arange(len(lines)), n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    distances = k * step
+    over = distances >= lengths[owner]  # ceil rounding up on an exact multiple: np.arange stops before L
+    keep_pts = ~over
+    pts = interpolate(lines, distances[keep_pts], owner[keep_pts])
+    owner = owner[keep_pts]
+    counts = np.bincount(owner, minlength=len(lines))
+    keep = counts >= 2
+    splits = np.split(pts, np.cumsum(counts)[:-1])
+    arrays = [splits[i] for i in np.flatnonzero(keep)]
+    return lines_from_arrays(arrays, lines.frame[keep], lines.label[keep], lines.score[keep], lines.row[keep])
+
+
+@dataclass
+class _Instances:
+    """The instances of one class of one frame: pixel sets (rows, cols) and, for predictions, confidences."""
+
+    pixels: list[tuple[np.ndarray, np.ndarray]]
+    confidence: np.ndarray
+
+
+def _pixel_coords(points: np.ndarray, range_m: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
+    """P-MapNet's pixel maths: translate then scale (shapely's affine), then int32 truncation."""
+    h, w = shape
+    col = (points[:, 0] + range_m[0] / 2.0) * (w / range_m[0])
+    row = (points[:, 1] + range_m[1] / 2.0) * (h / range_m[1])
+    return np.column_stack((col, row)).astype(np.int32)
+
+
+def _draw_frame(
+    parts: Lines,
+    part_rows: np.ndarray,
+    cut_rows: np.ndarray,
+    cut_scores: np.ndarray,
+    range_m: tuple[float, float],
+    shape: tuple[int, int],
+    opts: PMapNetOptions,
+) -> list[_Instances]:
+    """Rasterise one frame's parts (class by class, rows in order) into per-class instances.
+
+    ``cut_rows`` / ``cut_scores``: the rows of the frame whose cut is non-empty (in class, then row order)
+    with their scores: P-MapNet appends one confidence per such row."""
+    out: list[_Instances] = []
+    line_conf = np.concatenate(([-1.0], cut_scores)).astype(np.float32)
+    if len(line_conf) < opts.max_line_count:
+        line_conf = np.concatenate((line_conf, np.full(opts.max_line_count - len(line_conf), -1.0, np.float32)))
+    idx = 1
+    for c in range(len(CLASSES)):
+        mine = np.flatnonzero(parts.label == c)
+        if opts.overwrite:
+            mask = np.zeros(shape, np.uint8 if opts.uint8_ids else np.int32)
+            for k in mine:
+                pts = _pixel_coords(parts.line(int(k)), range_m, shape)
+                color = min(idx, 255) if opts.uint8_ids else idx
+                cv2.polylines(mask, [pts], False, color=int(color), thickness=opts.thickness_px)
+                idx += 1
+            flat = mask.reshape(-1)
+            nz = np.flatnonzero(flat)
+            ids = flat[nz]
+            order = np.argsort(ids, kind="stable")
+            uniq, starts = np.unique(ids[order], return_index=True)
+            groups = np.split(nz[order], starts[1:]) if len(uniq) else []
+            pixels = [(g // shape[1], g % shape[1]) for g in groups]
+            conf = line_conf[np.minimum(uniq.astype(np.int64), len(line_conf) - 1)] if len(uniq) else np.zeros(0)
+            out.append(_Instances(pixels, conf.astype(np.float32)))
+        else:
+            pixels = []
+            for k in mine:
+                pixels.append(_own_pixels(_pixel_coords(parts.line(int(k)), range_m, shape), shape, opts.thickness_px))
+            keep = [i for i, p in enumerate(pixels) if len(p[0])]
+            score_of_row = dict(zip(cut_rows.tolist(), cut_scores.tolist()))
+            conf = np.asarray([score_of_row.get(int(part_rows[mine[i]]), -1.0) for i in keep], dtype=np.float64)
+            out.append(_Instances([pixels[i] for i in keep], conf))
+    return out
+
+
+def _own_pixels(pts: np.ndarray, shape: tuple[int, int], thickness: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels one polyline covers on the canvas, drawn alone in a crop around it."""
+    pad = thickness
+    lo = pts.min(axis=0) - pad
+    hi = pts.max(axis=0) + pad
+    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
+    x1, y1 = min(int(hi[0]) + 1, shape[1]), min(int(hi[1]) + 1, shape[0])
+    if x1 <= x0 or y1 <= y0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    crop = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    cv2.polylines(crop, [pts - np.array([x0, y0], np.int32)], False, color=1, thickness=thickness)
+    rows, cols = np.nonzero(crop)
+    return rows + y0, cols + x0
+
+
+def _bbox(p: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    return np.array([p[0].min(), p[1].min(), p[0].max(), p[1].max()])
+
+
+def pair_matrices(
+    pred: list[tuple[np.ndarray, np.ndarray]],
+    gt: list[tuple[np.ndarray, np.ndarray]],
+    resolution: float,
+    max_threshold: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(P, G) float32 one-directional Chamfer distance pred -> GT (metres; +inf where it is surely >= the
+    largest threshold) and float32 pixel IoU of every pair.
+
+    The distance of a pred pixel to a GT instance is read from an exact Euclidean distance transform of
+    that GT instance, computed on a crop holding the instance and every prediction near it: a pair whose
+    boxes are farther apart than the largest threshold has a mean distance above it, so it is not computed.
+    """
+    cd = np.full((len(pred), len(gt)), np.inf, dtype=np.float32)
+    iou = np.zeros((len(pred), len(gt)), dtype=np.float32)
+    if not pred or not gt:
+        return cd, iou
+    bp = np.stack([_bbox(p) for p in pred])
+    reach = max_threshold / resolution
+    sizes_p = np.array([len(p[0]) for p in pred])
+    for j, g in enumerate(gt):
+        bg = _bbox(g)
+        gap_r = np.maximum(np.maximum(bp[:, 0] - bg[2], bg[0] - bp[:, 2]), 0)
+        gap_c = np.maximum(np.maximum(bp[:, 1] - bg[3], bg[1] - bp[:, 3]), 0)
+        near = np.flatnonzero(np.hypot(gap_r, gap_c) <= reach + 1e-6)
+        if not len(near):
+            continue
+        r0 = min(bg[0], bp[near, 0].min())
+        c0 = min(bg[1], bp[near, 1].min())
+        r1 = max(bg[2], bp[near, 2].max()) + 1
+        c1 = max(bg[3], bp[near, 3].max()) + 1
+        src = np.ones((r1 - r0, c1 - c0), np.uint8)
+        src[g[0] - r0, g[1] - c0] = 0
+        dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        for i in near:
+            d = dist[pred[i][0] - r0, pred[i][1] - c0]
+            cd[i, j] = np.float32(np.float32(d.mean(dtype=np.float64)) * np.float32(resolution))
+            inter = int(np.count_nonzero(d == 0))
+            union = int(sizes_p[i]) + len(g[0]) - inter
+            iou[i, j] = np.float32(inter) / np.float32(union + 1e-7)
+    return cd, iou
+
+
+def match(
+    cd: np.ndarray, iou: np.ndarray, threshold: float, opts: PMapNetOptions
+) -> tuple[list[tuple[int, int]], np.ndarray]:
+    """P-MapNet's matching at ``threshold``: (pred, gt) matches in matching order, and which preds matched."""
+    thr = np.float32(threshold)
+    work = np.minimum(cd, thr)
+    gate = iou >= np.float32(opts.iou_gate)
+    if not opts.blank_failed_gate:
+        work[~gate] = thr
+    matches: list[tuple[int, int]] = []
+    taken = np.zeros(cd.shape[0], dtype=bool)
+    if not work.size:
+        return matches, taken
+    while True:
+        flat = int(np.argmin(work))
+        i, j = divmod(flat, work.shape[1])
+        if work[i, j] >= thr:
+            break
+        if gate[i, j]:
+            matches.append((i, j))
+            taken[i] = True
+        work[i, :] = thr
+        work[:, j] = thr
+    return matches, taken
+
+
+def frame_ap(
+    cd: np.ndarray,
+    iou: np.ndarray,
+    confidence: np.ndarray,
+    num_gt: int,
+    thresholds: Sequence[float],
+    opts: PMapNetOptions,
+) -> np.ndarray:
+    """(T,) float32 AP of one frame and class (steps 7-9)."""
+    out = np.zeros(len(thresholds), dtype=np.float32)
+    for t, threshold in enumerate(thresholds):
+        matches, taken = match(cd, iou, threshold, opts)
+        conf = [confidence[i] for i, _ in matches] + [confidence[i] for i in np.flatnonzero(~taken)]
+        tp_flag = [1] * len(matches) + [0] * int((~taken).sum())
+        if not conf:
+            continue
+        conf_arr = np.asarray(conf, dtype=confidence.dtype)
+        order = np.argsort(conf_arr if opts.ascending else -conf_arr, kind="stable")
+        tp = np.cumsum(np.asarray(tp_flag)[order])
+        fp = np.arange(1, len(order) + 1) - tp
+        # torch divides its int64 counts in float32
+        precision = tp.astype(np.float32) / (tp + fp).astype(np.float32)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            recall = tp.astype(np.float32) / np.float32(num_gt)
+        rec_order = np.argsort(recall, kind="stable")
+        recall, precision, tp = recall[rec_order], precision[rec_order], tp[rec_order]
+        precision = np.maximum.accumulate(precision[::-1])[::-1]
+        acc = np.float32(0.0)
+        for k, r in enumerate(SAMPLED_RECALLS):
+            if opts.float32_recalls:
+                hit = np.flatnonzero(recall >= r)
+            else:  # exactly recall >= (k + 1) / 10, in whole numbers
+                hit = np.flatnonzero(tp * 10 >= (k + 1) * num_gt) if num_gt else np.zeros(0, dtype=np.int64)
+            if len(hit):
+                acc = np.float32(acc + precision[hit[0]])
+        out[t] = np.float32(acc / np.float32(len(SAMPLED_RECALLS)))
+    return out
+
+
+def evaluate_pmapnet(
+    data: EvalInputs,
+    range_m: tuple[float, float],
+    resolution: float,
+    thresholds: Sequence[float],
+    opts: PMapNetOptions = FAITHFUL,
+    progress: object = None,
+) -> tuple[dict[str, dict[str, float | None]], float | None, dict[str, dict[str, int]]]:
+    """AP per class and threshold (None: a class with no instance in any frame), mAP (mean of the
+    non-None APs) and instance counts, under P-MapNet's protocol variant ``opts``."""
+    shape = canvas_shape(range_m, resolution)
+    if opts.overwrite and (shape[0] > IOU_CANVAS[0] or shape[1] > IOU_CANVAS[1]):
+        warnings.warn(
+            f"a {shape[0]} x {shape[1]} px canvas exceeds P-MapNet's hard-coded {IOU_CANVAS[0]} x {IOU_CANVAS[1]} "
+            "IoU canvas, where its code fails; the IoU is computed on the whole canvas",
+            VectorEvalWarning,
+            stacklevel=3,
+        )
+    hx, hy = 0.5 * range_m[0], 0.5 * range_m[1]
+    box = (-hx, -hy, hx, hy)
+    pred_parts, pred_cut = clip_parts(data.pred, box)
+    gt_parts, _ = clip_parts(data.gt, box)
+    if opts.gt_resample_m is not None:
+        gt_parts = resample_step(gt_parts, opts.gt_resample_m)
+    n_frames = len(data.sample_ids)
+    sums = np.zeros((len(CLASSES), len(thresholds)), dtype=np.float32)
+    count = np.zeros((len(CLASSES), len(thresholds)), dtype=np.float32)
+    inst_counts = np.zeros((len(CLASSES), 2), dtype=np.int64)
+    max_thr = float(max(thresholds))
+    # rows of each frame, class by class then in file order (P-MapNet's drawing order)
+    p_order = np.lexsort((pred_parts.row, pred_parts.label, pred_parts.frame))
+    g_order = np.lexsort((gt_parts.row, gt_parts.label, gt_parts.frame))
+    cut_rows = np.flatnonzero(pred_cut)
+    cut_order = cut_rows[np.lexsort((data.pred.row[cut_rows], data.pred.label[cut_rows], data.pred.frame[cut_rows]))]
+    p_bounds = np.searchsorted(pred_parts.frame[p_order], np.arange(n_frames + 1))
+    g_bounds = np.searchsorted(gt_parts.frame[g_order], np.arange(n_frames + 1))
+    c_bounds = np.searchsorted(data.pred.frame[cut_order], np.arange(n_frames + 1))
+    frames = range(n_frames)
+    if callable(progress):
+        frames = progress(frames)
+    for f in frames:
+        pp = _take(pred_parts, p_order[p_bounds[f] : p_bounds[f + 1]])
+        gp = _take(gt_parts, g_order[g_bounds[f] : g_bounds[f + 1]])
+        rows_f = cut_order[c_bounds[f] : c_bounds[f + 1]]
+        pred_inst = _draw_frame(pp, pp.row, data.pred.row[rows_f], data.pred.score[rows_f], range_m, shape, opts)
+        gt_inst = _draw_frame(gp, gp.row, np.zeros(0, np.int64), np.zeros(0), range_m, shape, opts)
+        for c in range(len(CLASSES)):
+            pi, gi = pred_inst[c], gt_inst[c]
+            if not pi.pixels and not gi.pixels:
+                continue
+            inst_counts[c] += (len(pi.pixels), len(gi.pixels))
+            cd, iou = pair_matrices(pi.pixels, gi.pixels, resolution, max_thr)
+            sums[c] += frame_ap(cd, iou, pi.confidence, len(gi.pixels), thresholds, opts)
+            count[c] += 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ap_table = sums / count
+    ap: dict[str, dict[str, float | None]] = {}
+    for c, name in enumerate(CLASSES):
+        ap[name] = {
+            f"{float(t)}": (None if np.isnan(ap_table[c, k]) else float(ap_table[c, k]))
+            for k, t in enumerate(thresholds)
+        }
+    finite = ap_table[~np.isnan(ap_table)]
+    mean = float(finite.astype(np.float64).mean()) if finite.size else None
+    counts = {name: {"pred": int(inst_counts[c, 0]), "gt": int(inst_counts[c, 1])} for c, name in enumerate(CLASSES)}
+    return ap, mean, counts
+
+
+def _take(lines: Lines, idx: np.ndarray) -> Lines:
+    return lines_from_arrays(
+        [lines.line(int(k)) for k in idx], lines.frame[idx], lines.label[idx], lines.score[idx], lines.row[idx]
+    )
