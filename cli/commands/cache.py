@@ -3,6 +3,7 @@
 Build:  sdprior cache (--sdmap STORE... | --city NAME...)
         (--dataroot D [--version V] [--split NAME | --scenes FILE] | --av2-root DIR | --poses FILE |
         --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto [--instances] [--directions]]
+        [--lidar [--sweeps N] [--min-distance M]]
         [--range ...] [--res ...] [--channels ...] [--workers N] [--shard i/n]
 Verify: sdprior cache verify CACHE_DIR [--repair [--workers N]]
 
@@ -11,6 +12,11 @@ train_detect, train_track: the devkit's scene lists); scenes of the split the da
 with a warning, none there is an error. --scenes FILE takes those of the scenes a file lists (one scene
 name or token a line, # comments), e.g. a geographically disjoint split; each must be in the dataroot.
 The manifest records the selection.
+
+--lidar (with --dataroot or --av2-root) also records, per sample, what a loader needs to read that
+sample's LiDAR points from the raw sweep files (lidar.parquet: files relative to the dataset root, a 4x4
+transform and dt per sweep; CacheDataset's read_points(i) and ds[i]['points']); every sweep file is
+checked to exist before anything is written. Rerunning a build with --lidar adds or replaces it.
 
 A cache belongs to one configuration: a build of another into the same CACHE_DIR is refused at once.
 Builds of the same configuration (the same command twice, or --shard i/n jobs of a cluster) share the
@@ -36,7 +42,7 @@ from sdprior.errors import ConfigError
 from .. import raster_args
 
 #: library parameters of this command's messages -> its flags (``split`` is left as the word it is)
-PARAMETER_FLAGS = {"scenes_file": "--scenes"}
+PARAMETER_FLAGS = {"scenes_file": "--scenes", "sweeps": "--sweeps", "min_distance": "--min-distance"}
 
 HELP = "build (or verify) a training cache of SD priors and HD ground truth"
 DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
@@ -54,6 +60,7 @@ _BUILD_ONLY = {
     "split": "--split",
     "scenes": "--scenes",
     "hdmap": "--hdmap",
+    "lidar": "--lidar",
 }
 
 
@@ -120,6 +127,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--directions",
         action="store_true",
         help="also cache (37, H, W) HDMapNet direction masks per sample (bit-packed on disk; needs --hdmap)",
+    )
+    lidar = parser.add_argument_group("LiDAR (with --dataroot or --av2-root)")
+    lidar.add_argument(
+        "--lidar",
+        action="store_true",
+        help="also record each sample's LiDAR sweeps (files, transforms, dt: lidar.parquet) so training "
+        "reads the points from the dataset root",
+    )
+    lidar.add_argument(
+        "--sweeps",
+        type=int,
+        metavar="N",
+        help="sweeps per sample, the sample's own and N-1 earlier ones (default 3 for nuScenes, 1 for AV2)",
+    )
+    lidar.add_argument(
+        "--min-distance",
+        type=float,
+        default=2.2,
+        metavar="M",
+        help="drop points with |x| < M and |y| < M in the sensor frame (the ego vehicle; default 2.2 m)",
     )
     parser.add_argument("--out", metavar="CACHE_DIR", help="cache directory to create, resume or repair")
     raster_args.add_patch_arguments(parser)
@@ -202,6 +229,13 @@ def run(args: argparse.Namespace) -> int:
     )
     samples = raster_args.canonical_cities(selected.samples, args.cities)
     stores = raster_args.stores_from_args(args, samples.unique_cities())
+    lidar = None
+    if args.lidar:
+        from sdprior.cache.lidar import lidar_recipes
+
+        lidar = lidar_recipes(selected, args.sweeps, args.min_distance)  # every sweep file checked, nothing written
+    elif args.sweeps is not None:
+        raise ConfigError("--sweeps goes with --lidar")
     summary = build_cache(
         args.out,
         samples,
@@ -215,6 +249,13 @@ def run(args: argparse.Namespace) -> int:
         max_memory_gb=args.max_memory_gb,
         selection=selected.selection,
     )
+    lidar_note = ""
+    if lidar is not None:
+        from sdprior.cache import read_manifest
+        from sdprior.cache.lidar import describe, write_lidar
+
+        path = write_lidar(args.out, lidar, read_manifest(args.out)["samples_sha256"])
+        lidar_note = f"; LiDAR: {describe(lidar)} under {lidar.root} ({path.stat().st_size:,} bytes)"
     chosen = selected.selection or {}
     scenes = ""
     if chosen.get("scenes") is not None:
@@ -223,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
         scenes = f" of {n} scene{'s' if n != 1 else ''} ({by})"
     print(
         f"{args.out}: {summary['samples']} samples{scenes} in {summary['chunks']} chunks; shard {summary['shard']}: "
-        f"built {summary['built']}, already done {summary['skipped']}"
+        f"built {summary['built']}, already done {summary['skipped']}{lidar_note}"
     )
     return 0
 

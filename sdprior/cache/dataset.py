@@ -9,14 +9,26 @@ from __future__ import annotations
 import operator
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, SupportsIndex
+from typing import TYPE_CHECKING, Any, SupportsIndex
 
 import numpy as np
 
 from ..errors import CacheError
 from ..grid import EgoGrid, PoseNoise, RasterSpec
 from .config import CacheConfig
-from .layout import ArrayInfo, array_infos, chunk_array_path, chunk_done, configuration_digest, read_manifest
+from .layout import (
+    LIDAR_NAME,
+    ArrayInfo,
+    array_infos,
+    chunk_array_path,
+    chunk_done,
+    configuration_digest,
+    read_manifest,
+)
+
+if TYPE_CHECKING:
+    from ..sensors.recipe import LidarRecipe
+    from .lidar import LidarIndex
 
 #: a sample as ``ds[i]`` returns it before ``transforms``: arrays, ``pose``, ``index``, ``sample_id``, ``city``
 Sample = dict[str, Any]
@@ -32,6 +44,10 @@ class CacheDataset:
       ``distance`` channel mode), ``gt`` (3, H, W) uint8 0/1, ``instances`` (3, H, W) uint16 (0 background,
       1..k per class), ``directions`` (n_direction_classes + 1, H, W) uint8 0/1 (channel 0 background;
       bit-packed on disk, unpacked here);
+    - ``points`` (N, 5) float32 when the cache was built with ``--lidar`` (and ``arrays`` is None or names
+      ``points``): x, y, z (metres, the sample's ego frame: x forward, y left, z up), intensity (0..255),
+      dt (s), read from the raw sweep files of the dataset root the cache records (``lidar_root``
+      overrides it, for a dataset that moved); N varies per sample;
     - ``pose`` (3,) float64: city x, y (metres), yaw (degrees CCW from east), the true (noise-free) pose;
     - ``index`` (int), ``sample_id`` (str) and ``city`` (str, ``""`` where unknown, so it collates).
 
@@ -53,6 +69,7 @@ class CacheDataset:
         transforms: Transform | None = None,
         check_complete: bool = True,
         copy: bool = True,
+        lidar_root: str | Path | None = None,
     ) -> None:
         import pyarrow.parquet as pq
 
@@ -65,6 +82,15 @@ class CacheDataset:
         if isinstance(arrays, str):
             arrays = [arrays]
         self.arrays: list[str] = list(arrays) if arrays is not None else list(self.available)
+        #: whether the cache records LiDAR sweeps (``lidar.parquet``): :meth:`read_points` works
+        self.has_points: bool = (self.path / LIDAR_NAME).is_file()
+        self._lidar_root = None if lidar_root is None else Path(lidar_root)
+        self._lidar: LidarIndex | None = None
+        self._points_selected = self.has_points and (arrays is None or "points" in self.arrays)
+        if "points" in self.arrays:
+            if not self.has_points:
+                raise CacheError(f"{self.path}: no points in this cache (build it with 'sdprior cache ... --lidar')")
+            self.arrays.remove("points")
         unknown = [a for a in self.arrays if a not in self._infos]
         if unknown:
             raise CacheError(
@@ -122,7 +148,36 @@ class CacheDataset:
 
     def has(self, name: str) -> bool:
         """Whether ``ds[i]`` carries the array ``name`` (it is in the cache and selected by ``arrays``)."""
-        return name in self.arrays
+        return name in self.arrays or (name == "points" and self._points_selected)
+
+    @property
+    def lidar_root(self) -> Path | None:
+        """The dataset root the sweep files are read from (``None`` without LiDAR)."""
+        if not self.has_points:
+            return None
+        return self._lidar_root if self._lidar_root is not None else self._lidar_index().root
+
+    def _lidar_index(self) -> LidarIndex:
+        if self._lidar is None:
+            from .lidar import LidarIndex
+
+            self._lidar = LidarIndex(self.path / LIDAR_NAME, len(self))
+        return self._lidar
+
+    def lidar_recipe(self, i: SupportsIndex) -> LidarRecipe:
+        """The :class:`~sdprior.sensors.LidarRecipe` of sample ``i`` (its sweep files and transforms)."""
+        if not self.has_points:
+            raise CacheError(f"{self.path}: no points in this cache (build it with 'sdprior cache ... --lidar')")
+        return self._lidar_index().recipe(self._row(i))
+
+    def read_points(self, i: SupportsIndex) -> np.ndarray:
+        """Sample ``i``'s points (N, 5) float32: x, y, z, intensity, dt (see the class docstring)."""
+        from ..sensors.recipe import read_recipe
+
+        recipe = self.lidar_recipe(i)
+        root = self.lidar_root
+        assert root is not None
+        return read_recipe(recipe, root)
 
     def array_info(self, name: str) -> ArrayInfo:
         """Per-sample dtype and shape of array ``name`` as ``ds[i]`` returns it, and its on-disk encoding."""
@@ -176,6 +231,8 @@ class CacheDataset:
                 item[name] = info.decode(stored)
             else:
                 item[name] = stored.copy() if self.copy else stored
+        if self._points_selected:
+            item["points"] = self.read_points(row)
         item["pose"] = self.poses[row].copy()
         item["index"] = row
         item["sample_id"] = self.sample_ids[row]

@@ -42,6 +42,8 @@ ENCODING = {"directions": "packbits"}
 
 #: the lock file and the files of a cache directory
 MANIFEST_NAME, INDEX_NAME, CHUNKS_DIR = "manifest.json", "index.parquet", "chunks"
+#: the LiDAR recipes of a cache built with ``--lidar`` (see :mod:`sdprior.cache.lidar`)
+LIDAR_NAME = "lidar.parquet"
 
 
 @dataclass(frozen=True)

@@ -129,11 +129,12 @@ def index_problem(root: Path, manifest: Mapping[str, Any]) -> str | None:
 
 
 def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport:
-    """Check the index and every chunk (see :func:`check_chunk`); :class:`~sdprior.errors.CacheError`
+    """Check the index, every chunk (see :func:`check_chunk`) and, for a cache built with ``--lidar``,
+    that ``lidar.parquet`` reads and every sweep file it names exists; :class:`~sdprior.errors.CacheError`
     when ``path`` is not a cache or its manifest is missing, unreadable or damaged.
 
     Returns ``{"chunks": n, "ok": k, "missing": [...], "corrupt": [{"chunk", "array", "problem"}...],
-    "problems": [...]}`` (``problems``: of the index).
+    "problems": [...]}`` (``problems``: of the index and the LiDAR recipes).
     """
     from tqdm import tqdm
 
@@ -151,11 +152,14 @@ def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport
             missing.append(chunk)
         corrupt += problems
     problem = index_problem(out, manifest)
+    from .lidar import lidar_problem
+
+    lidar = lidar_problem(out, int(manifest["samples"]))  # None for a cache without --lidar
     bad = len({c["chunk"] for c in corrupt})
     return {
         "chunks": n_chunks,
         "ok": n_chunks - len(missing) - bad,
         "missing": missing,
         "corrupt": corrupt,
-        "problems": [problem] if problem else [],
+        "problems": [p for p in (problem, lidar) if p],
     }

@@ -178,7 +178,7 @@ def av2_recipe(
         near = stamps[np.argmin(np.abs(stamps - np.int64(timestamp_ns)))]
         raise DatasetError(
             f"log {log_dir.name} has no lidar sweep at timestamp {timestamp_ns}; nearest is {near} "
-            f"({(int(near) - int(timestamp_ns)) / 1e6:+.3f} ms; {len(stamps)} sweeps in {log_dir / AV2_LIDAR_DIR})"
+            f"({(int(near) - int(timestamp_ns)) / 1e6:+.3f} ms; {len(stamps)} sweep files in {log_dir / AV2_LIDAR_DIR})"
         )
     chain = stamps[max(at - sweeps + 1, 0) : at + 1][::-1]  # newest first
     pose_stamps, city_from_ego = poses if poses is not None else av2_city_from_ego(log_dir)

@@ -150,6 +150,6 @@ def read_recipe(recipe: LidarRecipe, root: str | Path) -> np.ndarray:
     """
     missing = recipe.missing_files(root)
     if missing:
-        more = f" (and {len(missing) - 1} more of its {recipe.sweeps} sweeps)" if len(missing) > 1 else ""
+        more = f" (and {len(missing) - 1} more of its {recipe.sweeps} sweep files)" if len(missing) > 1 else ""
         raise DatasetError(f"LiDAR sweep file not found: {missing[0]}{more}")
     return assemble([read_sweep_file(p, recipe.format) for p in recipe.paths(root)], recipe)
