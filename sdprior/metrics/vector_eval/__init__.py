@@ -22,7 +22,7 @@ P-MapNet's instance ids of the masks (summed over frames). See ``docs/vector_eva
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from ...errors import ConfigError
@@ -66,15 +66,15 @@ def evaluate_vectors(
     range_m: Sequence[float] = DEFAULT_RANGE_M,
     resolution: float | None = None,
     *,
-    progress: Callable[[Any], Any] | None = None,
+    progress: bool | None = False,
 ) -> dict[str, Any]:
     """Vector AP of ``pred`` against ``gt`` (GeoDataFrames of the vector schema) under ``protocol``.
 
     ``range_m`` = (X forward, Y lateral) metres of the patch centred on the ego; ``resolution`` (metres per
     pixel, P-MapNet protocols only) defaults to :func:`default_resolution`. Samples are GT's; PRED sample
     ids missing from GT are an :class:`~sdprior.errors.InputFileError`, GT samples without PRED rows have
-    no prediction (a :class:`VectorEvalWarning` when PRED's own sample list is shorter). ``progress``
-    wraps the frame loop of the P-MapNet protocols (e.g. ``tqdm``).
+    no prediction (a :class:`VectorEvalWarning` when PRED's own sample list is shorter). ``progress``:
+    a tqdm bar on stderr over the frames of the P-MapNet protocols (None: when stderr is a terminal).
     """
     if protocol not in PROTOCOLS:
         raise ConfigError(f"protocol: unknown {protocol!r}; use one of {', '.join(PROTOCOLS)}")

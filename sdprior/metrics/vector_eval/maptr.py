@@ -70,14 +70,17 @@ def _pairs(pred_frame: np.ndarray, gt_frame: np.ndarray) -> tuple[np.ndarray, np
 
 
 def chamfer_pairs(pred_pts: np.ndarray, gt_pts: np.ndarray, pi: np.ndarray, gj: np.ndarray) -> np.ndarray:
-    """(mean pred->gt + mean gt->pred) / 2 nearest-point distances of the pairs, metres (as scipy's cdist:
-    the square root of the summed squared differences)."""
+    """(mean pred->gt + mean gt->pred) / 2 nearest-point distances of the pairs, metres, as scipy's cdist
+    gives them (the square root of the summed squared differences; the root is taken of the minima only,
+    which is the same since it is monotonic)."""
     out = np.empty(len(pi))
     for s in range(0, len(pi), _CHUNK):
         a, b = pred_pts[pi[s : s + _CHUNK]], gt_pts[gj[s : s + _CHUNK]]
-        diff = a[:, :, None, :] - b[:, None, :, :]
-        dist = np.sqrt(diff[..., 0] ** 2 + diff[..., 1] ** 2)
-        out[s : s + _CHUNK] = (dist.min(axis=2).mean(axis=1) + dist.min(axis=1).mean(axis=1)) / 2
+        dx = a[:, :, None, 0] - b[:, None, :, 0]
+        dy = a[:, :, None, 1] - b[:, None, :, 1]
+        d2 = dx * dx
+        d2 += dy * dy
+        out[s : s + _CHUNK] = (np.sqrt(d2.min(axis=2)).mean(axis=1) + np.sqrt(d2.min(axis=1)).mean(axis=1)) / 2
     return out
 
 
@@ -88,11 +91,15 @@ def _buffers(points: np.ndarray) -> np.ndarray:
     return np.asarray(buffers, dtype=object)
 
 
-def best_gt(pred: Lines, gt: Lines) -> tuple[np.ndarray, np.ndarray]:
-    """Per prediction: the score of its best GT of the same frame (NO_OVERLAP when none passes the
-    pre-filter or the frame has no GT) and that GT's index (-1 when the frame has no GT).
+def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per prediction: the score of its best GT of the same frame and that GT's index, where they can
+    matter (steps 4-6): exact for a prediction whose best score is >= -``max_threshold``; otherwise
+    NO_OVERLAP and -1 (such a prediction is FP at every threshold, whichever GT is its best).
 
-    Best = arg-max score, the first GT (in GT order) on ties, as ``np.argmax`` gives it."""
+    Best = arg-max score, the first GT (in GT order) on ties, as ``np.argmax`` gives it. The buffers and
+    Chamfer distances are computed only where they can change that (same results, less work): a pair
+    whose boxes of 100 points lie farther apart than ``max_threshold`` has a Chamfer distance above it,
+    and a pair with a Chamfer distance above it cannot make a TP whether its buffers meet or not."""
     n = len(pred)
     best = np.full(n, NO_OVERLAP)
     arg = np.full(n, -1, dtype=np.int64)
@@ -102,30 +109,33 @@ def best_gt(pred: Lines, gt: Lines) -> tuple[np.ndarray, np.ndarray]:
     pi, gj = _pairs(pred.frame, gt.frame)
     if not len(pi):
         return best, arg
-    # with no pair passing the pre-filter, argmax of an all -100 row is its frame's first GT
-    first_gt = np.full(int(max(pred.frame.max(), gt.frame.max())) + 1, -1, dtype=np.int64)
-    order = np.argsort(gt.frame, kind="stable")
-    firsts = np.unique(gt.frame[order], return_index=True)
-    first_gt[firsts[0]] = order[firsts[1]]
-    arg = first_gt[pred.frame]
-    buf_p, buf_g = _buffers(pts_p), _buffers(pts_g)
-    bp, bg = shapely.bounds(buf_p), shapely.bounds(buf_g)
-    near = (bp[pi, 0] <= bg[gj, 2]) & (bg[gj, 0] <= bp[pi, 2]) & (bp[pi, 1] <= bg[gj, 3]) & (bg[gj, 1] <= bp[pi, 3])
+    lo_p, hi_p = pts_p.min(axis=1), pts_p.max(axis=1)
+    lo_g, hi_g = pts_g.min(axis=1), pts_g.max(axis=1)
+    gap = np.maximum(np.maximum(lo_p[pi] - hi_g[gj], lo_g[gj] - hi_p[pi]), 0.0)
+    near = np.hypot(gap[:, 0], gap[:, 1]) <= max_threshold
     pi, gj = pi[near], gj[near]
-    hit = shapely.intersects(buf_p[pi], buf_g[gj])
-    pi, gj = pi[hit], gj[hit]
+    cd = chamfer_pairs(pts_p, pts_g, pi, gj)
+    close = cd <= max_threshold
+    pi, gj, cd = pi[close], gj[close], cd[close]
     if not len(pi):
         return best, arg
-    score = -chamfer_pairs(pts_p, pts_g, pi, gj)
+    lines_p, lines_g = np.unique(pi), np.unique(gj)
+    buf_p = np.empty(n, dtype=object)
+    buf_g = np.empty(len(gt), dtype=object)
+    buf_p[lines_p] = _buffers(pts_p[lines_p])
+    buf_g[lines_g] = _buffers(pts_g[lines_g])
+    hit = shapely.intersects(buf_p[pi], buf_g[gj])
+    pi, gj, score = pi[hit], gj[hit], -cd[hit]
+    if not len(pi):
+        return best, arg
     # per prediction the highest score, the lowest GT index among equal ones; GT indices of a frame
     # are in GT order, so the lowest index is np.argmax's first
     order = np.lexsort((gj, -score, pi))
     first = np.ones(len(order), dtype=bool)
     first[1:] = pi[order][1:] != pi[order][:-1]
     chosen = order[first]
-    better = score[chosen] > NO_OVERLAP  # a real score always beats the -100 of the pairs not scored
-    best[pi[chosen][better]] = score[chosen][better]
-    arg[pi[chosen][better]] = gj[chosen][better]
+    best[pi[chosen]] = score[chosen]
+    arg[pi[chosen]] = gj[chosen]
     return best, arg
 
 
@@ -177,7 +187,7 @@ def evaluate_maptr(
     for c, name in enumerate(CLASSES):
         pred = data.pred.select(data.pred.label == c)
         gt = gt_parts.select(gt_parts.label == c)
-        best, arg = best_gt(pred, gt)
+        best, arg = best_gt(pred, gt, float(max(thresholds)))
         # dataset order: frames in GT's sample order, rows in file order within a frame
         order = np.lexsort((pred.row, pred.frame))
         ap[name] = {}

@@ -215,8 +215,9 @@ def _own_pixels(pts: np.ndarray, shape: tuple[int, int], thickness: int) -> tupl
     return rows + y0, cols + x0
 
 
-def _bbox(p: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    return np.array([p[0].min(), p[1].min(), p[0].max(), p[1].max()])
+def _bboxes(instances: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
+    """(n, 4) row min, col min, row max, col max of each pixel set."""
+    return np.array([[p[0].min(), p[1].min(), p[0].max(), p[1].max()] for p in instances], dtype=np.int64)
 
 
 def pair_matrices(
@@ -225,40 +226,43 @@ def pair_matrices(
     resolution: float,
     max_threshold: float,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(P, G) float32 one-directional Chamfer distance pred -> GT (metres; +inf where it is surely >= the
+    """(P, G) float32 one-directional Chamfer distance pred -> GT (metres; +inf where it is surely above the
     largest threshold) and float32 pixel IoU of every pair.
 
     The distance of a pred pixel to a GT instance is read from an exact Euclidean distance transform of
     that GT instance, computed on a crop holding the instance and every prediction near it: a pair whose
     boxes are farther apart than the largest threshold has a mean distance above it, so it is not computed.
+    (Hand-written rather than ``torch.cdist`` on every pixel pair, which is ~1e3 times the work.)
     """
     cd = np.full((len(pred), len(gt)), np.inf, dtype=np.float32)
     iou = np.zeros((len(pred), len(gt)), dtype=np.float32)
     if not pred or not gt:
         return cd, iou
-    bp = np.stack([_bbox(p) for p in pred])
-    reach = max_threshold / resolution
+    bp, bg = _bboxes(pred), _bboxes(gt)
+    gap_r = np.maximum(np.maximum(bp[:, None, 0] - bg[None, :, 2], bg[None, :, 0] - bp[:, None, 2]), 0)
+    gap_c = np.maximum(np.maximum(bp[:, None, 1] - bg[None, :, 3], bg[None, :, 1] - bp[:, None, 3]), 0)
+    near_all = np.hypot(gap_r, gap_c) * resolution <= max_threshold + 1e-6
     sizes_p = np.array([len(p[0]) for p in pred])
-    for j, g in enumerate(gt):
-        bg = _bbox(g)
-        gap_r = np.maximum(np.maximum(bp[:, 0] - bg[2], bg[0] - bp[:, 2]), 0)
-        gap_c = np.maximum(np.maximum(bp[:, 1] - bg[3], bg[1] - bp[:, 3]), 0)
-        near = np.flatnonzero(np.hypot(gap_r, gap_c) <= reach + 1e-6)
-        if not len(near):
-            continue
-        r0 = min(bg[0], bp[near, 0].min())
-        c0 = min(bg[1], bp[near, 1].min())
-        r1 = max(bg[2], bp[near, 2].max()) + 1
-        c1 = max(bg[3], bp[near, 3].max()) + 1
+    res32 = np.float32(resolution)
+    for j in np.flatnonzero(near_all.any(axis=0)):
+        g = gt[j]
+        near = np.flatnonzero(near_all[:, j])
+        r0 = min(bg[j, 0], bp[near, 0].min())
+        c0 = min(bg[j, 1], bp[near, 1].min())
+        r1 = max(bg[j, 2], bp[near, 2].max()) + 1
+        c1 = max(bg[j, 3], bp[near, 3].max()) + 1
         src = np.ones((r1 - r0, c1 - c0), np.uint8)
         src[g[0] - r0, g[1] - c0] = 0
         dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        for i in near:
-            d = dist[pred[i][0] - r0, pred[i][1] - c0]
-            cd[i, j] = np.float32(np.float32(d.mean(dtype=np.float64)) * np.float32(resolution))
-            inter = int(np.count_nonzero(d == 0))
-            union = int(sizes_p[i]) + len(g[0]) - inter
-            iou[i, j] = np.float32(inter) / np.float32(union + 1e-7)
+        rows = np.concatenate([pred[i][0] for i in near]) - r0
+        cols = np.concatenate([pred[i][1] for i in near]) - c0
+        owner = np.repeat(np.arange(len(near)), sizes_p[near])
+        d = dist[rows, cols].astype(np.float64)
+        mean = np.bincount(owner, weights=d, minlength=len(near)) / sizes_p[near]
+        cd[near, j] = mean.astype(np.float32) * res32
+        inter = np.bincount(owner, weights=(d == 0), minlength=len(near))
+        union = sizes_p[near] + len(g[0]) - inter
+        iou[near, j] = inter.astype(np.float32) / (union + 1e-7).astype(np.float32)
     return cd, iou
 
 
@@ -315,14 +319,17 @@ def frame_ap(
         rec_order = np.argsort(recall, kind="stable")
         recall, precision, tp = recall[rec_order], precision[rec_order], tp[rec_order]
         precision = np.maximum.accumulate(precision[::-1])[::-1]
+        if opts.float32_recalls:  # the first recall >= r (recall is sorted; NaN recalls sort last)
+            first = np.searchsorted(recall, SAMPLED_RECALLS, side="left")
+            first_ok = first < len(recall)
+            first_ok[first_ok] &= recall[first[first_ok]] >= SAMPLED_RECALLS[first_ok]
+        else:  # exactly recall >= k / 10, in whole numbers: tp * 10 >= k * num_gt
+            need = np.arange(1, len(SAMPLED_RECALLS) + 1) * num_gt
+            first = np.searchsorted(tp * 10, need, side="left")
+            first_ok = (first < len(tp)) & (num_gt > 0)
         acc = np.float32(0.0)
-        for k, r in enumerate(SAMPLED_RECALLS):
-            if opts.float32_recalls:
-                hit = np.flatnonzero(recall >= r)
-            else:  # exactly recall >= (k + 1) / 10, in whole numbers
-                hit = np.flatnonzero(tp * 10 >= (k + 1) * num_gt) if num_gt else np.zeros(0, dtype=np.int64)
-            if len(hit):
-                acc = np.float32(acc + precision[hit[0]])
+        for k in np.flatnonzero(first_ok):  # float32 sum in order, as P-MapNet's loop adds them
+            acc = np.float32(acc + precision[first[k]])
         out[t] = np.float32(acc / np.float32(len(SAMPLED_RECALLS)))
     return out
 
@@ -333,7 +340,7 @@ def evaluate_pmapnet(
     resolution: float,
     thresholds: Sequence[float],
     opts: PMapNetOptions = FAITHFUL,
-    progress: object = None,
+    progress: bool | None = False,
 ) -> tuple[dict[str, dict[str, float | None]], float | None, dict[str, dict[str, int]]]:
     """AP per class and threshold (None: a class with no instance in any frame), mAP (mean of the
     non-None APs) and instance counts, under P-MapNet's protocol variant ``opts``."""
@@ -364,9 +371,9 @@ def evaluate_pmapnet(
     p_bounds = np.searchsorted(pred_parts.frame[p_order], np.arange(n_frames + 1))
     g_bounds = np.searchsorted(gt_parts.frame[g_order], np.arange(n_frames + 1))
     c_bounds = np.searchsorted(data.pred.frame[cut_order], np.arange(n_frames + 1))
-    frames = range(n_frames)
-    if callable(progress):
-        frames = progress(frames)
+    from tqdm import tqdm
+
+    frames = tqdm(range(n_frames), desc=opts.name, unit=" samples", disable=None if progress is None else not progress)
     for f in frames:
         pp = _take(pred_parts, p_order[p_bounds[f] : p_bounds[f + 1]])
         gp = _take(gt_parts, g_order[g_bounds[f] : g_bounds[f + 1]])
