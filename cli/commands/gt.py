@@ -4,12 +4,18 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sdprior.classes import CLASSES
 from sdprior.errors import ConfigError
 from sdprior.settings import N_DIRECTION_CLASSES
 
 from .. import pose_args, raster_args
+
+if TYPE_CHECKING:
+    from sdprior.grid import EgoGrid
+    from sdprior.hdmap import HDMap
+    from sdprior.poses.poseset import PoseSet
 
 HELP = "rasterise HD-map ground truth around ego poses"
 DESCRIPTION = (
@@ -38,6 +44,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     out.add_argument(
         "--png", metavar="FILE.png", help="picture of the ground truth; with --sdmap/--city, drawn over the SD prior"
+    )
+    out.add_argument(
+        "--vectors",
+        metavar="FILE.parquet",
+        help="also (or only) write the ground truth as vectors: GeoParquet, one row per map line cut to the patch "
+        "(sample_id, class, ego-frame geometry, city-frame geometry_city; see 'sdprior eval-vectors')",
     )
     raster_args.add_run_arguments(parser)
 
@@ -76,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
             "--instances": (args.instances, npy),
             "--directions": (args.directions, npy),
             "--png": (args.png, raster_args.PNG),
+            "--vectors": (args.vectors, (".parquet", ".geoparquet")),
         },
     )
     spec = raster_args.spec_from_args(args)  # gt has no --channels: the SD overlay is a skeleton
@@ -85,6 +98,8 @@ def run(args: argparse.Namespace) -> int:
     if hdmap.city and known and known != {hdmap.city}:
         raise ConfigError(f"the samples are in {', '.join(sorted(known))} but the HD map is of {hdmap.city!r}")
     n, (height, width) = len(poses), spec.grid.shape
+    if args.vectors and not (args.out or args.instances or args.directions or args.png):
+        return _vectors_only(args, hdmap, poses, spec.grid)
     shapes = {
         args.out: ((n, len(CLASSES), height, width), np.uint8),
         args.instances: ((n, len(CLASSES), height, width), np.int32),
@@ -101,7 +116,9 @@ def run(args: argparse.Namespace) -> int:
     if args.png and (args.sdmap or args.city):  # before anything is written: the overlay's store may be wrong
         stores = raster_args.stores_from_args(args, poses.unique_cities() or ([hdmap.city] if hdmap.city else []))
         sd = rasterize(next(iter(stores.values())), poses.poses[:PREVIEW_SAMPLES], spec=spec)
-    with AtomicOutputs([args.out, args.instances, args.directions, args.png]) as staged:
+    with AtomicOutputs([args.out, args.instances, args.directions, args.png, args.vectors]) as staged:
+        if args.vectors:
+            _write_vectors(staged[args.vectors], args, hdmap, poses, spec.grid)
         arrays = {path: open_npy(staged[path], shape, dtype) for path, (shape, dtype) in shapes.items() if path}
         result = stream_hd_rasters(
             hdmap,
@@ -135,5 +152,26 @@ def run(args: argparse.Namespace) -> int:
         f"{n} sample(s): ground truth {(n, len(CLASSES), height, width)} uint8 ({per_class} of pixels)"
         + (f" -> {args.out}" if args.out else "")
         + (f", {args.png}" if args.png else "")
+        + (f", vectors {args.vectors}" if args.vectors else "")
     )
+    return 0
+
+
+def _write_vectors(path: Path, args: argparse.Namespace, hdmap: HDMap, poses: PoseSet, grid: EgoGrid) -> int:
+    """Write the GT vector file of the poses to ``path``; returns its number of elements."""
+    from sdprior.vectors import gt_vectors, write_vectors
+
+    cities = dict(zip(poses.sample_ids, poses.cities)) if any(poses.cities) else hdmap.city
+    frame = gt_vectors(hdmap, poses.poses, poses.sample_ids, grid, cities=cities, cities_file=args.cities)
+    write_vectors(path, frame)
+    return len(frame)
+
+
+def _vectors_only(args: argparse.Namespace, hdmap: HDMap, poses: PoseSet, grid: EgoGrid) -> int:
+    """``sdprior gt --vectors`` alone: no raster is drawn."""
+    from sdprior.atomicio import AtomicOutputs
+
+    with AtomicOutputs([args.vectors]) as staged:
+        count = _write_vectors(staged[args.vectors], args, hdmap, poses, grid)
+    print(f"{len(poses)} sample(s): {count} ground-truth element(s) -> {args.vectors}")
     return 0
