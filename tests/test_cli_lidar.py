@@ -56,7 +56,8 @@ def test_av2_points_file_is_the_sweep(av2_run):
 def test_av2_png_shows_the_hd_map_on_the_road(av2_run):
     """The picture draws the HD classes and SD prior over the points, and the printed points-on-road
     figures say the map lines up: ground returns fall in the drivable area far more often than elevated
-    ones, and more so than with the same map misplaced (turned, or shifted sideways)."""
+    ones, and more so than with the same map misplaced (turned, or moved 10 m north / south: across the
+    road, which runs at 19 degrees from east)."""
     import cv2
 
     from sdprior.hdmap import load_hdmap

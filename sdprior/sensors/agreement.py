@@ -4,8 +4,10 @@ Ground returns (within ``ground_m`` of the lowest point of their ``cell_m`` cell
 pavement surface, wherever the ground is tilted) should fall in the map's drivable area far more often
 than elevated returns (more than ``elevated_m`` above it: buildings, trees, poles, vehicles) do. For a map
 that lines up with the sweep the ratio (``contrast``) is well above 1; for a misplaced map it drops
-towards 1 (measured on the real Argoverse 2 sweep: 1.86 aligned at 60 x 30 m; 0.83 and 1.02 with the
-map turned 90 and 180 degrees about the ego; README).
+towards 1 or below (measured on the real Argoverse 2 sweep at 60 x 30 m: 1.86 aligned; 0.83 and 1.02
+with the map turned 90 and 180 degrees about the ego; 0.76 and 1.52 moved 10 m across the road). A
+shift along a straight road is invisible to it (2.42 moved 10 m along it): a sanity check of a picture,
+not an alignment measure (:mod:`sdprior.align` is that).
 """
 
 from __future__ import annotations
