@@ -244,3 +244,27 @@ def test_recipe_refuses_inconsistent_parts():
     with pytest.raises(ConfigError, match="unknown LiDAR format"):
         LidarRecipe(("a",), np.eye(4)[None], [0.0], 2.2, "kitti")
     assert issubclass(ConfigError, SdpriorError)
+
+
+def test_av2_min_distance_in_the_up_lidar_frame_with_calibration(tmp_path):
+    """A log with calibration/egovehicle_SE3_sensor.feather is filtered in the up_lidar frame."""
+    import pyarrow as pa
+    import pyarrow.feather as feather
+
+    from sdprior.sensors.se3 import se3_from_quaternion
+
+    log = tmp_path / AV2_LOG.name
+    shutil.copytree(AV2_LOG, log)
+    (log / "calibration").mkdir()
+    yaw = np.radians(30.0)
+    q_up = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    rows = {"sensor_name": ["ring_front_center", "up_lidar"], "qw": [1.0, q_up[0]], "qx": [0.0, 0.0],
+            "qy": [0.0, 0.0], "qz": [0.0, q_up[3]], "tx_m": [1.6, 1.35], "ty_m": [0.0, 0.0], "tz_m": [1.4, 1.64]}  # fmt: skip
+    feather.write_feather(pa.table(rows), log / "calibration" / "egovehicle_SE3_sensor.feather")
+    recipe = av2_recipe(log, AV2_SWEEP_NS, min_distance=8.0)
+    np.testing.assert_allclose(recipe.filter_from_file, se3_inverse(se3_from_quaternion(q_up, [1.35, 0, 1.64])))
+    everything = read_av2_sweeps(log, AV2_SWEEP_NS, min_distance=0)
+    local = (everything[:, :3].astype(np.float64) - [1.35, 0, 1.64]) @ se3_from_quaternion(q_up, [0, 0, 0])[:3, :3]
+    far = ~((np.abs(local[:, 0]) < 8.0) & (np.abs(local[:, 1]) < 8.0))
+    assert 0 < (~far).sum() < len(far)
+    np.testing.assert_array_equal(read_av2_sweeps(log, AV2_SWEEP_NS, min_distance=8.0), everything[far])

@@ -2,7 +2,7 @@
 
     sdprior lidar (--dataroot DIR [--version V] --token SAMPLE_TOKEN | --av2-log LOG_DIR --timestamp NS)
                   [--sweeps N] [--min-distance M] --out POINTS.npy [--png FILE.png]
-                  [--colour-by height|intensity] [--hdmap SRC|auto|none] [--sdmap STORE | --city NAME]
+                  [--colour-by height|intensity] [--hdmap SRC|auto|none] [--sdmap STORE | --city NAME | --no-sd]
                   [--range XxY] [--res M] [--thickness PX]
 
 POINTS.npy: float32 (N, 5) = x, y, z (metres, the sample's ego frame: x forward, y left, z up),
@@ -85,7 +85,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--res", dest="resolution", type=float, default=PNG_RESOLUTION_M, metavar="M", help="metres per pixel (0.15)"
     )
     patch.add_argument("--thickness", dest="thickness_px", type=int, default=2, metavar="PX", help="map line px (2)")
-    parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:

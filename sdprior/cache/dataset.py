@@ -161,7 +161,7 @@ class CacheDataset:
         if self._lidar is None:
             from .lidar import LidarIndex
 
-            self._lidar = LidarIndex(self.path / LIDAR_NAME, len(self))
+            self._lidar = LidarIndex(self.path / LIDAR_NAME, len(self), self.manifest.get("samples_sha256"))
         return self._lidar
 
     def lidar_recipe(self, i: SupportsIndex) -> LidarRecipe:

@@ -157,7 +157,7 @@ def write_lidar(out: str | Path, lidar: CacheLidar, samples_sha256: str) -> Path
 class LidarIndex:
     """A cache's ``lidar.parquet`` read back: :meth:`recipe` of sample i (O(1)), the recorded ``root``."""
 
-    def __init__(self, path: str | Path, n_samples: int | None = None) -> None:
+    def __init__(self, path: str | Path, n_samples: int | None = None, samples_sha256: str | None = None) -> None:
         import pyarrow.parquet as pq
 
         self.path = Path(path)
@@ -178,6 +178,8 @@ class LidarIndex:
         self.format: str = meta["format"]
         self.min_distance = float(meta["min_distance"])
         n = int(meta["samples"])
+        if samples_sha256 is not None and meta.get("samples_sha256") != samples_sha256:
+            raise CacheError(f"{self.path} is of other samples than its cache; rebuild with --lidar")
         if n_samples is not None and n != n_samples:
             raise CacheError(f"{self.path} has recipes of {n} samples, the cache {n_samples}; rebuild with --lidar")
         if len(sample) and (np.any(np.diff(sample) < 0) or sample[-1] >= n or sample[0] < 0):
@@ -208,14 +210,14 @@ def _matrices(column: Any) -> np.ndarray:
     return flat.flatten().to_numpy().reshape(-1, 4, 4)
 
 
-def lidar_problem(root: Path, n_samples: int) -> str | None:
+def lidar_problem(root: Path, n_samples: int, samples_sha256: str | None = None) -> str | None:
     """Why a cache's ``lidar.parquet`` is unreadable or names sweep files that are gone, or ``None``
     (also ``None`` for a cache without LiDAR)."""
     path = root / LIDAR_NAME
     if not path.exists():
         return None
     try:
-        index = LidarIndex(path, n_samples)
+        index = LidarIndex(path, n_samples, samples_sha256)
     except CacheError as exc:
         return str(exc)
     missing = [f for f in index.all_files() if not (index.root / f).is_file()]

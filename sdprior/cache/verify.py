@@ -154,7 +154,7 @@ def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport
     problem = index_problem(out, manifest)
     from .lidar import lidar_problem
 
-    lidar = lidar_problem(out, int(manifest["samples"]))  # None for a cache without --lidar
+    lidar = lidar_problem(out, int(manifest["samples"]), manifest["samples_sha256"])  # None without --lidar
     bad = len({c["chunk"] for c in corrupt})
     return {
         "chunks": n_chunks,
