@@ -99,6 +99,21 @@ def test_nuscenes_sample(tmp_path, capsys):
     assert (tmp_path / "p.png").stat().st_size > 1000
 
 
+def test_nuscenes_sample_with_an_hd_map(tmp_path, capsys):
+    import cv2
+
+    token = NuScenesSensorTables(NUSC).sample_tokens()[0]
+    hd = FIXTURES / "nuscenes" / "maps" / "expansion" / "boston-seaport.json"
+    code, stdout, err = run_cli(
+        capsys, "lidar", "--dataroot", NUSC, "--token", token, "--hdmap", hd, "--no-sd", "--out", tmp_path / "p.npy",
+        "--png", tmp_path / "p.png", "--range", "60x30", "--res", "0.3",
+    )  # fmt: skip
+    assert code == 0, err
+    assert "HD map boston-seaport.json" in stdout and "contrast n/a" in stdout  # no elevated point in this scene
+    image = cv2.imread(str(tmp_path / "p.png"))
+    assert (image == np.array(colours.HD_CLASS_BGR["boundary"], dtype=np.uint8)).all(axis=2).sum() > 100
+
+
 # -- bad input ----------------------------------------------------------------------------------------
 
 

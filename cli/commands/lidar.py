@@ -218,7 +218,7 @@ def _picture(args: argparse.Namespace, path: Path, points: Any, sample: dict[str
         note += (
             f"; in the drivable area: {100 * agreement.ground_on_road:.1f}% of {agreement.ground_points:,} ground "
             f"points, {100 * agreement.elevated_on_road:.1f}% of {agreement.elevated_points:,} elevated points "
-            f"(contrast {agreement.contrast:.2f})"
+            + (f"(contrast {agreement.contrast:.2f})" if agreement.elevated_on_road > 0 else "(contrast n/a)")
         )
     return note
 
