@@ -4,6 +4,7 @@ atomic) and read one back checked (:func:`read_vectors`). The schema is :mod:`sd
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeAlias
@@ -119,7 +120,7 @@ def vectors_frame(
     frame = gpd.GeoDataFrame(data, geometry=gpd.GeoSeries(_linestrings(arrays), crs=None))
     extra: dict[str, Any] = {}
     if poses is not None:
-        city_of = _cities_of(sample_ids, cities)
+        city_of = _cities_of(sample_ids, cities, cities_file)
         missing = [s for s in sample_ids if s not in poses]
         if missing:
             raise ConfigError(f"poses: {len(missing)} sample(s) have no pose (first {missing[0]!r})")
@@ -148,10 +149,18 @@ def _crs_text(crs: Any) -> str:
     return str(pyproj.CRS.from_user_input(crs).to_string())
 
 
-def _cities_of(sample_ids: list[str], cities: str | Mapping[str, str | None] | None) -> dict[str, str | None]:
+def _cities_of(
+    sample_ids: list[str], cities: str | Mapping[str, str | None] | None, cities_file: str | Path | None
+) -> dict[str, str | None]:
+    """Each sample's city, by its registry name (an alias such as ``boston`` becomes ``boston-seaport``)."""
+    from ..cities import get_city
+
     if cities is None or isinstance(cities, str):
-        return {s: cities for s in sample_ids}
-    return {s: (None if cities.get(s) is None else str(cities.get(s))) for s in sample_ids}
+        given: dict[str, str | None] = {s: cities for s in sample_ids}
+    else:
+        given = {s: (None if cities.get(s) is None else str(cities.get(s))) for s in sample_ids}
+    names = {c: get_city(c, cities_file).name for c in set(given.values()) if c is not None}
+    return {s: (None if c is None else names[c]) for s, c in given.items()}
 
 
 def _to_wgs84(
@@ -239,7 +248,9 @@ def read_vectors(path: str | os.PathLike[str], role: str) -> gpd.GeoDataFrame:
     if path.is_dir():
         raise InputFileError(f"{path} is a directory, not a GeoParquet vector file")
     try:
-        frame = gpd.read_parquet(path)
+        with warnings.catch_warnings():  # NaN coordinates: refused below in one line, not warned about here
+            warnings.filterwarnings("ignore", "invalid value encountered", RuntimeWarning)
+            frame = gpd.read_parquet(path)
     except pa.ArrowInvalid as exc:
         raise InputFileError(
             f"{path}: not a Parquet file ({first_line(exc)}); expected a GeoParquet vector file"
