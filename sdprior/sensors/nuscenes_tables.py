@@ -35,7 +35,7 @@ SAMPLE_DATA_FIELDS = (
 )
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)  # v1.0-trainval holds ~300k LIDAR_TOP rows: no per-row __dict__
 class SampleData:
     """One sample_data row (a sensor file at one time): ``filename`` relative to the dataroot,
     ``timestamp`` microseconds, ``prev`` token ('' at a scene's start), and its transforms."""
