@@ -108,6 +108,22 @@ def synthetic_batch(
     return {"gt": gt, "instances": instances, "directions": directions, "sd": sd}
 
 
+def synthetic_cloud(n: int, seed: int = 0) -> Tensor:
+    """(n, 5) float32 LiDAR-like points x, y, z, intensity, dt (ego frame, metres, seconds), seeded: three
+    "sweeps" (dt 0 / 0.05 / 0.1 s) of ground points (z ≈ -1.8 m, denser near the sensor) and wall points
+    (|y| 8-14 m, z up to 4 m); about 95 % of them fall in a 120 x 60 m patch."""
+    gen = torch.Generator().manual_seed(seed)
+    dt = torch.tensor([0.0, 0.05, 0.1])[torch.randint(0, 3, (n,), generator=gen)]
+    r = torch.randn(n, generator=gen).abs() * 25 + 2.5
+    theta = (torch.rand(n, generator=gen) * 2 - 1) * torch.pi
+    x, y = r * torch.cos(theta), 0.5 * r * torch.sin(theta)
+    wall = torch.rand(n, generator=gen) < 0.3
+    y = torch.where(wall, torch.sign(y) * (8 + 6 * torch.rand(n, generator=gen)), y)
+    z = torch.where(wall, -1.8 + 5.8 * torch.rand(n, generator=gen), -1.8 + 0.05 * torch.randn(n, generator=gen))
+    intensity = 255 * torch.rand(n, generator=gen)
+    return torch.stack([x, y, z, intensity, dt], dim=1).to(torch.float32)
+
+
 def _timed(fn: Callable[[], object], repeats: int, warmup: int, device: torch.device) -> list[float]:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     for _ in range(warmup):
@@ -264,6 +280,8 @@ def bench(
     warmup: int = 3,
     train_repeats: int | None = None,
     loss: LossConfig | None = None,
+    bev: bool = False,
+    points: int = 81920,
 ) -> dict[str, Any]:
     """Forward / training-step times (ms, medians) and peak memory of the post-BEV model of ``cfg`` on ``grid``.
 
@@ -271,6 +289,10 @@ def bench(
     ``max(3, repeats // 4)`` (a training step costs ~3 forwards). Returns ``ms_per_forward``, ``params``
     (post-BEV), ``train_step_ms``, ``peak_mem_mb``, ``peak_mem_kind``, ``fusion``, ``variant``, ``device``,
     ``batch_size``, ``bev_channels``, ``sd_channels``, ``range_m``, ``resolution``, ``threads``, ``repeats``.
+
+    With ``bev`` (and ``cfg.bev_source`` not ``cached``) the BEV source is also timed alone (:func:`bench_bev_source`):
+    ``bev_source``, ``bev_ms_per_forward``, ``bev_params`` (and ``points``, the cloud size per sample, for a
+    source that reads LiDAR points: ``lidar``, ``lidar+observed``...).
     """
 
     def build(dev: torch.device) -> _Subject:
@@ -284,7 +306,46 @@ def bench(
         forward = lambda: model.forward_post_bev(bev, sd)  # noqa: E731
         return _Subject(forward, model, model.post_bev.parameters(), data, model.post_bev_parameters(), keys)
 
-    return _bench(build, grid, batch_size, device, threads, repeats, warmup, train_repeats, loss)
+    result = _bench(build, grid, batch_size, device, threads, repeats, warmup, train_repeats, loss)
+    if bev and cfg.bev_source != "cached":
+        with _threads(threads):
+            result.update(bench_bev_source(cfg, grid, batch_size, _device(device), repeats, warmup, points))
+    return result
+
+
+def bench_bev_source(
+    cfg: ModelConfig,
+    grid: EgoGrid,
+    batch_size: int,
+    device: torch.device,
+    repeats: int = 20,
+    warmup: int = 3,
+    points: int = 81920,
+) -> dict[str, Any]:
+    """The BEV source of ``cfg`` alone (eval mode, no autograd; channels-last in the fast variant, as the
+    model runs it): ``bev_source``, ``bev_ms_per_forward`` (median), ``bev_params`` and, for a source that
+    reads LiDAR points, ``points`` (:func:`synthetic_cloud` of that size per sample, no padding)."""
+    from .models.bev import make_bev_source
+    from .models.heads import to_memory_format
+
+    source = make_bev_source(cfg, grid).to(device).eval()
+    if cfg.variant == "fast":
+        to_memory_format(source, torch.channels_last)
+    data: dict[str, Tensor] = synthetic_batch(batch_size, grid, cfg.sd_channels, device, cfg.n_direction)
+    data["index"] = torch.arange(batch_size, device=device)
+    keys: dict[str, Any] = {"bev_source": cfg.bev_source}
+    if "points" in source.requires:
+        clouds = torch.stack([synthetic_cloud(points, seed=i) for i in range(batch_size)])
+        data["points"] = clouds.to(device)
+        data["points_mask"] = torch.ones(batch_size, points, device=device)
+        keys["points"] = points
+    if "bev" in source.requires:
+        gen = torch.Generator(device="cpu").manual_seed(0)
+        data["bev"] = torch.randn(batch_size, cfg.bev_channels, *grid.shape, generator=gen).to(device)
+    with torch.no_grad():
+        times = _timed(lambda: source(data), repeats, warmup, device)
+    keys.update(bev_ms_per_forward=statistics.median(times), bev_params=sum(p.numel() for p in source.parameters()))
+    return keys
 
 
 def bench_mae(

@@ -56,7 +56,7 @@ from sdprior.grid import EgoGrid
 
 from . import registry
 from .config import RunConfig
-from .data import MapDataset, SDInput, ShardSampler, default_bev_dir, grid_text, open_cache
+from .data import MapDataset, SDInput, ShardSampler, collate_batch, default_bev_dir, grid_text, open_cache
 from .data.checks import check_sd_coverage, verify_caches
 from .devices import autocast, resolve_device
 from .engine.validate import EVAL_EPOCH
@@ -189,6 +189,9 @@ def eval_dataset(
         bev_channels=run.config.model.bev_channels,
         require_gt=require_gt,
         role="evaluation",
+        points=kind.reads_sd and "points" in run.requires(),
+        max_points=run.config.data.max_points,
+        points_seed=run.config.train.seed,
     )
     if kind.reads_sd and sd == "shifted" and _uses_sd(run):
         check_sd_coverage(dataset, "evaluation", f"the shift {tuple(shift)} (dx m, dy m, dyaw deg)", EVAL_EPOCH)
@@ -209,6 +212,7 @@ def iter_outputs(
         dataset,
         batch_sampler=ShardSampler(len(dataset), batch_size),
         num_workers=workers,
+        collate_fn=collate_batch,
         generator=torch.Generator().manual_seed(0),
         **extra,
     )
@@ -241,7 +245,7 @@ def measure_fps(
     if runs <= 0:
         return None
     fn = forward or run.model
-    sample = {k: v.unsqueeze(0).to(run.device) for k, v in dataset[0].items()}
+    sample = {k: v.to(run.device) for k, v in collate_batch([dataset[0]]).items()}
     cuda = run.device.type == "cuda"
     times = []
     with torch.no_grad():

@@ -27,7 +27,11 @@ BEV_SOURCES: dict[str, str] = {
     "cached": "pmapnet.models.bev.cached:CachedBEV",
     "sd-only": "pmapnet.models.bev.sd_only:SDOnlyBEV",
     "observed": "pmapnet.models.bev.simulated:SimulatedObservation",
+    "lidar": "pmapnet.models.bev.pointpillars:PointPillarsBEV",
 }
+
+#: joins the parts of a combined BEV source (``lidar+observed``: their channels concatenated)
+BEV_JOIN = "+"
 
 #: built-in SD fusion modes: name -> "module:class" (see :mod:`pmapnet.models.fusion`)
 FUSIONS: dict[str, str] = {
@@ -46,6 +50,14 @@ _WHAT = {id(BEV_SOURCES): "BEV source", id(FUSIONS): "fusion"}
 def is_plugin(name: str) -> bool:
     """Whether ``name`` has the form of a plug-in reference, ``module:Class``."""
     return isinstance(name, str) and bool(_PLUGIN.match(name))
+
+
+def bev_parts(name: str) -> tuple[str, ...]:
+    """The sources a ``model.bev_source`` value names: ``"lidar+observed"`` -> ``("lidar", "observed")``
+    (spaces around ``+`` ignored); one source -> a 1-tuple."""
+    if not isinstance(name, str):
+        return (name,)
+    return tuple(part.strip() for part in name.split(BEV_JOIN))
 
 
 def known(table: dict[str, str], name: object) -> bool:

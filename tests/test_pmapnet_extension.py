@@ -203,12 +203,12 @@ def test_a_new_fusion_mode_is_one_file(on_path):
 
 
 def test_registry_refuses_an_unknown_name_listing_the_known_ones():
-    with pytest.raises(PluginError, match=r"unknown BEV source 'lidar'; use one of: cached, sd-only, observed"):
-        bev_source_class("lidar")
+    with pytest.raises(PluginError, match=r"unknown BEV source 'radar'; use one of: cached, sd-only, observed, lidar"):
+        bev_source_class("radar")
     with pytest.raises(PluginError, match=r"unknown fusion 'sum'; use one of: none, concat, cnn-concat, cross-attn"):
         fusion_class("sum")
-    with pytest.raises(ConfigError, match=r"model.bev_source: unknown value 'lidar'; use one of: cached"):
-        RunConfig.from_dict({"model": {"bev_source": "lidar"}})
+    with pytest.raises(ConfigError, match=r"model.bev_source: unknown value 'radar'; use one of: cached"):
+        RunConfig.from_dict({"model": {"bev_source": "radar"}})
     for name, cls in ((n, bev_source_class(n)) for n in registry.BEV_SOURCES):
         assert issubclass(cls, pmapnet.BEVSource), name
     for name in registry.FUSIONS:

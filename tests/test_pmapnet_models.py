@@ -35,6 +35,9 @@ def make_batch(grid: EgoGrid, cfg: ModelConfig, b: int = 2, seed: int = 0, devic
         "instances": instances,
         "index": torch.arange(b, dtype=torch.int64) + 10,
         "bev": torch.randn(b, cfg.bev_channels, h, w, generator=gen),
+        # 200 LiDAR points per sample over the grid, z -2..2 m (the lidar source)
+        "points": (torch.rand(b, 200, 5, generator=gen) * 2 - 1) * torch.tensor([w * 0.15, h * 0.15, 2, 1, 1]),
+        "points_mask": torch.ones(b, 200),
     }
 
 
@@ -232,7 +235,7 @@ def test_model_config_round_trip_and_errors():
     for field, value, message in [
         ("fusion", "sum", r"model\.fusion: unknown value 'sum'; use one of: none, concat, cnn-concat, cross-attn, or"),
         ("variant", "slow", r"model\.variant: unknown value 'slow'; use one of: reference, fast"),
-        ("bev_source", "lidar", r"model\.bev_source: unknown value 'lidar'; use one of: cached, sd-only, observed"),
+        ("bev_source", "radar", r"model\.bev_source: unknown value 'radar'; use one of: cached, sd-only, observed"),
         ("sd_channels", 0, r"model\.sd_channels must be an integer >= 1; got 0"),
         ("downsample", 6, r"model\.downsample must be a power of two \(2, 4, 8, 16\.\.\.\); got 6"),
         ("sd_dropout", 1.5, r"model\.sd_dropout must be a number in \[0, 1\]; got 1\.5"),

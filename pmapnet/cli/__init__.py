@@ -65,7 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", metavar="RUN_DIR", help="run directory (default runs/<fusion>-<bev>-<time>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out exactly where it stopped")
     p.add_argument("--fusion", metavar="NAME", help=f"SD fusion (model.fusion): {fusions}")
-    p.add_argument("--bev", metavar="NAME", help=f"BEV source (model.bev_source): {sources}")
+    p.add_argument(
+        "--bev", metavar="NAME", help=f"BEV source (model.bev_source): {sources}; several joined by + (lidar+observed)"
+    )
     p.add_argument("--variant", choices=VARIANTS, help="model variant (model.variant)")
     _loop(p, "train.seed, model.seed")
     p.add_argument("--sd-noise-xy", type=a.number(), metavar="M", help="online SD misalignment std, metres")
@@ -140,6 +142,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--res", type=a.number(0.0, strict=True), default=0.3, metavar="M", help="m/px (default 0.3)")
     p.add_argument("--bev-channels", type=a.integer(1), metavar="C", help="BEV channels (default 192)")
+    p.add_argument(
+        "--bev", metavar="NAME", help=f"also time this BEV source alone (bev_ms_per_forward, bev_params): {sources}"
+    )
+    p.add_argument(
+        "--points", type=a.integer(1), default=81920, metavar="N", help="with --bev lidar: points per sample (81920)"
+    )
     p.add_argument("--batch-size", type=a.integer(1), default=1, metavar="B", help="default 1")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="default cpu")
     p.add_argument("--threads", type=a.integer(1), metavar="N", help="torch CPU threads")
@@ -266,7 +274,8 @@ _DOC = {
     "ped_crossing, boundary) in the cache's order, readable by 'sdprior eval-rasters'; --png adds pictures. "
     "A refine run: pred.npy is S+H, pred_S.npy S.",
     "bench": "Forward time (median), training-step time, peak memory and parameters of the post-BEV model; "
-    "--refine: of the HD prior's MAE head alone (size: --config's [mae] table, default P-MapNet's).",
+    "--bev NAME: also the BEV source alone (bev_ms_per_forward, bev_params; --bev lidar on --points synthetic "
+    "points per sample); --refine: of the HD prior's MAE head alone (size: --config's [mae] table, default P-MapNet's).",
 }
 
 
@@ -382,15 +391,17 @@ def _bench(args: argparse.Namespace) -> int:
     grid = EgoGrid.make(args.range_m, args.res)
     options = {"batch_size": args.batch_size, "device": args.device, "threads": args.threads, "repeats": args.repeats}
     if args.refine:
-        for flag, value in (("--fusion", args.fusion), ("--bev-channels", args.bev_channels)):
+        for flag, value in (("--fusion", args.fusion), ("--bev-channels", args.bev_channels), ("--bev", args.bev)):
             if value is not None:
                 raise UsageError(
                     f"bench: {flag} does not apply to --refine (the MAE head reads the 4-channel map only)"
                 )
         result = bench_mae(cfg.override({"mae.variant": args.variant}).mae, grid, **options)
     else:
-        changes = {"fusion": args.fusion, "variant": args.variant, "bev_channels": args.bev_channels}
-        result = bench(cfg.override({f"model.{k}": v for k, v in changes.items()}).model, grid, **options)
+        changes = {"fusion": args.fusion, "variant": args.variant, "bev_channels": args.bev_channels,
+                   "bev_source": args.bev}  # fmt: skip
+        model_cfg = cfg.override({f"model.{k}": v for k, v in changes.items()}).model
+        result = bench(model_cfg, grid, **options, bev=args.bev is not None, points=args.points)
     print(json.dumps(result, indent=2) if args.json else bench_summary(result))
     return 0
 

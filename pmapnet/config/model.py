@@ -7,6 +7,7 @@ Defaults give P-MapNet's SD-prior model (``PMapNet_SD``, C+L input: C = 192) at 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
@@ -81,6 +82,41 @@ class ObservedConfig(f.Table):
 
 
 @dataclass(frozen=True)
+class LidarConfig(f.Table):
+    """The PointPillars LiDAR encoder (``bev_source = "lidar"``, :mod:`pmapnet.models.bev.pointpillars`).
+
+    - ``variant``: ``reference`` (P-MapNet's encoder: 4,040,000 parameters at width 64, C = 128) or
+      ``fast`` (same inputs and outputs); ``""`` = ``model.variant``.
+    - ``width``: PointNet output and first-stage width w (P-MapNet: 64; the stages are w, 2w, 4w).
+    - ``channels``: the LiDAR share of ``model.bev_channels`` in a combined source (``lidar+observed``;
+      P-MapNet C+L: 128 of 192); alone, the encoder gives all ``model.bev_channels``.
+    - ``z_range_m``: the one z cell of the pillars, metres in the ego frame (P-MapNet: -10 to 10).
+    """
+
+    TABLE: ClassVar[str] = "model.lidar"
+
+    variant: str = ""
+    width: int = 64
+    channels: int = 128
+    z_range_m: tuple[float, float] = (-10.0, 10.0)
+
+    def __post_init__(self) -> None:
+        if self.variant != "":
+            f.choice(self, "variant", VARIANTS)
+        f.int_at_least(self, "width", 1)
+        f.int_at_least(self, "channels", 1)
+        z = self.z_range_m
+        if not (
+            isinstance(z, (list, tuple))
+            and len(z) == 2
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in z)
+            and z[0] < z[1]
+        ):
+            raise f.fail(self, "z_range_m", f"must be two finite numbers low < high (metres); got {z!r}")
+        f.setfield(self, "z_range_m", (float(z[0]), float(z[1])))
+
+
+@dataclass(frozen=True)
 class ModelConfig(f.Table):
     """The model: BEV source → SD fusion → BEV decoder with three heads (seg 4, instance embedding 16,
     direction 37).
@@ -99,6 +135,11 @@ class ModelConfig(f.Table):
       4w → 2w); ``decoder_blocks``: residual blocks per stage (ResNet-18: 2).
     - ``instance_dim``: channels of the instance-embedding head (P-MapNet: 16; called ``embed_dim`` before
       0.3, which is still read).
+    - ``bev_source`` may combine sources, P-MapNet's C+L: ``lidar+observed`` (or ``lidar+my_mod:MyBEV``)
+      concatenates their channels in that order (:mod:`pmapnet.models.bev.combined`); ``bev_split``
+      gives each part's channels (their sum is ``bev_channels``); empty: each ``lidar`` part takes
+      ``lidar.channels`` and the others share the rest equally (:meth:`bev_parts`).
+    - ``lidar``: the PointPillars encoder (:class:`LidarConfig`).
     - ``sd_dropout``: training only, the fraction of samples whose SD input is zeroed (seeded by
       ``seed``, the sample index and the epoch). ``seed`` also seeds the observed simulation.
     """
@@ -126,7 +167,9 @@ class ModelConfig(f.Table):
     decoder_blocks: int = 2
     sd_dropout: float = 0.0
     seed: int = 0
+    bev_split: tuple[int, ...] = ()
     observed: ObservedConfig = field(default_factory=ObservedConfig)
+    lidar: LidarConfig = field(default_factory=LidarConfig)
 
     def __post_init__(self) -> None:
         for name in (
@@ -158,12 +201,59 @@ class ModelConfig(f.Table):
         if self.attn_dropout is not None:
             f.float_in(self, "attn_dropout", 0.0, 1.0, high_open=True)
         f.float_in(self, "sd_dropout", 0.0, 1.0)
-        for name, table in (("fusion", registry.FUSIONS), ("bev_source", registry.BEV_SOURCES)):
-            if not registry.known(table, getattr(self, name)):
-                value = getattr(self, name)
-                raise f.fail(self, name, f": unknown value {value!r}; use one of: {registry.describe_choices(table)}")
+        if not registry.known(registry.FUSIONS, self.fusion):
+            choices = registry.describe_choices(registry.FUSIONS)
+            raise f.fail(self, "fusion", f": unknown value {self.fusion!r}; use one of: {choices}")
+        for part in registry.bev_parts(self.bev_source):
+            if not registry.known(registry.BEV_SOURCES, part):
+                choices = registry.describe_choices(registry.BEV_SOURCES)
+                raise f.fail(
+                    self, "bev_source", f": unknown value {part!r}; use one of: {choices}, or several joined by '+'"
+                )
         f.choice(self, "variant", VARIANTS)
         f.nested(self, "observed", ObservedConfig)
+        f.nested(self, "lidar", LidarConfig)
+        if not isinstance(self.bev_split, (list, tuple)) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in self.bev_split
+        ):
+            raise f.fail(self, "bev_split", f"must be a list of integers (channels per source); got {self.bev_split!r}")
+        f.setfield(self, "bev_split", tuple(self.bev_split))
+        self.bev_parts()  # validates the split
+
+    def bev_parts(self) -> tuple[tuple[str, int], ...]:
+        """(source name, its channels) of each part of ``bev_source`` (one part: all ``bev_channels``);
+        see the class docstring for the split. One-line ConfigError for a split that does not add up."""
+        parts = registry.bev_parts(self.bev_source)
+        c = self.bev_channels
+        if len(set(parts)) != len(parts):
+            raise f.fail(self, "bev_source", f"names a source twice ({self.bev_source!r}); each part once")
+        if self.bev_split:
+            split = self.bev_split
+            if len(split) != len(parts) or any(v < 1 for v in split) or sum(split) != c:
+                raise f.fail(
+                    self,
+                    "bev_split",
+                    f"{list(split)} must give one positive channel count per part of {self.bev_source!r} "
+                    f"({len(parts)}) summing to model.bev_channels ({c})",
+                )
+            return tuple(zip(parts, split))
+        if len(parts) == 1:
+            return ((parts[0], c),)
+        fixed = {p: self.lidar.channels for p in parts if p == "lidar"}
+        others = [p for p in parts if p not in fixed]
+        rest = c - sum(fixed.values())
+        if not others:
+            return tuple((p, fixed[p]) for p in parts)
+        if rest < len(others) or rest % len(others):
+            raise f.fail(
+                self,
+                "bev_channels",
+                f"({c}) minus model.lidar.channels ({self.lidar.channels}) leaves {rest} channels, which do not "
+                f"divide evenly among the {len(others)} other source(s) of {self.bev_source!r}; set "
+                "model.bev_channels or model.bev_split",
+            )
+        share = rest // len(others)
+        return tuple((p, fixed.get(p, share)) for p in parts)
 
     @property
     def seg_channels(self) -> int:
@@ -192,4 +282,5 @@ TINY = ModelConfig(
     decoder_width=8,
     decoder_blocks=1,
     observed=ObservedConfig(stem_channels=8),
+    lidar=LidarConfig(width=4, channels=4),
 )

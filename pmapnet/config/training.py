@@ -27,6 +27,9 @@ class DataConfig(f.Table):
     Validation always uses the cached rasters. ``verify``: check every chunk of the caches a run or an
     evaluation reads against its manifest's sha256 when it opens them (``sdprior cache verify``; about
     0.75 s per 640 MB), so a damaged chunk of the right size is refused instead of trained on.
+    ``max_points``: LiDAR points per sample the loader passes a BEV source that reads them (``lidar``),
+    after cropping to the grid: a larger cloud keeps a seeded uniform subsample across its sweeps
+    (:mod:`pmapnet.data.points`; P-MapNet: 81,920, its first ones); 0 = all.
     """
 
     TABLE: ClassVar[str] = "data"
@@ -36,6 +39,7 @@ class DataConfig(f.Table):
     sd_noise_xy_m: float = 0.0
     sd_noise_yaw_deg: float = 0.0
     verify: bool = True
+    max_points: int = 81920
 
     def __post_init__(self) -> None:
         if self.range_m is not None:
@@ -48,6 +52,7 @@ class DataConfig(f.Table):
         f.setfield(self, "sd_noise_xy_m", f.non_negative_float(self, "sd_noise_xy_m"))
         f.setfield(self, "sd_noise_yaw_deg", f.non_negative_float(self, "sd_noise_yaw_deg"))
         f.boolean(self, "verify")
+        f.setfield(self, "max_points", f.non_negative_int(self, "max_points"))
 
     @property
     def online_noise(self) -> bool:

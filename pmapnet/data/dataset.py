@@ -9,7 +9,12 @@ below) is a dict of tensors, the model's batch keys (``pmapnet.models.PMapNet.fo
 - ``"directions"``: (37, H, W) float32 0/1 direction targets, when cached (``--directions``);
 - ``"index"``: () int64, the sample's index in the cache (seeds per-sample simulation noise);
 - ``"bev"``: (C, H, W) float32 cached BEV features (only with ``bev_dir``: for a BEV source that
-  requires ``"bev"``, the built-in ``cached``).
+  requires ``"bev"``, the built-in ``cached``);
+- ``"points"``: (N, 5) float32 LiDAR points x, y, z, intensity, dt in the sample's ego frame (only with
+  ``points=True``: for a BEV source that requires ``"points"``, the built-in ``lidar``; the cache must be
+  built with ``sdprior cache ... --lidar``): those on the grid, at most ``max_points`` of them (a seeded
+  uniform subsample, :mod:`pmapnet.data.points`). Batch them with :func:`pmapnet.data.collate_batch`,
+  which pads them and adds ``"points_mask"``.
 
 **SD input** (:class:`SDInput`): ``cached`` uses the cache's rasters as they are; ``none`` zeroes them
 (the prior-reliance diagnostic of ``pmapnet eval --sd none``); ``noise`` re-draws every sample's raster
@@ -51,6 +56,7 @@ from sdprior.errors import first_line
 from sdprior.grid import EgoGrid, PoseNoise
 
 from ..errors import DataError
+from .points import cap_points, check_points, crop_to_grid
 
 #: modes of :class:`SDInput`
 SD_MODES = ("cached", "none", "noise", "shifted")
@@ -101,6 +107,8 @@ def open_cache(path: str | Path, role: str, require_gt: bool = True, why: str = 
     if not path.is_dir():
         raise DataError(f"{role} cache not found: {path} (build one with 'sdprior cache ... --hdmap SRC')")
     cache = CacheDataset(path, copy=False)
+    if cache.has_points:  # the points are read by MapDataset, only for a source that needs them
+        cache = CacheDataset(path, arrays=list(cache.available), copy=False)
     if require_gt and not cache.has("gt"):
         raise DataError(
             f"{role} cache {path} has no ground truth ('gt'{why}); rebuild it with 'sdprior cache ... --hdmap SRC'"
@@ -173,7 +181,9 @@ class MapDataset(Dataset):
     (``None``: items carry no ``"sd"`` and the cache need not hold one: GT-only use, MAE pre-training).
     ``bev_dir``: cached BEV features to return as ``"bev"`` (``None``: none; :func:`default_bev_dir` is
     where they usually are); ``bev_channels``: their expected C (checked). ``require_gt``: refuse a cache
-    without ground truth.
+    without ground truth. ``points``: return the sample's LiDAR points (the cache must have them), cropped
+    to the grid and capped at ``max_points`` (0: no cap) by a subsample seeded with ``points_seed``, the
+    epoch and the sample index.
     """
 
     def __init__(
@@ -184,6 +194,9 @@ class MapDataset(Dataset):
         bev_channels: int | None = None,
         require_gt: bool = True,
         role: str = "training",
+        points: bool = False,
+        max_points: int = 0,
+        points_seed: int = 0,
     ) -> None:
         self.cache = cache if isinstance(cache, CacheDataset) else open_cache(cache, role, require_gt)
         self.grid = self.cache.grid
@@ -204,6 +217,13 @@ class MapDataset(Dataset):
         if bev_dir is not None:
             self.bev_dir = Path(bev_dir)
             self._check_bev()
+        self.points = bool(points)
+        self.max_points, self.points_seed = int(max_points), int(points_seed)
+        if self.points and not getattr(self.cache, "has_points", False):
+            raise DataError(
+                f"{role} cache {self.cache.path} has no LiDAR points; the BEV source reads them: rebuild it "
+                "with 'sdprior cache ... --lidar'"
+            )
 
     def __len__(self) -> int:
         return len(self.cache)
@@ -224,7 +244,22 @@ class MapDataset(Dataset):
         item["index"] = torch.tensor(i, dtype=torch.int64)
         if self.bev_dir is not None:
             item["bev"] = self._bev(raw["sample_id"])
+        if self.points:
+            item["points"] = torch.from_numpy(self.read_points(int(index), int(epoch)))
         return item
+
+    # -- LiDAR points -----------------------------------------------------------------------------------
+    def read_points(self, index: int, epoch: int = 0) -> np.ndarray:
+        """The points (N, 5) float32 of sample ``index`` at ``epoch`` as ``ds[(epoch, index)]["points"]``
+        gives them: on the grid, capped at ``max_points`` (see the class docstring)."""
+        try:
+            raw = self.cache.read_points(int(index))
+        except (OSError, ValueError) as exc:
+            raise DataError(
+                f"cache {self.cache.path}: cannot read the points of sample {index} ({first_line(exc)})"
+            ) from None
+        points = crop_to_grid(check_points(raw, f"cache {self.cache.path} sample {index}"), self.grid)
+        return cap_points(points, self.max_points, self.points_seed, epoch, index)
 
     # -- SD input ---------------------------------------------------------------------------------------
     def sd_raster(self, index: int, epoch: int = 0) -> torch.Tensor:
@@ -310,6 +345,7 @@ class MapDataset(Dataset):
             "sd_mode": self.spec.channels,
             "arrays": list(self.cache.available),
             "bev_dir": str(self.bev_dir.resolve()) if self.bev_dir is not None else None,
+            **({"points": True, "max_points": self.max_points} if self.points else {}),
         }
 
 

@@ -20,6 +20,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from ..errors import ConfigError, DataError
+from .collate import collate_batch
 
 
 class GlobalBatchSampler(Sampler[list[tuple[int, int]]]):
@@ -84,7 +85,7 @@ def _worker_init(worker_id: int) -> None:
 def make_loader(dataset: Dataset, batch_sampler: Sampler, workers: int, seed: int, pin: bool) -> DataLoader:
     """A DataLoader over ``dataset`` with its own seeded generator (it never draws from the global RNG)
     and, with workers, persistent ``spawn`` workers (OpenCV, used to draw online SD rasters, may deadlock
-    in forked children)."""
+    in forked children); batches by :func:`~.collate.collate_batch` (LiDAR points padded, with a mask)."""
     kwargs: dict[str, Any] = {}
     if workers > 0:
         kwargs.update(multiprocessing_context="spawn", persistent_workers=True, worker_init_fn=_worker_init)
@@ -92,6 +93,7 @@ def make_loader(dataset: Dataset, batch_sampler: Sampler, workers: int, seed: in
         dataset,
         batch_sampler=batch_sampler,
         num_workers=workers,
+        collate_fn=collate_batch,
         pin_memory=pin,
         generator=torch.Generator().manual_seed(seed),
         **kwargs,

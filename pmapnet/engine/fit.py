@@ -260,7 +260,9 @@ def _datasets(
 ) -> tuple[MapDataset, MapDataset]:
     """The training and validation datasets of a run: the SD input the kind reads (with the online
     noise of ``[data]`` in training), and the cached BEV features its BEV source requires."""
-    wants_bev = kind.reads_sd and "bev" in bev_source_class(cfg.model.bev_source).requires
+    requires = bev_source_class(cfg.model.bev_source).requires if kind.reads_sd else ()
+    wants_bev = "bev" in requires
+    points = "points" in requires
     for name, given in (("train_bev_dir", train_bev_dir), ("val_bev_dir", val_bev_dir)):
         if given is not None and not wants_bev:
             source = cfg.model.bev_source if kind.reads_sd else f"of a {kind.name} run (none)"
@@ -282,12 +284,18 @@ def _datasets(
         sd_train,
         bev_dir=(train_bev_dir or default_bev_dir(train_data)) if wants_bev else None,
         bev_channels=cfg.model.bev_channels,
+        points=points,
+        max_points=cfg.data.max_points,
+        points_seed=cfg.train.seed,
     )
     val_ds = MapDataset(
         val_data,
         bev_dir=(val_bev_dir or default_bev_dir(val_data)) if wants_bev else None,
         bev_channels=cfg.model.bev_channels,
         role="validation",
+        points=points,
+        max_points=cfg.data.max_points,
+        points_seed=cfg.train.seed,
     )
     return train_ds, val_ds
 

@@ -3,7 +3,9 @@
 
 - ``cached`` (:mod:`.cached`): precomputed BEV features, ``batch["bev"]``;
 - ``sd-only`` (:mod:`.sd_only`): a learned constant map (the SD prior alone);
-- ``observed`` (:mod:`.simulated`): a SIMULATION of onboard perception from the ground truth.
+- ``observed`` (:mod:`.simulated`): a SIMULATION of onboard perception from the ground truth;
+- ``lidar`` (:mod:`.pointpillars`): PointPillars on LiDAR points (P-MapNet's LiDAR branch);
+- several joined by ``+`` (:mod:`.combined`): ``lidar+observed``, their channels concatenated.
 """
 
 from __future__ import annotations
@@ -15,13 +17,18 @@ from ...config import ModelConfig
 from ...errors import PluginError
 from .base import BEVSource, batch_size, check_bev, sample_index
 from .cached import CachedBEV
+from .combined import CombinedBEV, combined_class
 from .sd_only import SDOnlyBEV
 from .simulated import SimulatedObservation
 
 
 def bev_source_class(name: str, search: tuple[str, ...] = ()) -> type[BEVSource]:
     """The :class:`BEVSource` subclass ``name`` refers to (built-in name or ``module:Class``; a plug-in's
-    module is also looked for in the directories ``search``, see :func:`pmapnet.registry.resolve`)."""
+    module is also looked for in the directories ``search``, see :func:`pmapnet.registry.resolve`); a
+    combination ``a+b`` gives a :class:`CombinedBEV` subclass whose ``requires`` is its parts' union."""
+    parts = registry.bev_parts(name)
+    if len(parts) > 1:
+        return combined_class(name, tuple(bev_source_class(part, search) for part in parts))
     cls = registry.resolve(registry.BEV_SOURCES, name, search)
     if not (isinstance(cls, type) and issubclass(cls, BEVSource)):
         raise PluginError(f"BEV source {name!r} is not a subclass of pmapnet.BEVSource")
@@ -43,6 +50,7 @@ def make_bev_source(cfg: ModelConfig, grid: EgoGrid) -> BEVSource:
 __all__ = [
     "BEVSource",
     "CachedBEV",
+    "CombinedBEV",
     "SDOnlyBEV",
     "SimulatedObservation",
     "batch_size",
