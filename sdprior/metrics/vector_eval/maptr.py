@@ -69,19 +69,54 @@ def _pairs(pred_frame: np.ndarray, gt_frame: np.ndarray) -> tuple[np.ndarray, np
     return order_p[i], order_g[j]
 
 
-def chamfer_pairs(pred_pts: np.ndarray, gt_pts: np.ndarray, pi: np.ndarray, gj: np.ndarray) -> np.ndarray:
+def chamfer_pairs(
+    pred_pts: np.ndarray, gt_pts: np.ndarray, pi: np.ndarray, gj: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(mean pred->gt + mean gt->pred) / 2 nearest-point distances of the pairs, metres, as scipy's cdist
     gives them (the square root of the summed squared differences; the root is taken of the minima only,
-    which is the same since it is monotonic)."""
+    the same since it is monotonic); and for each pred point the index of its nearest GT point (P, 100)."""
     out = np.empty(len(pi))
+    nearest = np.empty((len(pi), pred_pts.shape[1]), dtype=np.int64)
     for s in range(0, len(pi), _CHUNK):
         a, b = pred_pts[pi[s : s + _CHUNK]], gt_pts[gj[s : s + _CHUNK]]
         dx = a[:, :, None, 0] - b[:, None, :, 0]
         dy = a[:, :, None, 1] - b[:, None, :, 1]
         d2 = dx * dx
         d2 += dy * dy
-        out[s : s + _CHUNK] = (np.sqrt(d2.min(axis=2)).mean(axis=1) + np.sqrt(d2.min(axis=1)).mean(axis=1)) / 2
-    return out
+        k = d2.argmin(axis=2)
+        nearest[s : s + _CHUNK] = k
+        ab = np.sqrt(np.take_along_axis(d2, k[:, :, None], axis=2)[:, :, 0]).mean(axis=1)
+        out[s : s + _CHUNK] = (ab + np.sqrt(d2.min(axis=1)).mean(axis=1)) / 2
+    return out, nearest
+
+
+def _bbox_bound(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mean distance of each line's points to the other line's bounding box: a lower bound of the mean
+    nearest-point distance (every point of the other line is inside its box)."""
+    d = np.maximum(np.maximum(lo[:, None, :] - pts, pts - hi[:, None, :]), 0.0)
+    return np.hypot(d[..., 0], d[..., 1]).mean(axis=1)
+
+
+def _surely_meet(pred_pts: np.ndarray, gt_pts: np.ndarray, nearest: np.ndarray) -> np.ndarray:
+    """(P,) True where some pred point lies inside the 2 m rectangle of a segment of the GT line next to its
+    nearest GT point: that point is in both buffers (its own line's, and the GT segment's flat-capped
+    rectangle), so the buffers meet. False means "not shown" (the buffers are then intersected)."""
+    n = gt_pts.shape[1]
+    rows = np.arange(len(pred_pts))[:, None]
+    hit = np.zeros(len(pred_pts), dtype=bool)
+    for start in (nearest - 1, nearest):
+        k = np.clip(start, 0, n - 2)
+        p0, p1 = gt_pts[rows, k], gt_pts[rows, k + 1]
+        seg = p1 - p0
+        length2 = (seg**2).sum(axis=-1)
+        rel = pred_pts - p0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t = (rel * seg).sum(axis=-1) / length2
+            perp = np.abs(rel[..., 0] * seg[..., 1] - rel[..., 1] * seg[..., 0]) / np.sqrt(length2)
+        # margins keep the test on the safe side of GEOS' rounding of the buffer outline
+        inside = (length2 > 1e-12) & (t > 1e-9) & (t < 1 - 1e-9) & (perp < BUFFER_M - 1e-6)
+        hit |= inside.any(axis=1)
+    return hit
 
 
 def _buffers(points: np.ndarray) -> np.ndarray:
@@ -114,18 +149,24 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     gap = np.maximum(np.maximum(lo_p[pi] - hi_g[gj], lo_g[gj] - hi_p[pi]), 0.0)
     near = np.hypot(gap[:, 0], gap[:, 1]) <= max_threshold
     pi, gj = pi[near], gj[near]
-    cd = chamfer_pairs(pts_p, pts_g, pi, gj)
+    bound = (_bbox_bound(pts_p[pi], lo_g[gj], hi_g[gj]) + _bbox_bound(pts_g[gj], lo_p[pi], hi_p[pi])) / 2
+    pi, gj = pi[bound <= max_threshold], gj[bound <= max_threshold]
+    cd, nearest = chamfer_pairs(pts_p, pts_g, pi, gj)
     close = cd <= max_threshold
-    pi, gj, cd = pi[close], gj[close], cd[close]
+    pi, gj, cd, nearest = pi[close], gj[close], cd[close], nearest[close]
     if not len(pi):
         return best, arg
-    lines_p, lines_g = np.unique(pi), np.unique(gj)
-    buf_p = np.empty(n, dtype=object)
-    buf_g = np.empty(len(gt), dtype=object)
-    buf_p[lines_p] = _buffers(pts_p[lines_p])
-    buf_g[lines_g] = _buffers(pts_g[lines_g])
-    hit = shapely.intersects(buf_p[pi], buf_g[gj])
-    pi, gj, score = pi[hit], gj[hit], -cd[hit]
+    # candidates of each prediction by descending score (lowest GT index on ties): its best is the first
+    # whose buffers meet, so the buffers are intersected only where the cheap test cannot show it
+    order = np.lexsort((gj, cd, pi))
+    pi, gj, cd, nearest = pi[order], gj[order], cd[order], nearest[order]
+    meets = _surely_meet(pts_p[pi], pts_g[gj], nearest)
+    unknown = np.flatnonzero(~meets)
+    if len(unknown):
+        buf_p = _buffers(pts_p[pi[unknown]])
+        buf_g = _buffers(pts_g[gj[unknown]])
+        meets[unknown] = shapely.intersects(buf_p, buf_g)
+    pi, gj, score = pi[meets], gj[meets], -cd[meets]
     if not len(pi):
         return best, arg
     # per prediction the highest score, the lowest GT index among equal ones; GT indices of a frame

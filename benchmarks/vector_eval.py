@@ -1,0 +1,138 @@
+"""Vector AP throughput of ``sdprior eval-vectors`` (maptr, pmapnet, pmapnet-fixed) at 60 x 30 m.
+
+Ground truth: ``sdprior gt --vectors`` of real poses (the Argoverse 2 fixture log, every ``--stride``-th
+pose; 60 x 30 m patch), keeping the samples with at least ``--min-elements`` elements. Predictions, seeded:
+every GT element with Gaussian noise of 0.3 m on its vertices, a fifth moved 2 m sideways, a tenth
+dropped, plus one false positive per sample for each 10 elements, scores uniform. Times
+:func:`sdprior.metrics.vector_eval.evaluate_vectors` only (the files are read before), ``--repeats`` times
+on chunks of ``--chunk`` samples, and prints samples/s (median over chunks, and overall) with the ratio to
+the 200 samples/s target. CPU time of the process is printed too, which a loaded machine distorts less.
+
+Usage: .venv/bin/python benchmarks/vector_eval.py [--stride 10] [--chunk 100] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+import shapely  # noqa: E402
+
+TARGET = 200.0
+AV2_LOG = REPO / "fixtures" / "av2" / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
+
+
+def ground_truth(stride: int, min_elements: int):
+    from sdprior.grid import EgoGrid
+    from sdprior.hdmap import load_hdmap
+    from sdprior.poses.av2 import AV2Log
+    from sdprior.vectors import gt_vectors
+
+    log = AV2Log(AV2_LOG)
+    poses = log.pose_set(log.timestamps[::stride])
+    gt = gt_vectors(load_hdmap(AV2_LOG), poses.poses, poses.sample_ids, EgoGrid.make((60, 30), 0.15), cities="PIT")
+    sizes = gt.groupby("sample_id").size()
+    keep = set(sizes[sizes >= min_elements].index)
+    gt = gt[gt["sample_id"].isin(keep)].reset_index(drop=True)
+    gt.attrs["sdprior_vectors"] = {
+        **gt.attrs["sdprior_vectors"],
+        "sample_ids": [s for s in gt.attrs["sdprior_vectors"]["sample_ids"] if s in keep],
+    }
+    return gt
+
+
+def predictions(gt, seed: int):
+    rng = np.random.default_rng(seed)
+    pred = gt.drop(columns=["geometry_city"]).copy()
+    moved = rng.random(len(pred)) < 0.2
+    shift = np.where(moved, 2.0, 0.0)
+
+    def jitter(xy: np.ndarray) -> np.ndarray:
+        return xy + rng.normal(0, 0.3, xy.shape)
+
+    geoms = shapely.transform(pred.geometry.array, jitter)
+    geoms = np.where(moved, shapely.transform(geoms, lambda xy: xy + [0.0, 2.0]), geoms)
+    pred["geometry"] = geoms
+    pred["score"] = rng.random(len(pred))
+    pred = pred[rng.random(len(pred)) >= 0.1]
+    extra = []
+    for sample, count in gt.groupby("sample_id").size().items():
+        for _ in range(max(1, count // 10)):
+            x0, y0 = rng.uniform(-30, 20), rng.uniform(-15, 15)
+            extra.append((sample, str(rng.choice(["divider", "ped_crossing", "boundary"])), x0, y0))
+    import geopandas as gpd
+    import pandas as pd
+
+    fp = gpd.GeoDataFrame(
+        {
+            "sample_id": [e[0] for e in extra],
+            "class": [e[1] for e in extra],
+            "score": rng.random(len(extra)),
+        },
+        geometry=[shapely.linestrings([[e[2], e[3]], [e[2] + 10, e[3] + rng.normal(0, 1)]]) for e in extra],
+    )
+    out = gpd.GeoDataFrame(pd.concat([pred.drop(columns=["city"]), fp], ignore_index=True), geometry="geometry")
+    out.attrs["sdprior_vectors"] = {**gt.attrs["sdprior_vectors"], "role": "pred"}
+    return out, shift
+
+
+def chunks(frame, ids, size):
+    for k in range(0, len(ids), size):
+        part = ids[k : k + size]
+        sub = frame[frame["sample_id"].isin(set(part))]
+        sub.attrs["sdprior_vectors"] = {**frame.attrs["sdprior_vectors"], "sample_ids": part}
+        yield sub
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--stride", type=int, default=10)
+    parser.add_argument("--min-elements", type=int, default=0)
+    parser.add_argument("--chunk", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--protocols", default="maptr,pmapnet,pmapnet-fixed")
+    args = parser.parse_args()
+
+    from sdprior.metrics.vector_eval import evaluate_vectors
+
+    gt = ground_truth(args.stride, args.min_elements)
+    pred, _ = predictions(gt, args.seed)
+    ids = gt.attrs["sdprior_vectors"]["sample_ids"]
+    print(
+        f"{len(ids)} samples (Argoverse 2 fixture log, 60 x 30 m): {len(gt) / len(ids):.1f} GT and "
+        f"{len(pred) / len(ids):.1f} predicted elements per sample"
+    )
+    pairs = list(zip(chunks(pred, ids, args.chunk), chunks(gt, ids, args.chunk)))
+    for protocol in args.protocols.split(","):
+        rates, wall, cpu, maps = [], 0.0, 0.0, []
+        for p, g in pairs:
+            n = len(g.attrs["sdprior_vectors"]["sample_ids"])
+            t0, c0 = time.perf_counter(), time.process_time()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                result = evaluate_vectors(p, g, protocol)
+            dt, dc = time.perf_counter() - t0, time.process_time() - c0
+            rates.append(n / dt)
+            wall, cpu = wall + dt, cpu + dc
+            maps.append(result["map"])
+        median = statistics.median(rates)
+        print(
+            f"{protocol:14} {median:7.1f} samples/s median of {len(rates)} chunks ({len(ids) / wall:.1f} overall; "
+            f"{len(ids) / cpu:.1f} per CPU second), {median / TARGET:.2f}x the {TARGET:.0f}/s target; "
+            f"mAP of the chunks {min(maps):.3f}-{max(maps):.3f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
