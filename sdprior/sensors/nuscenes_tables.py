@@ -121,27 +121,32 @@ def _read_tables(table_dir: Path, channels: Sequence[str]) -> _Tables:
     }
     if not sensor_channel:
         raise DatasetError(f"{table_dir}/sensor.json has no {' or '.join(channels)} sensor")
-    calibrations: dict[str, tuple[str, np.ndarray]] = {}
-    for tok, sensor, translation, rotation in stream_rows(
-        table_dir, "calibrated_sensor", ("token", "sensor_token", "translation", "rotation")
-    ):
-        if sensor in sensor_channel:
-            calibrations[tok] = (
-                sensor_channel[sensor],
-                _transform(table_dir, "calibrated_sensor", tok, rotation, translation),
-            )
+    calib_rows = [
+        row
+        for row in stream_rows(table_dir, "calibrated_sensor", ("token", "sensor_token", "translation", "rotation"))
+        if row[1] in sensor_channel
+    ]
+    calib_transforms = _transforms(table_dir, "calibrated_sensor", calib_rows)
+    calibrations = {
+        tok: (sensor_channel[sensor], calib_transforms[k]) for k, (tok, sensor, _, _) in enumerate(calib_rows)
+    }
 
     raw = [row for row in stream_rows(table_dir, "sample_data", SAMPLE_DATA_FIELDS) if row[3] in calibrations]
     wanted = {row[2] for row in raw}
-    poses = {
-        tok: _transform(table_dir, "ego_pose", tok, rotation, translation)
+    pose_rows = [
+        (tok, None, translation, rotation)
         for tok, translation, rotation in stream_rows(table_dir, "ego_pose", ("token", "translation", "rotation"))
         if tok in wanted
-    }
+    ]
+    # one vectorised conversion: ~300k poses in v1.0-trainval (a per-row numpy call would take minutes)
+    pose_transforms = _transforms(table_dir, "ego_pose", pose_rows)
+    pose_index = {row[0]: k for k, row in enumerate(pose_rows)}
+    del pose_rows
     rows: dict[str, SampleData] = {}
     key_frames: dict[tuple[str, str], str] = {}
     for token, sample_token, ego_token, calib_token, timestamp, is_key, filename, prev in raw:
-        if ego_token not in poses:
+        k = pose_index.get(ego_token)
+        if k is None:
             raise DatasetError(f"{table_dir}/ego_pose.json lacks ego pose {ego_token} of sample_data {token}")
         channel, ego_from_sensor = calibrations[calib_token]
         rows[token] = SampleData(
@@ -153,7 +158,7 @@ def _read_tables(table_dir: Path, channels: Sequence[str]) -> _Tables:
             filename=str(filename),
             prev=str(prev or ""),
             ego_from_sensor=ego_from_sensor,
-            global_from_ego=poses[ego_token],
+            global_from_ego=pose_transforms[k],
         )
         if is_key:
             key_frames[(sample_token, channel)] = token  # a later row wins, as in the devkit's sample['data']
@@ -161,14 +166,25 @@ def _read_tables(table_dir: Path, channels: Sequence[str]) -> _Tables:
     return _Tables(rows, key_frames, samples)
 
 
-def _transform(table_dir: Path, table: str, token: str, rotation: object, translation: object) -> np.ndarray:
+def _transforms(table_dir: Path, table: str, rows: Sequence[tuple]) -> np.ndarray:
+    """(N, 4, 4) of rows (token, _, translation [x, y, z], rotation [w, x, y, z]); one-line errors."""
     try:
-        q = np.asarray(rotation, dtype=np.float64).reshape(4)
-        t = np.asarray(translation, dtype=np.float64).reshape(3)
+        t = np.asarray([row[2] for row in rows], dtype=np.float64).reshape(len(rows), 3)
+        q = np.asarray([row[3] for row in rows], dtype=np.float64).reshape(len(rows), 4)
     except (TypeError, ValueError):
+        bad = next((row[0] for row in rows if not _shaped(row[2], 3) or not _shaped(row[3], 4)), "?")
         raise DatasetError(
-            f"{table_dir}/{table}.json: row {token} needs translation [x, y, z] and rotation [w, x, y, z]"
+            f"{table_dir}/{table}.json: row {bad} needs translation [x, y, z] and rotation [w, x, y, z]"
         ) from None
-    if not (np.isfinite(q).all() and np.isfinite(t).all() and np.linalg.norm(q) > 1e-6):
-        raise DatasetError(f"{table_dir}/{table}.json: row {token} has a non-finite translation or a zero rotation")
-    return se3_from_quaternion(q, t)
+    ok = np.isfinite(q).all(axis=1) & np.isfinite(t).all(axis=1) & (np.linalg.norm(q, axis=1) > 1e-6)
+    if not ok.all():
+        bad = rows[int(np.flatnonzero(~ok)[0])][0]
+        raise DatasetError(f"{table_dir}/{table}.json: row {bad} has a non-finite translation or a zero rotation")
+    return se3_from_quaternion(q, t) if len(rows) else np.zeros((0, 4, 4))
+
+
+def _shaped(value: object, n: int) -> bool:
+    try:
+        return np.asarray(value, dtype=np.float64).shape == (n,)
+    except (TypeError, ValueError):
+        return False
