@@ -268,3 +268,16 @@ def test_av2_min_distance_in_the_up_lidar_frame_with_calibration(tmp_path):
     far = ~((np.abs(local[:, 0]) < 8.0) & (np.abs(local[:, 1]) < 8.0))
     assert 0 < (~far).sum() < len(far)
     np.testing.assert_array_equal(read_av2_sweeps(log, AV2_SWEEP_NS, min_distance=8.0), everything[far])
+
+
+@pytest.mark.parametrize(("rotation", "fragment"), [([0, 0, 0, 0], "zero rotation"), ([1, 0, 0], "needs translation")])
+def test_bad_ego_pose_row(nusc_copy, rotation, fragment):
+    import json
+
+    path = nusc_copy / "v1.0-lidar-fixture" / "ego_pose.json"
+    rows = json.loads(path.read_text())
+    rows[3]["rotation"] = rotation
+    path.write_text(json.dumps(rows))
+    with pytest.raises(DatasetError, match=f"ego_pose.json: row {rows[3]['token']} .*{fragment}") as exc:
+        NuScenesSensorTables(nusc_copy).sample_tokens()
+    _one_line(exc)
