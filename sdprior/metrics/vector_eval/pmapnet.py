@@ -154,49 +154,58 @@ def _pixel_coords(points: np.ndarray, range_m: tuple[float, float], shape: tuple
 
 
 def _draw_frame(
+    pix: np.ndarray,
     parts: Lines,
-    part_rows: np.ndarray,
+    idx: np.ndarray,
     cut_rows: np.ndarray,
     cut_scores: np.ndarray,
-    range_m: tuple[float, float],
     shape: tuple[int, int],
     opts: PMapNetOptions,
 ) -> list[_Instances]:
-    """Rasterise one frame's parts (class by class, rows in order) into per-class instances.
+    """Rasterise one frame's parts ``idx`` (class by class, rows in order; ``pix``: the int32 pixel
+    coordinates of every point of ``parts``) into per-class instances.
 
     ``cut_rows`` / ``cut_scores``: the rows of the frame whose cut is non-empty (in class, then row order)
     with their scores: P-MapNet appends one confidence per such row."""
     out: list[_Instances] = []
-    line_conf = np.concatenate(([-1.0], cut_scores)).astype(np.float32)
-    if len(line_conf) < opts.max_line_count:
-        line_conf = np.concatenate((line_conf, np.full(opts.max_line_count - len(line_conf), -1.0, np.float32)))
-    idx = 1
+    line_conf = np.full(max(opts.max_line_count, len(cut_scores) + 1), -1.0, np.float32)
+    line_conf[1 : len(cut_scores) + 1] = cut_scores
+    labels = parts.label[idx]
+    counter = 1
+    width = shape[1]
     for c in range(len(CLASSES)):
-        mine = np.flatnonzero(parts.label == c)
+        mine = idx[labels == c]
         if opts.overwrite:
             mask = np.zeros(shape, np.uint8 if opts.uint8_ids else np.int32)
             for k in mine:
-                pts = _pixel_coords(parts.line(int(k)), range_m, shape)
-                color = min(idx, 255) if opts.uint8_ids else idx
+                start = parts.starts[k]
+                pts = pix[start : start + parts.counts[k]]
+                color = min(counter, 255) if opts.uint8_ids else counter
                 cv2.polylines(mask, [pts], False, color=int(color), thickness=opts.thickness_px)
-                idx += 1
+                counter += 1
             flat = mask.reshape(-1)
             nz = np.flatnonzero(flat)
             ids = flat[nz]
             order = np.argsort(ids, kind="stable")
-            uniq, starts = np.unique(ids[order], return_index=True)
-            groups = np.split(nz[order], starts[1:]) if len(uniq) else []
-            pixels = [(g // shape[1], g % shape[1]) for g in groups]
-            conf = line_conf[np.minimum(uniq.astype(np.int64), len(line_conf) - 1)] if len(uniq) else np.zeros(0)
+            nz, ids = nz[order], ids[order]
+            uniq, first = np.unique(ids, return_index=True)
+            bounds = np.append(first, len(ids))
+            pixels = []
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                g = nz[a:b]
+                pixels.append((g // width, g % width))
+            conf = line_conf[np.minimum(uniq.astype(np.int64), len(line_conf) - 1)]
             out.append(_Instances(pixels, conf.astype(np.float32)))
         else:
-            pixels = []
-            for k in mine:
-                pixels.append(_own_pixels(_pixel_coords(parts.line(int(k)), range_m, shape), shape, opts.thickness_px))
-            keep = [i for i, p in enumerate(pixels) if len(p[0])]
             score_of_row = dict(zip(cut_rows.tolist(), cut_scores.tolist()))
-            conf = np.asarray([score_of_row.get(int(part_rows[mine[i]]), -1.0) for i in keep], dtype=np.float64)
-            out.append(_Instances([pixels[i] for i in keep], conf))
+            pixels, conf_list = [], []
+            for k in mine:
+                start = parts.starts[k]
+                own = _own_pixels(pix[start : start + parts.counts[k]], shape, opts.thickness_px)
+                if len(own[0]):
+                    pixels.append(own)
+                    conf_list.append(score_of_row.get(int(parts.row[k]), -1.0))
+            out.append(_Instances(pixels, np.asarray(conf_list, dtype=np.float64)))
     return out
 
 
@@ -243,6 +252,9 @@ def pair_matrices(
     gap_c = np.maximum(np.maximum(bp[:, None, 1] - bg[None, :, 3], bg[None, :, 1] - bp[:, None, 3]), 0)
     near_all = np.hypot(gap_r, gap_c) * resolution <= max_threshold + 1e-6
     sizes_p = np.array([len(p[0]) for p in pred])
+    all_rows = np.concatenate([p[0] for p in pred])
+    all_cols = np.concatenate([p[1] for p in pred])
+    all_owner = np.repeat(np.arange(len(pred)), sizes_p)
     res32 = np.float32(resolution)
     for j in np.flatnonzero(near_all.any(axis=0)):
         g = gt[j]
@@ -254,13 +266,16 @@ def pair_matrices(
         src = np.ones((r1 - r0, c1 - c0), np.uint8)
         src[g[0] - r0, g[1] - c0] = 0
         dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        rows = np.concatenate([pred[i][0] for i in near]) - r0
-        cols = np.concatenate([pred[i][1] for i in near]) - c0
-        owner = np.repeat(np.arange(len(near)), sizes_p[near])
-        d = dist[rows, cols].astype(np.float64)
-        mean = np.bincount(owner, weights=d, minlength=len(near)) / sizes_p[near]
+        if len(near) == len(pred):
+            rows, cols = all_rows - r0, all_cols - c0
+        else:
+            sel = near_all[all_owner, j]
+            rows, cols = all_rows[sel] - r0, all_cols[sel] - c0
+        d = dist[rows, cols]
+        starts = np.concatenate(([0], np.cumsum(sizes_p[near])[:-1]))  # owner groups are contiguous
+        mean = np.add.reduceat(d.astype(np.float64), starts) / sizes_p[near]
         cd[near, j] = mean.astype(np.float32) * res32
-        inter = np.bincount(owner, weights=(d == 0), minlength=len(near))
+        inter = np.add.reduceat((d == 0).astype(np.int64), starts)
         union = sizes_p[near] + len(g[0]) - inter
         iou[near, j] = inter.astype(np.float32) / (union + 1e-7).astype(np.float32)
     return cd, iou
@@ -302,15 +317,17 @@ def frame_ap(
 ) -> np.ndarray:
     """(T,) float32 AP of one frame and class (steps 7-9)."""
     out = np.zeros(len(thresholds), dtype=np.float32)
+    if num_gt == 0 or len(confidence) == 0 or not (cd < np.float32(max(thresholds))).any():
+        return out  # no TP is possible: precision 0 (or no prediction) at every recall, AP 0
     for t, threshold in enumerate(thresholds):
         matches, taken = match(cd, iou, threshold, opts)
-        conf = [confidence[i] for i, _ in matches] + [confidence[i] for i in np.flatnonzero(~taken)]
-        tp_flag = [1] * len(matches) + [0] * int((~taken).sum())
-        if not conf:
-            continue
-        conf_arr = np.asarray(conf, dtype=confidence.dtype)
+        if not matches:
+            continue  # only FPs: AP 0
+        matched = np.asarray([i for i, _ in matches], dtype=np.int64)
+        conf_arr = np.concatenate((confidence[matched], confidence[~taken]))
+        tp_flag = np.concatenate((np.ones(len(matched), np.int64), np.zeros(int((~taken).sum()), np.int64)))
         order = np.argsort(conf_arr if opts.ascending else -conf_arr, kind="stable")
-        tp = np.cumsum(np.asarray(tp_flag)[order])
+        tp = np.cumsum(tp_flag[order])
         fp = np.arange(1, len(order) + 1) - tp
         # torch divides its int64 counts in float32
         precision = tp.astype(np.float32) / (tp + fp).astype(np.float32)
@@ -374,12 +391,21 @@ def evaluate_pmapnet(
     from tqdm import tqdm
 
     frames = tqdm(range(n_frames), desc=opts.name, unit=" samples", disable=None if progress is None else not progress)
+    pred_pix = _pixel_coords(pred_parts.coords, range_m, shape)
+    gt_pix = _pixel_coords(gt_parts.coords, range_m, shape)
+    no_rows, no_scores = np.zeros(0, np.int64), np.zeros(0)
     for f in frames:
-        pp = _take(pred_parts, p_order[p_bounds[f] : p_bounds[f + 1]])
-        gp = _take(gt_parts, g_order[g_bounds[f] : g_bounds[f + 1]])
         rows_f = cut_order[c_bounds[f] : c_bounds[f + 1]]
-        pred_inst = _draw_frame(pp, pp.row, data.pred.row[rows_f], data.pred.score[rows_f], range_m, shape, opts)
-        gt_inst = _draw_frame(gp, gp.row, np.zeros(0, np.int64), np.zeros(0), range_m, shape, opts)
+        pred_inst = _draw_frame(
+            pred_pix,
+            pred_parts,
+            p_order[p_bounds[f] : p_bounds[f + 1]],
+            data.pred.row[rows_f],
+            data.pred.score[rows_f],
+            shape,
+            opts,
+        )
+        gt_inst = _draw_frame(gt_pix, gt_parts, g_order[g_bounds[f] : g_bounds[f + 1]], no_rows, no_scores, shape, opts)
         for c in range(len(CLASSES)):
             pi, gi = pred_inst[c], gt_inst[c]
             if not pi.pixels and not gi.pixels:
@@ -400,9 +426,3 @@ def evaluate_pmapnet(
     mean = float(finite.astype(np.float64).mean()) if finite.size else None
     counts = {name: {"pred": int(inst_counts[c, 0]), "gt": int(inst_counts[c, 1])} for c, name in enumerate(CLASSES)}
     return ap, mean, counts
-
-
-def _take(lines: Lines, idx: np.ndarray) -> Lines:
-    return lines_from_arrays(
-        [lines.line(int(k)) for k in idx], lines.frame[idx], lines.label[idx], lines.score[idx], lines.row[idx]
-    )
