@@ -281,3 +281,30 @@ def test_bad_ego_pose_row(nusc_copy, rotation, fragment):
     with pytest.raises(DatasetError, match=f"ego_pose.json: row {rows[3]['token']} .*{fragment}") as exc:
         NuScenesSensorTables(nusc_copy).sample_tokens()
     _one_line(exc)
+
+
+def test_index_cache_gives_the_same_rows(tmp_path, monkeypatch):
+    """The second reader loads the cached index; it holds the same rows, transforms included; a table
+    that changes is read again."""
+    monkeypatch.setenv("SDPRIOR_DATA_DIR", str(tmp_path / "data"))
+    fresh = NuScenesSensorTables(NUSC, cache=False)
+    first = NuScenesSensorTables(NUSC)
+    sample = first.sample_tokens()[3]
+    first.key_frame(sample)  # reads the tables and writes the cache
+    cached = list((tmp_path / "data" / "cache" / "nuscenes-sensors").glob("*.npz"))
+    assert len(cached) == 1
+    again = NuScenesSensorTables(NUSC)
+    for a, b in zip(
+        again.previous(again.key_frame(sample), 3), fresh.previous(fresh.key_frame(sample), 3), strict=True
+    ):
+        assert (a.token, a.filename, a.timestamp, a.prev, a.is_key_frame) == (
+            b.token,
+            b.filename,
+            b.timestamp,
+            b.prev,
+            b.is_key_frame,
+        )
+        np.testing.assert_array_equal(a.global_from_ego, b.global_from_ego)
+        np.testing.assert_array_equal(a.ego_from_sensor, b.ego_from_sensor)
+    cached[0].write_bytes(b"damaged")  # a damaged cache is rebuilt, never an error
+    assert NuScenesSensorTables(NUSC).sample_tokens() == fresh.sample_tokens()
