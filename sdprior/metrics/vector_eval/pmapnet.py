@@ -143,6 +143,8 @@ class _Instances:
 
     pixels: list[tuple[np.ndarray, np.ndarray]]
     confidence: np.ndarray
+    #: (n, 4) row min, col min, row max, col max of each pixel set
+    boxes: np.ndarray
 
 
 def _pixel_coords(points: np.ndarray, range_m: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
@@ -190,12 +192,15 @@ def _draw_frame(
             nz, ids = nz[order], ids[order]
             uniq, first = np.unique(ids, return_index=True)
             bounds = np.append(first, len(ids))
-            pixels = []
-            for a, b in zip(bounds[:-1], bounds[1:]):
-                g = nz[a:b]
-                pixels.append((g // width, g % width))
+            rows, cols = nz // width, nz % width
+            pixels = [(rows[a:b], cols[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
+            boxes = np.zeros((len(uniq), 4), np.int64)
+            if len(uniq):  # rows ascend inside a group (flat order kept by the stable sort)
+                boxes[:, 0], boxes[:, 2] = rows[first], rows[bounds[1:] - 1]
+                boxes[:, 1] = np.minimum.reduceat(cols, first)
+                boxes[:, 3] = np.maximum.reduceat(cols, first)
             conf = line_conf[np.minimum(uniq.astype(np.int64), len(line_conf) - 1)]
-            out.append(_Instances(pixels, conf.astype(np.float32)))
+            out.append(_Instances(pixels, conf.astype(np.float32), boxes))
         else:
             score_of_row = dict(zip(cut_rows.tolist(), cut_scores.tolist()))
             pixels, conf_list = [], []
@@ -205,7 +210,10 @@ def _draw_frame(
                 if len(own[0]):
                     pixels.append(own)
                     conf_list.append(score_of_row.get(int(parts.row[k]), -1.0))
-            out.append(_Instances(pixels, np.asarray(conf_list, dtype=np.float64)))
+            boxes = np.array([[p[0][0], p[1].min(), p[0][-1], p[1].max()] for p in pixels], dtype=np.int64).reshape(
+                -1, 4
+            )
+            out.append(_Instances(pixels, np.asarray(conf_list, dtype=np.float64), boxes))
     return out
 
 
@@ -234,9 +242,10 @@ def pair_matrices(
     gt: list[tuple[np.ndarray, np.ndarray]],
     resolution: float,
     max_threshold: float,
+    boxes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(P, G) float32 one-directional Chamfer distance pred -> GT (metres; +inf where it is surely above the
-    largest threshold) and float32 pixel IoU of every pair.
+    largest threshold) and float32 pixel IoU of every pair (``boxes``: the pixel sets' boxes, if known).
 
     The distance of a pred pixel to a GT instance is read from an exact Euclidean distance transform of
     that GT instance, computed on a crop holding the instance and every prediction near it: a pair whose
@@ -247,7 +256,7 @@ def pair_matrices(
     iou = np.zeros((len(pred), len(gt)), dtype=np.float32)
     if not pred or not gt:
         return cd, iou
-    bp, bg = _bboxes(pred), _bboxes(gt)
+    bp, bg = (_bboxes(pred), _bboxes(gt)) if boxes is None else boxes
     gap_r = np.maximum(np.maximum(bp[:, None, 0] - bg[None, :, 2], bg[None, :, 0] - bp[:, None, 2]), 0)
     gap_c = np.maximum(np.maximum(bp[:, None, 1] - bg[None, :, 3], bg[None, :, 1] - bp[:, None, 3]), 0)
     near_all = np.hypot(gap_r, gap_c) * resolution <= max_threshold + 1e-6
@@ -411,7 +420,7 @@ def evaluate_pmapnet(
             if not pi.pixels and not gi.pixels:
                 continue
             inst_counts[c] += (len(pi.pixels), len(gi.pixels))
-            cd, iou = pair_matrices(pi.pixels, gi.pixels, resolution, max_thr)
+            cd, iou = pair_matrices(pi.pixels, gi.pixels, resolution, max_thr, (pi.boxes, gi.boxes))
             sums[c] += frame_ap(cd, iou, pi.confidence, len(gi.pixels), thresholds, opts)
             count[c] += 1
     with np.errstate(invalid="ignore", divide="ignore"):
