@@ -23,13 +23,31 @@ P-MapNet's instance ids of the masks (summed over frames). See ``docs/vector_eva
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ...errors import ConfigError
 from ...grid import positive_float
-from .inputs import EvalInputs, VectorEvalWarning, prepare
-from .maptr import evaluate_maptr
-from .pmapnet import FAITHFUL, FIXED, PMapNetOptions, evaluate_pmapnet
+
+if TYPE_CHECKING:
+    from .inputs import EvalInputs, VectorEvalWarning
+    from .pmapnet import FAITHFUL, FIXED, PMapNetOptions
+
+# the protocols' modules (shapely, OpenCV) load on first use, so that building the 'sdprior' parser stays light
+_LAZY = {
+    "EvalInputs": "inputs",
+    "VectorEvalWarning": "inputs",
+    "FAITHFUL": "pmapnet",
+    "FIXED": "pmapnet",
+    "PMapNetOptions": "pmapnet",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 #: the protocols, by name
 PROTOCOLS: tuple[str, ...] = ("maptr", "pmapnet", "pmapnet-fixed")
@@ -83,6 +101,10 @@ def evaluate_vectors(
     except (TypeError, ValueError):
         raise ConfigError(f"range_m must be two positive numbers (forward, lateral metres); got {range_m!r}") from None
     patch = (rx, ry)
+    from .inputs import prepare
+    from .maptr import evaluate_maptr
+    from .pmapnet import FAITHFUL, FIXED, evaluate_pmapnet
+
     data = prepare(pred, gt)
     result: dict[str, Any] = {"protocol": protocol}
     ap: dict[str, dict[str, float | None]]
