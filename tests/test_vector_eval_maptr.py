@@ -43,6 +43,13 @@ def test_flat_caps_pre_filter():
     assert ap({"a": [("divider", seg(1.0, 2.0), 0.9)]}, gt, "maptr")["1.0"] == 1.0
 
 
+def test_a_zero_length_prediction_has_an_empty_buffer():
+    # two equal points: Chamfer 0.25 m to a GT crossing it, but its buffer is empty, so it is never scored
+    gt = {"a": [("divider", [[0.0, -1.0], [0.0, 1.0]])]}
+    assert ap({"a": [("divider", [[0.0, 0.0], [0.0, 0.0]], 0.9)]}, gt, "maptr")["1.5"] == 0.0
+    assert ap({"a": [("divider", [[0.0, -0.01], [0.0, 0.01]], 0.9)]}, gt, "maptr")["1.5"] == 1.0
+
+
 def test_confidence_order_descending():
     tp_high = {"a": [("divider", seg(-20, 20), 0.9), ("divider", seg(-20, 20, 8.0), 0.1)]}
     tp_low = {"a": [("divider", seg(-20, 20), 0.1), ("divider", seg(-20, 20, 8.0), 0.9)]}

@@ -160,7 +160,9 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     # whose buffers meet, so the buffers are intersected only where the cheap test cannot show it
     order = np.lexsort((gj, cd, pi))
     pi, gj, cd, nearest = pi[order], gj[order], cd[order], nearest[order]
-    meets = _surely_meet(pts_p[pi], pts_g[gj], nearest)
+    # the test needs each pred point inside its own buffer: not so for a zero-length line (empty buffer)
+    pred_len = np.hypot(*np.diff(pts_p, axis=1).transpose(2, 0, 1)).sum(axis=1)
+    meets = _surely_meet(pts_p[pi], pts_g[gj], nearest) & (pred_len[pi] > 1e-9)
     unknown = np.flatnonzero(~meets)
     if len(unknown):
         buf_p = _buffers(pts_p[pi[unknown]])
