@@ -49,6 +49,7 @@ def __getattr__(name: str) -> Any:
         return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
+
 #: the protocols, by name
 PROTOCOLS: tuple[str, ...] = ("maptr", "pmapnet", "pmapnet-fixed")
 #: Chamfer-distance thresholds of both protocols, metres

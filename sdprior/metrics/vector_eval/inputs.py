@@ -57,10 +57,14 @@ class Lines:
         return cum[ends] - cum[self.starts]
 
     def select(self, mask: np.ndarray) -> Lines:
-        idx = np.flatnonzero(mask)
-        return lines_from_arrays(
-            [self.line(int(k)) for k in idx], self.frame[idx], self.label[idx], self.score[idx], self.row[idx]
-        )
+        """The lines where ``mask`` (bool) or at the indices ``mask`` (int), in that order."""
+        idx = np.flatnonzero(mask) if np.asarray(mask).dtype == bool else np.asarray(mask, dtype=np.int64)
+        counts = self.counts[idx]
+        starts = np.concatenate(([0], np.cumsum(counts)[:-1])).astype(np.int64) if len(idx) else counts
+        # every point of the chosen lines, one gather
+        offsets = np.arange(int(counts.sum())) - np.repeat(starts, counts)
+        coords = self.coords[np.repeat(self.starts[idx], counts) + offsets]
+        return Lines(coords, starts, counts, self.frame[idx], self.label[idx], self.score[idx], self.row[idx])
 
     def geoms(self) -> np.ndarray:
         """The lines as shapely LineStrings (one vectorised call)."""

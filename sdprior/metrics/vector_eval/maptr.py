@@ -36,8 +36,8 @@ NUM_POINTS = 100
 BUFFER_M = 2.0
 #: score of a pair that fails the pre-filter (tpfp_chamfer.py:40)
 NO_OVERLAP = -100.0
-#: pairs whose Chamfer distance is computed at once (memory: chunk x 100 x 100 float64)
-_CHUNK = 256
+#: pairs whose Chamfer distance is computed at once (chunk x 100 x 100 float64: 16 keeps it in cache)
+_CHUNK = 16
 
 
 def resample_fixed(lines: Lines, n: int = NUM_POINTS) -> np.ndarray:
