@@ -8,10 +8,20 @@
   later, without the tables) and :func:`read_recipe`.
 - :mod:`~sdprior.sensors.lidar`: :func:`read_nuscenes_sweeps`, :func:`read_av2_sweeps` -> (N, 5) float32
   x, y, z, intensity, dt in the sample's ego frame.
+- :mod:`~sdprior.sensors.cameras`: :class:`CameraFrame` (one camera's image, calibration and ego motion),
+  :func:`nuscenes_cameras`, :func:`av2_cameras`, :func:`read_image`, :func:`resize_image`, and the
+  ground-plane projection :func:`ground_pixel_maps` / :func:`ipm`.
 """
 
 from __future__ import annotations
 
+from .cameras import CameraFrame as CameraFrame
+from .cameras import av2_cameras as av2_cameras
+from .cameras import ground_pixel_maps as ground_pixel_maps
+from .cameras import ipm as ipm
+from .cameras import nuscenes_cameras as nuscenes_cameras
+from .cameras import read_image as read_image
+from .cameras import resize_image as resize_image
 from .lidar import av2_recipe as av2_recipe
 from .lidar import nuscenes_recipe as nuscenes_recipe
 from .lidar import read_av2_sweeps as read_av2_sweeps
@@ -22,12 +32,19 @@ from .recipe import LidarRecipe as LidarRecipe
 from .recipe import read_recipe as read_recipe
 
 __all__ = [
+    "CameraFrame",
     "LidarRecipe",
     "NuScenesSensorTables",
     "SampleData",
+    "av2_cameras",
     "av2_recipe",
+    "ground_pixel_maps",
+    "ipm",
+    "nuscenes_cameras",
     "nuscenes_recipe",
     "read_av2_sweeps",
+    "read_image",
     "read_nuscenes_sweeps",
     "read_recipe",
+    "resize_image",
 ]

@@ -6,6 +6,9 @@ only the rows of the requested channels (``LIDAR_TOP`` by default) and their pos
 synthetic table of 300k LIDAR_TOP rows, about v1.0-trainval's count: 20 s and 0.6 GB peak on the first
 read, 7 s and 0.4 GB from the index cache; see :class:`NuScenesSensorTables`). Each :class:`SampleData` carries ``ego_from_sensor`` (its calibrated_sensor) and
 ``global_from_ego`` (its ego_pose) as 4x4 float64 transforms; timestamps are microseconds (nuScenes').
+For camera channels (``CAM_*``) a row also carries ``camera_intrinsic`` (3x3 float64, pixels: its
+calibrated_sensor's) and the image ``width`` / ``height`` (pixels, sample_data's); rows of the other
+channels hold zeros there.
 Frames: sensor as calibrated; ego x forward, y left, z up; global = the nuScenes map frame (x east,
 y north), metres.
 """
@@ -38,6 +41,10 @@ SAMPLE_DATA_FIELDS = (
 )
 
 
+_NO_INTRINSIC = np.zeros((3, 3))
+_NO_INTRINSIC.flags.writeable = False
+
+
 @dataclass(frozen=True, slots=True, eq=False)  # ~300k LIDAR_TOP rows in v1.0-trainval: no per-row __dict__
 class SampleData:
     """One sample_data row (a sensor file at one time): ``filename`` relative to the dataroot,
@@ -52,14 +59,22 @@ class SampleData:
     prev: str
     ego_from_sensor: np.ndarray
     global_from_ego: np.ndarray
+    camera_intrinsic: np.ndarray  # (3, 3) pixels; zeros for a non-camera channel
+    width: int  # image pixels (cameras; 0 otherwise)
+    height: int
 
 
-#: bumped when the cached index's layout changes
-_INDEX_FORMAT = 1
+def is_camera_channel(channel: str) -> bool:
+    """Whether a nuScenes channel is a camera (``CAM_*``): its rows carry intrinsics and image sizes."""
+    return channel.startswith("CAM_")
+
+
+#: bumped when the cached index's layout changes (2: camera intrinsics and image sizes)
+_INDEX_FORMAT = 2
 #: the columns of the cached index (see :class:`_Columns`)
 _COLUMNS = (
     "token", "sample_token", "channel", "timestamp", "is_key", "filename", "prev", "calib", "pose",
-    "calib_transforms", "samples",
+    "calib_transforms", "samples", "calib_intrinsics", "width", "height",
 )  # fmt: skip
 
 
@@ -78,6 +93,9 @@ class _Columns:
     pose: np.ndarray  # (N, 4, 4) float64 global_from_ego
     calib_transforms: np.ndarray  # (K, 4, 4) float64 ego_from_sensor
     samples: np.ndarray  # (S,) bytes: every sample token
+    calib_intrinsics: np.ndarray  # (K, 3, 3) float64 camera_intrinsic (zeros for non-camera sensors)
+    width: np.ndarray  # (N,) int32 image pixels (0 for non-camera rows)
+    height: np.ndarray  # (N,) int32
 
 
 @dataclass
@@ -166,16 +184,19 @@ def _read_columns(table_dir: Path, channels: Sequence[str]) -> _Columns:
     }
     if not sensor_channel:
         raise DatasetError(f"{table_dir}/sensor.json has no {' or '.join(channels)} sensor")
-    calib_rows = [
-        row
-        for row in stream_rows(table_dir, "calibrated_sensor", ("token", "sensor_token", "translation", "rotation"))
-        if row[1] in sensor_channel
-    ]
+    cameras = any(is_camera_channel(ch) for ch in channels)  # only then are intrinsics and sizes read
+    calib_fields = ("token", "sensor_token", "translation", "rotation") + (("camera_intrinsic",) if cameras else ())
+    calib_rows = [row for row in stream_rows(table_dir, "calibrated_sensor", calib_fields) if row[1] in sensor_channel]
     calib_transforms = _transforms(table_dir, "calibrated_sensor", calib_rows)
+    calib_intrinsics = np.zeros((len(calib_rows), 3, 3))
+    for c, row in enumerate(calib_rows):
+        if cameras and is_camera_channel(sensor_channel[row[1]]):
+            calib_intrinsics[c] = _intrinsic(table_dir, row[0], row[4])
     calib_index = {row[0]: k for k, row in enumerate(calib_rows)}
     calib_channel = np.array([list(channels).index(sensor_channel[row[1]]) for row in calib_rows], dtype=np.int8)
 
-    raw = [row for row in stream_rows(table_dir, "sample_data", SAMPLE_DATA_FIELDS) if row[3] in calib_index]
+    data_fields = SAMPLE_DATA_FIELDS + (("width", "height") if cameras else ())
+    raw = [row for row in stream_rows(table_dir, "sample_data", data_fields) if row[3] in calib_index]
     wanted = {row[2] for row in raw}
     pose_rows = [
         (tok, None, translation, rotation)
@@ -206,7 +227,24 @@ def _read_columns(table_dir: Path, channels: Sequence[str]) -> _Columns:
         pose=pose_transforms[poses] if len(raw) else np.zeros((0, 4, 4)),
         calib_transforms=calib_transforms,
         samples=_bytes(samples),
+        calib_intrinsics=calib_intrinsics,
+        width=np.array([int(row[8] or 0) if cameras else 0 for row in raw], dtype=np.int32),
+        height=np.array([int(row[9] or 0) if cameras else 0 for row in raw], dtype=np.int32),
     )
+
+
+def _intrinsic(table_dir: Path, token: str, value: object) -> np.ndarray:
+    """The 3x3 camera_intrinsic of a camera's calibrated_sensor row; one-line error if it is not one."""
+    try:
+        k = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        k = np.zeros(0)
+    if k.shape != (3, 3) or not np.isfinite(k).all() or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise DatasetError(
+            f"{table_dir}/calibrated_sensor.json: camera row {token} has no usable camera_intrinsic "
+            f"(a 3x3 matrix with positive focal lengths, pixels), got {value!r}"
+        )
+    return k
 
 
 def _bytes(values: Sequence[str]) -> np.ndarray:
@@ -232,13 +270,18 @@ def _tables_of(columns: _Columns, channels: Sequence[str]) -> _Tables:
         _texts(columns.prev),
         columns.calib.tolist(),
         columns.pose,
+        columns.width.tolist(),
+        columns.height.tolist(),
         strict=True,
     )
-    for token, sample_token, channel, timestamp, is_key, filename, prev, calib, pose in fields:
+    intrinsics = [None if not k.any() else k for k in columns.calib_intrinsics]
+    for token, sample_token, channel, timestamp, is_key, filename, prev, calib, pose, width, height in fields:
         name = channels[channel]
+        intrinsic = intrinsics[calib]
         rows[token] = SampleData(
-            token, sample_token, name, timestamp, is_key, filename, prev, columns.calib_transforms[calib], pose
-        )
+            token, sample_token, name, timestamp, is_key, filename, prev, columns.calib_transforms[calib], pose,
+            _NO_INTRINSIC if intrinsic is None else intrinsic, width, height,
+        )  # fmt: skip
         if is_key:
             key_frames[(sample_token, name)] = token  # a later row wins, as in the devkit's sample['data']
     return _Tables(rows, key_frames, np.array(_texts(columns.samples), dtype=str).reshape(-1))
