@@ -5,6 +5,7 @@ from the real Argoverse 2 sweep."""
 from __future__ import annotations
 
 import json
+import pickle
 from collections import defaultdict
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import pytest
 import torch
 from conftest import AV2_SD, FIXTURES, run_pmapnet
 
-from pmapnet.config import TINY, ModelConfig, RunConfig
+from pmapnet.config import TINY, ModelConfig, RunConfig, load_config
 from pmapnet.data import MapDataset, collate_batch, pad_points
 from pmapnet.data.points import cap_points, crop_to_grid
 from pmapnet.errors import ConfigError, DataError
@@ -25,6 +26,7 @@ from sdprior.grid import EgoGrid
 pytestmark = pytest.mark.usefixtures("one_thread")
 
 AV2_ROOT = FIXTURES / "av2_sensor"
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 GRID = EgoGrid.make((24.0, 12.0), 0.3)  # 40 x 80 px
 SMALL = EgoGrid.make((6.0, 3.0), 0.5)  # 6 x 12 pillars
 
@@ -150,11 +152,12 @@ def test_cap_is_a_seeded_uniform_subsample_across_sweeps():
     assert kept.shape == (3000, 5)
     counts = np.bincount(kept[:, 0].astype(int), minlength=3)
     assert all(abs(c - 1000) < 100 for c in counts), counts  # each sweep keeps its third (first-N: 3000/0/0)
+    most = cap_points(cloud, 6000, seed=0, epoch=0, index=7)  # most points kept: the dropped ones are drawn
+    assert most.shape == (6000, 5) and all(abs(c - 2000) < 100 for c in np.bincount(most[:, 0].astype(int)))
     np.testing.assert_array_equal(kept, cap_points(cloud, 3000, 0, 0, 7))  # deterministic
     assert not np.array_equal(kept, cap_points(cloud, 3000, 0, 1, 7))  # fresh each epoch
     assert not np.array_equal(kept, cap_points(cloud, 3000, 0, 0, 8))  # and per sample
-    order = np.argsort(np.lexsort((np.arange(len(kept)),)))  # rows stay in their original order
-    assert np.all(np.diff(kept[:, 0][order]) >= 0)
+    assert np.all(np.diff(kept[:, 0]) >= 0) and np.all(np.diff(most[:, 0]) >= 0)  # original order kept
     assert cap_points(cloud, 0, 0, 0, 0) is cloud and cap_points(cloud, 10_000, 0, 0, 0) is cloud
 
 
@@ -253,7 +256,7 @@ def test_bench_reports_the_bev_source_alone(tmp_path, capsys):
     config = tmp_path / "bench.toml"
     config.write_text("[model.lidar]\nwidth = 4\n")
     code, out, err = run_pmapnet(capsys, "bench", "--config", config, "--bev", "lidar", "--points", "3000",
-                                 "--range", "12x6", "--bev-channels", "8", "--variant", "fast", "--repeats", "1",
+                                 "--range", "12x6", "--bev-channels", "8", "--variant", "fast", "--fusion", "none", "--repeats", "1",
                                  "--threads", "1", "--json")  # fmt: skip
     assert code == 0, err
     result = json.loads(out)
@@ -269,7 +272,8 @@ def test_bench_reports_the_bev_source_alone(tmp_path, capsys):
 
 @pytest.fixture(scope="module")
 def lidar_cache(tmp_path_factory) -> Path:
-    """A 1-sample cache of the real AV2 sweep (``sdprior cache --av2-root ... --lidar``), 24 x 12 m @ 0.3 m."""
+    """A 1-sample cache of the real AV2 sweep (``sdprior cache --av2-root ... --lidar``), 30 x 15 m @ 0.3 m
+    (50 x 100 px, the grid of configs/lidar-cpu.toml)."""
     from cli.sdprior import main
 
     root = tmp_path_factory.mktemp("lidar-cache")
@@ -277,7 +281,7 @@ def lidar_cache(tmp_path_factory) -> Path:
     assert main(["extract", "--city", "PIT", "--osm", str(AV2_SD / "PIT.geojson"), "--out", str(store)]) == 0
     out = root / "cache"
     argv = ["cache", "--sdmap", store, "--av2-root", AV2_ROOT, "--hdmap", "auto", "--lidar", "--instances",
-            "--directions", "--range", "24x12", "--res", "0.3", "--out", out]  # fmt: skip
+            "--directions", "--range", "30x15", "--res", "0.3", "--out", out]  # fmt: skip
     assert main([str(a) for a in argv]) == 0
     return out
 
@@ -286,25 +290,25 @@ def test_dataset_reads_the_real_sweep_cropped_and_capped(lidar_cache):
     full = MapDataset(lidar_cache, points=True)
     points = full[0]["points"]
     assert points.dtype == torch.float32 and points.shape[1] == 5
-    assert 1000 < points.shape[0] < 99_229 and float(points[:, 0].abs().max()) <= 12.0
+    assert 1000 < points.shape[0] < 99_229 and float(points[:, 0].abs().max()) <= 15.0
+    assert float(points[:, 1].abs().max()) <= 7.5 and float(points[:, 4].min()) >= 0.0
     capped = MapDataset(lidar_cache, points=True, max_points=500, points_seed=3)
-    assert capped[(0, 0)]["points"].shape == (500, 5) and capped[(1, 0)]["points"].shape == (500, 5)
+    first, later = capped[(0, 0)]["points"], capped[(1, 0)]["points"]
+    assert first.shape == later.shape == (500, 5) and not torch.equal(first, later)  # a fresh draw each epoch
+    # DataLoader workers get a pickled dataset: it reads the same points
+    torch.testing.assert_close(pickle.loads(pickle.dumps(capped))[(0, 0)]["points"], first)
     assert "points" not in MapDataset(lidar_cache)[0]  # read only when asked for
 
 
 def test_train_eval_predict_with_lidar_on_the_real_sweep(lidar_cache, tmp_path, capsys):
-    config = tmp_path / "lidar.toml"
-    config.write_text(
-        '[model]\nbev_channels = 8\nvariant = "fast"\nd_model = 16\nheads = 2\nffn = 32\nlayers = 1\n'
-        "sd_hidden = 8\ndecoder_width = 8\ndecoder_blocks = 1\n[model.lidar]\nwidth = 4\n"
-        '[train]\nbatch_size = 1\nval_batch_size = 1\nthreads = 1\ndevice = "cpu"\n'
-    )
+    config = CONFIGS / "lidar-cpu.toml"
     run = tmp_path / "run"
     code, _, err = run_pmapnet(capsys, "train", "--train-cache", lidar_cache, "--val-cache", lidar_cache,
-                               "--config", config, "--bev", "lidar", "--max-steps", "2", "--out", run, "--quiet")  # fmt: skip
+                               "--config", config, "--bev", "lidar", "--max-steps", "2", "--batch-size", "1",
+                               "--set", "train.val_batch_size=1", "--threads", "1", "--out", run, "--quiet")  # fmt: skip
     assert code == 0, err
     assert (run / "checkpoint.pt").is_file()
-    saved = RunConfig.from_dict(__import__("tomllib").loads((run / "config.toml").read_text()))
+    saved = load_config(run / "config.toml")
     assert saved.model.bev_source == "lidar" and saved.data.max_points == 81920
     code, out, err = run_pmapnet(capsys, "eval", "--run", run, "--cache", lidar_cache, "--no-ap", "--fps-runs", "1",
                                  "--json")  # fmt: skip

@@ -116,6 +116,76 @@ class LidarConfig(f.Table):
         f.setfield(self, "z_range_m", (float(z[0]), float(z[1])))
 
 
+#: nuScenes camera order of P-MapNet/HDMapNet (one view MLP per slot, in this order)
+NUSCENES_CAMERAS: tuple[str, ...] = (
+    "CAM_FRONT_LEFT",
+    "CAM_FRONT",
+    "CAM_FRONT_RIGHT",
+    "CAM_BACK_LEFT",
+    "CAM_BACK",
+    "CAM_BACK_RIGHT",
+)
+
+
+@dataclass(frozen=True)
+class CameraConfig(f.Table):
+    """The camera BEV encoder (``bev_source = "camera"``, :mod:`pmapnet.models.bev.camera`).
+
+    - ``variant``: ``reference`` (P-MapNet's camera branch: EfficientNet-B0, one view MLP per camera;
+      68.74 M parameters at 120 x 60 m with 6 cameras) or ``fast`` (a half-width, half-depth EfficientNet
+      and one shared, narrower view MLP; same inputs and outputs); ``""`` = ``model.variant``.
+    - ``channels``: the camera share of ``model.bev_channels`` in a combined source (``camera+lidar``;
+      P-MapNet C+L: 64 of 192); alone, the encoder gives all ``model.bev_channels``.
+    - ``cameras``: camera slots, in this order (each has its own view MLP in the reference variant; the data
+      loader gives the images in this order): P-MapNet's nuScenes six by default.
+    - ``image_size``: (height, width) pixels the images are resized to (P-MapNet: 128 x 352 from 900 x 1600),
+      multiples of 32 (EfficientNet's 1/32 stage).
+    - ``weights``: a file of EfficientNet-B0 weights for the trunk (efficientnet_pytorch's
+      ``efficientnet-b0-355c32eb.pth``, or a state dict with that model's keys); ``""``: random
+      initialisation (nothing is downloaded).
+    - ``view_downsample``: the view MLP's BEV grid is the model grid / this factor (P-MapNet: 5).
+    - ``view_hidden``: hidden width of the ``fast`` variant's shared view MLP (the reference's is the BEV
+      grid size, H/5 x W/5).
+    """
+
+    TABLE: ClassVar[str] = "model.camera"
+
+    variant: str = ""
+    channels: int = 64
+    cameras: tuple[str, ...] = NUSCENES_CAMERAS
+    image_size: tuple[int, int] = (128, 352)
+    weights: str = ""
+    view_downsample: int = 5
+    view_hidden: int = 512
+
+    def __post_init__(self) -> None:
+        if self.variant != "":
+            f.choice(self, "variant", VARIANTS)
+        f.int_at_least(self, "channels", 1)
+        f.int_at_least(self, "view_downsample", 1)
+        f.int_at_least(self, "view_hidden", 1)
+        f.text(self, "weights", "a file path (or empty: random initialisation)")
+        names = self.cameras
+        if (
+            not isinstance(names, (list, tuple))
+            or not names
+            or not all(isinstance(n, str) and n for n in names)
+            or len(set(names)) != len(names)
+        ):
+            raise f.fail(self, "cameras", f"must be a list of distinct camera names; got {names!r}")
+        f.setfield(self, "cameras", tuple(names))
+        size = self.image_size
+        if not (
+            isinstance(size, (list, tuple))
+            and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in size)
+        ):
+            raise f.fail(
+                self, "image_size", f"must be [height, width] in pixels, multiples of 32 (e.g. [128, 352]); got {size!r}"
+            )
+        f.setfield(self, "image_size", (int(size[0]), int(size[1])))
+
+
 @dataclass(frozen=True)
 class ModelConfig(f.Table):
     """The model: BEV source → SD fusion → BEV decoder with three heads (seg 4, instance embedding 16,
@@ -137,9 +207,11 @@ class ModelConfig(f.Table):
       0.3, which is still read).
     - ``bev_source`` may combine sources, P-MapNet's C+L: ``lidar+observed`` (or ``lidar+my_mod:MyBEV``)
       concatenates their channels in that order (:mod:`pmapnet.models.bev.combined`); ``bev_split``
-      gives each part's channels (their sum is ``bev_channels``); empty: each ``lidar`` part takes
-      ``lidar.channels`` and the others share the rest equally (:meth:`bev_parts`).
-    - ``lidar``: the PointPillars encoder (:class:`LidarConfig`).
+      gives each part's channels (their sum is ``bev_channels``); empty: a ``lidar`` part takes
+      ``lidar.channels``, a ``camera`` part ``camera.channels`` (``camera+lidar``: 64 + 128 = 192, P-MapNet's
+      C+L) and the others share the rest equally (:meth:`bev_parts`).
+    - ``lidar``: the PointPillars encoder (:class:`LidarConfig`); ``camera``: the camera encoder
+      (:class:`CameraConfig`).
     - ``sd_dropout``: training only, the fraction of samples whose SD input is zeroed (seeded by
       ``seed``, the sample index and the epoch). ``seed`` also seeds the observed simulation.
     """
@@ -170,6 +242,7 @@ class ModelConfig(f.Table):
     bev_split: tuple[int, ...] = ()
     observed: ObservedConfig = field(default_factory=ObservedConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
 
     def __post_init__(self) -> None:
         for name in (
@@ -213,6 +286,7 @@ class ModelConfig(f.Table):
         f.choice(self, "variant", VARIANTS)
         f.nested(self, "observed", ObservedConfig)
         f.nested(self, "lidar", LidarConfig)
+        f.nested(self, "camera", CameraConfig)
         if not isinstance(self.bev_split, (list, tuple)) or not all(
             isinstance(v, int) and not isinstance(v, bool) for v in self.bev_split
         ):
@@ -239,16 +313,25 @@ class ModelConfig(f.Table):
             return tuple(zip(parts, split))
         if len(parts) == 1:
             return ((parts[0], c),)
-        fixed = {p: self.lidar.channels for p in parts if p == "lidar"}
+        own = {"lidar": self.lidar.channels, "camera": self.camera.channels}
+        fixed = {p: own[p] for p in parts if p in own}
         others = [p for p in parts if p not in fixed]
         rest = c - sum(fixed.values())
+        own_text = " + ".join(f"model.{p}.channels ({fixed[p]})" for p in fixed)
         if not others:
+            if rest != 0:
+                raise f.fail(
+                    self,
+                    "bev_channels",
+                    f"({c}) must equal {own_text} = {sum(fixed.values())} for {self.bev_source!r}; set "
+                    "model.bev_channels, the parts' channels or model.bev_split",
+                )
             return tuple((p, fixed[p]) for p in parts)
         if rest < len(others) or rest % len(others):
             raise f.fail(
                 self,
                 "bev_channels",
-                f"({c}) minus model.lidar.channels ({self.lidar.channels}) leaves {rest} channels, which do not "
+                f"({c}) minus {own_text} leaves {rest} channels, which do not "
                 f"divide evenly among the {len(others)} other source(s) of {self.bev_source!r}; set "
                 "model.bev_channels or model.bev_split",
             )

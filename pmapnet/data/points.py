@@ -51,5 +51,9 @@ def cap_points(points: np.ndarray, max_points: int, seed: int, epoch: int, index
     if max_points <= 0 or n <= max_points:
         return points
     rng = np.random.default_rng([int(seed), int(epoch), int(index)])
-    keep = np.sort(rng.choice(n, size=int(max_points), replace=False))
+    # the k smallest of n i.i.d. uniform keys are a uniform random k-subset: O(n) with argpartition, several
+    # times cheaper than Generator.choice(replace=False), which permutes all n; a mask keeps the order
+    keys = rng.random(n)
+    keep = np.zeros(n, dtype=bool)
+    keep[np.argpartition(keys, int(max_points) - 1)[: int(max_points)]] = True
     return points[keep]
