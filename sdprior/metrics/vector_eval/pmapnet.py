@@ -260,33 +260,46 @@ def pair_matrices(
     gap_r = np.maximum(np.maximum(bp[:, None, 0] - bg[None, :, 2], bg[None, :, 0] - bp[:, None, 2]), 0)
     gap_c = np.maximum(np.maximum(bp[:, None, 1] - bg[None, :, 3], bg[None, :, 1] - bp[:, None, 3]), 0)
     near_all = np.hypot(gap_r, gap_c) * resolution <= max_threshold + 1e-6
+    js = np.flatnonzero(near_all.any(axis=0))
+    if not len(js):
+        return cd, iou
     sizes_p = np.array([len(p[0]) for p in pred])
+    starts_p = np.concatenate(([0], np.cumsum(sizes_p)[:-1]))
     all_rows = np.concatenate([p[0] for p in pred])
     all_cols = np.concatenate([p[1] for p in pred])
-    all_owner = np.repeat(np.arange(len(pred)), sizes_p)
-    res32 = np.float32(resolution)
-    for j in np.flatnonzero(near_all.any(axis=0)):
+    # the crop of each GT instance: its box and the boxes of the predictions near it
+    big = np.iinfo(np.int64).max
+    sub = near_all[:, js]
+    r0 = np.minimum(bg[js, 0], np.where(sub, bp[:, :1], big).min(axis=0))
+    c0 = np.minimum(bg[js, 1], np.where(sub, bp[:, 1:2], big).min(axis=0))
+    r1 = np.maximum(bg[js, 2], np.where(sub, bp[:, 2:3], -1).max(axis=0)) + 1
+    c1 = np.maximum(bg[js, 3], np.where(sub, bp[:, 3:4], -1).max(axis=0)) + 1
+    widths = c1 - c0
+    areas = (r1 - r0) * widths
+    offsets = np.concatenate(([0], np.cumsum(areas)[:-1]))
+    dists = np.empty(int(areas.sum()), np.float32)
+    for k, j in enumerate(js):  # one exact distance transform per GT instance, into one flat buffer
         g = gt[j]
-        near = np.flatnonzero(near_all[:, j])
-        r0 = min(bg[j, 0], bp[near, 0].min())
-        c0 = min(bg[j, 1], bp[near, 1].min())
-        r1 = max(bg[j, 2], bp[near, 2].max()) + 1
-        c1 = max(bg[j, 3], bp[near, 3].max()) + 1
-        src = np.ones((r1 - r0, c1 - c0), np.uint8)
-        src[g[0] - r0, g[1] - c0] = 0
-        dist = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        if len(near) == len(pred):
-            rows, cols = all_rows - r0, all_cols - c0
-        else:
-            sel = near_all[all_owner, j]
-            rows, cols = all_rows[sel] - r0, all_cols[sel] - c0
-        d = dist[rows, cols]
-        starts = np.concatenate(([0], np.cumsum(sizes_p[near])[:-1]))  # owner groups are contiguous
-        mean = np.add.reduceat(d.astype(np.float64), starts) / sizes_p[near]
-        cd[near, j] = mean.astype(np.float32) * res32
-        inter = np.add.reduceat((d == 0).astype(np.int64), starts)
-        union = sizes_p[near] + len(g[0]) - inter
-        iou[near, j] = inter.astype(np.float32) / (union + 1e-7).astype(np.float32)
+        src = np.ones((r1[k] - r0[k], widths[k]), np.uint8)
+        src[g[0] - r0[k], g[1] - c0[k]] = 0
+        dists[offsets[k] : offsets[k] + areas[k]] = cv2.distanceTransform(
+            src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE
+        ).reshape(-1)
+    # every (pred, GT) pair near each other, and every pixel of the pair's prediction, gathered at once
+    pair_i, pair_k = np.nonzero(sub)
+    n_pix = sizes_p[pair_i]
+    pair_start = np.concatenate(([0], np.cumsum(n_pix)[:-1]))
+    pix = np.repeat(starts_p[pair_i], n_pix) + (np.arange(int(n_pix.sum())) - np.repeat(pair_start, n_pix))
+    kk = np.repeat(pair_k, n_pix)
+    flat = offsets[kk] + (all_rows[pix] - r0[kk]) * widths[kk] + (all_cols[pix] - c0[kk])
+    d = dists[flat]
+    mean = np.add.reduceat(d.astype(np.float64), pair_start) / n_pix
+    pair_j = js[pair_k]
+    cd[pair_i, pair_j] = mean.astype(np.float32) * np.float32(resolution)
+    inter = np.add.reduceat((d == 0).astype(np.int64), pair_start)
+    sizes_g = np.array([len(gt[j][0]) for j in pair_j])
+    union = n_pix + sizes_g - inter
+    iou[pair_i, pair_j] = inter.astype(np.float32) / (union + 1e-7).astype(np.float32)
     return cd, iou
 
 
