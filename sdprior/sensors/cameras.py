@@ -268,18 +268,33 @@ def ground_pixel_maps(
     Each cell centre (x, y, ``height_m``) of the sample's ego frame (the grid's layout: row i is
     y = (i + 0.5) r - Y/2, column j is x = (j + 0.5) r - X/2) goes ego(sample) -> global -> ego(camera
     time) -> camera -> pixel (:attr:`CameraFrame.camera_from_sample_ego`, then K); it is seen when it is
-    in front of the camera and inside its image (:func:`project_to_image`). Unseen cells hold (-1, -1),
-    which ``cv2.remap`` with a constant border reads as 0. These maps are ``cv2.remap``'s; the learned
-    encoder's extrinsic projection uses the same geometry.
+    at least :data:`MIN_DEPTH_M` in front of the camera and inside its image ([0, w-1] x [0, h-1]), as
+    :func:`project_to_image`. Unseen cells hold (-1, -1), which ``cv2.remap`` with a constant border
+    reads as 0. The learned encoder's extrinsic projection uses the same geometry.
+
+    The plane's projection is affine in (x, y) before the perspective division, so it is computed on
+    the grid's axes by broadcasting (a few (H, W) operations per camera, float64) rather than as a
+    point-cloud transform.
     """
-    xs, ys = grid.column_x(), grid.row_y()
-    gx, gy = np.meshgrid(xs, ys)  # (H, W): rows y, columns x
-    points = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, float(height_m))], axis=1)
+    xs = grid.column_x().astype(np.float64)[None, :]
+    ys = grid.row_y().astype(np.float64)[:, None]
     out = []
     for frame in frames:
-        uv, seen = project_to_image(frame, points)
-        pixel_map = np.where(seen[:, None], uv, -1.0).astype(np.float32).reshape(*grid.shape, 2)
-        out.append((pixel_map, seen.reshape(grid.shape)))
+        camera = frame.camera_from_sample_ego  # sample ego -> camera
+        projection = frame.intrinsic @ camera[:3, :]  # (3, 4): homogeneous pixel of an ego point
+        const = projection[:, 2] * float(height_m) + projection[:, 3]
+        depth = camera[2, 0] * xs + camera[2, 1] * ys + (camera[2, 2] * float(height_m) + camera[2, 3])
+        front = depth > MIN_DEPTH_M
+        w = projection[2, 0] * xs + projection[2, 1] * ys + const[2]
+        w = np.where(front, w, 1.0)
+        u = (projection[0, 0] * xs + projection[0, 1] * ys + const[0]) / w
+        v = (projection[1, 0] * xs + projection[1, 1] * ys + const[1]) / w
+        width, height = frame.size
+        seen = front & (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
+        pixel_map = np.empty((*grid.shape, 2), dtype=np.float32)
+        pixel_map[..., 0] = np.where(seen, u, -1.0)
+        pixel_map[..., 1] = np.where(seen, v, -1.0)
+        out.append((pixel_map, seen))
     return out
 
 
@@ -305,8 +320,8 @@ def ipm(
         maps = ground_pixel_maps(frames, grid)
     elif len(maps) != len(frames) or any(m.shape[:2] != grid.shape for m, _ in maps):
         raise ConfigError(f"ipm: maps must be {len(frames)} pixel maps of the grid's shape {grid.shape}")
-    total = np.zeros((*grid.shape, 3), dtype=np.float32)
-    count = np.zeros(grid.shape, dtype=np.float32)
+    total = np.zeros((*grid.shape, 3), dtype=np.uint16)  # <= 257 cameras of 255 each
+    count = np.zeros(grid.shape, dtype=np.uint16)
     for frame, image, (pixel_map, seen) in zip(frames, images, maps, strict=True):
         image = np.asarray(image)
         if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
@@ -320,11 +335,14 @@ def ipm(
             )
         if not seen.any():
             continue
+        # unseen cells map to (-1, -1): the constant border, 0, so the whole warp can be added
         warped = cv2.remap(image, pixel_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        total[seen] += warped[seen]
+        total += warped
         count += seen
-    mean = np.divide(total, count[..., None], out=np.zeros_like(total), where=count[..., None] > 0)
-    return np.ascontiguousarray(np.rint(mean).astype(np.uint8).transpose(2, 0, 1))
+    if count.max(initial=0) <= 1:  # no overlap: the sum is the image
+        return np.ascontiguousarray(total.astype(np.uint8).transpose(2, 0, 1))
+    mean = (total + count[..., None] // 2) // np.maximum(count, 1)[..., None]  # rounded integer mean
+    return np.ascontiguousarray(mean.astype(np.uint8).transpose(2, 0, 1))
 
 
 def read_images(frames: Sequence[CameraFrame]) -> list[np.ndarray]:
