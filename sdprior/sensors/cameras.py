@@ -337,7 +337,7 @@ def ipm(
             continue
         # unseen cells map to (-1, -1): the constant border, 0, so the whole warp can be added
         warped = cv2.remap(image, pixel_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        total += warped
+        np.add(total, warped, out=total, casting="unsafe")
         count += seen
     if count.max(initial=0) <= 1:  # no overlap: the sum is the image
         return np.ascontiguousarray(total.astype(np.uint8).transpose(2, 0, 1))
