@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from vector_helpers import ap, as_pred, av2_gt, frames, nuscenes_gt, seg
 
 from sdprior.errors import ConfigError, InputFileError
@@ -155,3 +157,34 @@ def test_bad_arguments():
     p, g = frames({"x": [], "y": []}, GT1)
     with pytest.raises(InputFileError, match="2 sample id"):
         evaluate_vectors(p, g, "pmapnet")
+
+
+def _pmapnet_loop(cd, iou, threshold, gate=0.1):
+    """P-MapNet's matching loop (AP.py:70-90) transcribed: global arg-min, blank row and column."""
+    work = np.minimum(cd, np.float32(threshold))
+    matches = []
+    while work.size:
+        i, j = divmod(int(np.argmin(work)), work.shape[1])
+        if work[i, j] >= np.float32(threshold):
+            break
+        if iou[i, j] >= np.float32(gate):
+            matches.append((i, j))
+        work[i, :] = threshold
+        work[:, j] = threshold
+    return matches
+
+
+@given(
+    st.integers(1, 5),
+    st.integers(1, 5),
+    st.data(),
+)
+def test_matching_walk_is_the_argmin_loop(n_pred, n_gt, data):
+    from sdprior.metrics.vector_eval.pmapnet import FAITHFUL, match
+
+    values = st.sampled_from([0.0, 0.1, 0.3, 0.3, 0.7, 1.2, 2.0, np.inf])
+    cd = np.array(data.draw(st.lists(values, min_size=n_pred * n_gt, max_size=n_pred * n_gt)), np.float32)
+    iou = np.array(data.draw(st.lists(st.sampled_from([0.0, 0.05, 0.1, 0.5]), min_size=cd.size, max_size=cd.size)))
+    cd, iou = cd.reshape(n_pred, n_gt), iou.astype(np.float32).reshape(n_pred, n_gt)
+    for threshold in (0.5, 1.0, 1.5):
+        assert match(cd, iou, threshold, FAITHFUL)[0] == _pmapnet_loop(cd, iou, threshold)

@@ -306,26 +306,44 @@ def pair_matrices(
 def match(
     cd: np.ndarray, iou: np.ndarray, threshold: float, opts: PMapNetOptions
 ) -> tuple[list[tuple[int, int]], np.ndarray]:
-    """P-MapNet's matching at ``threshold``: (pred, gt) matches in matching order, and which preds matched."""
+    """P-MapNet's matching at ``threshold``: (pred, gt) matches in matching order, and which preds matched.
+
+    Its loop takes the global arg-min of the CD matrix (first in row-major order on ties) until it is
+    >= threshold, blanking (setting to the threshold) the row and column of every pair it takes. Blanking
+    only removes entries, so that is the same as walking the pairs with CD < threshold in ascending (CD,
+    row-major index) order and skipping those whose row or column was taken: what this does."""
+    return _walk(_candidates(cd, iou, opts), cd, iou, threshold, opts)
+
+
+def _candidates(cd: np.ndarray, iou: np.ndarray, opts: PMapNetOptions) -> np.ndarray:
+    """Flat indices of the pairs that may be taken, in ascending (CD, row-major index) order."""
+    flat_cd = cd.reshape(-1)
+    cand = np.flatnonzero(np.isfinite(flat_cd))
+    if not opts.blank_failed_gate:  # the fixed variant: a pair failing the gate is no candidate
+        cand = cand[iou.reshape(-1)[cand] >= np.float32(opts.iou_gate)]
+    return cand[np.lexsort((cand, flat_cd[cand]))]
+
+
+def _walk(
+    order: np.ndarray, cd: np.ndarray, iou: np.ndarray, threshold: float, opts: PMapNetOptions
+) -> tuple[list[tuple[int, int]], np.ndarray]:
     thr = np.float32(threshold)
-    work = np.minimum(cd, thr)
-    gate = iou >= np.float32(opts.iou_gate)
-    if not opts.blank_failed_gate:
-        work[~gate] = thr
+    gate = np.float32(opts.iou_gate)
+    width = cd.shape[1]
+    rows_taken: set[int] = set()
+    cols_taken: set[int] = set()
     matches: list[tuple[int, int]] = []
     taken = np.zeros(cd.shape[0], dtype=bool)
-    if not work.size:
-        return matches, taken
-    while True:
-        flat = int(np.argmin(work))
-        i, j = divmod(flat, work.shape[1])
-        if work[i, j] >= thr:
-            break
-        if gate[i, j]:
+    flat_cd, flat_iou = cd.reshape(-1), iou.reshape(-1)
+    for flat in order[flat_cd[order] < thr].tolist():
+        i, j = divmod(flat, width)
+        if i in rows_taken or j in cols_taken:
+            continue
+        if flat_iou[flat] >= gate:
             matches.append((i, j))
             taken[i] = True
-        work[i, :] = thr
-        work[:, j] = thr
+        rows_taken.add(i)
+        cols_taken.add(j)
     return matches, taken
 
 
@@ -341,8 +359,9 @@ def frame_ap(
     out = np.zeros(len(thresholds), dtype=np.float32)
     if num_gt == 0 or len(confidence) == 0 or not (cd < np.float32(max(thresholds))).any():
         return out  # no TP is possible: precision 0 (or no prediction) at every recall, AP 0
+    candidates = _candidates(cd, iou, opts)
     for t, threshold in enumerate(thresholds):
-        matches, taken = match(cd, iou, threshold, opts)
+        matches, taken = _walk(candidates, cd, iou, threshold, opts)
         if not matches:
             continue  # only FPs: AP 0
         matched = np.asarray([i for i, _ in matches], dtype=np.int64)
