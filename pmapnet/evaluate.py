@@ -63,7 +63,7 @@ from .engine.validate import EVAL_EPOCH
 from .errors import ConfigError, DataError, DivergedError, RunError
 from .models.bev import bev_source_class
 from .runs.kinds import KINDS, RunKind, open_run
-from .runs.layout import read_run_info
+from .runs.layout import CHECKPOINT, read_run_info
 
 #: SD inputs of an evaluation
 EVAL_SD_MODES = ("cached", "none", "shifted")
@@ -81,6 +81,7 @@ class LoadedRun:
     device: torch.device
     step: int
     kind: RunKind
+    checkpoint: Path | None = None
 
     def requires(self) -> tuple[str, ...]:
         """The batch keys the run's BEV source requires of the data (none for a kind that reads no BEV)."""
@@ -94,16 +95,20 @@ def load_run(
     kinds: tuple[str, ...] | None = None,
     command: str = "this command",
     hint: str = "",
+    checkpoint: str | Path | None = None,
 ) -> LoadedRun:
     """The model of a run directory's latest checkpoint, of any run kind (:class:`~pmapnet.errors.RunError`
     if unusable). ``kinds``: the run kinds the caller accepts (others are refused before the model is
-    built, naming ``command``, with ``hint`` appended); None accepts all."""
+    built, naming ``command``, with ``hint`` appended); None accepts all. ``checkpoint``: ``"last"`` (None,
+    ``checkpoint.pt``), ``"best"`` (``best.pt``) or a checkpoint file of the run (a kept one)."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"run directory not found: {run_dir}")
     try:
-        stored = open_run(run_dir, "run")
+        stored = open_run(run_dir, "run", checkpoint=checkpoint)
     except RunError as exc:
+        if (run_dir / CHECKPOINT).is_file():  # a run, without the checkpoint asked for
+            raise
         raise RunError(f"{exc}; train one with 'pmapnet train'") from None
     kind = KINDS[stored.kind]
     if kinds is not None and kind.name not in kinds:
@@ -118,7 +123,8 @@ def load_run(
         raise RunError(f"{stored.checkpoint} does not fit its config.toml ({first_line(exc)[:160]})") from None
     model.to(dev).eval()
     model.set_epoch(EVAL_EPOCH)
-    return LoadedRun(run_dir, stored.config, model, stored.grid, dev, int(stored.payload.get("step", 0)), kind)
+    step = int(stored.payload.get("step", 0))
+    return LoadedRun(run_dir, stored.config, model, stored.grid, dev, step, kind, stored.checkpoint)
 
 
 def _import_plugin(run_dir: Path, cfg: RunConfig) -> None:
@@ -276,19 +282,24 @@ def evaluate_run(
     workers: int = 0,
     realism: bool = False,
     verify: bool = True,
+    checkpoint: str | Path | None = None,
 ) -> dict[str, Any]:
     """``pmapnet eval``: the ``sdprior eval-rasters --json`` object of the run's predictions on ``cache``
     plus ``fps`` (None when ``fps_runs`` is 0) and ``sd_mode`` (and ``sd_shift`` for ``shifted``).
+    ``checkpoint``: which checkpoint of the run (:func:`load_run`; when given, the result records its
+    path and step as ``checkpoint`` and ``step``).
 
     A refine run gives ``{"S": {...}, "S+H": {...}}`` (both from one pass); an MAE pre-training run the
     scores of its reconstruction of masked GT (see the module docstring). ``realism``: pass
     ``realism=True`` to sdprior's Evaluator (its result gains ``"realism"``)."""
-    run = load_run(run_dir, device)
+    run = load_run(run_dir, device, checkpoint=checkpoint)
     dataset = eval_dataset(run, cache, sd, shift, bev_dir, verify=verify)
     scores = run.kind.scores(run.grid, ap=ap, realism=realism)
     for batch, outputs in iter_outputs(run, dataset, batch_size, workers):
         scores.update(outputs, batch)
     extra: dict[str, Any] = {"sd_mode": sd}
+    if checkpoint is not None:
+        extra.update(checkpoint=str(run.checkpoint), step=run.step)
     if sd == "shifted":
         extra["sd_shift"] = {"dx_m": shift[0], "dy_m": shift[1], "dyaw_deg": shift[2]}
 

@@ -54,11 +54,13 @@ def predict_run(
     sd: str = "cached",
     shift: tuple[float, float, float] = (0.0, 0.0, 0.0),
     verify: bool = True,
+    checkpoint: str | Path | None = None,
 ) -> dict[str, Any]:
     """Write ``pred.npy`` (a refine run: S+H, and ``pred_S.npy``: S) and with ``png`` up to ``png_limit``
     pictures (None = all) for ``cache`` into ``out``; returns the ``predict.json`` object. The cache needs
     no ground truth (its panel is then empty). An MAE pre-training run is refused (RunError).
-    ``verify``: check the cache's chunks against its manifest first. Space for the arrays is reserved
+    ``verify``: check the cache's chunks against its manifest first. ``checkpoint``: which checkpoint of
+    the run (``"last"``, the default; ``"best"``; a file: :func:`pmapnet.evaluate.load_run`). Space for the arrays is reserved
     before they are written (a full disk is a one-line error, never a crash in the middle)."""
     out = Path(out)
     if png_limit is not None and not png:
@@ -67,7 +69,7 @@ def predict_run(
         raise OutputError(f"{out} is a file; the prediction output is a directory")
     hint = " ('pmapnet eval' scores a pre-training run's reconstruction of masked GT)"
     predicting = tuple(name for name, kind in KINDS.items() if kind.predicts)
-    run = load_run(run_dir, device, kinds=predicting, command="predict", hint=hint)
+    run = load_run(run_dir, device, kinds=predicting, command="predict", hint=hint, checkpoint=checkpoint)
     dataset = eval_dataset(run, cache, sd, shift, bev_dir, require_gt=False, verify=verify)
     n = len(dataset)
     h, w = run.grid.shape
@@ -114,6 +116,7 @@ def predict_run(
         "run": str(Path(run_dir).resolve()),
         "kind": run.kind.name,
         "step": run.step,
+        "checkpoint": str(Path(run.checkpoint).resolve()) if run.checkpoint else None,
         "cache": str(Path(cache).resolve()),
         "grid": run.grid.to_dict(),
         "sd_mode": sd,

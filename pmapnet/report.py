@@ -20,6 +20,11 @@ from sdprior.classes import CLASSES
 
 def epoch_summary(row: dict[str, Any]) -> str:
     """The one-line summary of a ``metrics.csv`` row (the training log)."""
+    if row.get("val_miou", float("nan")) is None:  # a row without validation (train.val_every_epochs)
+        return (
+            f"epoch {row['epoch']}{'' if row['complete'] else ' (partial)'}: step {row['step']}, "
+            f"loss {row['train_loss']:.4f}, not validated, lr {row['lr']:.2g}, {row['seconds']:.1f} s"
+        )
     bands = "  ".join(
         f"{k[len('val_miou_') :]} m {100 * v:.1f}" for k, v in row.items() if k[len("val_miou_") :][:1].isdigit()
     )
@@ -162,8 +167,9 @@ def _format_pair(s: dict[str, Any], sh: dict[str, Any]) -> str:
 
 def train_summary(run_dir: Any, step: int, epoch: int, history: list[dict[str, Any]], samples_per_s: float) -> str:
     """The last line of a training command: steps, epochs, the last validation mIoU and the speed."""
-    last = history[-1]
-    miou = last.get("val_miou", float("nan"))
+    last = next((row for row in reversed(history) if row.get("val_miou") is not None), history[-1])
+    miou = last.get("val_miou")
+    miou = float("nan") if miou is None else miou
     extra = ""
     if "val_miou_S" in last:
         extra = f" (S+H; S {100 * last['val_miou_S']:.2f}%)"
@@ -173,6 +179,18 @@ def train_summary(run_dir: Any, step: int, epoch: int, history: list[dict[str, A
         f"run {run_dir}: {step} steps, {epoch} complete epochs, "
         f"val mIoU {100 * miou:.2f}%{extra}, {samples_per_s:.1f} samples/s"
     )
+
+
+def best_summary(best: dict[str, Any] | None, stopped: str) -> str:
+    """The training command's line on the best row (``best.pt``) and early stopping ("" when neither)."""
+    parts = []
+    if best is not None:
+        parts.append(
+            f"best {best['metric']} {best['value']:.6g} at step {best['step']} (epoch {best['epoch']}): best.pt"
+        )
+    if stopped:
+        parts.append(f"stopped early: {stopped.split(';')[0]}")
+    return "; ".join(parts)
 
 
 def bench_summary(result: dict[str, Any]) -> str:

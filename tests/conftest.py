@@ -215,10 +215,12 @@ def one_thread():
 
 def tiny(**overrides):
     """A tiny run configuration (``RunConfig(model=TINY)``) for the 40 x 80 px caches: one CPU thread,
-    batch 4, StepLR step 1000; ``overrides``: dotted keys over it."""
+    batch 4, StepLR step 1000, no TensorBoard event files (tests of them turn them on); ``overrides``:
+    dotted keys over it."""
     from pmapnet.config import TINY, RunConfig
 
-    base = {"train.threads": 1, "train.batch_size": 4, "train.device": "cpu", "optim.step_size": 1000}
+    base = {"train.threads": 1, "train.batch_size": 4, "train.device": "cpu", "optim.step_size": 1000,
+            "train.tensorboard": False}  # fmt: skip
     return RunConfig(model=TINY).override({**base, **overrides})
 
 

@@ -47,6 +47,9 @@ def test_two_processes_equal_one(caches, tmp_path):
     assert done.stdout.count("run ") == 1  # only rank 0 prints
     # no Python warning a user must learn to ignore (torch 2.13 deprecates the autograd-aware all_reduce)
     assert "pmapnet: warning" not in done.stderr, done.stderr[-3000:]
+    # nor a per-rank C++ notice: the direction head (loss weight 0 here) is the only part without gradient,
+    # and DDP is told so, instead of searching for unused parameters each step and printing that it found none
+    assert "find_unused_parameters" not in done.stderr and "reducer.cpp" not in done.stderr, done.stderr[-3000:]
 
     a = read_checkpoint(tmp_path / "one" / "checkpoint.pt")
     b = read_checkpoint(tmp_path / "two" / "checkpoint.pt")

@@ -232,6 +232,45 @@ def _loop(p: argparse.ArgumentParser, seeded: str) -> None:
         help="also checkpoint every M minutes (train.checkpoint_minutes; default 10, 0: off)",
     )
     _no_verify(p)
+    kept = p.add_argument_group("validation, kept checkpoints, early stopping, warm-up, TensorBoard")
+    kept.add_argument(
+        "--val-every-epochs",
+        type=a.integer(0),
+        metavar="N",
+        help="validate every N epochs (default 1; 0: by epoch off)",
+    )
+    kept.add_argument(
+        "--val-every-steps", type=a.integer(0), metavar="N", help="also validate every N steps, mid-epoch (0: off)"
+    )
+    kept.add_argument(
+        "--best-metric",
+        metavar="COLUMN",
+        help="keep the best metrics.csv row by this column as RUN_DIR/best.pt (e.g. val_miou; train.best_metric)",
+    )
+    kept.add_argument(
+        "--keep-last",
+        type=a.integer(0),
+        metavar="K",
+        help="keep the checkpoints of the last K rows in RUN_DIR/checkpoints",
+    )
+    kept.add_argument(
+        "--early-stop-patience",
+        type=a.integer(0),
+        metavar="N",
+        help="stop after N validations without improving --best-metric (train.early_stop_patience; 0: off)",
+    )
+    kept.add_argument(
+        "--warmup-steps",
+        type=a.integer(0),
+        metavar="N",
+        help="linear learning-rate warm-up over N steps (optim.warmup_steps)",
+    )
+    kept.add_argument(
+        "--tensorboard",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="TensorBoard event files in RUN_DIR/tb when tensorboard is installed (train.tensorboard; default on)",
+    )
 
 
 def _no_verify(p: argparse.ArgumentParser) -> None:
@@ -246,6 +285,12 @@ def _no_verify(p: argparse.ArgumentParser) -> None:
 
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, metavar="RUN_DIR", help="a run directory of 'pmapnet train'")
+    p.add_argument(
+        "--checkpoint",
+        metavar="last|best|PATH",
+        help="which checkpoint of the run: last (checkpoint.pt, default), best (best.pt) or a file, e.g. a kept "
+        "checkpoints/epoch-003-step-0000120.pt",
+    )
     p.add_argument("--cache", required=True, metavar="DIR", help="sdprior cache to predict")
     p.add_argument("--bev-dir", metavar="DIR", help="cached BEV features (cached source; default <cache>/bev)")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="default auto")
@@ -292,7 +337,7 @@ def _pretrain_mae(args: argparse.Namespace) -> int:
 
 def _fit(args: argparse.Namespace, command: str, kind: str | None) -> int:
     from ..engine.fit import fit
-    from ..report import train_summary
+    from ..report import best_summary, train_summary
 
     overrides = a.overrides(command, args)
     out = _out_dir(args, overrides, command, kind)
@@ -310,6 +355,9 @@ def _fit(args: argparse.Namespace, command: str, kind: str | None) -> int:
     )
     if _is_main() and result.history:
         print(train_summary(result.run_dir, result.step, result.epoch, result.history, result.samples_per_s))
+        kept = best_summary(result.best, result.stopped)
+        if kept:
+            print(kept)
     return 0
 
 
@@ -354,6 +402,7 @@ def _eval(args: argparse.Namespace) -> int:
         ap=not args.no_ap,
         realism=args.realism,
         verify=args.verify is not False,
+        checkpoint=args.checkpoint,
     )
     print(json.dumps(result, indent=2) if args.json else format_result(result))
     return 0
@@ -372,6 +421,7 @@ def _predict(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         bev_dir=args.bev_dir,
         verify=args.verify is not False,
+        checkpoint=args.checkpoint,
     )
     shape = "x".join(str(v) for v in info["pred"]["shape"])
     pictures = f", {info['png']} PNGs in {os.path.join(args.out, 'png')}" if args.png else ""

@@ -52,6 +52,13 @@ LOOP_FLAGS: dict[str, tuple[str, tuple[str, ...]]] = {
     "amp": ("--amp/--no-amp", ("train.amp",)),
     "epochs": ("--epochs", ("train.epochs",)),
     "max_steps": ("--max-steps", ("train.max_steps",)),
+    "val_every_epochs": ("--val-every-epochs", ("train.val_every_epochs",)),
+    "val_every_steps": ("--val-every-steps", ("train.val_every_steps",)),
+    "best_metric": ("--best-metric", ("train.best_metric",)),
+    "keep_last": ("--keep-last", ("train.keep_last",)),
+    "early_stop_patience": ("--early-stop-patience", ("train.early_stop_patience",)),
+    "warmup_steps": ("--warmup-steps", ("optim.warmup_steps",)),
+    "tensorboard": ("--tensorboard/--no-tensorboard", ("train.tensorboard",)),
 }
 for _table in CONFIG_FLAGS.values():
     _table.update(LOOP_FLAGS)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -12,6 +13,13 @@ REFINE_INPUTS: tuple[str, ...] = ("logits", "probabilities")
 
 #: values of ``train.device``
 DEVICES: tuple[str, ...] = ("auto", "cpu", "cuda")
+
+#: values of ``train.best_mode``: ``auto`` is ``min`` for a loss column and ``max`` for any other
+BEST_MODES: tuple[str, ...] = ("auto", "max", "min")
+
+#: what ``train.best_metric`` may name: a ``metrics.csv`` column (``pmapnet.engine.history``); which of
+#: the ``val_*`` columns a run has depends on its kind and grid (checked when the run starts)
+BEST_METRIC_PATTERN = re.compile(r"train_loss|val_[A-Za-z0-9_.\-]+")
 
 
 @dataclass(frozen=True)
@@ -65,6 +73,11 @@ class OptimConfig(f.Table):
     """Optimiser: Adam (``lr``, ``weight_decay``), StepLR (×``gamma`` every ``step_size`` epochs), and
     gradient-norm clipping at ``grad_clip`` (0 = off).
 
+    ``warmup_steps``: a linear learning-rate warm-up over the first N optimiser steps (0 = off), on top
+    of the StepLR schedule: step k (1-based) uses ``lr_steplr × (f + (1 - f) × k / N)`` for k < N, with
+    ``f = warmup_start_factor`` in [0, 1) (0: the first step takes ``lr / N``), and ``lr_steplr`` from step N
+    on. A function of the step count alone, so it is exact across ``--resume``.
+
     Defaults are P-MapNet's: Adam lr 5e-4, weight decay 1e-7, clip 5.0. Its train.py hard-codes
     ``StepLR(step_size=3, gamma=0.1)`` (its configs' ``steplr=10`` is unused); here both are configurable,
     with the hard-coded values as defaults. The scheduler steps once per epoch, as the reference does.
@@ -77,6 +90,8 @@ class OptimConfig(f.Table):
     step_size: int = 3
     gamma: float = 0.1
     grad_clip: float = 5.0
+    warmup_steps: int = 0
+    warmup_start_factor: float = 0.0
 
     def __post_init__(self) -> None:
         f.setfield(self, "lr", f.positive_float(self, "lr"))
@@ -84,6 +99,10 @@ class OptimConfig(f.Table):
         f.setfield(self, "step_size", f.positive_int(self, "step_size"))
         f.setfield(self, "gamma", f.positive_float(self, "gamma"))
         f.setfield(self, "grad_clip", f.non_negative_float(self, "grad_clip"))
+        f.setfield(self, "warmup_steps", f.non_negative_int(self, "warmup_steps"))
+        f.setfield(self, "warmup_start_factor", f.float_in(self, "warmup_start_factor", 0.0, 1.0, high_open=True))
+        if self.warmup_start_factor and not self.warmup_steps:
+            raise f.fail(self, "warmup_start_factor", "is set but optim.warmup_steps is 0 (no warm-up)")
 
 
 @dataclass(frozen=True)
@@ -102,6 +121,23 @@ class TrainConfig(f.Table):
     0: none). ``workers``: DataLoader worker processes (0: load in the training process). ``threads``: torch CPU
     threads (0: torch's default). ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda``.
     ``amp``: bfloat16 autocast on CUDA (ignored on CPU, which trains in float32).
+
+    Validation: every ``val_every_epochs`` epochs (at the epoch's end) and every ``val_every_steps``
+    optimiser steps (mid-epoch; 0 = off; both 0: no validation), and always at the end of the budget
+    when either is on. Each validation and each epoch end is a row of ``metrics.csv`` (an epoch end
+    without validation has empty ``val_*`` columns) and writes ``checkpoint.pt``.
+
+    What a run keeps besides ``checkpoint.pt``: ``best_metric``, a ``metrics.csv`` column (``val_miou``,
+    ``val_iou_divider``, ``val_miou_0-30``, ``val_miou_S``, ``val_masked_miou``, ``train_loss`` ...; ``""``:
+    none), whose best row so far is kept as ``best.pt`` (``best_mode``: ``max``, ``min``, or ``auto`` = ``min``
+    for a loss, else ``max``); ``keep_last``: the checkpoints of the last K rows, as
+    ``checkpoints/epoch-EEE-step-SSSSSSS.pt`` (0: none); ``keep_every_epoch``: the checkpoint of every
+    epoch's end as ``checkpoints/epoch-EEE.pt``, never removed (P-MapNet's one file per epoch). All are
+    hard links of (or, where links are not possible, copies of) the checkpoint written at that row.
+    Early stopping: ``early_stop_patience`` > 0 stops the run after that many validations in a row
+    without an improvement of ``best_metric`` by more than ``early_stop_min_delta`` (0 = off).
+    ``tensorboard``: write TensorBoard event files (``RUN/tb/``: the scalars of ``steps.csv`` and
+    ``metrics.csv``) when the ``tensorboard`` package is installed (``pip install 'sdprior[tensorboard]'``).
     """
 
     TABLE: ClassVar[str] = "train"
@@ -118,17 +154,62 @@ class TrainConfig(f.Table):
     threads: int = 0
     device: str = "auto"
     amp: bool = True
+    val_every_epochs: int = 1
+    val_every_steps: int = 0
+    best_metric: str = ""
+    best_mode: str = "auto"
+    keep_last: int = 0
+    keep_every_epoch: bool = False
+    early_stop_patience: int = 0
+    early_stop_min_delta: float = 0.0
+    tensorboard: bool = True
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "max_steps", "seed", "checkpoint_every", "log_every", "workers", "threads"):
+        for name in ("epochs", "max_steps", "seed", "checkpoint_every", "log_every", "workers", "threads",
+                     "val_every_epochs", "val_every_steps", "keep_last", "early_stop_patience"):  # fmt: skip
             f.setfield(self, name, f.non_negative_int(self, name))
         for name in ("batch_size", "val_batch_size"):
             f.setfield(self, name, f.positive_int(self, name))
         f.setfield(self, "checkpoint_minutes", f.non_negative_float(self, "checkpoint_minutes"))
+        f.setfield(self, "early_stop_min_delta", f.non_negative_float(self, "early_stop_min_delta"))
         if self.epochs == 0 and self.max_steps == 0:
             raise f.fail(self, "epochs", "and train.max_steps are both 0; set a training budget")
         f.choice(self, "device", DEVICES)
-        f.boolean(self, "amp")
+        for name in ("amp", "keep_every_epoch", "tensorboard"):
+            f.boolean(self, name)
+        self._check_best()
+
+    def _check_best(self) -> None:
+        metric = f.text(self, "best_metric", "a metrics.csv column name (a string)")
+        f.choice(self, "best_mode", BEST_MODES)
+        if metric and not BEST_METRIC_PATTERN.fullmatch(metric):
+            raise f.fail(
+                self, "best_metric", f"{metric!r} is not a metrics.csv column; use e.g. val_miou, val_iou_divider, "
+                "val_miou_S, val_masked_miou or train_loss",
+            )  # fmt: skip
+        if not metric:
+            for name, unset in (("best_mode", "auto"), ("early_stop_patience", 0)):
+                if getattr(self, name) != unset:
+                    raise f.fail(self, name, "is set but train.best_metric is not: it needs the metric to watch")
+        if self.early_stop_min_delta and not self.early_stop_patience:
+            raise f.fail(self, "early_stop_min_delta", "is set but train.early_stop_patience is 0 (no early stopping)")
+        if metric.startswith("val_") and not self.validates:
+            raise f.fail(
+                self, "best_metric", f"is {metric!r} but validation is off (train.val_every_epochs and "
+                "train.val_every_steps are 0)",
+            )  # fmt: skip
+
+    @property
+    def validates(self) -> bool:
+        """Whether the run validates at all."""
+        return bool(self.val_every_epochs or self.val_every_steps)
+
+    @property
+    def goal(self) -> str:
+        """``max`` or ``min``: which way ``best_metric`` improves."""
+        if self.best_mode != "auto":
+            return self.best_mode
+        return "min" if self.best_metric.endswith("loss") else "max"
 
 
 @dataclass(frozen=True)

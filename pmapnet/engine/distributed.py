@@ -172,3 +172,25 @@ def _convert(module: nn.Module) -> nn.Module:
     for name, child in list(module.named_children()):
         setattr(module, name, _convert(child))
     return module
+
+
+def unused_parameters(model: nn.Module, loss: torch.Tensor) -> list[str]:
+    """The names of ``model``'s trainable parameters that ``loss`` does not depend on (its autograd graph
+    reaches no gradient accumulator of theirs): the heads a cache has no targets for, a part the run
+    kind does not train, a head whose loss weight is 0. DDP must leave them out of its gradient reduction
+    (it would wait for them forever): the training loop names them to DDP once, instead of
+    ``find_unused_parameters``, which searches from the model's outputs every step (where these heads are
+    used), finds nothing and prints a per-rank notice saying so."""
+    reached: set[int] = set()
+    seen: set[int] = set()
+    stack = [loss.grad_fn] if loss.grad_fn is not None else []
+    while stack:  # a walk over the graph's nodes (torch offers no public "parameters of a graph")
+        node = stack.pop()
+        if id(node) in seen:
+            continue
+        seen.add(id(node))
+        variable = getattr(node, "variable", None)  # AccumulateGrad: the leaf it accumulates into
+        if variable is not None:
+            reached.add(id(variable))
+        stack.extend(child for child, _ in node.next_functions if child is not None)
+    return [name for name, p in model.named_parameters() if p.requires_grad and id(p) not in reached]

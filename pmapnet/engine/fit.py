@@ -37,8 +37,11 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.data import default_collate
 
 from sdprior.cache import CacheDataset
+from sdprior.metrics.defaults import DEFAULT_BANDS_M
+from sdprior.metrics.iou import band_columns, parse_bands
 
 from .. import registry
 from ..config import RunConfig
@@ -63,6 +66,7 @@ from ..runs.checkpoint import (
     checkpoint_payload,
     resume_from,
     rng_state,
+    set_rng_state,
     software_versions,
     write_checkpoint,
 )
@@ -78,15 +82,19 @@ from ..runs.layout import (
 )
 from ..runs.lock import RunLock
 from . import distributed as ddp
-from .history import StepLog, metrics_row, write_metrics
+from .history import StepLog, metric_columns, metrics_row, write_metrics
+from .retention import Keeper, Watch
+from .schedule import warmed_up, warmup_factor
 from .signals import StopRequests
+from .tensorboard import TensorBoardLog
 from .validate import validate
 
 
 @dataclass
 class TrainResult:
     """What :func:`fit` did: the run directory, steps done, the loss of each step this call ran
-    (global-batch mean, in order), and the metrics history (all rows of ``metrics.csv``)."""
+    (global-batch mean, in order), the metrics history (all rows of ``metrics.csv``), the best row and
+    whether early stopping ended the run."""
 
     run_dir: Path
     step: int
@@ -96,6 +104,10 @@ class TrainResult:
     samples_per_s: float = float("nan")
     finished: bool = False
     kind: str = "sd"
+    #: the best row by ``train.best_metric`` (``metric``, ``value``, ``step``, ``epoch``; None: none yet or unset)
+    best: dict[str, Any] | None = None
+    #: why early stopping ended the run ("" when it did not)
+    stopped: str = ""
 
 
 def fit(
@@ -361,6 +373,7 @@ def _run(
     if quiet or not ctx.is_main:
         say = _silent
     show_bar = (progress if progress is not None else (not quiet and sys.stderr.isatty())) and ctx.is_main
+    _check_best_metric(cfg, kind, train_ds.grid)
 
     _seed_everything(cfg.train.seed)
     model: Any = kind.build(cfg, train_ds.grid, bev_source)
@@ -376,15 +389,21 @@ def _run(
         state = resume_from(out / CHECKPOINT, model, optimizer, scheduler, ctx.rank, ctx.world_size)
     elif ctx.rank > 0:
         torch.manual_seed(cfg.train.seed + ctx.rank)  # own dropout stream per rank; init was rank 0's
+    amp = cfg.train.amp and device.type == "cuda"
     net: nn.Module = model
     if ctx.distributed:
+        model.set_epoch(state.epoch)
+        unused = _unused_parameters(model, loss_fn, train_ds, cfg.train.batch_size // ctx.world_size, device, amp)
+        # the parameters the loss never reaches (a head without targets in the caches or with loss weight 0)
+        # get no gradient; DDP would wait for them, and with find_unused_parameters it searches for them from
+        # the model's outputs (where those heads are used) on every step and prints a per-rank notice that
+        # it found none. Told of them once, DDP neither reduces nor waits for them: the same gradients,
+        # no search, no notice. (A documented static method, named with an underscore in torch.)
+        ddp_cls = nn.parallel.DistributedDataParallel
+        ddp_cls._set_params_and_buffers_to_ignore_for_model(model, unused)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            net = nn.parallel.DistributedDataParallel(
-                net,
-                device_ids=[device.index] if device.type == "cuda" else None,
-                find_unused_parameters=True,  # heads without targets in a cache get no gradient
-            )
+            net = ddp_cls(net, device_ids=[device.index] if device.type == "cuda" else None)
 
     sampler = GlobalBatchSampler(len(train_ds), cfg.train.batch_size, ctx.world_size, ctx.rank, cfg.train.seed)
     val_sampler = ShardSampler(len(val_ds), cfg.train.val_batch_size, ctx.world_size, ctx.rank)
@@ -394,6 +413,18 @@ def _run(
     max_steps = cfg.train.max_steps or math.inf
     max_epochs = cfg.train.epochs or math.inf
     result = TrainResult(out, state.step, state.epoch, history=state.history, kind=kind.name)
+    watch = Watch.replay(cfg.train, state.history)
+    result.best = _best_info(watch)
+    keeper = Keeper(out, cfg.train) if ctx.is_main else None
+    if keeper is not None and resume:  # also for a finished run: the links its last row may lack
+        keeper.recover(state.history[-1] if state.history else None, state.step, watch)
+    if watch is not None and watch.stop:
+        result.finished, result.stopped = True, watch.reason()
+        say(
+            f"pmapnet: run {out} is finished: early stopping ended it at step {state.step}: {watch.reason()}; raise "
+            "train.early_stop_patience to continue it"
+        )
+        return result
     if state.step >= max_steps or state.epoch >= max_epochs:
         result.finished = True
         say(
@@ -426,12 +457,45 @@ def _run(
         if not resume:
             write_run_info(out, kind.name, inputs, ctx.world_size, cfg.train.batch_size, software_versions())
     ddp.barrier(ctx)
-    steps_log = StepLog(out, cfg.train.log_every if ctx.is_main else 0, state.step if resume else None)
-    amp = cfg.train.amp and device.type == "cuda"
+    board = TensorBoardLog(out, cfg.train.tensorboard and ctx.is_main, state.step if resume else None)
+    steps_log = StepLog(out, cfg.train.log_every if ctx.is_main else 0, state.step if resume else None, board)
     every_s = cfg.train.checkpoint_minutes * 60.0
+    val_steps, val_epochs = cfg.train.val_every_steps, cfg.train.val_every_epochs
+    warmup = cfg.optim.warmup_steps, cfg.optim.warmup_start_factor
     total_rate_samples, total_rate_seconds = 0, 0.0
-    with StopRequests() as stop, contextlib.closing(steps_log):
-        while state.step < max_steps and state.epoch < max_epochs:
+
+    def row_point(complete: bool, validated: bool) -> bool:
+        """A metrics.csv row at this step (validated or not): the row, its checkpoint and what the run keeps;
+        True when early stopping ends the run here."""
+        metrics = validate(net, val_loader, kind, val_ds.grid, ctx, device, amp) if validated else None
+        model.set_epoch(state.epoch)  # validation draws at the evaluation epoch; training goes on in this one
+        row = metrics_row(state, metrics, optimizer.param_groups[0]["lr"], complete, cfg.train.batch_size)
+        state.history.append(row)
+        say(epoch_summary(row))
+        best = watch.observe(row) if watch is not None else False
+        if complete:
+            scheduler.step()
+            state.start_epoch()
+        checkpoint()
+        if ctx.is_main:
+            write_metrics(out, state.history)
+            board.metrics_row(row)
+            if keeper is not None:
+                keeper.keep(row, best)
+        result.best = _best_info(watch)
+        return watch is not None and watch.stop
+
+    def pending_validation() -> bool:
+        """A resumed run stopped by a signal at a step due for a mid-epoch validation validates it first."""
+        due = resume and val_steps and state.step and state.step % val_steps == 0
+        return bool(due and 0 < state.batch_in_epoch < sampler.batches_per_epoch
+                    and (not state.history or state.history[-1]["step"] != state.step))  # fmt: skip
+
+    stopping = False
+    with StopRequests() as stop, contextlib.closing(steps_log), contextlib.closing(board):
+        if pending_validation():
+            stopping = row_point(False, True)
+        while not stopping and state.step < max_steps and state.epoch < max_epochs:
             sampler.set_epoch(state.epoch, skip=state.batch_in_epoch)
             model.set_epoch(state.epoch)
             net.train()
@@ -459,7 +523,9 @@ def _run(
                         f"training diverged at step {state.step + 1}: loss {value:g}, gradient norm {grad_norm:g} "
                         f"(not applied; {_kept()}); lower optim.lr or check the inputs"
                     )
-                optimizer.step()
+                factor = warmup_factor(state.step + 1, *warmup)
+                with warmed_up(optimizer, factor):
+                    optimizer.step()
                 state.step += 1
                 state.batch_in_epoch += 1
                 state.epoch_steps += 1
@@ -473,18 +539,24 @@ def _run(
                     bar.set_postfix(loss=f"{value:.4f}", samples_per_s=f"{rate:.1f}", refresh=False)
                     bar.update()
                 parts = {k: v for k, v in terms.items() if k != "loss"}
-                steps_log.log(state.step, state.epoch + 1, value, parts, grad_norm, lr, rate)
+                steps_log.log(state.step, state.epoch + 1, value, parts, grad_norm, lr * factor, rate)
                 signalled = next((name for _, name, _ in shared if name), None)
-                if (
+                last_batch = state.step >= max_steps or state.batch_in_epoch >= sampler.batches_per_epoch
+                validating = bool(val_steps) and state.step % val_steps == 0 and not last_batch
+                if validating and not signalled:  # a validation within the epoch (its end is validated below)
+                    stopping = row_point(False, True)
+                elif (
                     signalled
                     or shared[0][2]
                     or (cfg.train.checkpoint_every and state.step % cfg.train.checkpoint_every == 0)
                 ):
-                    checkpoint()
+                    checkpoint()  # a signal at a step due for validation: the resumed run validates it first
                 if signalled:
                     if bar is not None:
                         bar.close()
                     raise _interrupted(signalled, state.step, out)
+                if stopping:
+                    break
                 if state.step >= max_steps:
                     stopped_early = state.batch_in_epoch < sampler.batches_per_epoch
                     break
@@ -492,20 +564,70 @@ def _run(
                 bar.close()
             total_rate_samples += state.epoch_steps * cfg.train.batch_size
             total_rate_seconds += state.epoch_seconds
-            metrics = validate(net, val_loader, kind, val_ds.grid, ctx, device, amp)
-            row = metrics_row(state, metrics, lr, not stopped_early, cfg.train.batch_size)
-            state.history.append(row)
-            say(epoch_summary(row))
-            if not stopped_early:
-                scheduler.step()
-                state.start_epoch()
-            checkpoint()
-            if ctx.is_main:
-                write_metrics(out, state.history)
+            if stopping:  # early stopping at a validation within the epoch: its row and checkpoint are written
+                break
+            complete = not stopped_early
+            final = state.step >= max_steps or (complete and state.epoch + 1 >= max_epochs)
+            validated = (
+                (complete and val_epochs > 0 and (state.epoch + 1) % val_epochs == 0)
+                or (val_steps > 0 and state.step % val_steps == 0)
+                or (final and cfg.train.validates)
+            )
+            stopping = row_point(complete, validated)
             signalled = next((name for name in ddp.all_gather_objects(ctx, stop.signal_name) if name), None)
             if signalled:  # it came during validation: the epoch's checkpoint is written
                 raise _interrupted(signalled, state.step, out)
+    if stopping and watch is not None:
+        result.stopped = watch.reason()
+        say(f"pmapnet: early stop at step {state.step}: {result.stopped}; the checkpoint of this step is saved")
     result.step, result.epoch, result.history = state.step, state.epoch, state.history
     result.samples_per_s = total_rate_samples / total_rate_seconds if total_rate_seconds > 0 else float("nan")
     result.finished = True
     return result
+
+
+def _check_best_metric(cfg: RunConfig, kind: RunKind, grid: Any) -> None:
+    """``train.best_metric`` is a column this run's ``metrics.csv`` has (refused before any training)."""
+    metric = cfg.train.best_metric
+    if not metric:
+        return
+    bands = tuple(band_columns(grid, parse_bands(DEFAULT_BANDS_M)))
+    columns = metric_columns(kind.name, bands)
+    if metric not in columns:
+        raise ConfigError(
+            f"train.best_metric {metric!r} is not a metrics.csv column of a {kind.name!r} run on this grid; use one "
+            f"of: {', '.join(columns)}",
+            key="train.best_metric",
+        )
+
+
+def _best_info(watch: Watch | None) -> dict[str, Any] | None:
+    if watch is None or watch.best is None:
+        return None
+    return {"metric": watch.metric, "value": watch.best, "step": watch.best_step, "epoch": watch.best_epoch}
+
+
+def _unused_parameters(
+    model: Any, loss_fn: nn.Module, dataset: MapDataset, per_rank: int, device: torch.device, amp: bool
+) -> list[str]:
+    """The parameters one training forward of this run leaves without gradient (:func:`ddp.unused_parameters`),
+    from a forward on a few samples that changes nothing: the RNG states and the batch-norm statistics are
+    put back, and the graph is dropped unused. Every rank runs it (synchronised batch norm communicates)."""
+    batch = default_collate([dataset[(0, i % len(dataset))] for i in range(max(per_rank, 2))])
+    batch = {k: v.to(device) for k, v in batch.items()}
+    rngs = rng_state()
+    buffers = {name: b.detach().clone() for name, b in model.named_buffers()}
+    was_training = model.training
+    model.train()
+    try:
+        with autocast(device, amp):
+            outputs = model(batch)
+        outputs = {k: v.float() if v.is_floating_point() else v for k, v in outputs.items()}
+        loss, _ = loss_fn(outputs, batch)
+        return ddp.unused_parameters(model, loss)
+    finally:
+        with torch.no_grad():
+            for name, b in model.named_buffers():
+                b.copy_(buffers[name])
+        model.train(was_training)
+        set_rng_state(rngs)

@@ -18,7 +18,9 @@ CPU, same world size).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import random
 import shutil
 import warnings
@@ -37,7 +39,7 @@ from sdprior.grid import EgoGrid
 from ..config import RunConfig
 from ..data import grid_text
 from ..errors import RunError
-from .layout import CHECKPOINT, RUN_INFO, read_run_config, read_run_info
+from .layout import CHECKPOINT, RUN_INFO, checkpoint_file, read_run_config, read_run_info
 
 CHECKPOINT_FORMAT = "pmapnet-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -138,6 +140,30 @@ def write_checkpoint(path: Path, payload: dict[str, Any]) -> None:
         raise OutputError(f"cannot write {path}: {first_line(exc)} ({free:,.1f} MB free)") from None
 
 
+def keep_copy(source: Path, target: Path) -> None:
+    """Make ``target`` the checkpoint ``source`` is now (``best.pt``, a kept checkpoint), atomically: a hard
+    link (no second copy on disk; ``source`` is later replaced by a rename, so the link keeps these bytes),
+    or a copy where the filesystem has no hard links. A full or read-only disk is a one-line OutputError."""
+    try:
+        with atomic_path(target, suffix=".pt") as tmp:
+            tmp.unlink()
+            try:
+                os.link(source, tmp)
+            except OSError:  # no hard links here (e.g. some network filesystems): a real copy
+                shutil.copyfile(source, tmp)
+    except OutputError:
+        raise
+    except OSError as exc:
+        raise OutputError(f"cannot write {target}: {exc.strerror or exc}") from None
+
+
+def same_file(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` are one file (a kept checkpoint linked to ``checkpoint.pt``)."""
+    with contextlib.suppress(OSError):
+        return os.path.samefile(a, b)
+    return False
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """A checkpoint's contents (on the CPU); :class:`~pmapnet.errors.RunError` when unreadable."""
     path = Path(path)
@@ -199,14 +225,16 @@ class StoredRun:
     payload: dict[str, Any]
 
 
-def read_stored_run(path: str | Path, what: str = "run") -> StoredRun:
+def read_stored_run(path: str | Path, what: str = "run", checkpoint: str | Path | None = None) -> StoredRun:
     """The run at ``path`` (a run directory or a ``checkpoint.pt``); one-line RunError when it is not
-    one or is damaged (:func:`pmapnet.runs.kinds.open_run` also checks its kind)."""
+    one or is damaged (:func:`pmapnet.runs.kinds.open_run` also checks its kind). ``checkpoint``: which
+    checkpoint of a run directory (:func:`pmapnet.runs.layout.checkpoint_file`: ``"last"``, ``"best"``
+    or a file; default the latest, ``checkpoint.pt``)."""
     path = Path(path)
     if path.is_dir():
-        ckpt = path / CHECKPOINT
-        if not ckpt.is_file():
+        if not (path / CHECKPOINT).is_file():
             raise RunError(f"{what} {path} is not a pmapnet run (no {CHECKPOINT})")
+        ckpt = checkpoint_file(path, checkpoint)
         payload = read_checkpoint(ckpt)
         kind = str(read_run_info(path).get("kind", "sd"))
         if payload.get("kind", "sd") != kind:

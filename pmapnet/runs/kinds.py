@@ -246,11 +246,16 @@ def kind_of(cfg: RunConfig, requested: str | None = None) -> RunKind:
 
 
 def open_run(
-    path: str | Path, what: str, accepted: tuple[str, ...] | None = None, grid: EgoGrid | None = None
+    path: str | Path,
+    what: str,
+    accepted: tuple[str, ...] | None = None,
+    grid: EgoGrid | None = None,
+    checkpoint: str | Path | None = None,
 ) -> StoredRun:
     """The run at ``path`` (directory or checkpoint file) of one of the ``accepted`` kinds, trained on
-    ``grid`` when given; one-line RunError otherwise."""
-    run = read_stored_run(path, what)
+    ``grid`` when given; one-line RunError otherwise. ``checkpoint``: which checkpoint of a run directory
+    (``"last"``, the default; ``"best"``; a file: :func:`pmapnet.runs.layout.checkpoint_file`)."""
+    run = read_stored_run(path, what, checkpoint)
     kind = get_kind(run.kind, str(run.checkpoint))
     if accepted is not None and run.kind not in accepted:
         takes = " or ".join(f"'{KINDS[k].command}'" for k in accepted)

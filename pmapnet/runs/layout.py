@@ -10,6 +10,10 @@ Run directory layout::
                             checkpoint file alone can be used where a run is expected)
     RUN_DIR/metrics.csv     one row per epoch (and one for a final partial epoch), :mod:`pmapnet.engine.history`
     RUN_DIR/steps.csv       one row every ``train.log_every`` steps: loss and its terms, gradient norm, lr, speed
+    RUN_DIR/best.pt         the checkpoint of the best ``metrics.csv`` row by ``train.best_metric`` (when set)
+    RUN_DIR/checkpoints/    kept checkpoints: ``epoch-EEE-step-SSSSSSS.pt`` (the last ``train.keep_last`` rows),
+                            ``epoch-EEE.pt`` (every epoch's end, ``train.keep_every_epoch``)
+    RUN_DIR/tb/             TensorBoard event files (``train.tensorboard``, when tensorboard is installed)
 """
 
 from __future__ import annotations
@@ -31,9 +35,14 @@ CONFIG = "config.toml"
 RUN_INFO = "run.json"
 METRICS = "metrics.csv"
 STEPS = "steps.csv"
+BEST = "best.pt"
+SNAPSHOTS = "checkpoints"
+TENSORBOARD = "tb"
 RUN_FORMAT = "pmapnet-run"
 #: the files a run writes (their atomic temporaries are ``.<name>.<random><suffix>``), and its lock
-RUN_FILES = (CHECKPOINT, CONFIG, RUN_INFO, METRICS, STEPS)
+RUN_FILES = (CHECKPOINT, CONFIG, RUN_INFO, METRICS, STEPS, BEST)
+#: the directories a run writes (kept checkpoints, TensorBoard events)
+RUN_DIRS = (SNAPSHOTS, TENSORBOARD)
 LOCK_NAME = ".lock"
 
 #: config keys a resume may change (they do not change what is computed, or they extend the budget)
@@ -48,6 +57,13 @@ RESUMABLE_KEYS = frozenset(
         "train.checkpoint_minutes",
         "train.log_every",
         "train.val_batch_size",
+        "train.val_every_epochs",
+        "train.val_every_steps",
+        "train.keep_last",
+        "train.keep_every_epoch",
+        "train.early_stop_patience",
+        "train.early_stop_min_delta",
+        "train.tensorboard",
         "data.verify",
     }
 )
@@ -114,8 +130,45 @@ def is_abandoned(run_dir: Path) -> bool:
     lock, temporaries): a fresh run may reuse it."""
     if (run_dir / CHECKPOINT).exists():
         return False
-    own = {*RUN_FILES, LOCK_NAME}
+    own = {*RUN_FILES, *RUN_DIRS, LOCK_NAME}
     return all(p.name in own or any(p.name.startswith(f".{n}.") for n in RUN_FILES) for p in run_dir.iterdir())
+
+
+#: the names ``--checkpoint`` takes besides a path
+CHECKPOINT_CHOICES = {"last": CHECKPOINT, "best": BEST}
+
+
+def checkpoint_file(run_dir: Path, which: str | Path | None = None) -> Path:
+    """The checkpoint of ``run_dir`` that ``which`` names: ``"last"`` (or None: ``checkpoint.pt``, the latest),
+    ``"best"`` (``best.pt``), or a checkpoint file (a path as given, else a name in ``RUN_DIR`` or
+    ``RUN_DIR/checkpoints``); a one-line RunError naming what the run has when it is not there."""
+    name = CHECKPOINT_CHOICES.get(str(which if which is not None else "last"))
+    if name is not None:
+        path = run_dir / name
+        if not path.is_file():
+            why = (" (it was trained without train.best_metric, or has not validated yet)" if name == BEST
+                   else "")  # fmt: skip
+            raise RunError(f"run {run_dir} has no {name}{why}{_kept_hint(run_dir)}")
+        return path
+    given = Path(str(which))
+    for path in (given, run_dir / given, run_dir / SNAPSHOTS / given):
+        if path.is_file():
+            return path
+    raise RunError(f"checkpoint not found: {given}{_kept_hint(run_dir)}")
+
+
+def kept_checkpoints(run_dir: Path) -> list[Path]:
+    """The kept checkpoints of a run (``checkpoints/*.pt``), by name (epoch, then step)."""
+    return sorted((run_dir / SNAPSHOTS).glob("epoch-*.pt"))
+
+
+def _kept_hint(run_dir: Path) -> str:
+    names = [n for n in (CHECKPOINT, BEST) if (run_dir / n).is_file()]
+    names += [f"{SNAPSHOTS}/{p.name}" for p in kept_checkpoints(run_dir)]
+    if not names:
+        return ""
+    shown = ", ".join(names[:6]) + (f" and {len(names) - 6} more" if len(names) > 6 else "")
+    return f"; it has {shown}"
 
 
 def check_new_run_dir(out: Path) -> None:

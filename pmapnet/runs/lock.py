@@ -18,7 +18,7 @@ import warnings
 from pathlib import Path
 
 from ..errors import RunError
-from .layout import LOCK_NAME, RUN_FILES
+from .layout import LOCK_NAME, RUN_FILES, SNAPSHOTS
 
 try:
     import fcntl
@@ -97,9 +97,10 @@ def _read_pid(fd: int) -> str:
 def remove_temporaries(run_dir: Path) -> list[Path]:
     """Delete the atomic-write temporaries of the run's files that a killed process left; the deleted paths."""
     removed = []
-    for name in RUN_FILES:
-        for stale in run_dir.glob(f".{name}.*"):
-            with contextlib.suppress(OSError):
-                stale.unlink()
-                removed.append(stale)
+    stales = [p for name in RUN_FILES for p in run_dir.glob(f".{name}.*")]
+    stales += list((run_dir / SNAPSHOTS).glob(".epoch-*.pt.*"))  # the kept checkpoints' temporaries
+    for stale in stales:
+        with contextlib.suppress(OSError):
+            stale.unlink()
+            removed.append(stale)
     return removed
