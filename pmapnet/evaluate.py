@@ -128,11 +128,13 @@ def load_run(
 
 
 def _import_plugin(run_dir: Path, cfg: RunConfig) -> None:
-    """Import a run's plug-in BEV source, also from the directory of the file the run recorded for it."""
-    if not registry.is_plugin(cfg.model.bev_source):
+    """Import a run's plug-in BEV source (or a combination's plug-in parts), also from the directories of
+    the files the run recorded for them."""
+    if not registry.plugin_parts(cfg.model.bev_source):
         return
-    recorded = read_run_info(run_dir).get("inputs", {}).get("bev_source", {}).get("file")
-    bev_source_class(cfg.model.bev_source, (os.path.dirname(recorded),) if recorded else ())
+    recorded = read_run_info(run_dir).get("inputs", {}).get("bev_source", {})
+    files = recorded.get("files") or [recorded.get("file")]
+    bev_source_class(cfg.model.bev_source, tuple(os.path.dirname(f) for f in files if f))
 
 
 def eval_dataset(

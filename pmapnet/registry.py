@@ -60,6 +60,11 @@ def bev_parts(name: str) -> tuple[str, ...]:
     return tuple(part.strip() for part in name.split(BEV_JOIN))
 
 
+def plugin_parts(name: str) -> tuple[str, ...]:
+    """The parts of a ``model.bev_source`` value that are plug-ins (``module:Class``), in order."""
+    return tuple(part for part in bev_parts(name) if is_plugin(part))
+
+
 def known(table: dict[str, str], name: object) -> bool:
     """Whether ``name`` is a built-in of ``table`` or has the form ``module:Class`` (nothing is imported)."""
     return isinstance(name, str) and (name in table or is_plugin(name))

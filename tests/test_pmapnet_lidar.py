@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import sys
 from collections import defaultdict
 from pathlib import Path
 
@@ -326,3 +327,36 @@ def test_a_lidar_run_refuses_a_cache_without_points(caches, tmp_path, capsys):
                                "--max-steps", "1", "--out", tmp_path / "r", "--quiet")  # fmt: skip
     assert code == 2 and "has no LiDAR points" in err and "--lidar" in err and "\n" not in err.strip()
     assert not (tmp_path / "r").exists()
+
+
+def test_lidar_plus_a_plugin_trains_and_evaluates_from_another_directory(lidar_cache, tmp_path, capsys, monkeypatch):
+    plugins = tmp_path / "project"
+    plugins.mkdir()
+    (plugins / "my_camera.py").write_text(
+        "import pmapnet\nfrom torch import nn\n\n"
+        "class CameraBEV(pmapnet.BEVSource):\n"
+        "    requires = ('gt',)\n"
+        "    def __init__(self, channels, grid):\n"
+        "        super().__init__(channels=channels, grid=grid)\n"
+        "        self.net = nn.Conv2d(3, channels, 1)\n"
+        "    def forward(self, batch):\n"
+        "        return self.net(batch['gt'])\n"
+    )
+    monkeypatch.setattr(sys, "path", list(sys.path))  # the plug-in's directory is appended while importing
+    monkeypatch.chdir(plugins)  # a user training in their own project directory
+    run = tmp_path / "run"
+    code, _, err = run_pmapnet(capsys, "train", "--train-cache", lidar_cache, "--val-cache", lidar_cache,
+                               "--config", CONFIGS / "lidar-cpu.toml", "--bev", "lidar+my_camera:CameraBEV",
+                               "--max-steps", "1", "--batch-size", "1", "--set", "train.val_batch_size=1",
+                               "--threads", "1", "--out", run, "--quiet")  # fmt: skip
+    assert code == 0, err
+    recorded = json.loads((run / "run.json").read_text())["inputs"]["bev_source"]
+    assert recorded["class"] == "lidar+my_camera:CameraBEV"
+    assert recorded["files"] == [str(plugins / "my_camera.py")]
+    monkeypatch.chdir(tmp_path)
+    sys.path[:] = [p for p in sys.path if p != str(plugins)]
+    monkeypatch.delitem(sys.modules, "my_camera")
+    code, out, err = run_pmapnet(capsys, "eval", "--run", run, "--cache", lidar_cache, "--no-ap", "--fps-runs", "0",
+                                 "--json")  # fmt: skip
+    assert code == 0, err
+    assert 0.0 <= json.loads(out)["miou"] <= 1.0

@@ -222,6 +222,9 @@ def _fit(
     if run_kind.reads_sd and registry.is_plugin(cfg.model.bev_source):
         cls = type(bev_source) if bev_source is not None else bev_source_class(cfg.model.bev_source)
         inputs["bev_source"] = {"class": cfg.model.bev_source, "file": registry.source_file(cls)}
+    elif run_kind.reads_sd and registry.plugin_parts(cfg.model.bev_source):  # a combination with plug-ins
+        files = [registry.source_file(bev_source_class(p)) for p in registry.plugin_parts(cfg.model.bev_source)]
+        inputs["bev_source"] = {"class": cfg.model.bev_source, "file": files[0], "files": files}
     if resume:
         _check_same_inputs(out, inputs)
     if run_kind.reads_sd and cfg.model.uses_sd and cfg.data.online_noise:
