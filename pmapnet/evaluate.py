@@ -285,6 +285,9 @@ def evaluate_run(
     realism: bool = False,
     verify: bool = True,
     checkpoint: str | Path | None = None,
+    vectors: bool = False,
+    protocol: str = "maptr",
+    vectorize: Any = None,
 ) -> dict[str, Any]:
     """``pmapnet eval``: the ``sdprior eval-rasters --json`` object of the run's predictions on ``cache``
     plus ``fps`` (None when ``fps_runs`` is 0) and ``sd_mode`` (and ``sd_shift`` for ``shifted``).
@@ -293,12 +296,22 @@ def evaluate_run(
 
     A refine run gives ``{"S": {...}, "S+H": {...}}`` (both from one pass); an MAE pre-training run the
     scores of its reconstruction of masked GT (see the module docstring). ``realism``: pass
-    ``realism=True`` to sdprior's Evaluator (its result gains ``"realism"``)."""
+    ``realism=True`` to sdprior's Evaluator (its result gains ``"realism"``). ``vectors``: also
+    post-process the heads into vectors (:mod:`pmapnet.vectorize`, parameters ``vectorize``) and score
+    them against the cache's ground-truth vectors under ``protocol`` (:func:`pmapnet.vectors.score_vectors`):
+    the result (a refine run's ``"S+H"``) gains ``"vector"``."""
     run = load_run(run_dir, device, checkpoint=checkpoint)
     dataset = eval_dataset(run, cache, sd, shift, bev_dir, verify=verify)
     scores = run.kind.scores(run.grid, ap=ap, realism=realism)
+    collector = None
+    if vectors:
+        from .vectors import eval_collector
+
+        collector = eval_collector(run, dataset, protocol, vectorize)
     for batch, outputs in iter_outputs(run, dataset, batch_size, workers):
         scores.update(outputs, batch)
+        if collector is not None:
+            collector.update(outputs, batch)
     extra: dict[str, Any] = {"sd_mode": sd}
     if checkpoint is not None:
         extra.update(checkpoint=str(run.checkpoint), step=run.step)
@@ -308,4 +321,9 @@ def evaluate_run(
     def fps(name: str) -> float | None:
         return measure_fps(run, dataset, fps_runs, forward=run.kind.timed_forward(run.model, name))
 
-    return run.kind.eval_result(scores.results(), fps, run, extra)
+    result = run.kind.eval_result(scores.results(), fps, run, extra)
+    if collector is not None:
+        from .vectors import score_vectors
+
+        result.get("S+H", result)["vector"] = score_vectors(collector, dataset.cache, protocol)
+    return result

@@ -8,10 +8,14 @@ Output directory::
     OUT/pred_S.npy      refine runs only: the same for S, the SD branch's initial prediction (pred.npy
                         then holds S+H, the prediction refined by the HD prior); one forward gives both
     OUT/predict.json    what was predicted: run, kind, step, cache, grid, SD input, sample ids (pred.npy's rows)
+    OUT/vectors.parquet with --vectors: the map elements of every sample (pmapnet.vectorize's post-processing
+                        of the three heads; sdprior.vectors' GeoParquet: sample_id, class, score, geometry in
+                        the ego frame, geometry_city in the city frame's CRS from the cache's poses)
     OUT/png/NNNNN.png   with --png: sample NNNNN (its cache index) as panels side by side — SD prior,
                         the BEV input (the observed source's class raster, labelled SIMULATED; the
                         mean |feature| of cached BEV features; nothing for sd-only), prediction (a
-                        refine run: S, then S+H), ground truth
+                        refine run: S, then S+H), ground truth; with --vectors the predicted vectors are
+                        drawn over the prediction and the ground truth
 
 Every file is written atomically (a temporary file renamed over the target). An MAE pre-training run
 (kind ``mae-pretrain``) predicts no HD map from a prior and is refused (``pmapnet eval`` scores its
@@ -55,13 +59,17 @@ def predict_run(
     shift: tuple[float, float, float] = (0.0, 0.0, 0.0),
     verify: bool = True,
     checkpoint: str | Path | None = None,
+    vectors: bool = False,
+    vectorize: Any = None,
 ) -> dict[str, Any]:
     """Write ``pred.npy`` (a refine run: S+H, and ``pred_S.npy``: S) and with ``png`` up to ``png_limit``
     pictures (None = all) for ``cache`` into ``out``; returns the ``predict.json`` object. The cache needs
     no ground truth (its panel is then empty). An MAE pre-training run is refused (RunError).
     ``verify``: check the cache's chunks against its manifest first. ``checkpoint``: which checkpoint of
-    the run (``"last"``, the default; ``"best"``; a file: :func:`pmapnet.evaluate.load_run`). Space for the arrays is reserved
-    before they are written (a full disk is a one-line error, never a crash in the middle)."""
+    the run (``"last"``, the default; ``"best"``; a file: :func:`pmapnet.evaluate.load_run`). Space for
+    the arrays is reserved before they are written (a full disk is a one-line error, never a crash in the middle).
+    ``vectors``: also write ``vectors.parquet`` (post-processing parameters ``vectorize``, a
+    :class:`~pmapnet.config.vectorize.VectorizeConfig`; default P-MapNet's)."""
     out = Path(out)
     if png_limit is not None and not png:
         raise ConfigError(f"png_limit = {png_limit} is given but png is not: no picture is written", key="png_limit")
@@ -79,6 +87,7 @@ def predict_run(
     written_png = 0
     limit = n if png_limit is None else max(0, int(png_limit))
     shape = (n, len(PRED_CHANNELS), h, w)
+    collector = _collector(run, dataset, vectorize) if vectors else None
     with ExitStack() as stack:
         tmps = {name: stack.enter_context(atomic_path(out / name, suffix=".npy")) for name in files}
         arrays = {name: _reserved_memmap(tmp, out / name, shape) for name, tmp in tmps.items()}
@@ -88,6 +97,7 @@ def predict_run(
             stop = start + probs["pred.npy"].shape[0]
             for name, array in arrays.items():
                 array[start:stop] = probs[name]
+            drawn = collector.update(outputs, batch) if collector is not None else None
             for k in range(stop - start):
                 if not png or written_png >= limit:
                     break
@@ -103,6 +113,7 @@ def predict_run(
                     {name: v[k].numpy() for name, v in outputs.items()},
                     shown,
                     dataset.cache.sample_ids[index],
+                    None if drawn is None else drawn[k],
                 )
                 written_png += 1
             start = stop
@@ -124,9 +135,26 @@ def predict_run(
     for name, _, what in run.kind.predicts:
         info[name.removesuffix(".npy")] = _pred_info(name, shape, what or None)
     info["png"] = written_png
+    if collector is not None:
+        info["vectors"] = _write_vectors(out, collector, dataset)
     info["sample_ids"] = list(dataset.cache.sample_ids)
     write_json_atomic(out / "predict.json", info)
     return info
+
+
+def _collector(run: Any, dataset: Any, vectorize: Any) -> Any:
+    from .vectors import VectorCollector, VectorizeConfig
+
+    return VectorCollector(run.grid, vectorize or VectorizeConfig(), dataset.cache.sample_ids)
+
+
+def _write_vectors(out: Path, collector: Any, dataset: Any) -> dict[str, Any]:
+    from sdprior.vectors import write_vectors
+
+    from .vectors import VECTORS_FILE
+
+    write_vectors(out / VECTORS_FILE, collector.frame(dataset.cache))
+    return {"file": VECTORS_FILE, **collector.timing(), "vectorize": collector.cfg.to_dict()}
 
 
 def _reserved_memmap(tmp: Path, target: Path, shape: tuple[int, ...]) -> np.memmap:
@@ -169,9 +197,11 @@ def _save_panels(
     outputs: dict[str, np.ndarray],
     shown: list[tuple[np.ndarray, str]],
     sample_id: str,
+    elements: list[Any] | None = None,
 ) -> None:
     """One PNG: SD prior | BEV input | the predictions ``shown`` ((4, H, W) probabilities, title) | ground
-    truth (sdprior's raster colours)."""
+    truth (sdprior's raster colours); ``elements`` (the sample's predicted vectors) are drawn over the
+    last prediction and the ground truth."""
     import cv2
 
     from sdprior.raster.png import render_sample
@@ -195,6 +225,12 @@ def _save_panels(
     gt = item.get("gt")
     gt_masks = (gt > 0).astype(np.uint8) if gt is not None else np.zeros_like(pred_masks[0][0])
     panels.append((render_sample(gt_masks, None, scale), "ground truth" if gt is not None else "no ground truth"))
+    if elements is not None:
+        from .vectors import draw_elements
+
+        for k in (-2, -1):  # the (final) prediction and the ground truth
+            tile, title = panels[k]
+            panels[k] = (draw_elements(tile, elements, run.grid, scale), f"{title} + predicted vectors")
 
     gap = 6
     tiles = [np.concatenate([_strip(title, tile.shape[1]), tile], axis=0) for tile, title in panels]

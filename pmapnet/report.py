@@ -79,10 +79,32 @@ def format_result(result: dict[str, Any]) -> str:
         lines.append(f"mAP: {_pct(result['map'])}")
     if result.get("realism") is not None:
         lines += ["", *_realism_lines([result["realism"]], 14)]
+    if result.get("vector") is not None:
+        lines += ["", *vector_lines(result["vector"])]
     fps = result.get("fps")
     lines.append("")
     lines.append(f"forward: {fps:.2f} FPS (batch 1, median)" if fps else "forward: not timed")
     return "\n".join(lines)
+
+
+def vector_lines(vector: dict[str, Any]) -> list[str]:
+    """The vector AP table of ``pmapnet eval --vectors`` (its protocol, per class and threshold, mAP) and
+    the post-processing time."""
+    title = f"vector AP (%, {vector['protocol']})"
+    lines = [f"{title:16}" + "".join(f"{c:>14}" for c in (*CLASSES, "mean"))]
+    for t in vector["thresholds_m"]:
+        key = f"{t:g}" if f"{t:g}" in vector["ap"][CLASSES[0]] else f"{t}"
+        row = [vector["ap"][c][key] for c in CLASSES]
+        defined = [v for v in row if v is not None]
+        mean = sum(defined) / len(defined) if defined else None
+        lines.append(f"{'CD <= ' + f'{t:g}' + ' m':16}" + "".join(f"{_pct(v):>14}" for v in (*row, mean)))
+    post = vector["postprocess"]
+    ms = post["ms_per_sample_median"]
+    lines.append(
+        f"vector mAP: {_pct(vector['map'])} over {vector['samples']} samples; post-processing "
+        + (f"{ms:.1f} ms/sample (median), {post['elements']} elements" if ms is not None else "not run")
+    )
+    return lines
 
 
 def _realism_lines(realisms: list[dict[str, Any]], width: int, which: str = "") -> list[str]:
@@ -158,6 +180,8 @@ def _format_pair(s: dict[str, Any], sh: dict[str, Any]) -> str:
     if s.get("realism") is not None and sh.get("realism") is not None:
         lines += ["", *_realism_lines([s["realism"], sh["realism"]], 19, " S / S+H")]
     lines.append("")
+    if sh.get("vector") is not None:
+        lines += ["", "S+H:", *vector_lines(sh["vector"])]
     if s.get("fps") and sh.get("fps"):
         lines.append(f"forward: S {s['fps']:.2f} FPS, S+H {sh['fps']:.2f} FPS (batch 1, median)")
     else:

@@ -123,6 +123,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--realism", action="store_true", help="add sdprior's realism measures (skeleton-length ratio, fragments)"
     )
+    _vector_args(p, "also post-process the heads into vectors and score them against the cache's GT vectors")
+    p.add_argument(
+        "--protocol",
+        choices=("maptr", "pmapnet", "pmapnet-fixed"),
+        default="maptr",
+        help="with --vectors: the vector AP protocol (default maptr)",
+    )
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("predict", help="write prediction rasters (and PNGs)", description=_DOC["predict"])
@@ -130,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (pred.npy, predict.json, png/)")
     p.add_argument("--png", action="store_true", help="also write one PNG per sample")
     p.add_argument("--png-limit", type=a.integer(0), metavar="N", help="at most N PNGs")
+    _vector_args(p, "also write OUT/vectors.parquet: the map elements (GeoParquet, ego and city frame)")
     p.set_defaults(func=_predict)
 
     p = sub.add_parser("bench", help="time the post-BEV model (or the MAE head)", description=_DOC["bench"])
@@ -283,6 +291,27 @@ def _no_verify(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _vector_args(p: argparse.ArgumentParser, what: str) -> None:
+    """``--vectors`` and the post-processing's ``--set vectorize.KEY=VALUE`` of eval and predict."""
+    p.add_argument("--vectors", action="store_true", help=what)
+    p.add_argument(
+        "--set",
+        action="append",
+        type=a.assignment,
+        metavar="vectorize.KEY=VALUE",
+        help="with --vectors: a post-processing parameter, e.g. --set vectorize.dbscan_eps=1.0 (repeatable)",
+    )
+
+
+def _vectorize(args: argparse.Namespace) -> Any:
+    """The ``[vectorize]`` table of ``--set`` (given without ``--vectors``: refused)."""
+    from ..vectors import vectorize_config
+
+    if args.set and not args.vectors:
+        raise UsageError(f"{args.command}: --set vectorize.KEY=VALUE applies to --vectors; it is not given")
+    return vectorize_config(args.set)
+
+
 def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, metavar="RUN_DIR", help="a run directory of 'pmapnet train'")
     p.add_argument(
@@ -403,6 +432,9 @@ def _eval(args: argparse.Namespace) -> int:
         realism=args.realism,
         verify=args.verify is not False,
         checkpoint=args.checkpoint,
+        vectors=args.vectors,
+        protocol=args.protocol,
+        vectorize=_vectorize(args),
     )
     print(json.dumps(result, indent=2) if args.json else format_result(result))
     return 0
@@ -422,11 +454,16 @@ def _predict(args: argparse.Namespace) -> int:
         bev_dir=args.bev_dir,
         verify=args.verify is not False,
         checkpoint=args.checkpoint,
+        vectors=args.vectors,
+        vectorize=_vectorize(args),
     )
     shape = "x".join(str(v) for v in info["pred"]["shape"])
     pictures = f", {info['png']} PNGs in {os.path.join(args.out, 'png')}" if args.png else ""
     refined = f" (S+H; S in {os.path.join(args.out, 'pred_S.npy')})" if "pred_S" in info else ""
     print(f"{os.path.join(args.out, 'pred.npy')}: ({shape}) float16 probabilities{refined}{pictures}")
+    if "vectors" in info:
+        v = info["vectors"]
+        print(f"{os.path.join(args.out, v['file'])}: {v['elements']} map elements of {v['samples']} samples")
     return 0
 
 
