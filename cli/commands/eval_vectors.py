@@ -77,7 +77,8 @@ def format_table(result: dict[str, Any]) -> str:
         lines.append(f"{'CD <= ' + key + ' m':16}" + "".join(f"{_pct(v):>14}" for v in (*row, mean)))
     lines += [
         "",
-        f"{'instances':16}" + "".join(f"{c['pred']:>7} / {c['gt']:<5}" for c in (result["counts"][n] for n in CLASSES)),
+        f"{'instances':16}"
+        + "".join(f"{str(c['pred']) + ' / ' + str(c['gt']):>14}" for c in (result["counts"][n] for n in CLASSES)),
         f"mAP: {_pct(result['map'])}   (instances: predicted / ground truth, as the protocol counts them; "
         "- = no instance)",
     ]
