@@ -26,6 +26,7 @@ all of our MAE's parameters (115.74 M at that size: it has none of the reference
 
 from __future__ import annotations
 
+import math
 import os
 import resource
 import statistics
@@ -122,6 +123,46 @@ def synthetic_cloud(n: int, seed: int = 0) -> Tensor:
     z = torch.where(wall, -1.8 + 5.8 * torch.rand(n, generator=gen), -1.8 + 0.05 * torch.randn(n, generator=gen))
     intensity = 255 * torch.rand(n, generator=gen)
     return torch.stack([x, y, z, intensity, dt], dim=1).to(torch.float32)
+
+
+#: a nuScenes-like rig (camera: yaw degrees CCW from the ego x axis, position x, y, z metres in the ego frame)
+_NUSCENES_RIG = {
+    "CAM_FRONT_LEFT": (55.0, 1.52, 0.49, 1.51),
+    "CAM_FRONT": (0.0, 1.70, 0.02, 1.51),
+    "CAM_FRONT_RIGHT": (-55.0, 1.50, -0.49, 1.52),
+    "CAM_BACK_LEFT": (110.0, 1.04, 0.48, 1.56),
+    "CAM_BACK": (180.0, 0.03, 0.00, 1.58),
+    "CAM_BACK_RIGHT": (-110.0, 1.06, -0.47, 1.55),
+}
+
+
+def synthetic_cameras(
+    batch_size: int, cameras: tuple[str, ...], image_size: tuple[int, int], seed: int = 0
+) -> dict[str, Tensor]:
+    """Camera inputs of ``batch_size`` samples, seeded: ``images`` (B, N, 3, h, w) uint8 noise,
+    ``intrinsics`` (B, N, 3, 3) (nuScenes' 1266 px focal length at 1600 x 900, scaled to ``image_size`` =
+    (h, w)) and ``cam_to_ego`` (B, N, 4, 4): level cameras at nuScenes' positions and yaws for its camera
+    names, others evenly around a 1.5 m-high mast."""
+    h, w = image_size
+    n = len(cameras)
+    gen = torch.Generator().manual_seed(seed)
+    images = torch.randint(0, 256, (batch_size, n, 3, h, w), generator=gen, dtype=torch.uint8)
+    k = torch.tensor([[1266.0 * w / 1600, 0.0, 816.0 * w / 1600], [0.0, 1266.0 * h / 900, 491.0 * h / 900], [0, 0, 1]])
+    # camera axes (x right, y down, z forward) in a forward-looking ego frame (x forward, y left, z up)
+    base = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    poses = []
+    for i, name in enumerate(cameras):
+        yaw, x, y, z = _NUSCENES_RIG.get(name, (360.0 * i / n, 0.0, 0.0, 1.5))
+        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        pose = torch.eye(4)
+        pose[:3, :3] = torch.tensor([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ base
+        pose[:3, 3] = torch.tensor([x, y, z])
+        poses.append(pose)
+    return {
+        "images": images,
+        "intrinsics": k.expand(batch_size, n, 3, 3).clone(),
+        "cam_to_ego": torch.stack(poses).expand(batch_size, n, 4, 4).clone(),
+    }
 
 
 def _timed(fn: Callable[[], object], repeats: int, warmup: int, device: torch.device) -> list[float]:
@@ -292,7 +333,8 @@ def bench(
 
     With ``bev`` (and ``cfg.bev_source`` not ``cached``) the BEV source is also timed alone (:func:`bench_bev_source`):
     ``bev_source``, ``bev_ms_per_forward``, ``bev_params`` (and ``points``, the cloud size per sample, for a
-    source that reads LiDAR points: ``lidar``, ``lidar+observed``...).
+    source that reads LiDAR points: ``lidar``, ``lidar+observed``...; ``cameras``, ``image_size`` for one
+    that reads images: ``camera``, ``camera+lidar``).
     """
 
     def build(dev: torch.device) -> _Subject:
@@ -324,7 +366,9 @@ def bench_bev_source(
 ) -> dict[str, Any]:
     """The BEV source of ``cfg`` alone (eval mode, no autograd; channels-last in the fast variant, as the
     model runs it): ``bev_source``, ``bev_ms_per_forward`` (median), ``bev_params`` and, for a source that
-    reads LiDAR points, ``points`` (:func:`synthetic_cloud` of that size per sample, no padding)."""
+    reads LiDAR points, ``points`` (:func:`synthetic_cloud` of that size per sample, no padding); for one
+    that reads camera images, ``cameras`` and ``image_size`` (:func:`synthetic_cameras`: ``model.camera``'s
+    cameras and image size)."""
     from .models.bev import make_bev_source
     from .models.heads import to_memory_format
 
@@ -339,6 +383,11 @@ def bench_bev_source(
         data["points"] = clouds.to(device)
         data["points_mask"] = torch.ones(batch_size, points, device=device)
         keys["points"] = points
+    if "images" in source.requires:
+        cams = cfg.camera
+        for key, value in synthetic_cameras(batch_size, cams.cameras, cams.image_size).items():
+            data[key] = value.to(device)
+        keys["cameras"], keys["image_size"] = len(cams.cameras), list(cams.image_size)
     if "bev" in source.requires:
         gen = torch.Generator(device="cpu").manual_seed(0)
         data["bev"] = torch.randn(batch_size, cfg.bev_channels, *grid.shape, generator=gen).to(device)

@@ -28,6 +28,7 @@ BEV_SOURCES: dict[str, str] = {
     "sd-only": "pmapnet.models.bev.sd_only:SDOnlyBEV",
     "observed": "pmapnet.models.bev.simulated:SimulatedObservation",
     "lidar": "pmapnet.models.bev.pointpillars:PointPillarsBEV",
+    "camera": "pmapnet.models.bev.camera:CameraBEV",
 }
 
 #: joins the parts of a combined BEV source (``lidar+observed``: their channels concatenated)

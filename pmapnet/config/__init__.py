@@ -3,8 +3,8 @@ sweep script can read and validate a run's ``config.toml`` cheaply.
 
 - :class:`RunConfig` (:mod:`.run`): the seven tables of a run, TOML I/O (:func:`load_config`,
   :func:`to_toml`, :func:`read_toml`), dotted overrides;
-- the tables: :class:`ModelConfig`, :class:`ObservedConfig`, :class:`LidarConfig` (:mod:`.model`); :class:`MAEConfig`,
-  :class:`MaskConfig` (:mod:`.mae`); :class:`LossConfig` (:mod:`.loss`); :class:`DataConfig`,
+- the tables: :class:`ModelConfig`, :class:`ObservedConfig`, :class:`LidarConfig`, :class:`CameraConfig`
+  (:mod:`.model`); :class:`MAEConfig`, :class:`MaskConfig` (:mod:`.mae`); :class:`LossConfig` (:mod:`.loss`); :class:`DataConfig`,
   :class:`OptimConfig`, :class:`TrainConfig`, :class:`RefineConfig` (:mod:`.training`);
 - :mod:`.fields`: the one validator set and the generic table behaviour they share.
 """
@@ -13,7 +13,17 @@ from __future__ import annotations
 
 from .loss import SEG_LOSSES, LossConfig
 from .mae import MAE_CPU_SMALL, MAE_TINY, MASK_MODES, MAEConfig, MaskConfig
-from .model import BEV_SOURCES, CPU_SMALL, FUSION_MODES, TINY, VARIANTS, LidarConfig, ModelConfig, ObservedConfig
+from .model import (
+    BEV_SOURCES,
+    CPU_SMALL,
+    FUSION_MODES,
+    TINY,
+    VARIANTS,
+    CameraConfig,
+    LidarConfig,
+    ModelConfig,
+    ObservedConfig,
+)
 from .run import BASE_SECTIONS, SECTIONS, RunConfig, differing_keys, load_config, read_toml, to_toml
 from .training import DEVICES, REFINE_INPUTS, DataConfig, OptimConfig, RefineConfig, TrainConfig
 
@@ -31,6 +41,7 @@ __all__ = [
     "SEG_LOSSES",
     "TINY",
     "VARIANTS",
+    "CameraConfig",
     "DataConfig",
     "LidarConfig",
     "LossConfig",

@@ -181,7 +181,9 @@ class CameraConfig(f.Table):
             and all(isinstance(v, int) and not isinstance(v, bool) and v >= 32 and v % 32 == 0 for v in size)
         ):
             raise f.fail(
-                self, "image_size", f"must be [height, width] in pixels, multiples of 32 (e.g. [128, 352]); got {size!r}"
+                self,
+                "image_size",
+                f"must be [height, width] in pixels, multiples of 32 (e.g. [128, 352]); got {size!r}",
             )
         f.setfield(self, "image_size", (int(size[0]), int(size[1])))
 

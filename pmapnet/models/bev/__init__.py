@@ -5,7 +5,8 @@
 - ``sd-only`` (:mod:`.sd_only`): a learned constant map (the SD prior alone);
 - ``observed`` (:mod:`.simulated`): a SIMULATION of onboard perception from the ground truth;
 - ``lidar`` (:mod:`.pointpillars`): PointPillars on LiDAR points (P-MapNet's LiDAR branch);
-- several joined by ``+`` (:mod:`.combined`): ``lidar+observed``, their channels concatenated.
+- ``camera`` (:mod:`.camera`): EfficientNet-B0 + view MLPs + ground projection (P-MapNet's camera branch);
+- several joined by ``+`` (:mod:`.combined`): ``lidar+observed``, ``camera+lidar``, their channels concatenated.
 """
 
 from __future__ import annotations
