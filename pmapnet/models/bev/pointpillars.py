@@ -31,7 +31,9 @@ Differences from the reference (its quirks, ``model/utils/voxel.py`` and ``point
   older sweeps first.
 
 ``variant``: ``reference`` — P-MapNet's structure and size (``w`` = 64, C = 128: 4,040,000 parameters,
-the count of its ``PointPillarEncoder``; the parameter names match its ``pp.`` sub-module) — or ``fast``
+the count of its ``PointPillarEncoder``; its parameters are P-MapNet's ``pp.`` ones with the 2-D part under
+``trunk.`` and every 2-D kernel transposed, since the reference convolves the (x, y) grid and we the (y, x)
+raster: given those weights it computes the same map, to 2e-7, ``benchmarks/lidar_encoder.py``) — or ``fast``
 (:class:`FastTrunk`, same inputs and outputs).
 """
 
