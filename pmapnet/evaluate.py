@@ -200,6 +200,8 @@ def eval_dataset(
         points=kind.reads_sd and "points" in run.requires(),
         max_points=run.config.data.max_points,
         points_seed=run.config.train.seed,
+        cameras=run.config.model.camera.cameras if kind.reads_sd and "images" in run.requires() else None,
+        image_size=run.config.model.camera.image_size,
     )
     if kind.reads_sd and sd == "shifted" and _uses_sd(run):
         check_sd_coverage(dataset, "evaluation", f"the shift {tuple(shift)} (dx m, dy m, dyaw deg)", EVAL_EPOCH)

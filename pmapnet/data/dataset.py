@@ -14,7 +14,12 @@ below) is a dict of tensors, the model's batch keys (``pmapnet.models.PMapNet.fo
   ``points=True``: for a BEV source that requires ``"points"``, the built-in ``lidar``; the cache must be
   built with ``sdprior cache ... --lidar``): those on the grid, at most ``max_points`` of them (a seeded
   uniform subsample, :mod:`pmapnet.data.points`). Batch them with :func:`pmapnet.data.collate_batch`,
-  which pads them and adds ``"points_mask"``.
+  which pads them and adds ``"points_mask"``;
+- ``"images"`` (N, 3, h, w) uint8 RGB, ``"intrinsics"`` (N, 3, 3), ``"cam_to_ego"`` (N, 4, 4) float32: the
+  sample's camera images, decoded in the loader's workers and resized to ``image_size`` with their
+  intrinsics adjusted, in the order ``cameras`` (only with ``cameras``: for a BEV source that requires
+  ``"images"``, the built-in ``camera``; the cache must be built with ``sdprior cache ... --cameras``;
+  :mod:`pmapnet.data.cameras`).
 
 **SD input** (:class:`SDInput`): ``cached`` uses the cache's rasters as they are; ``none`` zeroes them
 (the prior-reliance diagnostic of ``pmapnet eval --sd none``); ``noise`` re-draws every sample's raster
@@ -56,6 +61,7 @@ from sdprior.errors import first_line
 from sdprior.grid import EgoGrid, PoseNoise
 
 from ..errors import DataError
+from .cameras import camera_tensors
 from .points import cap_points, check_points, crop_to_grid
 
 #: modes of :class:`SDInput`
@@ -183,7 +189,8 @@ class MapDataset(Dataset):
     where they usually are); ``bev_channels``: their expected C (checked). ``require_gt``: refuse a cache
     without ground truth. ``points``: return the sample's LiDAR points (the cache must have them), cropped
     to the grid and capped at ``max_points`` (0: no cap) by a subsample seeded with ``points_seed``, the
-    epoch and the sample index.
+    epoch and the sample index. ``cameras``: return the images of these cameras (in this order; the cache
+    must have them), resized to ``image_size`` = (height, width) pixels (None: no images).
     """
 
     def __init__(
@@ -197,6 +204,8 @@ class MapDataset(Dataset):
         points: bool = False,
         max_points: int = 0,
         points_seed: int = 0,
+        cameras: Sequence[str] | None = None,
+        image_size: tuple[int, int] = (128, 352),
     ) -> None:
         self.cache = cache if isinstance(cache, CacheDataset) else open_cache(cache, role, require_gt)
         self.grid = self.cache.grid
@@ -224,6 +233,13 @@ class MapDataset(Dataset):
                 f"{role} cache {self.cache.path} has no LiDAR points; the BEV source reads them: rebuild it "
                 "with 'sdprior cache ... --lidar'"
             )
+        self.cameras = tuple(cameras) if cameras is not None else None
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        if self.cameras is not None and not getattr(self.cache, "has_cameras", False):
+            raise DataError(
+                f"{role} cache {self.cache.path} has no camera images; the BEV source reads them: rebuild it "
+                "with 'sdprior cache ... --cameras'"
+            )
 
     def __len__(self) -> int:
         return len(self.cache)
@@ -246,7 +262,32 @@ class MapDataset(Dataset):
             item["bev"] = self._bev(raw["sample_id"])
         if self.points:
             item["points"] = torch.from_numpy(self.read_points(int(index), int(epoch)))
+        if self.cameras is not None:
+            item.update(self.read_cameras(int(index)))
         return item
+
+    # -- cameras ----------------------------------------------------------------------------------------
+    def read_cameras(self, index: int) -> dict[str, torch.Tensor]:
+        """Sample ``index``'s ``images``, ``intrinsics`` and ``cam_to_ego`` as ``ds[index]`` gives them
+        (decoded, ordered as ``cameras``, resized to ``image_size``)."""
+        from sdprior.errors import SdpriorError
+
+        cameras = self.cameras if self.cameras is not None else ()
+        try:
+            raw = self.cache.read_cameras(int(index))
+        except (OSError, ValueError, SdpriorError) as exc:
+            raise DataError(
+                f"cache {self.cache.path}: cannot read the camera images of sample {index} ({first_line(exc)})"
+            ) from None
+        return camera_tensors(
+            raw["names"],
+            raw["images"],
+            raw["intrinsics"],
+            raw["sample_ego_from_camera"],
+            cameras,
+            self.image_size,
+            what=f"cache {self.cache.path} sample {index}",
+        )
 
     # -- LiDAR points -----------------------------------------------------------------------------------
     def read_points(self, index: int, epoch: int = 0) -> np.ndarray:
@@ -346,6 +387,7 @@ class MapDataset(Dataset):
             "arrays": list(self.cache.available),
             "bev_dir": str(self.bev_dir.resolve()) if self.bev_dir is not None else None,
             **({"points": True, "max_points": self.max_points} if self.points else {}),
+            **({"cameras": list(self.cameras), "image_size": list(self.image_size)} if self.cameras else {}),
         }
 
 

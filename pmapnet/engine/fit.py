@@ -59,7 +59,7 @@ from ..data import (
 from ..data.checks import check_sd_coverage, verify_caches
 from ..devices import autocast, resolve_device
 from ..errors import ConfigError, DataError, DivergedError, Interrupted, RunError
-from ..models.bev import BEVSource, bev_source_class
+from ..models.bev import BEVSource, bev_source_class, init_pretrained
 from ..report import epoch_summary
 from ..runs.checkpoint import (
     TrainState,
@@ -278,6 +278,7 @@ def _datasets(
     requires = bev_source_class(cfg.model.bev_source).requires if kind.reads_sd else ()
     wants_bev = "bev" in requires
     points = "points" in requires
+    cameras = cfg.model.camera.cameras if "images" in requires else None
     for name, given in (("train_bev_dir", train_bev_dir), ("val_bev_dir", val_bev_dir)):
         if given is not None and not wants_bev:
             source = cfg.model.bev_source if kind.reads_sd else f"of a {kind.name} run (none)"
@@ -302,6 +303,8 @@ def _datasets(
         points=points,
         max_points=cfg.data.max_points,
         points_seed=cfg.train.seed,
+        cameras=cameras,
+        image_size=cfg.model.camera.image_size,
     )
     val_ds = MapDataset(
         val_data,
@@ -311,6 +314,8 @@ def _datasets(
         points=points,
         max_points=cfg.data.max_points,
         points_seed=cfg.train.seed,
+        cameras=cameras,
+        image_size=cfg.model.camera.image_size,
     )
     return train_ds, val_ds
 
@@ -381,6 +386,7 @@ def _run(
     _seed_everything(cfg.train.seed)
     model: Any = kind.build(cfg, train_ds.grid, bev_source)
     if not resume:
+        init_pretrained(model)  # the BEV sources' own weights files (model.camera.weights)
         kind.init_weights(model, cfg)  # refine: the pre-trained MAE (and the SD run of init_sd)
     model = ddp.sync_batchnorm(model.to(device), ctx)
     loss_fn = PMapNetLoss(cfg.loss).to(device)

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+from torch import nn
+
 from sdprior.grid import EgoGrid
 
 from ... import registry
@@ -48,6 +50,16 @@ def make_bev_source(cfg: ModelConfig, grid: EgoGrid) -> BEVSource:
     return source
 
 
+def init_pretrained(model: nn.Module) -> None:
+    """A fresh run's start: every BEV source (or part of one) in ``model`` with an ``init_pretrained()``
+    method loads its weights file (the camera trunk's ``model.camera.weights``) or warns that it starts
+    from random weights. Resumed and loaded runs skip this: their checkpoint holds the weights."""
+    for module in model.modules():
+        hook = getattr(module, "init_pretrained", None)
+        if callable(hook):
+            hook()
+
+
 __all__ = [
     "BEVSource",
     "CachedBEV",
@@ -57,6 +69,7 @@ __all__ = [
     "batch_size",
     "bev_source_class",
     "check_bev",
+    "init_pretrained",
     "make_bev_source",
     "sample_index",
 ]
