@@ -3,7 +3,7 @@
 Build:  sdprior cache (--sdmap STORE... | --city NAME...)
         (--dataroot D [--version V] [--split NAME | --scenes FILE] | --av2-root DIR | --poses FILE |
         --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto [--instances] [--directions]]
-        [--lidar [--sweeps N] [--min-distance M]]
+        [--lidar [--sweeps N] [--min-distance M]] [--cameras [NAME,...]]
         [--range ...] [--res ...] [--channels ...] [--workers N] [--shard i/n]
 Verify: sdprior cache verify CACHE_DIR [--repair [--workers N]]
 
@@ -17,6 +17,12 @@ The manifest records the selection.
 sample's LiDAR points from the raw sweep files (lidar.parquet: files relative to the dataset root, a 4x4
 transform and dt per sweep; CacheDataset's read_points(i) and ds[i]['points']); every sweep file is
 checked to exist before anything is written. Rerunning a build with --lidar adds or replaces it.
+
+--cameras [NAME,...] (with --dataroot or --av2-root; default all: nuScenes' six CAM_*, AV2's seven ring
+cameras) records, per sample, each camera's image file (relative to the dataset root), intrinsic and
+camera -> sample-ego transform (cameras.parquet; CacheDataset's read_cameras(i) and ds[i]['cameras']);
+every image is checked to exist before anything is written. Rerunning a build with --cameras adds or
+replaces it.
 
 A cache belongs to one configuration: a build of another into the same CACHE_DIR is refused at once.
 Builds of the same configuration (the same command twice, or --shard i/n jobs of a cluster) share the
@@ -42,7 +48,12 @@ from sdprior.errors import ConfigError
 from .. import raster_args
 
 #: library parameters of this command's messages -> its flags (``split`` is left as the word it is)
-PARAMETER_FLAGS = {"scenes_file": "--scenes", "sweeps": "--sweeps", "min_distance": "--min-distance"}
+PARAMETER_FLAGS = {
+    "scenes_file": "--scenes",
+    "sweeps": "--sweeps",
+    "min_distance": "--min-distance",
+    "cameras": "--cameras",
+}
 
 HELP = "build (or verify) a training cache of SD priors and HD ground truth"
 DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
@@ -61,6 +72,7 @@ _BUILD_ONLY = {
     "scenes": "--scenes",
     "hdmap": "--hdmap",
     "lidar": "--lidar",
+    "cameras": "--cameras",
 }
 
 
@@ -147,6 +159,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=2.2,
         metavar="M",
         help="drop points with |x| < M and |y| < M in the sensor frame (the ego vehicle; default 2.2 m)",
+    )
+    cameras = parser.add_argument_group("cameras (with --dataroot or --av2-root)")
+    cameras.add_argument(
+        "--cameras",
+        nargs="?",
+        const="all",
+        metavar="NAME,...",
+        help="also record each sample's camera images and calibrations (cameras.parquet) so training reads "
+        "the images from the dataset root; default all cameras (nuScenes' six, AV2's seven ring cameras)",
     )
     parser.add_argument("--out", metavar="CACHE_DIR", help="cache directory to create, resume or repair")
     raster_args.add_patch_arguments(parser)
@@ -236,6 +257,11 @@ def run(args: argparse.Namespace) -> int:
         lidar = lidar_recipes(selected, args.sweeps, args.min_distance)  # every sweep file checked, nothing written
     elif args.sweeps is not None:
         raise ConfigError("--sweeps goes with --lidar")
+    camera_records = None
+    if args.cameras:
+        from sdprior.cache.cameras import camera_records as records_of
+
+        camera_records = records_of(selected, args.cameras)  # every image checked, nothing written
     summary = build_cache(
         args.out,
         samples,
@@ -256,6 +282,15 @@ def run(args: argparse.Namespace) -> int:
 
         path = write_lidar(args.out, lidar, read_manifest(args.out)["samples_sha256"])
         lidar_note = f"; LiDAR: {describe(lidar)} under {lidar.root} ({path.stat().st_size:,} bytes)"
+    if camera_records is not None:
+        from sdprior.cache import read_manifest
+        from sdprior.cache.cameras import describe as describe_cameras
+        from sdprior.cache.cameras import write_cameras
+
+        path = write_cameras(args.out, camera_records, read_manifest(args.out)["samples_sha256"])
+        lidar_note += (
+            f"; cameras: {describe_cameras(camera_records)} under {camera_records.root} ({path.stat().st_size:,} bytes)"
+        )
     chosen = selected.selection or {}
     scenes = ""
     if chosen.get("scenes") is not None:

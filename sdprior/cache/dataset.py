@@ -17,6 +17,7 @@ from ..errors import CacheError
 from ..grid import EgoGrid, PoseNoise, RasterSpec
 from .config import CacheConfig
 from .layout import (
+    CAMERAS_NAME,
     LIDAR_NAME,
     ArrayInfo,
     array_infos,
@@ -27,7 +28,9 @@ from .layout import (
 )
 
 if TYPE_CHECKING:
+    from ..sensors.cameras import CameraFrame
     from ..sensors.recipe import LidarRecipe
+    from .cameras import CameraIndex
     from .lidar import LidarIndex
 
 #: a sample as ``ds[i]`` returns it before ``transforms``: arrays, ``pose``, ``index``, ``sample_id``, ``city``
@@ -48,6 +51,9 @@ class CacheDataset:
       ``points``): x, y, z (metres, the sample's ego frame: x forward, y left, z up), intensity (0..255),
       dt (s), read from the raw sweep files of the dataset root the cache records (``lidar_root``
       overrides it, for a dataset that moved); N varies per sample;
+    - ``cameras`` (a dict, :meth:`read_cameras`) when the cache was built with ``--cameras`` (and
+      ``arrays`` is None or names ``cameras``): the sample's images decoded from the dataset root the
+      cache records (``camera_root`` overrides it) and their calibrations;
     - ``pose`` (3,) float64: city x, y (metres), yaw (degrees CCW from east), the true (noise-free) pose;
     - ``index`` (int), ``sample_id`` (str) and ``city`` (str, ``""`` where unknown, so it collates).
 
@@ -70,6 +76,7 @@ class CacheDataset:
         check_complete: bool = True,
         copy: bool = True,
         lidar_root: str | Path | None = None,
+        camera_root: str | Path | None = None,
     ) -> None:
         import pyarrow.parquet as pq
 
@@ -91,6 +98,15 @@ class CacheDataset:
             if not self.has_points:
                 raise CacheError(f"{self.path}: no points in this cache (build it with 'sdprior cache ... --lidar')")
             self.arrays.remove("points")
+        #: whether the cache records camera images (``cameras.parquet``): :meth:`read_cameras` works
+        self.has_cameras: bool = (self.path / CAMERAS_NAME).is_file()
+        self._camera_root = None if camera_root is None else Path(camera_root)
+        self._cameras: CameraIndex | None = None
+        self._cameras_selected = self.has_cameras and (arrays is None or "cameras" in self.arrays)
+        if "cameras" in self.arrays:
+            if not self.has_cameras:
+                raise CacheError(f"{self.path}: no cameras in this cache (build it with 'sdprior cache ... --cameras')")
+            self.arrays.remove("cameras")
         unknown = [a for a in self.arrays if a not in self._infos]
         if unknown:
             raise CacheError(
@@ -148,7 +164,11 @@ class CacheDataset:
 
     def has(self, name: str) -> bool:
         """Whether ``ds[i]`` carries the array ``name`` (it is in the cache and selected by ``arrays``)."""
-        return name in self.arrays or (name == "points" and self._points_selected)
+        return (
+            name in self.arrays
+            or (name == "points" and self._points_selected)
+            or (name == "cameras" and self._cameras_selected)
+        )
 
     @property
     def lidar_root(self) -> Path | None:
@@ -178,6 +198,42 @@ class CacheDataset:
         root = self.lidar_root
         assert root is not None
         return read_recipe(recipe, root)
+
+    @property
+    def camera_root(self) -> Path | None:
+        """The dataset root the images are read from (``None`` without cameras)."""
+        if not self.has_cameras:
+            return None
+        return self._camera_root if self._camera_root is not None else self._camera_index().root
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        """The cameras every sample records, in order (``()`` without cameras)."""
+        return self._camera_index().cameras if self.has_cameras else ()
+
+    def _camera_index(self) -> CameraIndex:
+        if self._cameras is None:
+            from .cameras import CameraIndex
+
+            self._cameras = CameraIndex(self.path / CAMERAS_NAME, len(self), self.manifest.get("samples_sha256"))
+        return self._cameras
+
+    def camera_frames(self, i: SupportsIndex) -> list[CameraFrame]:
+        """Sample ``i``'s :class:`~sdprior.sensors.cameras.CameraFrame` per camera (no image read)."""
+        if not self.has_cameras:
+            raise CacheError(f"{self.path}: no cameras in this cache (build it with 'sdprior cache ... --cameras')")
+        return self._camera_index().frames(self._row(i), self.camera_root)
+
+    def read_cameras(self, i: SupportsIndex) -> dict[str, Any]:
+        """Sample ``i``'s cameras: ``images`` (Ncam, H, W, 3) uint8 RGB at their original size -- a list of
+        (H_k, W_k, 3) arrays instead when the cameras' sizes differ (Argoverse 2's portrait
+        ring_front_center) --, ``intrinsics`` (Ncam, 3, 3) float64 pixels of those images,
+        ``sample_ego_from_camera`` (Ncam, 4, 4) camera -> the sample's ego frame (ego motion included),
+        ``ego_from_camera`` (Ncam, 4, 4) the calibration alone, ``names`` (list of str), ``sizes``
+        (Ncam, 2) int64 (width, height). Frames: :mod:`sdprior.sensors.cameras`."""
+        from .cameras import read_sample_cameras
+
+        return read_sample_cameras(self.camera_frames(i))
 
     def array_info(self, name: str) -> ArrayInfo:
         """Per-sample dtype and shape of array ``name`` as ``ds[i]`` returns it, and its on-disk encoding."""
@@ -233,6 +289,8 @@ class CacheDataset:
                 item[name] = stored.copy() if self.copy else stored
         if self._points_selected:
             item["points"] = self.read_points(row)
+        if self._cameras_selected:
+            item["cameras"] = self.read_cameras(row)
         item["pose"] = self.poses[row].copy()
         item["index"] = row
         item["sample_id"] = self.sample_ids[row]

@@ -44,6 +44,8 @@ ENCODING = {"directions": "packbits"}
 MANIFEST_NAME, INDEX_NAME, CHUNKS_DIR = "manifest.json", "index.parquet", "chunks"
 #: the LiDAR recipes of a cache built with ``--lidar`` (see :mod:`sdprior.cache.lidar`)
 LIDAR_NAME = "lidar.parquet"
+#: the camera records of a cache built with ``--cameras`` (see :mod:`sdprior.cache.cameras`)
+CAMERAS_NAME = "cameras.parquet"
 
 
 @dataclass(frozen=True)

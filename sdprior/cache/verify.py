@@ -130,11 +130,12 @@ def index_problem(root: Path, manifest: Mapping[str, Any]) -> str | None:
 
 def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport:
     """Check the index, every chunk (see :func:`check_chunk`) and, for a cache built with ``--lidar``,
-    that ``lidar.parquet`` reads and every sweep file it names exists; :class:`~sdprior.errors.CacheError`
-    when ``path`` is not a cache or its manifest is missing, unreadable or damaged.
+    that ``lidar.parquet`` reads and every sweep file it names exists (``--cameras``: ``cameras.parquet``
+    and every image it names); :class:`~sdprior.errors.CacheError` when ``path`` is not a cache or its
+    manifest is missing, unreadable or damaged.
 
     Returns ``{"chunks": n, "ok": k, "missing": [...], "corrupt": [{"chunk", "array", "problem"}...],
-    "problems": [...]}`` (``problems``: of the index and the LiDAR recipes).
+    "problems": [...]}`` (``problems``: of the index, the LiDAR recipes and the camera records).
     """
     from tqdm import tqdm
 
@@ -155,11 +156,14 @@ def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport
     from .lidar import lidar_problem
 
     lidar = lidar_problem(out, int(manifest["samples"]), manifest["samples_sha256"])  # None without --lidar
+    from .cameras import cameras_problem
+
+    cameras = cameras_problem(out, int(manifest["samples"]), manifest["samples_sha256"])  # None without --cameras
     bad = len({c["chunk"] for c in corrupt})
     return {
         "chunks": n_chunks,
         "ok": n_chunks - len(missing) - bad,
         "missing": missing,
         "corrupt": corrupt,
-        "problems": [p for p in (problem, lidar) if p],
+        "problems": [p for p in (problem, lidar, cameras) if p],
     }
