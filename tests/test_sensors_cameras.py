@@ -34,6 +34,7 @@ from sdprior.sensors.cameras import (
     project_to_image,
     read_image,
     read_images,
+    read_resized,
     resize_image,
     resize_intrinsic,
 )
@@ -206,6 +207,32 @@ def test_resize_adjusts_the_intrinsic(samples):
     )
     with pytest.raises(ConfigError, match="crop"):
         resize_image(image, frame.intrinsic, (352, 128), crop=(0, 0, 400, 128))
+
+
+def test_read_resized_decodes_reduced_with_the_matching_intrinsic(tmp_path, tables, samples):
+    """A 1600x900 JPEG (the front view rendered at nuScenes' size) read at HDMapNet's 352x128 through a
+    1/4 reduced decode: its intrinsic must still put the ground texture where the pixels show it."""
+    token, frames, _ = samples[0]
+    small = frames[1]
+    k_full = resize_intrinsic(small.intrinsic, (2.5, 2.5))
+    view = texture.render(
+        k_full, tables.key_frame(token, "CAM_FRONT").global_from_ego @ small.ego_from_camera, (1600, 900)
+    )
+    path = tmp_path / "front.jpg"
+    assert cv2.imwrite(str(path), view[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    full = dataclasses.replace(small, path=path, intrinsic=k_full, size=(1600, 900))
+    image, k = read_resized(full, (352, 128))
+    assert image.shape == (128, 352, 3)
+    resized = dataclasses.replace(full, intrinsic=k, size=(352, 128))
+    grid = EgoGrid(30.0, 10.0, 0.25)
+    ((maps, seen),) = ground_pixel_maps([resized], grid)
+    bev = ipm([resized], [image], grid, [(maps, seen)])
+    want, edge, rho = expected(tables.key_frame(token, "LIDAR_TOP").global_from_ego, grid)
+    stable = stable_cells(seen, edge, rho, k[0, 0] * 2) & (rho < 12)  # 352x128 squeezes the rows more
+    assert stable.sum() > 100
+    assert np.percentile(errors(bev, want)[stable], 95) <= 4  # JPEG's and the resize's blur
+    with pytest.raises(ConfigError, match="reduction"):
+        read_image(path, 3)
 
 
 @given(

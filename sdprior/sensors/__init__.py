@@ -9,7 +9,8 @@
 - :mod:`~sdprior.sensors.lidar`: :func:`read_nuscenes_sweeps`, :func:`read_av2_sweeps` -> (N, 5) float32
   x, y, z, intensity, dt in the sample's ego frame.
 - :mod:`~sdprior.sensors.cameras`: :class:`CameraFrame` (one camera's image, calibration and ego motion),
-  :func:`nuscenes_cameras`, :func:`av2_cameras`, :func:`read_image`, :func:`resize_image`, and the
+  :func:`nuscenes_cameras`, :func:`av2_cameras`, :func:`read_image`, :func:`resize_image`,
+  :func:`read_resized` (reduced decode + resize, intrinsic adjusted), and the
   ground-plane projection :func:`ground_pixel_maps` / :func:`ipm`.
 """
 
@@ -21,6 +22,7 @@ from .cameras import ground_pixel_maps as ground_pixel_maps
 from .cameras import ipm as ipm
 from .cameras import nuscenes_cameras as nuscenes_cameras
 from .cameras import read_image as read_image
+from .cameras import read_resized as read_resized
 from .cameras import resize_image as resize_image
 from .lidar import av2_recipe as av2_recipe
 from .lidar import nuscenes_recipe as nuscenes_recipe
@@ -46,5 +48,6 @@ __all__ = [
     "read_image",
     "read_nuscenes_sweeps",
     "read_recipe",
+    "read_resized",
     "resize_image",
 ]

@@ -176,12 +176,27 @@ def check_images_exist(frames: Sequence[CameraFrame]) -> None:
 # -- images ------------------------------------------------------------------------------------------
 
 
-def read_image(path: str | Path) -> np.ndarray:
+#: OpenCV's reduced decodes (JPEG: scaled in the DCT, several times faster than a full decode)
+_REDUCED_FLAGS = {
+    1: "IMREAD_COLOR",
+    2: "IMREAD_REDUCED_COLOR_2",
+    4: "IMREAD_REDUCED_COLOR_4",
+    8: "IMREAD_REDUCED_COLOR_8",
+}
+
+
+def read_image(path: str | Path, reduction: int = 1) -> np.ndarray:
     """The image file as (H, W, 3) uint8 RGB, decoded by its content (JPEG, PNG, ...) with OpenCV.
 
+    ``reduction`` 2, 4 or 8 decodes at 1/2, 1/4, 1/8 of the size (ceil; for JPEG in the DCT, much faster
+    than decoding all and resizing); pixel k of the result is centred on original pixel (k + 0.5) r - 0.5,
+    so its intrinsic is ``resize_intrinsic(K, (1/r, 1/r))`` (:func:`read_resized` does both).
     :class:`DatasetError` for a missing file, :class:`InputFileError` for one OpenCV cannot decode.
     """
     import cv2
+
+    if reduction not in _REDUCED_FLAGS:
+        raise ConfigError(f"reduction must be one of {', '.join(map(str, _REDUCED_FLAGS))}, not {reduction!r}")
 
     path = Path(path)
     try:
@@ -192,7 +207,7 @@ def read_image(path: str | Path) -> np.ndarray:
         raise InputFileError(f"{path} is a directory, not an image") from None
     except OSError as exc:
         raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    image = cv2.imdecode(data, getattr(cv2, _REDUCED_FLAGS[reduction])) if data.size else None
     if image is None:
         raise InputFileError(f"{path} is not a readable image (OpenCV cannot decode its {data.size:,} bytes)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
@@ -240,6 +255,25 @@ def resize_image(
             raise ConfigError(f"crop {crop!r} is not inside the resized {width}x{height} image")
         out = np.ascontiguousarray(out[top:bottom, left:right])
     return out, resize_intrinsic(intrinsic, (sx, sy), (left, top))
+
+
+def read_resized(
+    frame: CameraFrame, size: tuple[int, int], crop: tuple[int, int, int, int] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(frame's image at ``size`` = (width, height), then ``crop``ped; its intrinsic): what a loader feeding
+    a network wants (HDMapNet: 352x128). Decodes at the largest :func:`read_image` reduction that still
+    gives at least ``size`` (nuScenes' 1600x900 for 352x128: 1/4, 400x225), then
+    :func:`resize_image`; :class:`DatasetError` when the image is not the frame's size."""
+    width, height = (int(v) for v in size)
+    reduction = max(r for r in _REDUCED_FLAGS if r == 1 or (frame.width // r >= width and frame.height // r >= height))
+    image = read_image(frame.path, reduction)
+    expected = (-(-frame.width // reduction), -(-frame.height // reduction))
+    if (image.shape[1], image.shape[0]) != expected:
+        raise DatasetError(
+            f"camera {frame.name}: image {frame.path} is not {frame.size[0]}x{frame.size[1]} pixels as its calibration"
+        )
+    k = resize_intrinsic(frame.intrinsic, (1 / reduction, 1 / reduction))
+    return resize_image(image, k, (width, height), crop)
 
 
 # -- ground-plane projection -------------------------------------------------------------------------
