@@ -2,7 +2,7 @@
 
     sdprior ipm (--dataroot DIR [--version V] --token SAMPLE_TOKEN | --av2-log LOG_DIR --timestamp NS)
                 [--cameras NAME,...] [--range XxY] [--res M] --out BEV.npy [--png FILE.png]
-                [--hdmap SRC|auto|none] [--sdmap STORE | --city NAME | --no-sd] [--thickness PX]
+                [--hdmap SRC|auto|none] [--sdmap STORE | --city NAME | --no-sd] [--thickness PX] [--title TEXT]
 
 BEV.npy: uint8 (3, H, W) RGB in the HDMapNet patch layout (H = Y/res rows, row i at y = (i + 0.5) res - Y/2,
 left; W = X/res columns, forward), 0 where no camera sees the ground. Every cell centre on the plane
@@ -54,6 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out = parser.add_argument_group("output", "written together, or not at all when the command fails")
     out.add_argument("--out", metavar="BEV.npy", help="write the (3, H, W) uint8 RGB projection here")
     out.add_argument("--png", metavar="FILE.png", help="write a picture of it with the HD and SD maps over it")
+    out.add_argument("--title", metavar="TEXT", help="the PNG's title (default: the sample and its cameras)")
     maps = parser.add_argument_group("maps drawn over the PNG")
     maps.add_argument(
         "--hdmap",
@@ -197,7 +198,7 @@ def _picture(
         seen=seen,
         hd=hd_raster,
         sd=sd_raster,
-        title=f"IPM {sample['short']}: {len(frames)} camera(s) on the ground plane z = 0",
+        title=args.title or f"IPM {sample['short']}: {len(frames)} camera(s) on the ground plane z = 0",
         label=f"{sample['city']}  pose x={x:.1f} m  y={y:.1f} m  yaw={yaw:.1f} deg   "
         f"{grid.range_x:g} x {grid.range_y:g} m @ {grid.resolution:g} m/px",
     )

@@ -15,8 +15,9 @@ two transforms:
 and :attr:`CameraFrame.sample_ego_from_camera` is their product, camera -> the sample's ego frame, what a
 projection onto the sample's ground plane needs. The sample's ego pose is that of its LiDAR: nuScenes'
 key-frame LIDAR_TOP ego_pose (as :mod:`sdprior.poses.nuscenes` and HDMapNet), AV2's pose at the sweep's
-timestamp. (HDMapNet/P-MapNet use the calibration alone and ignore the ego motion between a camera and
-the sample: ``sample_ego_from_camera_ego`` = identity; at 10 m/s and 40 ms that is 0.4 m.)
+timestamp. (HDMapNet's ``data/dataset.py`` and P-MapNet's ``data_osm/dataset.py`` ``get_imgs`` use the
+calibration alone and ignore the ego motion between a camera and the sample, as if
+``sample_ego_from_camera_ego`` were the identity; at 10 m/s and 40 ms that is 0.4 m.)
 
 Pixels: ``intrinsic`` K (3x3 float64) maps camera points to pixel coordinates ``(u, v) = (K p)[:2] / z``
 with integer coordinates at pixel centres (OpenCV's convention, nuScenes' and AV2's): column u in
@@ -233,7 +234,7 @@ def resize_image(
     """(image resized to ``size`` = (width, height) pixels, then cropped to ``crop`` = (left, top, right,
     bottom) of the resized image if given; its intrinsic 3x3).
 
-    HDMapNet / P-MapNet (``data/dataset.py`` ``sample_augmentation``, ``data/image.py`` ``img_transform``)
+    HDMapNet and P-MapNet (``sample_augmentation`` and ``image.py`` ``img_transform`` of their datasets)
     resize nuScenes' 1600x900 images straight to 352x128 (x 0.22 and x 0.142: the aspect ratio is not
     kept) and crop nothing; their ``post_rot`` is diag(sx, sy), which leaves out the half-pixel term
     this function includes (<= 0.4 px at 352 wide). Downscaling uses ``cv2.INTER_AREA`` (no aliasing),
