@@ -77,6 +77,10 @@ def _broken_nuscenes(tmp_path: Path, how: str) -> Path:
         rows = json.loads((tables / "calibrated_sensor.json").read_text())
         rows[2]["camera_intrinsic"] = []
         (tables / "calibrated_sensor.json").write_text(json.dumps(rows))
+    elif how == "no-calibration-row":
+        rows = json.loads((tables / "sample_data.json").read_text())
+        next(r for r in rows if "/CAM_BACK/" in r["filename"])["calibrated_sensor_token"] = "f" * 32
+        (tables / "sample_data.json").write_text(json.dumps(rows))
     return root
 
 
@@ -86,6 +90,7 @@ def _broken_nuscenes(tmp_path: Path, how: str) -> Path:
         ("missing", ("camera image not found", "CAM_FRONT")),
         ("unreadable", ("is not a readable image",)),
         ("uncalibrated", ("has no usable camera_intrinsic",)),
+        ("no-calibration-row", ("CAM_BACK sample_data", "a camera without calibration")),
     ],
 )
 def test_ipm_bad_dataroot_is_one_line_and_writes_nothing(capsys, tmp_path, how, fragments):

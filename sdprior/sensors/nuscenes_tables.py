@@ -186,7 +186,12 @@ def _read_columns(table_dir: Path, channels: Sequence[str]) -> _Columns:
         raise DatasetError(f"{table_dir}/sensor.json has no {' or '.join(channels)} sensor")
     cameras = any(is_camera_channel(ch) for ch in channels)  # only then are intrinsics and sizes read
     calib_fields = ("token", "sensor_token", "translation", "rotation") + (("camera_intrinsic",) if cameras else ())
-    calib_rows = [row for row in stream_rows(table_dir, "calibrated_sensor", calib_fields) if row[1] in sensor_channel]
+    every_calib: set[str] = set()  # of every sensor: a camera row naming none of them has no calibration
+    calib_rows = []
+    for row in stream_rows(table_dir, "calibrated_sensor", calib_fields):
+        every_calib.add(row[0])
+        if row[1] in sensor_channel:
+            calib_rows.append(row)
     calib_transforms = _transforms(table_dir, "calibrated_sensor", calib_rows)
     calib_intrinsics = np.zeros((len(calib_rows), 3, 3))
     for c, row in enumerate(calib_rows):
@@ -196,7 +201,9 @@ def _read_columns(table_dir: Path, channels: Sequence[str]) -> _Columns:
     calib_channel = np.array([list(channels).index(sensor_channel[row[1]]) for row in calib_rows], dtype=np.int8)
 
     data_fields = SAMPLE_DATA_FIELDS + (("width", "height") if cameras else ())
-    raw = [row for row in stream_rows(table_dir, "sample_data", data_fields) if row[3] in calib_index]
+    raw = [row for row in stream_rows(table_dir, "sample_data", data_fields) if row[3] in calib_index or (
+        cameras and row[3] not in every_calib and _uncalibrated_camera(table_dir, row, channels)
+    )]  # fmt: skip
     wanted = {row[2] for row in raw}
     pose_rows = [
         (tok, None, translation, rotation)
@@ -231,6 +238,19 @@ def _read_columns(table_dir: Path, channels: Sequence[str]) -> _Columns:
         width=np.array([int(row[8] or 0) if cameras else 0 for row in raw], dtype=np.int32),
         height=np.array([int(row[9] or 0) if cameras else 0 for row in raw], dtype=np.int32),
     )
+
+
+def _uncalibrated_camera(table_dir: Path, row: tuple, channels: Sequence[str]) -> bool:
+    """False for a sample_data row of another channel; :class:`DatasetError` for one of a requested
+    camera (its ``samples/<CHANNEL>/`` or ``sweeps/<CHANNEL>/`` folder) whose calibrated_sensor is absent."""
+    parts = str(row[6]).split("/")
+    channel = parts[1] if len(parts) > 2 else ""
+    if channel in channels and is_camera_channel(channel):
+        raise DatasetError(
+            f"{table_dir}/sample_data.json: {channel} sample_data {row[0]} names calibrated_sensor {row[3]}, "
+            "which calibrated_sensor.json lacks (a camera without calibration)"
+        )
+    return False
 
 
 def _intrinsic(table_dir: Path, token: str, value: object) -> np.ndarray:
