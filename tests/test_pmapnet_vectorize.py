@@ -110,11 +110,26 @@ def test_empty_heads_give_no_element_and_random_heads_give_valid_ones():
     noise = [
         rng.normal(0, s, shape).astype(np.float32) for s, shape in ((2, (4, h, w)), (1, (16, h, w)), (1, (37, h, w)))
     ]
-    cfg = VectorizeConfig(min_area_px=10, dbscan_min_samples=5, dbscan_pool_px=1)
+    cfg = VectorizeConfig(min_area_px=10, dbscan_min_samples=5, dbscan_pool_px=1, dbscan_max_points=0)
     for e in vectorize_heads(*noise, GRID, cfg):
         assert 0.0 <= e.score <= 1.0
         assert e.points.shape[0] >= 2 and np.isfinite(e.points).all()
         assert np.abs(e.points[:, 0]).max() <= 10 and np.abs(e.points[:, 1]).max() <= 5
+
+
+def test_an_unlearnt_embedding_is_clustered_through_a_capped_subset_with_a_warning():
+    from pmapnet.vectorize.instances import VectorizeWarning
+
+    h, w = GRID.shape
+    rng = np.random.default_rng(5)
+    seg = np.zeros((4, h, w), np.float32)
+    seg[1, 20:80, 20:180] = 5.0  # one large divider blob
+    embedding = rng.normal(0, 1, (16, h, w)).astype(np.float32)  # per-pixel noise: nothing to pool
+    direction = np.zeros((37, h, w), np.float32)
+    cfg = VectorizeConfig(dbscan_max_points=500, dbscan_min_samples=5)
+    with pytest.warns(VectorizeWarning, match="dbscan_max_points = 500"):
+        elements = vectorize_heads(seg, embedding, direction, GRID, cfg)
+    assert all(e.cls == "divider" and 0 <= e.score <= 1 for e in elements)
 
 
 def test_dbscan_is_scikit_learns_and_pooling_keeps_the_labels():

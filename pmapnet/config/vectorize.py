@@ -30,6 +30,9 @@ class VectorizeConfig(f.Table):
     - ``dbscan_pool_px`` / ``dbscan_pool_tol``: pixels of a tile this size whose scaled embeddings lie
       within the tolerance of the tile's mean are clustered as one weighted point (1: no pooling, P-MapNet's
       per-pixel DBSCAN; see :mod:`pmapnet.vectorize.instances`);
+    - ``dbscan_max_points``: more pooled points than this in one class (an embedding a model has not
+      learnt, which pooling cannot merge) are clustered through a seeded subset of this size, with a
+      warning (0: no cap; see :func:`pmapnet.vectorize.instances.capped_dbscan`);
     - ``ridge``: the centre-line pixels of an instance, ``skeleton`` or ``nms`` (see :data:`RIDGES`);
     - ``connect_px``: the largest gap (pixels) bridged between centre-line pixels of one instance, only
       along the direction head (P-MapNet's ``connect_by_direction`` step, 7); farther pieces stay separate
@@ -53,6 +56,7 @@ class VectorizeConfig(f.Table):
     dbscan_min_scale: float = 1.0
     dbscan_pool_px: int = 8
     dbscan_pool_tol: float = 0.75
+    dbscan_max_points: int = 4000
     ridge: str = "skeleton"
     connect_px: float = 7.0
     max_turn_deg: float = 30.0
@@ -69,6 +73,7 @@ class VectorizeConfig(f.Table):
         f.setfield(self, "dbscan_min_scale", f.non_negative_float(self, "dbscan_min_scale"))
         f.setfield(self, "dbscan_pool_px", f.positive_int(self, "dbscan_pool_px"))
         f.setfield(self, "dbscan_pool_tol", f.non_negative_float(self, "dbscan_pool_tol"))
+        f.setfield(self, "dbscan_max_points", f.non_negative_int(self, "dbscan_max_points"))
         f.choice(self, "ridge", RIDGES)
         f.setfield(self, "connect_px", f.float_in(self, "connect_px", 1.5))
         f.setfield(self, "max_turn_deg", f.float_in(self, "max_turn_deg", 0.0, 90.0))

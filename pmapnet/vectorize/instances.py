@@ -167,7 +167,45 @@ def cluster_embedding(features: np.ndarray, rows: np.ndarray, cols: np.ndarray, 
         return np.full(n, -1, np.int64)
     scaled = standard_scale(features, cfg.dbscan_min_scale)
     points, weight, point = pool_pixels(rows, cols, scaled, cfg.dbscan_pool_px, cfg.dbscan_pool_tol)
+    m = points.shape[0]
+    if cfg.dbscan_max_points and m > cfg.dbscan_max_points:
+        return capped_dbscan(points, weight.astype(np.float64), cfg)[point]
     return dbscan(points, weight.astype(np.float64), cfg.dbscan_eps, cfg.dbscan_min_samples)[point]
+
+
+def capped_dbscan(points: np.ndarray, weight: np.ndarray, cfg: VectorizeConfig) -> np.ndarray:
+    """DBSCAN of more points than ``dbscan_max_points`` (embeddings that pooling could not merge: a model
+    that has not learnt them, whose neighbourhoods would cost minutes and gigabytes): DBSCAN of a seeded
+    random subset of ``dbscan_max_points`` points, each weighing its share of the whole (so
+    ``dbscan_min_samples`` still counts pixels), then every point takes the label of its nearest subset
+    point within ``dbscan_eps`` (noise beyond). Warned about (:class:`VectorizeWarning`)."""
+    import warnings
+
+    m, k = points.shape[0], cfg.dbscan_max_points
+    warnings.warn(  # one text for all samples, so that it is shown once
+        f"a class's pooled embedding points exceed vectorize.dbscan_max_points = {k}: DBSCAN runs on a seeded "
+        "subset (the embedding looks untrained)",
+        VectorizeWarning,
+        stacklevel=4,
+    )
+    rng = np.random.default_rng(0)
+    subset = np.sort(rng.choice(m, size=k, replace=False))
+    share = weight.sum() / weight[subset].sum()
+    labels = dbscan(points[subset], weight[subset] * share, cfg.dbscan_eps, cfg.dbscan_min_samples)
+    out = np.full(m, -1, np.int64)
+    ref = points[subset].astype(np.float32)
+    ref_sq = np.einsum("ij,ij->i", ref, ref)
+    for start in range(0, m, 2048):  # nearest subset point by BLAS distances, in blocks
+        block = points[start : start + 2048].astype(np.float32)
+        d2 = ref_sq[None, :] - 2.0 * block @ ref.T + np.einsum("ij,ij->i", block, block)[:, None]
+        nearest = d2.argmin(axis=1)
+        close = d2[np.arange(len(block)), nearest] <= cfg.dbscan_eps**2 + 1e-9
+        out[start : start + len(block)] = np.where(close, labels[nearest], -1)
+    return out
+
+
+class VectorizeWarning(UserWarning):
+    """The post-processing met input it handles approximately (see :func:`capped_dbscan`)."""
 
 
 def standard_scale(features: np.ndarray, min_scale: float = 0.0) -> np.ndarray:
