@@ -258,7 +258,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.sweeps is not None:
         raise ConfigError("--sweeps goes with --lidar")
     camera_records = None
-    if args.cameras:
+    if args.cameras is not None:
         from sdprior.cache.cameras import camera_records as records_of
 
         camera_records = records_of(selected, args.cameras)  # every image checked, nothing written
