@@ -24,16 +24,21 @@ The mapping (P-MapNet name → ours) is the table of :class:`Rule` rows below: :
 (1, N + 1, D) table, of which P-MapNet's forward adds ``pos_embed[:, :-1]`` to the N tokens (so it is
 the LAST row that goes unused, not the class token's first row); ours is (1, N, D) = that slice.
 
+P-MapNet's LiDAR encoder (``pp.*``, PointPillars) is imported by :data:`POINT_PILLARS` when
+``model.bev_source`` ends with a ``lidar`` part (``camera+lidar``, ``observed+lidar``: P-MapNet
+concatenates camera then LiDAR channels, and its post-BEV weights expect that order) of the reference
+variant; otherwise it is reported.
+
 Not imported, and REPORTED (counted by prefix in the command's output and in ``run.json``), never
 dropped silently: P-MapNet's camera encoder (``camencode.*``: EfficientNet-B0 + Up; ``view_fusion.*``:
-the per-camera MLP view transformer; its IPM holds no tensors) and LiDAR encoder (``pp.*``:
-PointPillars) — pmapnet has neither: its BEV map comes from ``model.bev_source`` — and what
+the per-camera MLP view transformer; its IPM holds no tensors), its LiDAR encoder when the BEV source
+has no ``lidar`` part, and what
 P-MapNet's forward never reads: timm's own ``patch_embed.*`` (the MAE uses ``map_patch_embed``), the
 classifier ``head.*``, ``cls_token`` and the last ``pos_embed`` row; plus the part of a ``PMapNet_HD``
 checkpoint that the chosen kind does not hold. Any other name is an error (not a P-MapNet checkpoint, or
 another version of it).
 
-The BEV source: P-MapNet's is its camera + LiDAR encoder, which pmapnet lacks, so the run's
+The BEV source: P-MapNet's is its camera + LiDAR encoder; without a ``lidar`` part the run's
 ``model.bev_source`` is the configuration's when the configuration FILE sets it, else ``"cached"``: the
 source through which P-MapNet's own fused BEV features (C+L: 192 channels; camera only: 64), computed
 with P-MapNet's code and cached (:mod:`pmapnet.data.dataset`), reach the imported weights unchanged. A
@@ -214,6 +219,15 @@ MAE_HEAD: tuple[Rule, ...] = (
     *_nest("bev_head.", "decoder.", BEV_ENCODE),
 )
 
+#: P-MapNet's ``PointPillarEncoder`` (model/utils/pointpillar.py: ``pn`` = PointNet, ``block1-3``, ``up1-3``,
+#: ``conv_out``) → our reference :class:`~pmapnet.models.bev.pointpillars.PointPillarsBEV` (``pn``, and the
+#: same module names under ``trunk``). ``swap-xy`` transposes each 2-D kernel: P-MapNet convolves the (x, y)
+#: pillar grid and transposes at the end, ours the (y, x) raster (1-D PointNet kernels and BN are unchanged).
+POINT_PILLARS: tuple[Rule, ...] = (
+    Rule("pn.{rest*}", "pn.{rest*}"),
+    Rule("{rest*}", "trunk.{rest*}", "swap-xy"),
+)
+
 #: the name prefixes of PMapNet_SD's post-BEV modules (what SD_MODEL maps)
 SD_PREFIXES = ("conv_osm.", "conv_bev.", "input_proj.", "sdmap_crossattn.", "conv_up.", "bevencode.")
 
@@ -237,7 +251,11 @@ CAMERA = Part(
     "from model.bev_source",
     ("camencode.", "view_fusion."),
 )
-LIDAR = Part("LiDAR encoder", "PointPillars; pmapnet has none, its BEV map comes from model.bev_source", ("pp.",))
+LIDAR = Part(
+    "LiDAR encoder",
+    "PointPillars; imported only when model.bev_source has a 'lidar' part (of the reference variant)",
+    ("pp.",),
+)
 
 
 def _unused(mae: str) -> Part:
@@ -278,10 +296,34 @@ def detect(state: Mapping[str, Any], source: str = "checkpoint") -> Layout:
     )
 
 
-def tables(kind: str, layout: Layout, source: str = "checkpoint") -> tuple[tuple[Rule, ...], tuple[Part, ...]]:
-    """The rules that map a ``layout`` checkpoint onto a run of ``kind``, and the parts not imported."""
+def lidar_prefix(bev_source: str) -> str | None:
+    """Where the ``lidar`` part of a BEV source lives in the SD model's state dict (``bev_source.`` alone,
+    ``bev_source.parts.K.`` in a combination), None without one.
+
+    P-MapNet's C+L model concatenates its camera BEV (64 channels) THEN its LiDAR BEV (128), and its
+    post-BEV weights expect that channel order, so the LiDAR part must be named last
+    (``camera+lidar``, ``observed+lidar``): a one-line ConfigError otherwise."""
+    parts = registry.bev_parts(bev_source)
+    if "lidar" not in parts:
+        return None
+    if parts[-1] != "lidar" or parts.count("lidar") > 1:
+        raise ConfigError(
+            f"model.bev_source is {bev_source!r}: P-MapNet concatenates its camera BEV then its LiDAR BEV, so the "
+            "'lidar' part must come last, once (e.g. 'camera+lidar' or 'observed+lidar')",
+            key="model.bev_source",
+        )
+    return "bev_source." if len(parts) == 1 else f"bev_source.parts.{len(parts) - 1}."
+
+
+def tables(
+    kind: str, layout: Layout, source: str = "checkpoint", lidar_at: str | None = None
+) -> tuple[tuple[Rule, ...], tuple[Part, ...]]:
+    """The rules that map a ``layout`` checkpoint onto a run of ``kind``, and the parts not imported.
+    ``lidar_at``: the prefix of the SD model's LiDAR encoder (:func:`lidar_prefix`), whose weights then
+    come from P-MapNet's ``pp.*``."""
     mae = layout.mae_prefix
-    not_imported = [CAMERA, LIDAR]
+    not_imported = [CAMERA] + ([LIDAR] if lidar_at is None or kind == "mae-pretrain" else [])
+    sd_rules = SD_MODEL if lidar_at is None else SD_MODEL + _nest("pp.", lidar_at, POINT_PILLARS)
     if mae is not None and kind != "sd":
         not_imported.append(_unused(mae))
     if kind in ("sd", "refine") and not layout.has_sd:
@@ -291,7 +333,7 @@ def tables(kind: str, layout: Layout, source: str = "checkpoint") -> tuple[tuple
     if kind == "sd":
         if mae is not None:
             not_imported.append(Part("HD prior", "the MAE head; an import as a 'refine' run holds it", (mae,)))
-        return SD_MODEL, tuple(not_imported)
+        return sd_rules, tuple(not_imported)
     if mae is None:
         raise RunError(
             f"{source} is P-MapNet's PMapNet_SD (no MAE head, mae_head.*): a {kind!r} run needs PMapNet_HD's; "
@@ -299,10 +341,11 @@ def tables(kind: str, layout: Layout, source: str = "checkpoint") -> tuple[tuple
         )
     if kind == "mae-pretrain":
         if layout.has_sd:
-            not_imported.append(Part("SD-prior model", "an import as an 'sd' or 'refine' run holds it", SD_PREFIXES))
+            sd_parts = SD_PREFIXES + ("pp.",) if lidar_at is not None else SD_PREFIXES
+            not_imported.append(Part("SD-prior model", "an import as an 'sd' or 'refine' run holds it", sd_parts))
         return _nest(mae, "mae.", MAE_HEAD), tuple(not_imported)
     if kind == "refine":
-        return _nest("", "sd_model.", SD_MODEL) + _nest(mae, "mae.", MAE_HEAD), tuple(not_imported)
+        return _nest("", "sd_model.", sd_rules) + _nest(mae, "mae.", MAE_HEAD), tuple(not_imported)
     raise ConfigError(f"kind: unknown value {kind!r}; use one of: {', '.join(IMPORT_KINDS)}", key="kind")
 
 
@@ -416,11 +459,17 @@ def _numel(shape: tuple[int, ...]) -> int:
 def _shape(shape: tuple[int, ...], transform: str) -> tuple[int, ...]:
     if transform == "drop-last-token":
         return (shape[0], shape[1] - 1, *shape[2:]) if len(shape) >= 2 else shape
+    if transform == "swap-xy" and len(shape) == 4:
+        return (shape[0], shape[1], shape[3], shape[2])
     return shape
 
 
 def _apply(tensor: torch.Tensor, transform: str) -> torch.Tensor:
-    return tensor[:, :-1] if transform == "drop-last-token" else tensor
+    if transform == "drop-last-token":
+        return tensor[:, :-1]
+    if transform == "swap-xy" and tensor.ndim == 4:
+        return tensor.transpose(2, 3).contiguous()
+    return tensor
 
 
 def _names(names: list[str], limit: int = 3) -> str:
@@ -612,8 +661,32 @@ def _resolve_config(config: RunConfig | str | Path | None) -> RunConfig:
     return cfg
 
 
-def _check_config(cfg: RunConfig, kind: str) -> EgoGrid:
-    for key, value, why in REQUIRED[kind]:
+def _fresh_prefixes(kind: str, bev_source: str, lidar_at: str | None) -> tuple[str, ...]:
+    """The BEV-source keys a P-MapNet checkpoint does not hold (seeded initialisation): all of the BEV
+    source, except its LiDAR part (imported from ``pp.*``)."""
+    if kind == "mae-pretrain":
+        return ()
+    within = "sd_model." if kind == "refine" else ""
+    if lidar_at is None:
+        return (within + "bev_source.",)
+    n = len(registry.bev_parts(bev_source))
+    return tuple(f"{within}bev_source.parts.{k}." for k in range(n) if f"bev_source.parts.{k}." != lidar_at)
+
+
+def _check_config(cfg: RunConfig, kind: str, lidar: bool = False) -> EgoGrid:
+    required = REQUIRED[kind]
+    if lidar:
+        required += (
+            ("model.lidar.width", 64, "P-MapNet's PointPillarEncoder: PointNet 15 -> 64"),
+            ("model.lidar.z_range_m", [-10.0, 10.0], "P-MapNet's zbound [-10, 10, 20]: one z cell"),
+        )
+        variant = cfg.model.lidar.variant or cfg.model.variant
+        if variant != "reference":
+            raise ConfigError(
+                f"model.lidar.variant is {variant!r}; P-MapNet's PointPillars weights need the 'reference' variant",
+                key="model.lidar.variant",
+            )
+    for key, value, why in required:
         have = cfg.leaves()[key]
         if have != value:
             raise ConfigError(f"{key} is {have!r}; a P-MapNet checkpoint needs {key} = {value!r} ({why})", key=key)
@@ -653,7 +726,8 @@ def import_checkpoint(
     state, parallel = read_state_dict(checkpoint)
     layout = detect(state, str(checkpoint))
     kind = kind or default_kind(layout)
-    rules, parts = tables(kind, layout, str(checkpoint))
+    lidar_at = lidar_prefix(cfg.model.bev_source) if kind != "mae-pretrain" else None
+    rules, parts = tables(kind, layout, str(checkpoint), lidar_at)
     if kind == "refine" and not cfg.refine.mae_run:  # the MAE's weights come from this checkpoint
         cfg = cfg.override({"refine.mae_run": os.path.abspath(checkpoint)}, "import")
     elif kind != "refine" and cfg.refine.enabled:
@@ -661,7 +735,7 @@ def import_checkpoint(
             f"refine.mae_run is set: the configuration describes a 'refine' run, not an {kind!r} run (drop [refine])",
             key="refine.mae_run",
         )
-    grid = _check_config(cfg, kind)
+    grid = _check_config(cfg, kind, lidar_at is not None)
     inputs: dict[str, Any] = {}
     if kind != "mae-pretrain" and registry.is_plugin(cfg.model.bev_source):
         from .models.bev import bev_source_class
@@ -670,7 +744,7 @@ def import_checkpoint(
         inputs["bev_source"] = {"class": cfg.model.bev_source, "file": file}
     model = KINDS[kind].build(cfg, grid)
     target = model.state_dict()
-    fresh = {"sd": ("bev_source.",), "refine": ("sd_model.bev_source.",), "mae-pretrain": ()}[kind]
+    fresh = _fresh_prefixes(kind, cfg.model.bev_source, lidar_at)
     tables_used = {"sd": ("model.",), "refine": ("model.", "mae."), "mae-pretrain": ("mae.",)}[kind]
     sizes = {k: v for k, v in checkpoint_sizes(state, layout).items() if k.startswith(tables_used)}
     result_plan = plan(

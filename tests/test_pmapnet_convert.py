@@ -384,6 +384,55 @@ def test_an_hd_checkpoint_gives_its_sd_model_or_its_mae_alone(hd_small_doc, tmp_
             convert.import_checkpoint(tmp_path / "pretrain.pth", tmp_path / "x", config, kind=kind)
 
 
+@pytest.fixture(scope="module")
+def lidar_cache(caches, tmp_path_factory) -> Path:
+    """A 1-sample cache of the real Argoverse 2 sweep (``--lidar``) on the tiny caches' grid."""
+    from cli.sdprior import main
+
+    out = tmp_path_factory.mktemp("lidar") / "cache"
+    argv = ["cache", "--sdmap", caches.store, "--av2-root", FIXTURES.parent / "av2_sensor", "--hdmap", "auto",
+            "--lidar", "--range", TINY_RANGE, "--res", TINY_RES, "--out", out]  # fmt: skip
+    assert main([str(a) for a in argv]) == 0
+    return out
+
+
+def test_p_mapnets_point_pillars_come_in_when_the_bev_source_ends_with_lidar(sd_doc, lidar_cache, tmp_path, capsys):
+    """C+L: P-MapNet concatenates camera (64) then LiDAR (128); ``observed+lidar`` takes its ``pp.*`` weights
+    (2-D kernels transposed: it convolves the (x, y) grid, we the (y, x) raster) and the run evaluates."""
+    state = fake_state(sd_doc, seed=3)
+    g = torch.Generator().manual_seed(4)
+    for name, t in list(state.items()):
+        if name.startswith("pp.") and t.is_floating_point():  # real values, not the reported parts' single value
+            state[name] = (
+                torch.rand(t.shape, generator=g) + 0.5
+                if name.endswith("running_var")
+                else t.new_empty(t.shape).normal_(generator=g)
+            )
+    pth = save(state, tmp_path / "sd_cl.pth")
+    config = write_config(tmp_path / "c.toml", model='bev_source = "observed+lidar"')
+    out = tmp_path / "imported"
+    status, stdout, err = run_pmapnet(capsys, "import-checkpoint", pth, "--config", config, "--out", out)
+    assert status == 0, err
+    assert "LiDAR encoder" not in stdout and "306 of 702 keys mapped" in stdout
+    assert "initialised fresh: BEV source (bev_source.parts.0.*)" in stdout  # the simulated camera stand-in
+    model = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=True)["model"]
+    lidar = {k.removeprefix("bev_source.parts.1."): v for k, v in model.items() if k.startswith("bev_source.parts.1.")}
+    theirs = {k.removeprefix("pp."): v for k, v in state.items() if k.startswith("pp.")}
+    assert len(lidar) == len(theirs) == 86
+    for name, t in theirs.items():
+        ours = lidar[name if name.startswith("pn.") else f"trunk.{name}"]
+        assert torch.equal(ours, t.transpose(2, 3) if t.ndim == 4 else t), name
+    status, stdout, err = run_pmapnet(
+        capsys, "eval", "--run", out, "--cache", lidar_cache, "--device", "cpu", "--no-ap", "--fps-runs", 0
+    )
+    assert status == 0, err
+
+    wrong_order = write_config(tmp_path / "c.toml", model='bev_source = "lidar+observed"')
+    _refused(capsys, tmp_path, pth, wrong_order, "the 'lidar' part must come last")
+    fast = write_config(tmp_path / "c.toml", model='bev_source = "observed+lidar"\n[model.lidar]\nvariant = "fast"')
+    _refused(capsys, tmp_path, pth, fast, "need the 'reference' variant")
+
+
 def test_the_bev_source_is_cached_unless_the_configuration_file_names_one(sd_pth, tmp_path, capsys):
     config = write_config(tmp_path / "c.toml", model="bev_channels = 192")
     status, stdout, err = run_pmapnet(capsys, "import-checkpoint", sd_pth, "--config", config, "--out", tmp_path / "r")
