@@ -153,6 +153,35 @@ def test_interrupted_at_a_validation_step_then_resumed_equals_the_uninterrupted_
         assert [s for s, _ in _scalars(out, "metrics/val_miou")] == [3, 4, 6, 8]
 
 
+def test_interrupted_at_the_last_step_of_the_budget_the_resume_writes_its_final_row(caches, tmp_path, monkeypatch):
+    """A SIGINT at the budget's last step checkpoints it before its final (validated) row; the resumed run,
+    with nothing left to train, writes that row instead of saying it is done."""
+    import pmapnet.losses
+
+    cfg = tiny(**{"train.max_steps": 3, "train.epochs": 0, "train.best_metric": "val_miou"})
+    quiet_train(caches.train, caches.val, tmp_path / "whole", config=cfg)
+    real = pmapnet.losses.PMapNetLoss.forward
+    calls = {"n": 0}
+
+    def ctrl_c_at_3(self, outputs, batch):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGINT)
+        return real(self, outputs, batch)
+
+    monkeypatch.setattr(pmapnet.losses.PMapNetLoss, "forward", ctrl_c_at_3)
+    out = tmp_path / "cut"
+    with pytest.raises(Interrupted, match="at step 3"):
+        quiet_train(caches.train, caches.val, out, config=cfg)
+    monkeypatch.setattr(pmapnet.losses.PMapNetLoss, "forward", real)
+    done = quiet_train(caches.train, caches.val, out, config=cfg, resume=True)
+    assert done.losses == [] and done.finished
+    assert timeless(read_metrics(out)) == timeless(read_metrics(tmp_path / "whole"))
+    assert read_checkpoint(out / "best.pt")["step"] == 3 and same_weights(
+        out / "best.pt", tmp_path / "whole" / "best.pt"
+    )
+
+
 def test_a_resume_recovers_the_links_of_its_last_row(caches, tmp_path):
     """A run killed between writing checkpoint.pt and linking best.pt and the kept checkpoints of that row
     (simulated by removing them) gets them back on --resume, even when it has nothing left to train."""

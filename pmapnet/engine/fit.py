@@ -434,7 +434,8 @@ def _run(
             "train.early_stop_patience to continue it"
         )
         return result
-    if state.step >= max_steps or state.epoch >= max_epochs:
+    pending = _pending_row(cfg, state, sampler.batches_per_epoch, max_steps) if resume else None
+    if pending is None and (state.step >= max_steps or state.epoch >= max_epochs):
         result.finished = True
         say(
             f"pmapnet: run {out} is already done ({state.step} steps, {state.epoch} epochs); raise train.epochs or "
@@ -494,16 +495,10 @@ def _run(
         result.best = _best_info(watch)
         return watch is not None and watch.stop
 
-    def pending_validation() -> bool:
-        """A resumed run stopped by a signal at a step due for a mid-epoch validation validates it first."""
-        due = resume and val_steps and state.step and state.step % val_steps == 0
-        return bool(due and 0 < state.batch_in_epoch < sampler.batches_per_epoch
-                    and (not state.history or state.history[-1]["step"] != state.step))  # fmt: skip
-
     stopping = False
     with StopRequests() as stop, contextlib.closing(steps_log), contextlib.closing(board):
-        if pending_validation():
-            stopping = row_point(False, True)
+        if pending is not None:  # the row a signal pre-empted: the uninterrupted run wrote it at this step
+            stopping = row_point(*pending)
         while not stopping and state.step < max_steps and state.epoch < max_epochs:
             sampler.set_epoch(state.epoch, skip=state.batch_in_epoch)
             model.set_epoch(state.epoch)
@@ -593,6 +588,22 @@ def _run(
     result.samples_per_s = total_rate_samples / total_rate_seconds if total_rate_seconds > 0 else float("nan")
     result.finished = True
     return result
+
+
+def _pending_row(
+    cfg: RunConfig, state: TrainState, batches_per_epoch: int, max_steps: float
+) -> tuple[bool, bool] | None:
+    """The metrics row a resumed run owes at its checkpoint's step, as ``(complete, validated)``: a signal
+    checkpoints at once, before the validation due at that step (every ``train.val_every_steps``) or the
+    row of the end of the budget; None when there is none (an epoch's end is done by the loop itself)."""
+    if state.step == 0 or (state.history and state.history[-1]["step"] == state.step):
+        return None
+    if state.step >= max_steps:  # the budget ended at this step: its final row
+        return state.batch_in_epoch >= batches_per_epoch, cfg.train.validates
+    every = cfg.train.val_every_steps
+    if every and state.step % every == 0 and 0 < state.batch_in_epoch < batches_per_epoch:
+        return False, True
+    return None
 
 
 def _check_best_metric(cfg: RunConfig, kind: RunKind, grid: Any) -> None:
