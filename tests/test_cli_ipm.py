@@ -188,6 +188,9 @@ def test_cache_cameras_nuscenes(nusc_cache):
     assert set(only) == {"cameras", "pose", "index", "sample_id", "city"}
     assert "cameras" not in CacheDataset(nusc_cache, arrays=["sd"])[0]
     assert pickle.loads(pickle.dumps(ds))[1]["cameras"]["images"].shape == (6, 360, 640, 3)
+    small = ds.read_cameras(0, size=(352, 128))
+    assert small["images"].shape == (6, 128, 352, 3) and np.array_equal(small["sizes"], [[352, 128]] * 6)
+    assert np.allclose(small["intrinsics"][:, 0, 0], ds[0]["cameras"]["intrinsics"][:, 0, 0] * 352 / 640)
 
 
 def test_cache_cameras_av2_sizes_differ(tmp_path, capsys, pit_store):

@@ -227,19 +227,24 @@ def _matrices(column: Any, n: int) -> np.ndarray:
     return flat.flatten().to_numpy().reshape(-1, n, n)
 
 
-def read_sample_cameras(frames: Sequence[CameraFrame]) -> dict[str, Any]:
+def read_sample_cameras(frames: Sequence[CameraFrame], size: tuple[int, int] | None = None) -> dict[str, Any]:
     """What ``CacheDataset.read_cameras`` returns for one sample's frames (see there)."""
-    from ..sensors.cameras import read_images
+    from ..sensors.cameras import read_images, read_resized
 
-    images = read_images(frames)
+    if size is None:
+        images = read_images(frames)
+        intrinsics = [f.intrinsic for f in frames]
+    else:
+        pairs = [read_resized(f, size) for f in frames]
+        images, intrinsics = [im for im, _ in pairs], [k for _, k in pairs]
     same = len({im.shape for im in images}) == 1
     return {
         "images": np.stack(images) if same else images,
-        "intrinsics": np.stack([f.intrinsic for f in frames]),
+        "intrinsics": np.stack(intrinsics),
         "sample_ego_from_camera": np.stack([f.sample_ego_from_camera for f in frames]),
         "ego_from_camera": np.stack([f.ego_from_camera for f in frames]),
         "names": [f.name for f in frames],
-        "sizes": np.array([f.size for f in frames], dtype=np.int64),
+        "sizes": np.array([(im.shape[1], im.shape[0]) for im in images], dtype=np.int64),
     }
 
 

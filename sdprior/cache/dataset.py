@@ -224,16 +224,21 @@ class CacheDataset:
             raise CacheError(f"{self.path}: no cameras in this cache (build it with 'sdprior cache ... --cameras')")
         return self._camera_index().frames(self._row(i), self.camera_root)
 
-    def read_cameras(self, i: SupportsIndex) -> dict[str, Any]:
+    def read_cameras(self, i: SupportsIndex, size: tuple[int, int] | None = None) -> dict[str, Any]:
         """Sample ``i``'s cameras: ``images`` (Ncam, H, W, 3) uint8 RGB at their original size -- a list of
         (H_k, W_k, 3) arrays instead when the cameras' sizes differ (Argoverse 2's portrait
         ring_front_center) --, ``intrinsics`` (Ncam, 3, 3) float64 pixels of those images,
         ``sample_ego_from_camera`` (Ncam, 4, 4) camera -> the sample's ego frame (ego motion included),
         ``ego_from_camera`` (Ncam, 4, 4) the calibration alone, ``names`` (list of str), ``sizes``
-        (Ncam, 2) int64 (width, height). Frames: :mod:`sdprior.sensors.cameras`."""
+        (Ncam, 2) int64 (width, height). Frames: :mod:`sdprior.sensors.cameras`.
+
+        ``size`` = (width, height): every image resized to it (always stacked) with its intrinsic adjusted,
+        through a reduced JPEG decode where that is large enough
+        (:func:`~sdprior.sensors.cameras.read_resized`: 1600x900 to 352x128 about 5x faster than a full
+        decode and a resize). ``ds[i]["cameras"]`` is at the original size."""
         from .cameras import read_sample_cameras
 
-        return read_sample_cameras(self.camera_frames(i))
+        return read_sample_cameras(self.camera_frames(i), size)
 
     def array_info(self, name: str) -> ArrayInfo:
         """Per-sample dtype and shape of array ``name`` as ``ds[i]`` returns it, and its on-disk encoding."""
