@@ -234,6 +234,9 @@ def bench_summary(result: dict[str, Any]) -> str:
         what = f"{result.get('fusion')} / {result.get('variant')}, C = {result.get('bev_channels')}"
     if "bev_ms_per_forward" in result:
         cloud = f", {result['points']:,} points" if "points" in result else ""
+        if "cameras" in result:
+            h, w = result["image_size"]
+            cloud += f", {result['cameras']} cameras {h}x{w}"
         cost += (
             f"; BEV source {result['bev_source']}{cloud}: forward {result['bev_ms_per_forward']:.1f} ms, "
             f"{result['bev_params']:,} parameters"

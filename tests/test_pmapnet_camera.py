@@ -7,18 +7,22 @@ from __future__ import annotations
 import functools
 import json
 import math
+import pickle
+import shutil
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import run_pmapnet
+from conftest import BOSTON_MAP, FIXTURES, run_pmapnet
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from pmapnet.bench import synthetic_cameras
-from pmapnet.config import ModelConfig, RunConfig
-from pmapnet.data import collate_batch
+from pmapnet.config import ModelConfig, RunConfig, load_config
+from pmapnet.config.model import NUSCENES_CAMERAS
+from pmapnet.data import MapDataset, collate_batch
 from pmapnet.data.cameras import camera_tensors
 from pmapnet.errors import ConfigError, DataError
 from pmapnet.models.bev import CombinedBEV, make_bev_source
@@ -26,6 +30,8 @@ from pmapnet.models.bev.camera import IMAGENET_MEAN, IMAGENET_STD, CamEncode, Ca
 from sdprior.grid import EgoGrid
 
 pytestmark = pytest.mark.usefixtures("one_thread")
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 #: 24 x 12 m @ 0.3 m: 40 x 80 cells; the view MLP's top-down maps are 8 x 16 cells of 1 m
 GRID = EgoGrid.make((24.0, 12.0), 0.3)
@@ -300,3 +306,81 @@ def test_bench_reports_the_camera_source_alone(tmp_path, capsys):
     cfg = RunConfig.from_dict({"model": {"camera": {"cameras": list(TWO), "image_size": [64, 64]}}})
     expected = CameraBEV(4, TINY_GRID, "fast", cfg.model.camera.cameras, (64, 64), view_downsample=2)
     assert result["bev_params"] == sum(p.numel() for p in expected.parameters())
+
+
+# -- end to end on the rendered nuScenes-format camera dataroot --------------------------------------------
+
+#: the rendered six-camera dataroot (fixtures/nuscenes_cameras, sdprior's ray-cast fixture)
+NUSC_CAMERAS = FIXTURES / "nuscenes_cameras"
+#: the run settings of the end-to-end tests: configs/camera-cpu.toml on a 24 x 12 m @ 0.6 m grid, 32 x 64 images
+E2E = ("--config", CONFIGS / "camera-cpu.toml", "--max-steps", "2", "--batch-size", "1", "--threads", "1",
+       "--set", "train.val_batch_size=1", "--set", "data.range_m=[24.0, 12.0]", "--set", "data.resolution=0.6",
+       "--set", "model.camera.image_size=[32, 64]", "--quiet")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def camera_cache(tmp_path_factory, boston_store) -> Path:
+    """A 2-sample cache with cameras AND LiDAR of the rendered camera dataroot (``sdprior cache --cameras
+    --lidar --hdmap``). The camera fixture has LIDAR_TOP key-frame rows but no sweep files: a copy of it
+    gets seeded synthetic clouds (2,000 points over the patch, ground to 2 m up) under those names."""
+    from cli.sdprior import main
+
+    base = tmp_path_factory.mktemp("camera-cache")
+    root = base / "dataroot"
+    shutil.copytree(NUSC_CAMERAS, root)
+    rng = np.random.default_rng(0)
+    for row in json.loads((root / "v1.0-cameras-fixture" / "sample_data.json").read_text()):
+        if "LIDAR_TOP" in row["filename"]:
+            n = 2000
+            cloud = np.stack([rng.uniform(-15, 15, n), rng.uniform(-8, 8, n), rng.uniform(-1.8, 0.2, n),
+                              rng.uniform(0, 255, n), rng.uniform(0, 255, n)], axis=1)  # fmt: skip
+            path = root / row["filename"]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            cloud.astype(np.float32).tofile(path)  # nuScenes .pcd.bin: float32 x, y, z, intensity, ring
+    out = base / "cache"
+    argv = ["cache", "--sdmap", boston_store, "--dataroot", root, "--hdmap", BOSTON_MAP, "--cameras", "--lidar",
+            "--instances", "--range", "24x12", "--res", "0.6", "--out", out]  # fmt: skip
+    assert main([str(a) for a in argv]) == 0
+    return out
+
+
+def test_dataset_gives_the_cameras_of_the_cache(camera_cache):
+    ds = MapDataset(camera_cache, cameras=NUSCENES_CAMERAS, image_size=(32, 64))
+    item = ds[1]
+    assert item["images"].shape == (6, 3, 32, 64) and item["images"].dtype == torch.uint8
+    frames = ds.cache.camera_frames(1)
+    by_name = {f.name: f for f in frames}
+    for slot, name in enumerate(NUSCENES_CAMERAS):  # P-MapNet's order, whatever the cache's
+        expected = torch.from_numpy(by_name[name].sample_ego_from_camera).float()
+        torch.testing.assert_close(item["cam_to_ego"][slot], expected)
+        assert float(item["intrinsics"][slot, 0, 0]) == pytest.approx(by_name[name].intrinsic[0, 0] * 64 / 640)
+    assert "images" not in MapDataset(camera_cache)[0]  # read only when asked for
+    assert pickle.loads(pickle.dumps(ds))[1]["images"].equal(item["images"])  # as a DataLoader worker reads it
+    with pytest.raises(DataError, match=r"no image of camera CAM_TOP") as info:
+        MapDataset(camera_cache, cameras=("CAM_FRONT", "CAM_TOP"), image_size=(32, 64))[0]
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("source", ["camera", "camera+lidar"])
+def test_two_training_steps_on_the_rendered_cameras(source, camera_cache, tmp_path, capsys):
+    run = tmp_path / "run"
+    extra = ("--set", "model.bev_channels=24") if source == "camera+lidar" else ()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # random trunk weights
+        code, _, err = run_pmapnet(capsys, "train", "--train-cache", camera_cache, "--val-cache", camera_cache,
+                                   "--bev", source, *E2E, *extra, "--out", run)  # fmt: skip
+    assert code == 0, err
+    assert (run / "checkpoint.pt").is_file()
+    assert load_config(run / "config.toml").model.bev_source == source
+    if source == "camera":  # evaluation reads the images too
+        code, out, err = run_pmapnet(capsys, "eval", "--run", run, "--cache", camera_cache, "--no-ap",
+                                     "--fps-runs", "1", "--json")  # fmt: skip
+        assert code == 0, err
+        assert 0.0 <= json.loads(out)["miou"] <= 1.0
+
+
+def test_a_camera_run_refuses_a_cache_without_cameras(caches, tmp_path, capsys):
+    code, _, err = run_pmapnet(capsys, "train", "--train-cache", caches.val, "--val-cache", caches.val, "--bev",
+                               "camera", "--max-steps", "1", "--out", tmp_path / "r", "--quiet")  # fmt: skip
+    assert code == 2 and "has no camera images" in err and "--cameras" in err and "\n" not in err.strip()
+    assert not (tmp_path / "r").exists()

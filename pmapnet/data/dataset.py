@@ -113,7 +113,7 @@ def open_cache(path: str | Path, role: str, require_gt: bool = True, why: str = 
     if not path.is_dir():
         raise DataError(f"{role} cache not found: {path} (build one with 'sdprior cache ... --hdmap SRC')")
     cache = CacheDataset(path, copy=False)
-    if cache.has_points:  # the points are read by MapDataset, only for a source that needs them
+    if cache.has_points or cache.has_cameras:  # read by MapDataset, only for a source that needs them
         cache = CacheDataset(path, arrays=list(cache.available), copy=False)
     if require_gt and not cache.has("gt"):
         raise DataError(
