@@ -19,7 +19,8 @@ BEV source          inputs                  the first input
                                             ped_crossing, boundary [, visibility]) that the run's conv
                                             stem lifts to the BEV map (see below)
 ``sd-only``         ``sd``                  — (the learned constant BEV map is inside the program)
-a plug-in           ``bev``, ``sd``         (B, C, H, W): the plug-in's output (it is not exported)
+a sensor / plug-in  ``bev``, ``sd``         (B, C, H, W): the source's output (it is not exported):
+                                            ``lidar``, ``camera``, combinations, plug-ins
 ==================  ======================  ==========================================================
 
 ``sd`` is the SD raster (B, C_sd, H, W) as the cache holds it (the run's ``model.sd_channels``); a run
@@ -68,6 +69,7 @@ from torch import Tensor, nn
 from sdprior.atomicio import AtomicOutputs, check_outputs
 from sdprior.errors import first_line
 
+from . import registry
 from ._version import __version__
 from .errors import ConfigError, ExportError
 from .evaluate import LoadedRun, load_run
@@ -219,7 +221,12 @@ def export_module(model: nn.Module, batch_size: int = 1) -> tuple[ExportModule, 
         note = "the program reads the cached BEV features"
     else:
         front, channels = "bev", cfg.bev_channels
-        note = f"the plug-in BEV source {name} is not exported: the program starts at its output 'bev'"
+        plugins = registry.plugin_parts(name)
+        what = "plug-in BEV source" if plugins and len(registry.bev_parts(name)) == 1 else "BEV source"
+        note = (
+            f"the {what} {name} is not exported (a sensor encoder's variable-size inputs, points or images, or a "
+            "plug-in's own batch keys): the program starts at its output 'bev'"
+        )
     cls = {
         ("bev", True): _BEVAndSD,
         ("bev", False): _BEV,

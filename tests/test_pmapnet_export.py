@@ -214,6 +214,7 @@ def hand_built(caches, plugin: bool = False, **overrides):
         ({"model.bev_source": "sd-only", "model.fusion": "concat"}, False, [("sd", 1)], True),
         ({"model.fusion": "cnn-concat", "model.variant": "reference"}, False, [("observation", 4), ("sd", 1)], True),
         ({}, True, [("bev", 8), ("sd", 1)], False),
+        ({"model.bev_source": "lidar"}, False, [("bev", 8), ("sd", 1)], False),  # points: not exported
     ],
 )
 def test_each_source_has_a_plain_tensor_signature(caches, overrides, plugin, inputs, included):
