@@ -1,6 +1,7 @@
 """Camera speed: the ground-plane projection (``sdprior ipm``) and image decoding.
 
-Prints, as medians of --repeat runs (targets of issue 18 in brackets):
+Prints, as medians of --repeat runs, wall-clock and process CPU time (with one thread the CPU time is close
+to what an idle core takes, on a machine shared with other jobs; targets of issue 18 in brackets):
 - ``ground_pixel_maps`` + ``ipm`` for the six cameras of a rendered nuScenes sample at 60 x 30 m @ 0.15 m
   (the pixel maps alone, the remap alone with precomputed maps, both) [<= 50 ms], on the fixture's
   640x360 images and on the same images at nuScenes' 1600x900 (upscaled, intrinsics scaled to match);
@@ -46,14 +47,27 @@ NUSC = REPO / "fixtures" / "nuscenes_cameras"
 TARGET_IPM_MS, TARGET_DECODE_MS = 50.0, 10.0
 
 
-def median_ms(fn, repeat: int) -> float:
+class Timing(float):
+    """A median wall-clock time (ms) that also carries the median CPU time of the process (``cpu``, ms):
+    with one thread, CPU time is close to what an idle core would take on a machine shared with others."""
+
+    cpu: float
+
+    def __format__(self, spec: str) -> str:
+        return f"{float(self):{spec}} ms wall / {self.cpu:{spec}} ms CPU"
+
+
+def median_ms(fn, repeat: int) -> Timing:
     fn()  # warm: imports, page cache
-    times = []
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    out = Timing(1e3 * statistics.median(walls))
+    out.cpu = 1e3 * statistics.median(cpus)
+    return out
 
 
 def main() -> None:
@@ -82,8 +96,8 @@ def main() -> None:
         t_remap = median_ms(lambda fr=fr, ims=ims, maps=maps: ipm(fr, ims, grid, maps), args.repeat)
         t_all = median_ms(lambda fr=fr, ims=ims: ipm(fr, ims, grid), args.repeat)
         print(
-            f"  images {label}: pixel maps {t_maps:6.1f} ms, remap {t_remap:6.1f} ms, both {t_all:6.1f} ms "
-            f"({t_all / TARGET_IPM_MS:.2f} x the {TARGET_IPM_MS:g} ms target)"
+            f"  images {label}: pixel maps {t_maps:.1f}, remap {t_remap:.1f}, both {t_all:.1f} "
+            f"({t_all.cpu / TARGET_IPM_MS:.2f} x the {TARGET_IPM_MS:g} ms target in CPU time)"
         )
     with tempfile.TemporaryDirectory() as tmp:
         jpeg = Path(tmp) / "CAM_FRONT.jpg"
@@ -92,20 +106,20 @@ def main() -> None:
         jpeg.write_bytes(data.tobytes())
         t_jpeg = median_ms(lambda: read_image(jpeg), args.repeat)
         print(
-            f"read_image 1600x900 JPEG ({jpeg.stat().st_size / 1e3:.0f} kB): {t_jpeg:.1f} ms "
-            f"({t_jpeg / TARGET_DECODE_MS:.2f} x the {TARGET_DECODE_MS:g} ms target)"
+            f"read_image 1600x900 JPEG ({jpeg.stat().st_size / 1e3:.0f} kB): {t_jpeg:.1f} "
+            f"({t_jpeg.cpu / TARGET_DECODE_MS:.2f} x the {TARGET_DECODE_MS:g} ms target in CPU time)"
         )
         frame = dataclasses.replace(big_frames[1], path=jpeg)
         t_small = median_ms(lambda: read_resized(frame, (352, 128)), args.repeat)
         t_naive = median_ms(lambda: resize_image(read_image(jpeg), frame.intrinsic, (352, 128)), args.repeat)
         print(
-            f"read_resized to 352x128 (1/4 reduced decode + resize): {t_small:.1f} ms; full decode + resize "
-            f"{t_naive:.1f} ms ({t_naive / t_small:.1f} x)"
+            f"read_resized to 352x128 (1/4 reduced decode + resize): {t_small:.1f}; full decode + resize "
+            f"{t_naive:.1f} ({t_naive.cpu / t_small.cpu:.1f} x in CPU time)"
         )
     t_png = median_ms(lambda: read_image(frames[1].path), args.repeat)
-    print(f"read_image 640x360 PNG (fixture): {t_png:.1f} ms")
+    print(f"read_image 640x360 PNG (fixture): {t_png:.1f}")
     t_resize = median_ms(lambda: resize_image(big_images[1], big_frames[1].intrinsic, (352, 128)), args.repeat)
-    print(f"resize_image 1600x900 -> 352x128 (INTER_AREA, intrinsic adjusted): {t_resize:.1f} ms")
+    print(f"resize_image 1600x900 -> 352x128 (INTER_AREA, intrinsic adjusted): {t_resize:.1f}")
 
 
 if __name__ == "__main__":
