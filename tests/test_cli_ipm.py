@@ -220,6 +220,17 @@ def test_cache_cameras_moved_dataset_and_verify(tmp_path, capsys, boston_store):
     assert code == 1 and "cameras.parquet: 2 of its 2 images are missing" in err
     ds = CacheDataset(out, camera_root=moved)
     assert ds[0]["cameras"]["images"].shape == (1, 360, 640, 3)
+    (out / "cameras.parquet").write_bytes(b"PAR1 damaged")
+    code, _, err = run_cli(capsys, "cache", "verify", out)
+    assert code == 1 and "cameras.parquet is unreadable" in err
+    from sdprior.errors import CacheError
+
+    with pytest.raises(CacheError, match="rebuild with --cameras"):
+        CacheDataset(out).read_cameras(0)
+    (out / "cameras.parquet").unlink()
+    with pytest.raises(CacheError, match="no cameras in this cache"):
+        CacheDataset(out, arrays=["cameras"])
+    assert not CacheDataset(out).has_cameras and "cameras" not in CacheDataset(out)[0]
 
 
 def test_cache_cameras_bad_inputs_write_nothing(tmp_path, capsys, boston_store):
