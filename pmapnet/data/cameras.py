@@ -9,7 +9,9 @@ sample's ego frame x forward, y left, z up, metres; each camera through its own 
 so the order matters; a camera the model expects but the sample lacks is a one-line DataError), resizes
 each image to ``model.camera.image_size`` (P-MapNet: 128 x 352 from nuScenes' 900 x 1600, the aspect ratio
 not kept, as the reference) with :func:`sdprior.sensors.cameras.resize_image` (``cv2.INTER_AREA`` when
-shrinking) and adjusts K to the resized pixels. The item keys:
+shrinking) and adjusts K to the resized pixels; :class:`~pmapnet.data.MapDataset` has the cache resize them
+while decoding (``read_cameras(i, size=...)``: a reduced JPEG decode, ~5x faster), so this step then only
+orders them. The item keys:
 
 - ``"images"`` (N, 3, h, w) uint8 RGB — uint8, not normalised floats, so a DataLoader worker hands a
   quarter of the bytes to the main process; the camera source normalises them (ImageNet mean/std);

@@ -274,7 +274,8 @@ class MapDataset(Dataset):
 
         cameras = self.cameras if self.cameras is not None else ()
         try:
-            raw = self.cache.read_cameras(int(index))
+            # resized while decoding (a reduced JPEG decode where the image is large enough: ~5x faster)
+            raw = self.cache.read_cameras(int(index), size=(self.image_size[1], self.image_size[0]))
         except (OSError, ValueError, SdpriorError) as exc:
             raise DataError(
                 f"cache {self.cache.path}: cannot read the camera images of sample {index} ({first_line(exc)})"
