@@ -512,13 +512,6 @@ class AV2CameraRig:
         )
         return {str(n): t for n, t in zip(names.tolist(), transforms, strict=True)}
 
-    def cameras_present(self) -> list[str]:
-        """The camera folders under ``sensors/cameras/``, in :data:`AV2_RING_CAMERAS` order (then others)."""
-        base = self.log_dir / AV2_CAMERA_DIR
-        found = {p.name for p in base.iterdir() if p.is_dir()} if base.is_dir() else set()
-        known = AV2_RING_CAMERAS + AV2_STEREO_CAMERAS
-        return [c for c in known if c in found] + sorted(found - set(known))
-
     def image_stamps(self, camera: str) -> np.ndarray:
         """Sorted int64 timestamps (ns) of ``sensors/cameras/<camera>/<timestamp_ns>.jpg`` (or .png)."""
         if camera not in self._stamps:
