@@ -90,8 +90,10 @@ def format_result(result: dict[str, Any]) -> str:
 def vector_lines(vector: dict[str, Any]) -> list[str]:
     """The vector AP table of ``pmapnet eval --vectors`` (its protocol, per class and threshold, mAP) and
     the post-processing time."""
-    title = f"vector AP (%, {vector['protocol']})"
-    lines = [f"{title:16}" + "".join(f"{c:>14}" for c in (*CLASSES, "mean"))]
+    lines = [
+        f"vector AP, {vector['protocol']} protocol",
+        f"{'AP (%)':16}" + "".join(f"{c:>14}" for c in (*CLASSES, "mean")),
+    ]
     for t in vector["thresholds_m"]:
         key = f"{t:g}" if f"{t:g}" in vector["ap"][CLASSES[0]] else f"{t}"
         row = [vector["ap"][c][key] for c in CLASSES]
