@@ -8,7 +8,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from pmapnet.bench import bench  # noqa: E402
+from pmapnet.bench import bench, synthetic_cameras  # noqa: E402
 from pmapnet.config import BEV_SOURCES, CPU_SMALL, FUSION_MODES, TINY, VARIANTS, ModelConfig, ObservedConfig  # noqa: E402
 from pmapnet.errors import ConfigError, DataError  # noqa: E402
 from pmapnet.models import build_model  # noqa: E402
@@ -38,6 +38,8 @@ def make_batch(grid: EgoGrid, cfg: ModelConfig, b: int = 2, seed: int = 0, devic
         # 200 LiDAR points per sample over the grid, z -2..2 m (the lidar source)
         "points": (torch.rand(b, 200, 5, generator=gen) * 2 - 1) * torch.tensor([w * 0.15, h * 0.15, 2, 1, 1]),
         "points_mask": torch.ones(b, 200),
+        # the camera source: model.camera's cameras and image size, a nuScenes-like rig
+        **synthetic_cameras(b, cfg.camera.cameras, cfg.camera.image_size, seed),
     }
 
 

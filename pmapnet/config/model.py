@@ -368,4 +368,5 @@ TINY = ModelConfig(
     decoder_blocks=1,
     observed=ObservedConfig(stem_channels=8),
     lidar=LidarConfig(width=4, channels=4),
+    camera=CameraConfig(channels=4, cameras=("CAM_FRONT", "CAM_BACK"), image_size=(32, 64), view_hidden=16),
 )
