@@ -3,7 +3,9 @@ line in the city frame), stored as GeoParquet. Torch-free.
 
 - :mod:`sdprior.vectors.schema`: the columns, :data:`VECTOR_CLASSES`, :func:`check_vectors`;
 - :mod:`sdprior.vectors.io`: :func:`vectors_frame`, :func:`write_vectors`, :func:`read_vectors`;
-- :mod:`sdprior.vectors.gt`: :func:`gt_vectors`, ground truth from an HD map's own polylines.
+- :mod:`sdprior.vectors.gt`: :func:`gt_vectors`, ground truth from an HD map's own polylines;
+- :mod:`sdprior.vectors.sd`: SD-map patches as vectors with OSM attributes (:func:`sd_patch_vectors`), their
+  token batch (:func:`sd_tokens`) and pose perturbation (:func:`perturb_points`); the vocabulary.
 
 Evaluation under MapTR's and P-MapNet's protocols: :func:`sdprior.metrics.vector_eval.evaluate_vectors`.
 """
@@ -17,10 +19,22 @@ from .schema import (
     GEOMETRY_CITY,
     SAMPLE_ID,
     SCORE,
+    SD_CLASSES,
     VECTOR_CLASSES,
     VECTORS_ATTR,
     check_vectors,
     sample_order,
+)
+from .sd import (
+    SD_ATTRIBUTES,
+    SD_VOCABULARY,
+    SD_VOCABULARY_VERSION,
+    SDPatch,
+    SDTokens,
+    perturb_points,
+    perturb_vectors,
+    sd_patch_vectors,
+    sd_tokens,
 )
 
 __all__ = [
@@ -30,17 +44,27 @@ __all__ = [
     "GEOMETRY_CITY",
     "SAMPLE_ID",
     "SCORE",
+    "SD_ATTRIBUTES",
+    "SD_CLASSES",
+    "SD_VOCABULARY",
+    "SD_VOCABULARY_VERSION",
     "VECTORS_ATTR",
     "VECTOR_CLASSES",
     "Element",
+    "SDPatch",
+    "SDTokens",
     "check_vectors",
     "clipped_ego_lines",
     "ego_to_city",
     "frame_role",
     "gt_vectors",
     "patch_box",
+    "perturb_points",
+    "perturb_vectors",
     "read_vectors",
     "sample_order",
+    "sd_patch_vectors",
+    "sd_tokens",
     "vectors_frame",
     "write_vectors",
 ]

@@ -22,6 +22,7 @@ from .schema import (
     GEOMETRY_CITY,
     SAMPLE_ID,
     SCORE,
+    SD_CLASSES,
     VECTORS_ATTR,
     Role,
     check_role,
@@ -40,13 +41,13 @@ Element: TypeAlias = tuple[str | int, npt.ArrayLike] | tuple[str | int, npt.Arra
 MULTI_CITY_CRS = "EPSG:4326"
 
 
-def _class_name(value: str | int, where: str) -> str:
+def _class_name(value: str | int, where: str, names: Sequence[str] = CLASSES) -> str:
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-        if 0 <= int(value) < len(CLASSES):
-            return CLASSES[int(value)]
-    elif isinstance(value, str) and value in CLASSES:
+        if 0 <= int(value) < len(names):
+            return names[int(value)]
+    elif isinstance(value, str) and value in names:
         return value
-    raise ConfigError(f"{where}: unknown class {value!r}; the classes are {', '.join(CLASSES)} (or their index)")
+    raise ConfigError(f"{where}: unknown class {value!r}; the classes are {', '.join(names)} (or their index)")
 
 
 def ego_to_city(points: np.ndarray, pose: Sequence[float]) -> np.ndarray:
@@ -78,7 +79,8 @@ def vectors_frame(
     """A checked vector frame from per-sample elements, in the order given (samples, then elements).
 
     ``samples`` maps each sample id to its elements ``(class, points)`` (ground truth) or ``(class, points,
-    score)`` (predictions); ``class`` is a name of :data:`~sdprior.classes.CLASSES` or its index, ``points``
+    score)`` (predictions); ``class`` is a name of :data:`~sdprior.classes.CLASSES` or its index (role
+    ``"sd"``: of :data:`~sdprior.vectors.schema.SD_CLASSES`, the SD categories), ``points``
     a (K >= 2, 2) array in the sample's ego frame (metres, x forward, y left). A sample with no element is
     kept in the file's metadata. ``role`` defaults to ``"pred"`` when the elements have scores.
 
@@ -91,6 +93,7 @@ def vectors_frame(
     import pandas as pd
 
     ids, classes, scores, arrays = [], [], [], []
+    class_names = SD_CLASSES if role == "sd" else CLASSES
     has_score: set[bool] = set()
     for sample, elements in samples.items():
         for k, element in enumerate(elements):
@@ -104,7 +107,7 @@ def vectors_frame(
                 raise ConfigError(f"{where}: points must be finite (no NaN or infinity)")
             has_score.add(len(element) == 3)
             ids.append(str(sample))
-            classes.append(_class_name(element[0], where))
+            classes.append(_class_name(element[0], where, class_names))
             scores.append(float(element[2]) if len(element) == 3 else np.nan)
             arrays.append(points)
     if len(has_score) > 1:
@@ -203,7 +206,7 @@ def _linestrings(arrays: list[np.ndarray]) -> np.ndarray:
 def frame_role(frame: gpd.GeoDataFrame) -> Role:
     """The role a frame's metadata gives, else ``"pred"`` when it has a score column, else ``"gt"``."""
     meta = frame.attrs.get(VECTORS_ATTR) or {}
-    if meta.get("role") in ("pred", "gt"):
+    if meta.get("role") in ("pred", "gt", "sd"):
         return check_role(meta["role"])
     return "pred" if SCORE in frame.columns else "gt"
 
@@ -231,7 +234,7 @@ def write_vectors(path: str | os.PathLike[str], frame: gpd.GeoDataFrame) -> Path
 
 
 def read_vectors(path: str | os.PathLike[str], role: str) -> gpd.GeoDataFrame:
-    """Read and check a vector GeoParquet file (``role``: ``"pred"`` or ``"gt"``, see :func:`check_vectors`).
+    """Read and check a vector GeoParquet file (``role``: ``"pred"``, ``"gt"`` or ``"sd"``, see :func:`check_vectors`).
 
     A missing file, a file that is not Parquet, a Parquet file without GeoParquet metadata, missing
     columns, unknown classes, non-LineString geometries, NaN coordinates and (predictions) a missing or

@@ -3,7 +3,8 @@
 Columns (GeoParquet, written by :func:`sdprior.vectors.write_vectors`):
 
 ``sample_id``  str: the sample (nuScenes sample token, ``<log>_<timestamp_ns>`` for Argoverse 2, ...)
-``class``      str: one of :data:`VECTOR_CLASSES`
+``class``      str: one of :data:`VECTOR_CLASSES` (SD-prior files, role ``"sd"``: one of :data:`SD_CLASSES`, the
+               SD category of the piece; :mod:`sdprior.vectors.sd` adds the OSM attribute columns)
 ``score``      float: the element's confidence (predictions only; ground truth has none)
 ``geometry``   LineString, ego frame of the sample: metres, x forward, y left, ego at the origin; no CRS
                (the ego frame moves with the vehicle, so no CRS can describe it)
@@ -19,7 +20,7 @@ Columns (GeoParquet, written by :func:`sdprior.vectors.write_vectors`):
 File-level metadata (the frame's ``attrs[VECTORS_ATTR]``, kept by GeoParquet through pandas' attrs):
 ``sample_ids`` lists every sample of the file, in order, including those without any element (a ground-truth
 sample with no map element in its patch still counts as a frame); ``range_m`` the patch the file was made
-for; ``role`` ``"pred"`` or ``"gt"``. A file written by another tool without it has as samples the distinct
+for; ``role`` ``"pred"``, ``"gt"`` or ``"sd"``. A file written by another tool without it has as samples the distinct
 ``sample_id`` values, in order of first appearance.
 """
 
@@ -56,8 +57,11 @@ OPTIONAL_COLUMNS: tuple[str, ...] = (SCORE, GEOMETRY_CITY, CITY)
 VECTORS_ATTR = "sdprior_vectors"
 SCHEMA_VERSION = 1
 
-Role = Literal["pred", "gt"]
-ROLES: tuple[str, ...] = ("pred", "gt")
+#: the classes of SD-prior rows (role ``"sd"``): the SD categories, in raster channel order
+SD_CLASSES: tuple[str, ...] = ("road", "link", "special", "service")
+
+Role = Literal["pred", "gt", "sd"]
+ROLES: tuple[str, ...] = ("pred", "gt", "sd")
 
 _LINESTRING = 1
 
@@ -74,9 +78,9 @@ def _rows(mask: np.ndarray) -> str:
 
 
 def check_role(role: str) -> Role:
-    """``role`` when it is ``"pred"`` or ``"gt"``, else :class:`~sdprior.errors.InputFileError`."""
+    """``role`` when it is ``"pred"``, ``"gt"`` or ``"sd"``, else :class:`~sdprior.errors.InputFileError`."""
     if role not in ROLES:
-        raise InputFileError(f"role must be 'pred' or 'gt'; got {role!r}")
+        raise InputFileError(f"role must be 'pred', 'gt' or 'sd'; got {role!r}")
     return role  # type: ignore[return-value]
 
 
@@ -94,7 +98,7 @@ def check_vectors(frame: Any, role: str, path: str | Path | None = None) -> None
 
     role = check_role(role)
     where = _where(path)
-    what = "prediction" if role == "pred" else "ground-truth"
+    what = {"pred": "prediction", "gt": "ground-truth", "sd": "SD-prior"}[role]
     if not isinstance(frame, gpd.GeoDataFrame):
         raise InputFileError(f"{where}expected a GeoDataFrame of {what} vectors; got {type(frame).__name__}")
     needed = (*REQUIRED_COLUMNS, SCORE) if role == "pred" else REQUIRED_COLUMNS
@@ -111,12 +115,11 @@ def check_vectors(frame: Any, role: str, path: str | Path | None = None) -> None
         if bad.any():
             raise InputFileError(f"{where}column {column!r} must hold strings: {_rows(bad)} do not")
     classes = frame[CLASS].to_numpy(dtype=object)
-    unknown = ~np.isin(classes, np.asarray(VECTOR_CLASSES, dtype=object))
+    known = SD_CLASSES if role == "sd" else VECTOR_CLASSES
+    unknown = ~np.isin(classes, np.asarray(known, dtype=object))
     if unknown.any():
         names = ", ".join(repr(c) for c in sorted({str(c) for c in classes[unknown]})[:5])
-        raise InputFileError(
-            f"{where}unknown class {names} in {_rows(unknown)}; the classes are {', '.join(VECTOR_CLASSES)}"
-        )
+        raise InputFileError(f"{where}unknown class {names} in {_rows(unknown)}; the classes are {', '.join(known)}")
     for column in (GEOMETRY, GEOMETRY_CITY):
         if column not in frame.columns:
             continue
