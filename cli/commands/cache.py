@@ -4,6 +4,7 @@ Build:  sdprior cache (--sdmap STORE... | --city NAME...)
         (--dataroot D [--version V] [--split NAME | --scenes FILE] | --av2-root DIR | --poses FILE |
         --lane-poses M) --out CACHE_DIR [--hdmap SRC|auto [--instances] [--directions]]
         [--lidar [--sweeps N] [--min-distance M]] [--cameras [NAME,...]]
+        [--sd-vectors [--sd-tokens-cap N] [--sd-token-points K] [--sd-token-length M] [--sd-vectors-margin M]]
         [--range ...] [--res ...] [--channels ...] [--workers N] [--shard i/n]
 Verify: sdprior cache verify CACHE_DIR [--repair [--workers N]]
 
@@ -24,6 +25,13 @@ camera -> sample-ego transform (cameras.parquet; CacheDataset's read_cameras(i) 
 every image is checked to exist before anything is written. Rerunning a build with --cameras adds or
 replaces it.
 
+--sd-vectors also records every sample's SD-map pieces with their OSM attribute codes (sd_vectors.parquet:
+ego frame of the recorded pose, kept to the patch grown by --sd-vectors-margin metres so that online pose
+noise moves them exactly); CacheDataset's read_sd_tokens(i) and ds[i]['sd_points'], ['sd_attributes'],
+['sd_mask'] give the sample's tokens (--sd-token-points per token, at most --sd-token-length metres of road
+each, padded to --sd-tokens-cap). The stores must carry the OSM attribute columns. Rerunning a build with
+--sd-vectors adds or replaces it.
+
 A cache belongs to one configuration: a build of another into the same CACHE_DIR is refused at once.
 Builds of the same configuration (the same command twice, or --shard i/n jobs of a cluster) share the
 work chunk by chunk. Rerunning a build verifies every chunk (size, sha256, dtype, shape) and rebuilds
@@ -43,7 +51,9 @@ import sys
 
 from sdprior.cache.config import DEFAULT_CHUNK_SIZE
 from sdprior.cache.resources import DEFAULT_MAX_SAMPLES
+from sdprior.cache.sd_vectors import DEFAULT_MARGIN_M
 from sdprior.errors import ConfigError
+from sdprior.vectors.sd import DEFAULT_MAX_LENGTH_M, DEFAULT_TOKEN_CAP, DEFAULT_TOKEN_POINTS
 
 from .. import raster_args
 
@@ -53,6 +63,10 @@ PARAMETER_FLAGS = {
     "sweeps": "--sweeps",
     "min_distance": "--min-distance",
     "cameras": "--cameras",
+    "sd_vectors_margin": "--sd-vectors-margin",
+    "sd_token_points": "--sd-token-points",
+    "sd_token_length": "--sd-token-length",
+    "sd_tokens_cap": "--sd-tokens-cap",
 }
 
 HELP = "build (or verify) a training cache of SD priors and HD ground truth"
@@ -73,6 +87,7 @@ _BUILD_ONLY = {
     "hdmap": "--hdmap",
     "lidar": "--lidar",
     "cameras": "--cameras",
+    "sd_vectors": "--sd-vectors",
 }
 
 
@@ -169,6 +184,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="also record each sample's camera images and calibrations (cameras.parquet) so training reads "
         "the images from the dataset root; default all cameras (nuScenes' six, AV2's seven ring cameras)",
     )
+    sd_vectors = parser.add_argument_group("SD vectors (polyline tokens with OSM attributes)")
+    sd_vectors.add_argument(
+        "--sd-vectors",
+        action="store_true",
+        help="also record each sample's SD-map pieces and attribute codes (sd_vectors.parquet) for token inputs",
+    )
+    sd_vectors.add_argument(
+        "--sd-tokens-cap",
+        type=int,
+        metavar="N",
+        help=f"tokens per sample, padded to it; more are dropped, the farthest first (default {DEFAULT_TOKEN_CAP})",
+    )
+    sd_vectors.add_argument(
+        "--sd-token-points",
+        type=int,
+        metavar="K",
+        help=f"points per token, evenly spaced by arc length (default {DEFAULT_TOKEN_POINTS}, SMERF's)",
+    )
+    sd_vectors.add_argument(
+        "--sd-token-length",
+        type=float,
+        metavar="M",
+        help=f"longest stretch of road one token covers, metres; longer pieces are split (default {DEFAULT_MAX_LENGTH_M:g})",
+    )
+    sd_vectors.add_argument(
+        "--sd-vectors-margin",
+        type=float,
+        metavar="M",
+        help=f"keep pieces this far beyond the patch, metres, for online pose noise (default {DEFAULT_MARGIN_M:g})",
+    )
     parser.add_argument("--out", metavar="CACHE_DIR", help="cache directory to create, resume or repair")
     raster_args.add_patch_arguments(parser)
     raster_args.add_sd_raster_arguments(parser)
@@ -257,6 +302,7 @@ def run(args: argparse.Namespace) -> int:
         lidar = lidar_recipes(selected, args.sweeps, args.min_distance)  # every sweep file checked, nothing written
     elif args.sweeps is not None:
         raise ConfigError("--sweeps goes with --lidar")
+    sd_vectors = _sd_vectors(args, samples, stores, config)  # every store checked, nothing written
     camera_records = None
     if args.cameras is not None:
         from sdprior.cache.cameras import camera_records as records_of
@@ -291,6 +337,13 @@ def run(args: argparse.Namespace) -> int:
         lidar_note += (
             f"; cameras: {describe_cameras(camera_records)} under {camera_records.root} ({path.stat().st_size:,} bytes)"
         )
+    if sd_vectors is not None:
+        from sdprior.cache import read_manifest
+        from sdprior.cache.sd_vectors import describe as describe_sd_vectors
+        from sdprior.cache.sd_vectors import write_sd_vectors
+
+        path = write_sd_vectors(args.out, sd_vectors, read_manifest(args.out)["samples_sha256"])
+        lidar_note += f"; SD vectors: {describe_sd_vectors(sd_vectors)} ({path.stat().st_size:,} bytes)"
     chosen = selected.selection or {}
     scenes = ""
     if chosen.get("scenes") is not None:
@@ -302,6 +355,30 @@ def run(args: argparse.Namespace) -> int:
         f"built {summary['built']}, already done {summary['skipped']}{lidar_note}"
     )
     return 0
+
+
+def _sd_vectors(args: argparse.Namespace, samples, stores, config):  # -> CacheSDVectors | None
+    """The SD vectors of --sd-vectors (``None`` without it; its companions alone are an error)."""
+    tuning = {
+        "--sd-tokens-cap": args.sd_tokens_cap,
+        "--sd-token-points": args.sd_token_points,
+        "--sd-token-length": args.sd_token_length,
+        "--sd-vectors-margin": args.sd_vectors_margin,
+    }
+    if not args.sd_vectors:
+        given = [flag for flag, value in tuning.items() if value is not None]
+        if given:
+            raise ConfigError(f"{', '.join(given)} go(es) with --sd-vectors")
+        return None
+    from sdprior.cache.sd_vectors import TokenSettings, sd_vectors_of
+
+    tokens = TokenSettings(
+        DEFAULT_TOKEN_POINTS if args.sd_token_points is None else args.sd_token_points,
+        DEFAULT_MAX_LENGTH_M if args.sd_token_length is None else args.sd_token_length,
+        DEFAULT_TOKEN_CAP if args.sd_tokens_cap is None else args.sd_tokens_cap,
+    )
+    margin = DEFAULT_MARGIN_M if args.sd_vectors_margin is None else args.sd_vectors_margin
+    return sd_vectors_of(samples.poses, samples.cities, stores, config.spec.grid, config.noise, margin, tokens)
 
 
 def _verify(args: argparse.Namespace) -> int:

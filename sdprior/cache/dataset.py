@@ -19,6 +19,7 @@ from .config import CacheConfig
 from .layout import (
     CAMERAS_NAME,
     LIDAR_NAME,
+    SD_VECTORS_NAME,
     ArrayInfo,
     array_infos,
     chunk_array_path,
@@ -30,8 +31,10 @@ from .layout import (
 if TYPE_CHECKING:
     from ..sensors.cameras import CameraFrame
     from ..sensors.recipe import LidarRecipe
+    from ..vectors.sd import SDPatch, SDTokens
     from .cameras import CameraIndex
     from .lidar import LidarIndex
+    from .sd_vectors import SDVectorIndex, TokenSettings
 
 #: a sample as ``ds[i]`` returns it before ``transforms``: arrays, ``pose``, ``index``, ``sample_id``, ``city``
 Sample = dict[str, Any]
@@ -54,6 +57,9 @@ class CacheDataset:
     - ``cameras`` (a dict, :meth:`read_cameras`) when the cache was built with ``--cameras`` (and
       ``arrays`` is None or names ``cameras``): the sample's images decoded from the dataset root the
       cache records (``camera_root`` overrides it) and their calibrations;
+    - ``sd_points`` (P, K, 2) float32, ``sd_attributes`` (P, A) int64 and ``sd_mask`` (P,) bool when the
+      cache was built with ``--sd-vectors`` (and ``arrays`` is None or names ``sd_vectors``): the
+      sample's SD tokens (:meth:`read_sd_tokens`, at the pose the cached ``sd`` raster was drawn at);
     - ``pose`` (3,) float64: city x, y (metres), yaw (degrees CCW from east), the true (noise-free) pose;
     - ``index`` (int), ``sample_id`` (str) and ``city`` (str, ``""`` where unknown, so it collates).
 
@@ -107,6 +113,16 @@ class CacheDataset:
             if not self.has_cameras:
                 raise CacheError(f"{self.path}: no cameras in this cache (build it with 'sdprior cache ... --cameras')")
             self.arrays.remove("cameras")
+        #: whether the cache records SD vectors (``sd_vectors.parquet``): :meth:`read_sd_tokens` works
+        self.has_sd_vectors: bool = (self.path / SD_VECTORS_NAME).is_file()
+        self._sd_vectors: SDVectorIndex | None = None
+        self._sd_vectors_selected = self.has_sd_vectors and (arrays is None or "sd_vectors" in self.arrays)
+        if "sd_vectors" in self.arrays:
+            if not self.has_sd_vectors:
+                raise CacheError(
+                    f"{self.path}: no SD vectors in this cache (build it with 'sdprior cache ... --sd-vectors')"
+                )
+            self.arrays.remove("sd_vectors")
         unknown = [a for a in self.arrays if a not in self._infos]
         if unknown:
             raise CacheError(
@@ -168,6 +184,7 @@ class CacheDataset:
             name in self.arrays
             or (name == "points" and self._points_selected)
             or (name == "cameras" and self._cameras_selected)
+            or (name == "sd_vectors" and self._sd_vectors_selected)
         )
 
     @property
@@ -240,6 +257,46 @@ class CacheDataset:
 
         return read_sample_cameras(self.camera_frames(i), size)
 
+    def _sd_vector_index(self) -> SDVectorIndex:
+        if not self.has_sd_vectors:
+            raise CacheError(
+                f"{self.path}: no SD vectors in this cache (build it with 'sdprior cache ... --sd-vectors')"
+            )
+        if self._sd_vectors is None:
+            from .sd_vectors import SDVectorIndex
+
+            self._sd_vectors = SDVectorIndex(
+                self.path / SD_VECTORS_NAME, len(self), self.manifest.get("samples_sha256")
+            )
+        return self._sd_vectors
+
+    def read_sd_vectors(self, i: SupportsIndex, offset: Any = None) -> SDPatch:
+        """Sample ``i``'s SD pieces with their attribute codes (:class:`~sdprior.vectors.sd.SDPatch`: (K, 2)
+        float64 ego points, x forward, y left, metres; (P, A) int64 codes of
+        :data:`~sdprior.vectors.sd.SD_ATTRIBUTES`), cut to the patch.
+
+        ``offset`` (dx forward, dy left metres, dyaw degrees CCW): seen from the sample's recorded pose
+        moved by it in its own frame -- what ``PoseNoise(...).offsets([i])[0]`` draws for online noise,
+        or a fixed shift; ``None``: the cache's own build noise (the pose its ``sd`` raster was drawn at).
+        Exact while the offset moves the patch corners by no more than the margin the pieces were kept
+        with (a :class:`~sdprior.vectors.sd.MarginWarning` otherwise)."""
+        row = self._row(i)
+        index = self._sd_vector_index()
+        if offset is None:
+            offset = self.noise.offsets([row])[0]
+        return index.vectors(row, offset, self.grid)
+
+    def read_sd_tokens(self, i: SupportsIndex, offset: Any = None) -> SDTokens:
+        """Sample ``i``'s SD tokens (:class:`~sdprior.vectors.sd.SDTokens`: (P, K, 2) float32 points, (P, A)
+        int64 attributes, (P,) bool mask, the number dropped; P = the cache's cap) made with the cache's
+        token settings from :meth:`read_sd_vectors` ``(i, offset)``."""
+        return self._sd_vector_index().tokens_of(self.read_sd_vectors(i, offset))
+
+    @property
+    def sd_token_settings(self) -> TokenSettings | None:
+        """How the cache's tokens are made (points per token, metres per token, cap); ``None`` without."""
+        return self._sd_vector_index().tokens if self.has_sd_vectors else None
+
     def array_info(self, name: str) -> ArrayInfo:
         """Per-sample dtype and shape of array ``name`` as ``ds[i]`` returns it, and its on-disk encoding."""
         if name not in self._infos:
@@ -296,6 +353,9 @@ class CacheDataset:
             item["points"] = self.read_points(row)
         if self._cameras_selected:
             item["cameras"] = self.read_cameras(row)
+        if self._sd_vectors_selected:
+            tokens = self.read_sd_tokens(row)
+            item["sd_points"], item["sd_attributes"], item["sd_mask"] = tokens.points, tokens.attributes, tokens.mask
         item["pose"] = self.poses[row].copy()
         item["index"] = row
         item["sample_id"] = self.sample_ids[row]

@@ -46,6 +46,8 @@ MANIFEST_NAME, INDEX_NAME, CHUNKS_DIR = "manifest.json", "index.parquet", "chunk
 LIDAR_NAME = "lidar.parquet"
 #: the camera records of a cache built with ``--cameras`` (see :mod:`sdprior.cache.cameras`)
 CAMERAS_NAME = "cameras.parquet"
+#: the SD vectors of a cache built with ``--sd-vectors`` (see :mod:`sdprior.cache.sd_vectors`)
+SD_VECTORS_NAME = "sd_vectors.parquet"
 
 
 @dataclass(frozen=True)

@@ -131,7 +131,8 @@ def index_problem(root: Path, manifest: Mapping[str, Any]) -> str | None:
 def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport:
     """Check the index, every chunk (see :func:`check_chunk`) and, for a cache built with ``--lidar``,
     that ``lidar.parquet`` reads and every sweep file it names exists (``--cameras``: ``cameras.parquet``
-    and every image it names); :class:`~sdprior.errors.CacheError` when ``path`` is not a cache or its
+    and every image it names; ``--sd-vectors``: that ``sd_vectors.parquet`` reads and is of the cache's
+    samples); :class:`~sdprior.errors.CacheError` when ``path`` is not a cache or its
     manifest is missing, unreadable or damaged.
 
     Returns ``{"chunks": n, "ok": k, "missing": [...], "corrupt": [{"chunk", "array", "problem"}...],
@@ -159,11 +160,14 @@ def verify_cache(path: str | Path, progress: bool | None = None) -> VerifyReport
     from .cameras import cameras_problem
 
     cameras = cameras_problem(out, int(manifest["samples"]), manifest["samples_sha256"])  # None without --cameras
+    from .sd_vectors import sd_vectors_problem
+
+    sd_vectors = sd_vectors_problem(out, int(manifest["samples"]), manifest["samples_sha256"])  # None without
     bad = len({c["chunk"] for c in corrupt})
     return {
         "chunks": n_chunks,
         "ok": n_chunks - len(missing) - bad,
         "missing": missing,
         "corrupt": corrupt,
-        "problems": [p for p in (problem, lidar, cameras) if p],
+        "problems": [p for p in (problem, lidar, cameras, sd_vectors) if p],
     }
