@@ -260,12 +260,16 @@ class GroundProjection(nn.Module):
         return torch.stack([gx, gy], dim=-1).reshape(b * n, *self.grid.shape, 2)
 
     def forward(self, views: Tensor, cam_to_ego: Tensor) -> Tensor:
-        b, n, c, hb, wb = views.shape
-        coords = self.sample_grid(cam_to_ego).to(views.dtype)
-        sampled = F.grid_sample(
-            views.reshape(b * n, c, hb, wb), coords, mode="bilinear", padding_mode="zeros", align_corners=True
-        )
-        return sampled.view(b, n, c, *self.grid.shape).amax(dim=1)
+        b, n = views.shape[:2]
+        coords = self.sample_grid(cam_to_ego).to(views.dtype).view(b, n, *self.grid.shape, 2)
+        out: Tensor | None = None
+        for i in range(n):  # a running maximum: one camera's (B, C, H, W) at a time, not all N at once
+            sampled = F.grid_sample(
+                views[:, i], coords[:, i], mode="bilinear", padding_mode="zeros", align_corners=True
+            )
+            out = sampled if out is None else torch.maximum(out, sampled)
+        assert out is not None
+        return out
 
 
 class CameraBEV(BEVSource):
