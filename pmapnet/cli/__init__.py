@@ -245,7 +245,7 @@ def _loop(p: argparse.ArgumentParser, seeded: str) -> None:
         "--val-every-epochs",
         type=a.integer(0),
         metavar="N",
-        help="validate every N epochs (default 1; 0: by epoch off)",
+        help="validate at the end of every N-th epoch (default 1; 0: not by epochs)",
     )
     kept.add_argument(
         "--val-every-steps", type=a.integer(0), metavar="N", help="also validate every N steps, mid-epoch (0: off)"
