@@ -15,9 +15,14 @@ by (seed, epoch, sample index) and so independent of batching, workers and proce
 per process: with dropout > 0 a W-process run is a different (equally valid) random draw than a
 one-process run.
 
-Checkpoints (:mod:`pmapnet.runs.checkpoint`) are written at the end of every epoch, every
-``train.checkpoint_every`` steps and when the budget ends, so a resume continues exactly where the run
-stopped. The run directory is :mod:`pmapnet.runs.layout`'s; ``metrics.csv`` is :mod:`.history`'s.
+Checkpoints (:mod:`pmapnet.runs.checkpoint`) are written at every ``metrics.csv`` row (each epoch's end
+and each validation: ``train.val_every_epochs`` / ``train.val_every_steps``), every
+``train.checkpoint_every`` steps, every ``train.checkpoint_minutes``, on SIGINT/SIGTERM and when the budget
+ends, so a resume continues exactly where the run stopped; a signal at a step that owes a row checkpoints
+at once and the resumed run writes the row first. What a run keeps besides (``best.pt``, the last K and
+per-epoch checkpoints) and early stopping are :mod:`.retention`'s, the learning-rate warm-up
+:mod:`.schedule`'s, the TensorBoard events :mod:`.tensorboard`'s. The run directory is
+:mod:`pmapnet.runs.layout`'s; ``metrics.csv`` is :mod:`.history`'s.
 """
 
 from __future__ import annotations
