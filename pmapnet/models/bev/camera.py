@@ -260,8 +260,16 @@ class GroundProjection(nn.Module):
         return torch.stack([gx, gy], dim=-1).reshape(b * n, *self.grid.shape, 2)
 
     def forward(self, views: Tensor, cam_to_ego: Tensor) -> Tensor:
+        with torch.autocast(views.device.type, enabled=False):
+            return self._project(views, cam_to_ego)
+
+    def _project(self, views: Tensor, cam_to_ego: Tensor) -> Tensor:
         b, n = views.shape[:2]
-        coords = self.sample_grid(cam_to_ego).to(views.dtype).view(b, n, *self.grid.shape, 2)
+        dtype = views.dtype
+        # float32 sampling coordinates and values whatever the autocast dtype (bf16 would move them by
+        # up to ~0.2 top-down cells)
+        views = views.float()
+        coords = self.sample_grid(cam_to_ego).view(b, n, *self.grid.shape, 2)
         out: Tensor | None = None
         for i in range(n):  # a running maximum: one camera's (B, C, H, W) at a time, not all N at once
             sampled = F.grid_sample(
@@ -269,7 +277,7 @@ class GroundProjection(nn.Module):
             )
             out = sampled if out is None else torch.maximum(out, sampled)
         assert out is not None
-        return out
+        return out.to(dtype)
 
 
 class CameraBEV(BEVSource):
