@@ -7,8 +7,14 @@ dropped, plus one false positive per sample for each 10 elements, scores uniform
 :func:`sdprior.metrics.vector_eval.evaluate_vectors` only (the files are read before), ``--repeats`` times
 on chunks of ``--chunk`` samples, and prints samples/s (median over chunks, and overall) with the ratio to
 the 200 samples/s target. CPU time of the process is printed too, which a loaded machine distorts less.
+One core: OpenCV runs single-threaded (``cv2.setNumThreads(1)``), as numpy does (``OMP_NUM_THREADS=1``).
 
-Usage: .venv/bin/python benchmarks/vector_eval.py [--stride 10] [--chunk 100] [--seed 0]
+``--reference`` also times the P-MapNet protocols' implementation from before issue 17's speed-up
+(``tests/vector_eval_pmapnet_reference.py``) on the same chunks, interleaved run by run with the current one,
+checks that both give the same result dict digit for digit on every chunk, and prints the speed-up.
+
+Usage: .venv/bin/python benchmarks/vector_eval.py [--stride 10] [--chunk 100] [--seed 0] [--repeats 3]
+       [--protocols maptr,pmapnet,pmapnet-fixed] [--reference]
 """
 
 from __future__ import annotations
@@ -102,8 +108,13 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--protocols", default="maptr,pmapnet,pmapnet-fixed")
+    parser.add_argument("--repeats", type=int, default=1, help="runs over the chunks (the median is over all)")
+    parser.add_argument("--reference", action="store_true", help="compare the P-MapNet protocols with the old code")
     args = parser.parse_args()
 
+    import cv2
+
+    cv2.setNumThreads(1)
     from sdprior.metrics.vector_eval import evaluate_vectors
 
     gt = ground_truth(args.stride, args.min_elements)
@@ -115,23 +126,71 @@ def main() -> None:
     )
     pairs = list(zip(chunks(pred, ids, args.chunk), chunks(gt, ids, args.chunk)))
     for protocol in args.protocols.split(","):
-        rates, wall, cpu, maps = [], 0.0, 0.0, []
-        for p, g in pairs:
-            n = len(g.attrs["sdprior_vectors"]["sample_ids"])
-            t0, c0 = time.perf_counter(), time.process_time()
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                result = evaluate_vectors(p, g, protocol)
-            dt, dc = time.perf_counter() - t0, time.process_time() - c0
-            rates.append(n / dt)
-            wall, cpu = wall + dt, cpu + dc
-            maps.append(result["map"])
-        median = statistics.median(rates)
-        print(
-            f"{protocol:14} {median:7.1f} samples/s median of {len(rates)} chunks ({len(ids) / wall:.1f} overall; "
-            f"{len(ids) / cpu:.1f} per CPU second), {median / TARGET:.2f}x the {TARGET:.0f}/s target; "
-            f"mAP of the chunks {min(maps):.3f}-{max(maps):.3f}"
+        runs = {"current": evaluate_vectors}
+        if args.reference and protocol != "maptr":
+            runs["reference"] = _reference(protocol)
+        stats: dict[str, dict[str, list[float]]] = {name: {"rates": [], "wall": [], "cpu": []} for name in runs}
+        maps, same = [], True
+        for _ in range(args.repeats):
+            for p, g in pairs:
+                n = len(g.attrs["sdprior_vectors"]["sample_ids"])
+                results = {}
+                for name, run in runs.items():
+                    t0, c0 = time.perf_counter(), time.process_time()
+                    with warnings.catch_warnings():
+                        warnings.simplefilter("ignore")
+                        results[name] = run(p, g, protocol)
+                    dt, dc = time.perf_counter() - t0, time.process_time() - c0
+                    stats[name]["rates"].append(n / dt)
+                    stats[name]["wall"].append(dt)
+                    stats[name]["cpu"].append(dc)
+                maps.append(results["current"]["map"])
+                same &= all(r == results["current"] for r in results.values())
+        for name in runs:
+            st = stats[name]
+            median = statistics.median(st["rates"])
+            total = len(ids) * args.repeats
+            label = protocol if name == "current" else "  (reference)"
+            print(
+                f"{label:14} {median:7.1f} samples/s median of {len(st['rates'])} chunks "
+                f"({total / sum(st['wall']):.1f} overall; {total / sum(st['cpu']):.1f} per CPU second), "
+                f"{median / TARGET:.2f}x the {TARGET:.0f}/s target"
+                + (f"; mAP of the chunks {min(maps):.3f}-{max(maps):.3f}" if name == "current" else "")
+            )
+        if "reference" in runs:
+            ratio = sum(stats["reference"]["cpu"]) / sum(stats["current"]["cpu"])
+            print(f"{'':14} speed-up {ratio:.2f}x (CPU time); results identical on every chunk: {same}")
+            if not same:
+                raise SystemExit(f"{protocol}: the current code's results differ from the reference's")
+
+
+def _reference(protocol: str):
+    """evaluate_vectors with the P-MapNet protocols' implementation from before issue 17."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "vector_eval_pmapnet_reference", REPO / "tests" / "vector_eval_pmapnet_reference.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    import sdprior.metrics.vector_eval.pmapnet as current
+
+    def run(pred, gt, protocol):
+        from sdprior.metrics.vector_eval import evaluate_vectors
+
+        saved = current.evaluate_pmapnet, current.FAITHFUL, current.FIXED
+        current.evaluate_pmapnet, current.FAITHFUL, current.FIXED = (
+            module.evaluate_pmapnet,
+            module.FAITHFUL,
+            module.FIXED,
         )
+        try:
+            return evaluate_vectors(pred, gt, protocol)
+        finally:
+            current.evaluate_pmapnet, current.FAITHFUL, current.FIXED = saved
+
+    return run
 
 
 if __name__ == "__main__":

@@ -39,12 +39,13 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from ...classes import CLASSES
 from ...errors import ConfigError
 from .inputs import EvalInputs, Lines, VectorEvalWarning, clip_parts, interpolate, lines_from_arrays
+from .pmapnet_chamfer import Pairs, pair_distances
+from .pmapnet_raster import InstanceTable, TableBuilder, draw_overwriting, draw_separately, part_boxes
 
 #: ``torch.linspace(0.1, 1, 10)`` as float32 values (evaluate_json.py:14): the 7th is 0.70000005
 SAMPLED_RECALLS = np.array(
@@ -137,16 +138,6 @@ def resample_step(lines: Lines, step: float) -> Lines:
     return lines_from_arrays(arrays, lines.frame[keep], lines.label[keep], lines.score[keep], lines.row[keep])
 
 
-@dataclass
-class _Instances:
-    """The instances of one class of one frame: pixel sets (rows, cols) and, for predictions, confidences."""
-
-    pixels: list[tuple[np.ndarray, np.ndarray]]
-    confidence: np.ndarray
-    #: (n, 4) row min, col min, row max, col max of each pixel set
-    boxes: np.ndarray
-
-
 def _pixel_coords(points: np.ndarray, range_m: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
     """P-MapNet's pixel maths: translate then scale (shapely's affine), then int32 truncation."""
     h, w = shape
@@ -155,241 +146,126 @@ def _pixel_coords(points: np.ndarray, range_m: tuple[float, float], shape: tuple
     return np.column_stack((col, row)).astype(np.int32)
 
 
-def _draw_frame(
-    pix: np.ndarray,
-    parts: Lines,
-    idx: np.ndarray,
-    cut_rows: np.ndarray,
-    cut_scores: np.ndarray,
-    shape: tuple[int, int],
-    opts: PMapNetOptions,
-) -> list[_Instances]:
-    """Rasterise one frame's parts ``idx`` (class by class, rows in order; ``pix``: the int32 pixel
-    coordinates of every point of ``parts``) into per-class instances.
-
-    ``cut_rows`` / ``cut_scores``: the rows of the frame whose cut is non-empty (in class, then row order)
-    with their scores: P-MapNet appends one confidence per such row."""
-    out: list[_Instances] = []
-    line_conf = np.full(max(opts.max_line_count, len(cut_scores) + 1), -1.0, np.float32)
-    line_conf[1 : len(cut_scores) + 1] = cut_scores
-    labels = parts.label[idx]
-    counter = 1
-    width = shape[1]
-    for c in range(len(CLASSES)):
-        mine = idx[labels == c]
-        if opts.overwrite:
-            mask = np.zeros(shape, np.uint8 if opts.uint8_ids else np.int32)
-            for k in mine:
-                start = parts.starts[k]
-                pts = pix[start : start + parts.counts[k]]
-                color = min(counter, 255) if opts.uint8_ids else counter
-                cv2.polylines(mask, [pts], False, color=int(color), thickness=opts.thickness_px)
-                counter += 1
-            flat = mask.reshape(-1)
-            nz = np.flatnonzero(flat)
-            ids = flat[nz]
-            order = np.argsort(ids, kind="stable")
-            nz, ids = nz[order], ids[order]
-            uniq, first = np.unique(ids, return_index=True)
-            bounds = np.append(first, len(ids))
-            rows, cols = nz // width, nz % width
-            pixels = [(rows[a:b], cols[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
-            boxes = np.zeros((len(uniq), 4), np.int64)
-            if len(uniq):  # rows ascend inside a group (flat order kept by the stable sort)
-                boxes[:, 0], boxes[:, 2] = rows[first], rows[bounds[1:] - 1]
-                boxes[:, 1] = np.minimum.reduceat(cols, first)
-                boxes[:, 3] = np.maximum.reduceat(cols, first)
-            conf = line_conf[np.minimum(uniq.astype(np.int64), len(line_conf) - 1)]
-            out.append(_Instances(pixels, conf.astype(np.float32), boxes))
-        else:
-            score_of_row = dict(zip(cut_rows.tolist(), cut_scores.tolist()))
-            pixels, conf_list = [], []
-            for k in mine:
-                start = parts.starts[k]
-                own = _own_pixels(pix[start : start + parts.counts[k]], shape, opts.thickness_px)
-                if len(own[0]):
-                    pixels.append(own)
-                    conf_list.append(score_of_row.get(int(parts.row[k]), -1.0))
-            boxes = np.array([[p[0][0], p[1].min(), p[0][-1], p[1].max()] for p in pixels], dtype=np.int64).reshape(
-                -1, 4
-            )
-            out.append(_Instances(pixels, np.asarray(conf_list, dtype=np.float64), boxes))
-    return out
-
-
-def _own_pixels(pts: np.ndarray, shape: tuple[int, int], thickness: int) -> tuple[np.ndarray, np.ndarray]:
-    """The pixels one polyline covers on the canvas, drawn alone in a crop around it."""
-    pad = thickness
-    lo = pts.min(axis=0) - pad
-    hi = pts.max(axis=0) + pad
-    x0, y0 = max(int(lo[0]), 0), max(int(lo[1]), 0)
-    x1, y1 = min(int(hi[0]) + 1, shape[1]), min(int(hi[1]) + 1, shape[0])
-    if x1 <= x0 or y1 <= y0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    crop = np.zeros((y1 - y0, x1 - x0), np.uint8)
-    cv2.polylines(crop, [pts - np.array([x0, y0], np.int32)], False, color=1, thickness=thickness)
-    rows, cols = np.nonzero(crop)
-    return rows + y0, cols + x0
-
-
-def _bboxes(instances: list[tuple[np.ndarray, np.ndarray]]) -> np.ndarray:
-    """(n, 4) row min, col min, row max, col max of each pixel set."""
-    return np.array([[p[0].min(), p[1].min(), p[0].max(), p[1].max()] for p in instances], dtype=np.int64)
-
-
-def pair_matrices(
-    pred: list[tuple[np.ndarray, np.ndarray]],
-    gt: list[tuple[np.ndarray, np.ndarray]],
-    resolution: float,
-    max_threshold: float,
-    boxes: tuple[np.ndarray, np.ndarray] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(P, G) float32 one-directional Chamfer distance pred -> GT (metres; +inf where it is surely above the
-    largest threshold) and float32 pixel IoU of every pair (``boxes``: the pixel sets' boxes, if known).
-
-    The distance of a pred pixel to a GT instance is read from an exact Euclidean distance transform of
-    that GT instance, computed on a crop holding the instance and every prediction near it: a pair whose
-    boxes are farther apart than the largest threshold has a mean distance above it, so it is not computed.
-    (Hand-written rather than ``torch.cdist`` on every pixel pair, which is ~1e3 times the work.)
-    """
-    cd = np.full((len(pred), len(gt)), np.inf, dtype=np.float32)
-    iou = np.zeros((len(pred), len(gt)), dtype=np.float32)
-    if not pred or not gt:
-        return cd, iou
-    bp, bg = (_bboxes(pred), _bboxes(gt)) if boxes is None else boxes
-    gap_r = np.maximum(np.maximum(bp[:, None, 0] - bg[None, :, 2], bg[None, :, 0] - bp[:, None, 2]), 0)
-    gap_c = np.maximum(np.maximum(bp[:, None, 1] - bg[None, :, 3], bg[None, :, 1] - bp[:, None, 3]), 0)
-    near_all = np.hypot(gap_r, gap_c) * resolution <= max_threshold + 1e-6
-    js = np.flatnonzero(near_all.any(axis=0))
-    if not len(js):
-        return cd, iou
-    sizes_p = np.array([len(p[0]) for p in pred])
-    starts_p = np.concatenate(([0], np.cumsum(sizes_p)[:-1]))
-    all_rows = np.concatenate([p[0] for p in pred])
-    all_cols = np.concatenate([p[1] for p in pred])
-    # the crop of each GT instance: its box and the boxes of the predictions near it
-    big = np.iinfo(np.int64).max
-    sub = near_all[:, js]
-    r0 = np.minimum(bg[js, 0], np.where(sub, bp[:, :1], big).min(axis=0))
-    c0 = np.minimum(bg[js, 1], np.where(sub, bp[:, 1:2], big).min(axis=0))
-    r1 = np.maximum(bg[js, 2], np.where(sub, bp[:, 2:3], -1).max(axis=0)) + 1
-    c1 = np.maximum(bg[js, 3], np.where(sub, bp[:, 3:4], -1).max(axis=0)) + 1
-    widths = c1 - c0
-    areas = (r1 - r0) * widths
-    offsets = np.concatenate(([0], np.cumsum(areas)[:-1]))
-    dists = np.empty(int(areas.sum()), np.float32)
-    for k, j in enumerate(js):  # one exact distance transform per GT instance, into one flat buffer
-        g = gt[j]
-        src = np.ones((r1[k] - r0[k], widths[k]), np.uint8)
-        src[g[0] - r0[k], g[1] - c0[k]] = 0
-        dists[offsets[k] : offsets[k] + areas[k]] = cv2.distanceTransform(
-            src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE
-        ).reshape(-1)
-    # every (pred, GT) pair near each other, and every pixel of the pair's prediction, gathered at once
-    pair_i, pair_k = np.nonzero(sub)
-    n_pix = sizes_p[pair_i]
-    pair_start = np.concatenate(([0], np.cumsum(n_pix)[:-1]))
-    pix = np.repeat(starts_p[pair_i], n_pix) + (np.arange(int(n_pix.sum())) - np.repeat(pair_start, n_pix))
-    kk = np.repeat(pair_k, n_pix)
-    flat = offsets[kk] + (all_rows[pix] - r0[kk]) * widths[kk] + (all_cols[pix] - c0[kk])
-    d = dists[flat]
-    mean = np.add.reduceat(d.astype(np.float64), pair_start) / n_pix
-    pair_j = js[pair_k]
-    cd[pair_i, pair_j] = mean.astype(np.float32) * np.float32(resolution)
-    inter = np.add.reduceat((d == 0).astype(np.int64), pair_start)
-    sizes_g = np.array([len(gt[j][0]) for j in pair_j])
-    union = n_pix + sizes_g - inter
-    iou[pair_i, pair_j] = inter.astype(np.float32) / (union + 1e-7).astype(np.float32)
-    return cd, iou
-
-
 def match(
     cd: np.ndarray, iou: np.ndarray, threshold: float, opts: PMapNetOptions
 ) -> tuple[list[tuple[int, int]], np.ndarray]:
-    """P-MapNet's matching at ``threshold``: (pred, gt) matches in matching order, and which preds matched.
+    """P-MapNet's matching at ``threshold`` on (P, G) CD and IoU matrices: (pred, gt) matches in matching
+    order, and which preds matched.
 
     Its loop takes the global arg-min of the CD matrix (first in row-major order on ties) until it is
     >= threshold, blanking (setting to the threshold) the row and column of every pair it takes. Blanking
     only removes entries, so that is the same as walking the pairs with CD < threshold in ascending (CD,
-    row-major index) order and skipping those whose row or column was taken: what this does."""
-    return _walk(_candidates(cd, iou, opts), cd, iou, threshold, opts)
-
-
-def _candidates(cd: np.ndarray, iou: np.ndarray, opts: PMapNetOptions) -> np.ndarray:
-    """Flat indices of the pairs that may be taken, in ascending (CD, row-major index) order."""
-    flat_cd = cd.reshape(-1)
-    cand = np.flatnonzero(np.isfinite(flat_cd))
-    if not opts.blank_failed_gate:  # the fixed variant: a pair failing the gate is no candidate
-        cand = cand[iou.reshape(-1)[cand] >= np.float32(opts.iou_gate)]
-    return cand[np.lexsort((cand, flat_cd[cand]))]
-
-
-def _walk(
-    order: np.ndarray, cd: np.ndarray, iou: np.ndarray, threshold: float, opts: PMapNetOptions
-) -> tuple[list[tuple[int, int]], np.ndarray]:
-    thr = np.float32(threshold)
-    gate = np.float32(opts.iou_gate)
+    row-major index) order and skipping those whose row or column was taken: what :func:`walk` does (the
+    evaluation walks every frame's and class's pairs of a chunk of frames at once)."""
     width = cd.shape[1]
-    rows_taken: set[int] = set()
-    cols_taken: set[int] = set()
-    matches: list[tuple[int, int]] = []
+    flat = np.flatnonzero(np.isfinite(cd.reshape(-1)))
+    pi, pj = flat // width, flat % width
+    cd_c, iou_c = cd.reshape(-1)[flat], iou.reshape(-1)[flat]
+    order = _candidates(np.zeros(len(flat), np.int64), cd_c, iou_c, opts)
+    taken_pos = walk(pi[order], pj[order], cd_c[order], iou_c[order], threshold, opts.iou_gate)
+    matches = [(int(pi[order[k]]), int(pj[order[k]])) for k in taken_pos]
     taken = np.zeros(cd.shape[0], dtype=bool)
-    flat_cd, flat_iou = cd.reshape(-1), iou.reshape(-1)
-    for flat in order[flat_cd[order] < thr].tolist():
-        i, j = divmod(flat, width)
-        if i in rows_taken or j in cols_taken:
-            continue
-        if flat_iou[flat] >= gate:
-            matches.append((i, j))
-            taken[i] = True
-        rows_taken.add(i)
-        cols_taken.add(j)
+    taken[[i for i, _ in matches]] = True
     return matches, taken
 
 
-def frame_ap(
-    cd: np.ndarray,
-    iou: np.ndarray,
-    confidence: np.ndarray,
-    num_gt: int,
+def _candidates(group: np.ndarray, cd: np.ndarray, iou: np.ndarray, opts: PMapNetOptions) -> np.ndarray:
+    """Indices of the pairs (given in group, then row-major order) that may be taken, in ascending (group,
+    CD, row-major) order."""
+    cand = np.arange(len(cd))
+    if not opts.blank_failed_gate:  # the fixed variant: a pair failing the gate is no candidate
+        cand = cand[iou >= np.float32(opts.iou_gate)]
+    return cand[np.lexsort((cd[cand], group[cand]))]  # stable: row-major order on ties
+
+
+def walk(i: np.ndarray, j: np.ndarray, cd: np.ndarray, iou: np.ndarray, threshold: float, gate: float) -> list[int]:
+    """The positions of the matched pairs among candidates (pred ``i``, GT ``j``) given in walking order: a
+    pair with CD < threshold whose pred and GT are both free is taken (its pred and GT are no longer free)
+    and is a match when its IoU passes the gate. Pred and GT indices are unique across groups."""
+    below = np.flatnonzero(cd < np.float32(threshold))
+    passes = (iou[below] >= np.float32(gate)).tolist()
+    rows_taken: set[int] = set()
+    cols_taken: set[int] = set()
+    matched: list[int] = []
+    # a plain loop: greedy and sequential, over the few pairs below the threshold
+    for k, a, b, ok in zip(below.tolist(), i[below].tolist(), j[below].tolist(), passes):
+        if a in rows_taken or b in cols_taken:
+            continue
+        if ok:
+            matched.append(k)
+        rows_taken.add(a)
+        cols_taken.add(b)
+    return matched
+
+
+def chunk_ap(
+    pred: InstanceTable,
+    num_gt: np.ndarray,
+    pairs: Pairs,
     thresholds: Sequence[float],
     opts: PMapNetOptions,
 ) -> np.ndarray:
-    """(T,) float32 AP of one frame and class (steps 7-9)."""
-    out = np.zeros(len(thresholds), dtype=np.float32)
-    if num_gt == 0 or len(confidence) == 0 or not (cd < np.float32(max(thresholds))).any():
-        return out  # no TP is possible: precision 0 (or no prediction) at every recall, AP 0
-    candidates = _candidates(cd, iou, opts)
+    """(groups, T) float32 AP of each (frame, class) group of a chunk (steps 7-9); 0 where no TP exists.
+
+    Per threshold, the groups with a match each give one PR list: matches in matching order, then the
+    unmatched predictions by id, sorted stably by confidence; all groups' lists are computed at once."""
+    n_groups = len(num_gt)
+    out = np.zeros((n_groups, len(thresholds)), dtype=np.float32)
+    if not len(pairs):
+        return out
+    order = _candidates(pred.group[pairs.i], pairs.cd, pairs.iou, opts)
+    ci, cj, ccd, ciou = pairs.i[order], pairs.j[order], pairs.cd[order], pairs.iou[order]
     for t, threshold in enumerate(thresholds):
-        matches, taken = _walk(candidates, cd, iou, threshold, opts)
-        if not matches:
+        matched = ci[walk(ci, cj, ccd, ciou, threshold, opts.iou_gate)]
+        if not len(matched):
             continue  # only FPs: AP 0
-        matched = np.asarray([i for i, _ in matches], dtype=np.int64)
-        conf_arr = np.concatenate((confidence[matched], confidence[~taken]))
-        tp_flag = np.concatenate((np.ones(len(matched), np.int64), np.zeros(int((~taken).sum()), np.int64)))
-        order = np.argsort(conf_arr if opts.ascending else -conf_arr, kind="stable")
-        tp = np.cumsum(tp_flag[order])
-        fp = np.arange(1, len(order) + 1) - tp
-        # torch divides its int64 counts in float32
-        precision = tp.astype(np.float32) / (tp + fp).astype(np.float32)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            recall = tp.astype(np.float32) / np.float32(num_gt)
-        rec_order = np.argsort(recall, kind="stable")
-        recall, precision, tp = recall[rec_order], precision[rec_order], tp[rec_order]
-        precision = np.maximum.accumulate(precision[::-1])[::-1]
-        if opts.float32_recalls:  # the first recall >= r (recall is sorted; NaN recalls sort last)
-            first = np.searchsorted(recall, SAMPLED_RECALLS, side="left")
-            first_ok = first < len(recall)
-            first_ok[first_ok] &= recall[first[first_ok]] >= SAMPLED_RECALLS[first_ok]
-        else:  # exactly recall >= k / 10, in whole numbers: tp * 10 >= k * num_gt
-            need = np.arange(1, len(SAMPLED_RECALLS) + 1) * num_gt
-            first = np.searchsorted(tp * 10, need, side="left")
-            first_ok = (first < len(tp)) & (num_gt > 0)
-        acc = np.float32(0.0)
-        for k in np.flatnonzero(first_ok):  # float32 sum in order, as P-MapNet's loop adds them
-            acc = np.float32(acc + precision[first[k]])
-        out[t] = np.float32(acc / np.float32(len(SAMPLED_RECALLS)))
+        taken = np.zeros(len(pred), dtype=bool)
+        taken[matched] = True
+        unmatched = np.flatnonzero(np.isin(pred.group, pred.group[matched]) & ~taken)
+        entry = np.concatenate((matched, unmatched))
+        is_tp = np.concatenate((np.ones(len(matched), np.int64), np.zeros(len(unmatched), np.int64)))
+        rank = np.concatenate((np.arange(len(matched)), unmatched))
+        conf = pred.confidence[entry]
+        group = pred.group[entry]
+        # by group, then confidence (stable: list order, matches first, on ties)
+        perm = np.lexsort((rank, 1 - is_tp, conf if opts.ascending else -conf, group))
+        out[:, t] = _pr_ap(group[perm], is_tp[perm], num_gt, n_groups, opts)
     return out
+
+
+def _pr_ap(group: np.ndarray, is_tp: np.ndarray, num_gt: np.ndarray, n_groups: int, opts: PMapNetOptions) -> np.ndarray:
+    """(n_groups,) float32 AP of the PR lists of ``group`` (sorted by group, each list in confidence order)."""
+    seg_groups, seg_start, seg_len = np.unique(group, return_index=True, return_counts=True)
+    seg = np.repeat(np.arange(len(seg_groups)), seg_len)
+    cum = np.cumsum(is_tp)
+    tp = cum - np.repeat(cum[seg_start] - is_tp[seg_start], seg_len)
+    count = np.arange(len(group)) - np.repeat(seg_start, seg_len) + 1
+    # torch divides its int64 counts in float32
+    precision = tp.astype(np.float32) / count.astype(np.float32)
+    gts = num_gt[group]
+    recall = tp.astype(np.float32) / gts.astype(np.float32)
+    # recall is non-decreasing along a list (P-MapNet's stable sort by recall keeps the order); the precision
+    # envelope from the right, per list (an offset per list keeps the running maximum inside it)
+    lift = 2.0 * (len(seg_groups) - seg)
+    envelope = (np.maximum.accumulate((precision + lift)[::-1])[::-1] - lift).astype(np.float32)
+    if opts.float32_recalls:  # the first recall >= r
+        before = np.add.reduceat((recall[:, None] < SAMPLED_RECALLS[None, :]).astype(np.int64), seg_start, axis=0)
+    else:  # exactly recall >= k / 10, in whole numbers: tp * 10 >= k * num_gt
+        need = np.arange(1, len(SAMPLED_RECALLS) + 1)[None, :] * gts[:, None]
+        before = np.add.reduceat((tp[:, None] * 10 < need).astype(np.int64), seg_start, axis=0)
+    found = before < seg_len[:, None]
+    at = np.minimum(seg_start[:, None] + before, len(group) - 1)
+    values = np.where(found, envelope[at], np.float32(0.0))
+    acc = np.zeros(len(seg_groups), np.float32)
+    for k in range(len(SAMPLED_RECALLS)):  # float32 sum in order, as P-MapNet's loop adds them
+        acc = acc + values[:, k]
+    ap = np.zeros(n_groups, np.float32)
+    ap[seg_groups] = acc / np.float32(len(SAMPLED_RECALLS))
+    return ap
+
+
+#: frames drawn and scored together (their pixels stay a few MB)
+CHUNK_FRAMES = 32
 
 
 def evaluate_pmapnet(
@@ -417,9 +293,10 @@ def evaluate_pmapnet(
     if opts.gt_resample_m is not None:
         gt_parts = resample_step(gt_parts, opts.gt_resample_m)
     n_frames = len(data.sample_ids)
-    sums = np.zeros((len(CLASSES), len(thresholds)), dtype=np.float32)
-    count = np.zeros((len(CLASSES), len(thresholds)), dtype=np.float32)
-    inst_counts = np.zeros((len(CLASSES), 2), dtype=np.int64)
+    n_cls = len(CLASSES)
+    sums = np.zeros((n_cls, len(thresholds)), dtype=np.float32)
+    count = np.zeros((n_cls, len(thresholds)), dtype=np.float32)
+    inst_counts = np.zeros((n_cls, 2), dtype=np.int64)
     max_thr = float(max(thresholds))
     # rows of each frame, class by class then in file order (P-MapNet's drawing order)
     p_order = np.lexsort((pred_parts.row, pred_parts.label, pred_parts.frame))
@@ -429,41 +306,78 @@ def evaluate_pmapnet(
     p_bounds = np.searchsorted(pred_parts.frame[p_order], np.arange(n_frames + 1))
     g_bounds = np.searchsorted(gt_parts.frame[g_order], np.arange(n_frames + 1))
     c_bounds = np.searchsorted(data.pred.frame[cut_order], np.arange(n_frames + 1))
-    from tqdm import tqdm
-
-    frames = tqdm(range(n_frames), desc=opts.name, unit=" samples", disable=None if progress is None else not progress)
     pred_pix = _pixel_coords(pred_parts.coords, range_m, shape)
     gt_pix = _pixel_coords(gt_parts.coords, range_m, shape)
-    no_rows, no_scores = np.zeros(0, np.int64), np.zeros(0)
-    for f in frames:
-        rows_f = cut_order[c_bounds[f] : c_bounds[f + 1]]
-        pred_inst = _draw_frame(
-            pred_pix,
-            pred_parts,
-            p_order[p_bounds[f] : p_bounds[f + 1]],
-            data.pred.row[rows_f],
-            data.pred.score[rows_f],
-            shape,
-            opts,
-        )
-        gt_inst = _draw_frame(gt_pix, gt_parts, g_order[g_bounds[f] : g_bounds[f + 1]], no_rows, no_scores, shape, opts)
-        for c in range(len(CLASSES)):
-            pi, gi = pred_inst[c], gt_inst[c]
-            if not pi.pixels and not gi.pixels:
-                continue
-            inst_counts[c] += (len(pi.pixels), len(gi.pixels))
-            cd, iou = pair_matrices(pi.pixels, gi.pixels, resolution, max_thr, (pi.boxes, gi.boxes))
-            sums[c] += frame_ap(cd, iou, pi.confidence, len(gi.pixels), thresholds, opts)
-            count[c] += 1
+    pred_boxes, gt_boxes = part_boxes(pred_pix, pred_parts), part_boxes(gt_pix, gt_parts)
+    from tqdm import tqdm
+
+    bar = tqdm(total=n_frames, desc=opts.name, unit=" samples", disable=None if progress is None else not progress)
+    for f0 in range(0, n_frames, CHUNK_FRAMES):
+        f1 = min(f0 + CHUNK_FRAMES, n_frames)
+        pred_b, gt_b = TableBuilder(shape[1]), TableBuilder(shape[1])
+        for f in range(f0, f1):
+            rows_f = cut_order[c_bounds[f] : c_bounds[f + 1]]
+            draw = _FrameDrawer(shape, opts, data.pred.row[rows_f], data.pred.score[rows_f])
+            draw.frame(
+                pred_b, (f - f0) * n_cls, pred_pix, pred_parts, pred_boxes, p_order[p_bounds[f] : p_bounds[f + 1]]
+            )
+            draw = _FrameDrawer(shape, opts, np.zeros(0, np.int64), np.zeros(0))
+            draw.frame(gt_b, (f - f0) * n_cls, gt_pix, gt_parts, gt_boxes, g_order[g_bounds[f] : g_bounds[f + 1]])
+        conf_dtype = np.float32 if opts.overwrite else np.float64
+        pred_t, gt_t = pred_b.build(conf_dtype), gt_b.build(np.float64)
+        n_groups = (f1 - f0) * n_cls
+        num_pred = np.bincount(pred_t.group, minlength=n_groups).reshape(-1, n_cls)
+        num_gt = np.bincount(gt_t.group, minlength=n_groups)
+        pairs = pair_distances(pred_t, gt_t, n_groups, resolution, max_thr, shape)
+        ap = chunk_ap(pred_t, num_gt, pairs, thresholds, opts).reshape(f1 - f0, n_cls, len(thresholds))
+        num_gt = num_gt.reshape(-1, n_cls)
+        inst_counts[:, 0] += num_pred.sum(axis=0)
+        inst_counts[:, 1] += num_gt.sum(axis=0)
+        scored = (num_pred > 0) | (num_gt > 0)  # a frame and class with neither is skipped
+        count += scored.sum(axis=0)[:, None].astype(np.float32)
+        # float32 sums frame by frame, in frame order (a frame not scored adds an exact 0)
+        sums = np.cumsum(np.concatenate((sums[None], ap), axis=0), axis=0, dtype=np.float32)[-1]
+        bar.update(f1 - f0)
+    bar.close()
     with np.errstate(invalid="ignore", divide="ignore"):
         ap_table = sums / count
-    ap: dict[str, dict[str, float | None]] = {}
+    ap_out: dict[str, dict[str, float | None]] = {}
     for c, name in enumerate(CLASSES):
-        ap[name] = {
+        ap_out[name] = {
             f"{float(t)}": (None if np.isnan(ap_table[c, k]) else float(ap_table[c, k]))
             for k, t in enumerate(thresholds)
         }
     finite = ap_table[~np.isnan(ap_table)]
     mean = float(finite.astype(np.float64).mean()) if finite.size else None
     counts = {name: {"pred": int(inst_counts[c, 0]), "gt": int(inst_counts[c, 1])} for c, name in enumerate(CLASSES)}
-    return ap, mean, counts
+    return ap_out, mean, counts
+
+
+class _FrameDrawer:
+    """Draws one frame's parts class by class into a :class:`TableBuilder` (steps 3-5).
+
+    ``cut_rows`` / ``cut_scores``: the rows of the frame whose cut is non-empty (in class, then row order)
+    with their scores: P-MapNet appends one confidence per such row."""
+
+    def __init__(self, shape: tuple[int, int], opts: PMapNetOptions, cut_rows: np.ndarray, cut_scores: np.ndarray):
+        self.shape, self.opts = shape, opts
+        self.cut_rows, self.cut_scores = cut_rows, cut_scores
+
+    def frame(
+        self, builder: TableBuilder, group0: int, pix: np.ndarray, parts: Lines, boxes: np.ndarray, idx: np.ndarray
+    ) -> None:
+        """Adds the instances of the parts ``idx`` (class by class, rows in file order) as groups ``group0 + c``."""
+        opts = self.opts
+        if opts.overwrite:
+            line_conf = np.full(max(opts.max_line_count, len(self.cut_scores) + 1), -1.0, np.float32)
+            line_conf[1 : len(self.cut_scores) + 1] = self.cut_scores
+            cls, sizes, conf, pixels = draw_overwriting(
+                pix, parts, boxes, idx, len(CLASSES), line_conf, self.shape, opts.thickness_px, opts.uint8_ids
+            )
+        else:
+            score_of_row = dict(zip(self.cut_rows.tolist(), self.cut_scores.tolist()))
+            conf_of_part = np.asarray([score_of_row.get(r, -1.0) for r in parts.row[idx].tolist()], np.float64)
+            cls, sizes, conf, pixels = draw_separately(
+                pix, parts, boxes, idx, conf_of_part, self.shape, opts.thickness_px
+            )
+        builder.add(group0 + cls, pixels, sizes, conf)

@@ -1,0 +1,212 @@
+"""Step 3-5 of P-MapNet's protocol: the parts of a chunk of frames drawn into per-class instance masks, read
+back as one flat table of instances (their pixel sets, boxes and confidences).
+
+Each (frame, class) is drawn on a crop of the canvas around its lines (the lines' pixel box padded by more
+than the line's half thickness, cut to the canvas): OpenCV's rasterisation is translation-invariant and
+clips at the canvas border exactly as on the whole canvas (tested against whole-canvas drawing), and a
+crop is a fraction of the 200 x 400 px canvas to clear and scan.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .inputs import Lines
+
+
+@dataclass(frozen=True)
+class InstanceTable:
+    """Instances of a chunk of frames, flat. Instance ``k`` belongs to ``group[k]`` (local frame x number of
+    classes + class), owns the pixels ``rows/cols[starts[k] : starts[k] + sizes[k]]`` (row-major order) inside
+    the box ``boxes[k]`` = (row min, col min, row max, col max), and has ``confidence[k]`` (predictions)."""
+
+    group: np.ndarray
+    starts: np.ndarray  # int64; rows and cols int32
+    sizes: np.ndarray
+    boxes: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    confidence: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.sizes)
+
+
+def part_boxes(pix: np.ndarray, parts: Lines) -> np.ndarray:
+    """(n, 4) int64 col min, row min, col max, row max of each part's pixel coordinates ``pix`` (col, row)."""
+    if not len(parts):
+        return np.zeros((0, 4), np.int64)
+    lo = np.minimum.reduceat(pix, parts.starts, axis=0)
+    hi = np.maximum.reduceat(pix, parts.starts, axis=0)
+    return np.concatenate((lo, hi), axis=1).astype(np.int64)
+
+
+class TableBuilder:
+    """Collects the instances of a chunk's frames in group order and builds the :class:`InstanceTable`."""
+
+    def __init__(self, width: int) -> None:
+        self.width = width
+        self._group: list[np.ndarray] = []
+        self._sizes: list[np.ndarray] = []
+        self._pixels: list[np.ndarray] = []
+        self._conf: list[np.ndarray] = []
+
+    def add(self, group: np.ndarray, pixels: np.ndarray, sizes: np.ndarray, conf: np.ndarray) -> None:
+        """Instances of ``group`` (ascending) with ``sizes[k]`` pixels each in ``pixels`` (row * width + col)."""
+        if len(sizes):
+            self._group.append(group)
+            self._sizes.append(sizes)
+            self._pixels.append(pixels)
+            self._conf.append(conf)
+
+    def build(self, conf_dtype: type[np.floating]) -> InstanceTable:
+        if not self._sizes:
+            empty, none = np.zeros(0, np.int64), np.zeros(0, np.int32)
+            return InstanceTable(empty, empty, empty, np.zeros((0, 4), np.int64), none, none, np.zeros(0, conf_dtype))
+        sizes = np.concatenate(self._sizes).astype(np.int64)
+        starts = np.cumsum(sizes) - sizes
+        pixels = np.concatenate(self._pixels).astype(np.int32)  # a canvas has < 2^31 pixels
+        rows = pixels // np.int32(self.width)
+        cols = pixels - rows * np.int32(self.width)
+        ends = starts + sizes - 1
+        # rows ascend inside an instance (row-major pixel order)
+        boxes = np.column_stack(
+            (rows[starts], np.minimum.reduceat(cols, starts), rows[ends], np.maximum.reduceat(cols, starts))
+        ).astype(np.int64)
+        conf = np.concatenate(self._conf).astype(conf_dtype)
+        group = np.concatenate(self._group).astype(np.int64)
+        return InstanceTable(group, starts, sizes, boxes, rows, cols, conf)
+
+
+def _row_bands(
+    boxes: np.ndarray, owner: np.ndarray, n_bands: int, shape: tuple[int, int], pad: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Canvas rows [y0, y1) of each band (the parts ``owner == band``: their rows padded by ``pad``, on the
+    canvas; empty for a band without parts) and where each band starts in a stack of the bands."""
+    y0 = np.full(n_bands, shape[0], np.int64)
+    y1 = np.zeros(n_bands, np.int64)
+    np.minimum.at(y0, owner, boxes[:, 1] - pad)
+    np.maximum.at(y1, owner, boxes[:, 3] + pad + 1)
+    y0, y1 = np.maximum(y0, 0), np.minimum(y1, shape[0])
+    heights = np.maximum(y1 - y0, 0)
+    return np.column_stack((y0, y0 + heights)), np.cumsum(heights) - heights
+
+
+def _draw_bands(
+    pix: np.ndarray,
+    parts: Lines,
+    idx: np.ndarray,
+    band_of_part: np.ndarray,
+    bands: np.ndarray,
+    band_start: np.ndarray,
+    colours: list[int],
+    width: int,
+    thickness: int,
+    dtype: type[np.integer],
+) -> np.ndarray:
+    """Parts ``idx`` drawn in order, each into its band: a stack of full-width row bands of the canvas."""
+    heights = bands[:, 1] - bands[:, 0]
+    stack = np.zeros((int(heights.sum()), width), dtype)
+    counts = parts.counts[idx]
+    point, _ = _point_index(parts.starts[idx], counts)
+    pts = pix[point]
+    pts[:, 1] -= np.repeat(bands[band_of_part, 0], counts).astype(np.int32)
+    ends = np.cumsum(counts).tolist()
+    begin = 0
+    top, bottom = band_start.tolist(), (band_start + heights).tolist()
+    for end, band, colour in zip(ends, band_of_part.tolist(), colours):
+        if bottom[band] > top[band]:
+            view = stack[top[band] : bottom[band]]  # contiguous rows: OpenCV draws in place
+            cv2.polylines(view, [pts[begin:end]], False, color=colour, thickness=thickness)
+        begin = end
+    return stack
+
+
+def _point_index(first: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    starts = np.cumsum(counts) - counts
+    return np.repeat(first - starts, counts) + np.arange(int(counts.sum())), starts
+
+
+def _stack_pixels(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, cols) of the non-zero pixels of ``stack``, row-major (OpenCV's scan for uint8: ~8x numpy's)."""
+    if stack.dtype == np.uint8:
+        found = cv2.findNonZero(stack)
+        if found is None:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
+        xy = found.reshape(-1, 2).T
+        return xy[1], xy[0]
+    rows, cols = np.nonzero(stack)
+    return rows, cols
+
+
+def draw_overwriting(
+    pix: np.ndarray,
+    parts: Lines,
+    boxes: np.ndarray,
+    idx: np.ndarray,
+    n_classes: int,
+    line_conf: np.ndarray,
+    shape: tuple[int, int],
+    thickness: int,
+    uint8_ids: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """P-MapNet's masks of one frame, one per class: parts ``idx`` (class by class, rows in order) drawn
+    with ids 1, 2, ... counting on across the classes (saturating at 255 when ``uint8_ids``), later lines
+    overwriting earlier ones. Each class is drawn on the canvas rows its lines can touch.
+
+    Returns, per instance (class by class, ascending ids): its class, pixel count and confidence
+    ``line_conf[id]`` (float32), and the pixels (row * width + col) instance by instance, row-major."""
+    empty = np.zeros(0, np.int64)
+    if not len(idx):
+        return empty, empty, empty, np.zeros(0, np.float32)
+    width = shape[1]
+    labels = parts.label[idx]
+    bands, band_start = _row_bands(boxes[idx], labels, n_classes, shape, thickness + 2)
+    ids = np.arange(1, len(idx) + 1)
+    colours = (np.minimum(ids, 255) if uint8_ids else ids).tolist()
+    stack = _draw_bands(
+        pix, parts, idx, labels, bands, band_start, colours, width, thickness, np.uint8 if uint8_ids else np.int32
+    )
+    rows, cols = _stack_pixels(stack)
+    values = stack[stack != 0]  # row-major, as the rows and cols
+    # the stack is row-major, so each band is one run of its pixels
+    per_band = np.diff(np.searchsorted(rows, band_start + (bands[:, 1] - bands[:, 0]), side="left"), prepend=0)
+    band = np.repeat(np.arange(n_classes, dtype=np.int16 if uint8_ids else np.int64), per_band)
+    span = 256 if uint8_ids else len(idx) + 1
+    key = band * np.int16(span) + values if uint8_ids else band * span + values.astype(np.int64)
+    order = np.argsort(key, kind="stable")  # pixels grouped by (class, id), row-major inside a group (radix)
+    shift = np.repeat(bands[:, 0] - band_start, per_band)
+    pixels = ((rows + shift) * width + cols)[order]
+    counts = np.bincount(key)
+    present = np.flatnonzero(counts)
+    conf = line_conf[np.minimum(present % span, len(line_conf) - 1)]
+    return present // span, counts[present], conf.astype(np.float32), pixels
+
+
+def draw_separately(
+    pix: np.ndarray,
+    parts: Lines,
+    boxes: np.ndarray,
+    idx: np.ndarray,
+    conf_of_part: np.ndarray,
+    shape: tuple[int, int],
+    thickness: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Each part of ``idx`` drawn alone (``pmapnet-fixed``: no overwriting, no id limit), on the canvas rows
+    it can touch; parts without a pixel on the canvas are left out. Returns, per instance (in part order):
+    its class, pixel count and confidence, and the pixels (row * width + col), instance by instance."""
+    empty = np.zeros(0, np.int64)
+    if not len(idx):
+        return empty, empty, empty, np.zeros(0)
+    width = shape[1]
+    own = np.arange(len(idx))
+    bands, band_start = _row_bands(boxes[idx], own, len(idx), shape, thickness + 2)
+    stack = _draw_bands(pix, parts, idx, own, bands, band_start, [1] * len(idx), width, thickness, np.uint8)
+    rows, cols = _stack_pixels(stack)  # row-major: part by part
+    sizes = np.diff(np.searchsorted(rows, band_start + (bands[:, 1] - bands[:, 0]), side="left"), prepend=0)
+    pixels = (rows + np.repeat(bands[:, 0] - band_start, sizes)) * width + cols
+    drawn = sizes > 0
+    return parts.label[idx][drawn], sizes[drawn], np.asarray(conf_of_part)[drawn], pixels
