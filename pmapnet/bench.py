@@ -47,6 +47,7 @@ from .devices import resolve_device
 from .losses import PMapNetLoss
 from .models import build_mae, build_model
 from .models.hd_prior.masking import to_map_channels
+from .models.sd_tokens import token_vocab_sizes
 
 _PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 
@@ -107,6 +108,22 @@ def synthetic_batch(
     gen = torch.Generator(device="cpu").manual_seed(0)
     sd = (torch.rand(batch_size, sd_channels, h, w, generator=gen) > 0.95).to(torch.float32).to(device)
     return {"gt": gt, "instances": instances, "directions": directions, "sd": sd}
+
+
+def synthetic_tokens(
+    batch_size: int, n: int, grid: EgoGrid, vocab_sizes: tuple[int, ...], device: torch.device, k: int = 11
+) -> dict[str, Tensor]:
+    """``n`` seeded SD polyline tokens per sample (all real): straight-ish 11-point pieces of 5-30 m at
+    random places and headings in the patch (ego metres), random attributes within ``vocab_sizes``."""
+    gen = torch.Generator().manual_seed(0)
+    start = (torch.rand(batch_size, n, 1, 2, generator=gen) - 0.5) * torch.tensor([grid.range_x, grid.range_y])
+    heading = torch.rand(batch_size, n, 1, generator=gen) * 2 * math.pi
+    length = 5 + 25 * torch.rand(batch_size, n, 1, generator=gen)
+    t = torch.linspace(0, 1, k)[None, None, :] * length
+    points = start + torch.stack([t * torch.cos(heading), t * torch.sin(heading)], dim=-1)
+    attributes = torch.stack([torch.randint(0, v, (batch_size, n), generator=gen) for v in vocab_sizes], dim=-1)
+    mask = torch.ones(batch_size, n, dtype=torch.bool)
+    return {"sd_points": points.to(device), "sd_attributes": attributes.to(device), "sd_mask": mask.to(device)}
 
 
 def synthetic_cloud(n: int, seed: int = 0) -> Tensor:
@@ -323,8 +340,12 @@ def bench(
     loss: LossConfig | None = None,
     bev: bool = False,
     points: int = 81920,
+    tokens: int = 200,
 ) -> dict[str, Any]:
     """Forward / training-step times (ms, medians) and peak memory of the post-BEV model of ``cfg`` on ``grid``.
+
+    With ``cfg.sd_input`` tokens / both, the SD polyline tokens are ``tokens`` synthetic 11-point pieces
+    per sample (:func:`synthetic_tokens`), all real (no padding); the result adds ``sd_input`` and ``tokens``.
 
     ``threads`` sets ``torch.set_num_threads`` for the call (restored after); ``train_repeats`` defaults to
     ``max(3, repeats // 4)`` (a training step costs ~3 forwards). Returns ``ms_per_forward``, ``params``
@@ -345,7 +366,12 @@ def bench(
         sd = data["sd"] if model.uses_sd else None
         keys = {"fusion": cfg.fusion, "variant": cfg.variant, "bev_channels": cfg.bev_channels,
                 "sd_channels": cfg.sd_channels}  # fmt: skip
-        forward = lambda: model.forward_post_bev(bev, sd)  # noqa: E731
+        sd_tokens = None
+        if model.uses_sd and cfg.sd_input != "raster":
+            vocab = token_vocab_sizes(cfg.token_vocab)
+            sd_tokens = synthetic_tokens(batch_size, tokens, grid, vocab, dev)
+            keys.update(sd_input=cfg.sd_input, tokens=tokens)
+        forward = lambda: model.forward_post_bev(bev, sd, sd_tokens)  # noqa: E731
         return _Subject(forward, model, model.post_bev.parameters(), data, model.post_bev_parameters(), keys)
 
     result = _bench(build, grid, batch_size, device, threads, repeats, warmup, train_repeats, loss)

@@ -58,6 +58,7 @@ from . import registry
 from .config import RunConfig
 from .data import MapDataset, SDInput, ShardSampler, collate_batch, default_bev_dir, grid_text, open_cache
 from .data.checks import check_sd_coverage, verify_caches
+from .data.tokens import reads_tokens
 from .devices import autocast, resolve_device
 from .engine.validate import EVAL_EPOCH
 from .errors import ConfigError, DataError, DivergedError, RunError
@@ -202,6 +203,8 @@ def eval_dataset(
         points_seed=run.config.train.seed,
         cameras=run.config.model.camera.cameras if kind.reads_sd and "images" in run.requires() else None,
         image_size=run.config.model.camera.image_size,
+        tokens=kind.reads_sd and reads_tokens(run.config.model),
+        token_vocab=run.config.model.token_vocab,
     )
     if kind.reads_sd and sd == "shifted" and _uses_sd(run):
         check_sd_coverage(dataset, "evaluation", f"the shift {tuple(shift)} (dx m, dy m, dyaw deg)", EVAL_EPOCH)

@@ -234,6 +234,8 @@ def bench_summary(result: dict[str, Any]) -> str:
         )
     else:
         what = f"{result.get('fusion')} / {result.get('variant')}, C = {result.get('bev_channels')}"
+        if "tokens" in result:
+            what += f", SD {result['sd_input']} ({result['tokens']} tokens)"
     if "bev_ms_per_forward" in result:
         cloud = f", {result['points']:,} points" if "points" in result else ""
         if "cameras" in result:

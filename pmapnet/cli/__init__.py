@@ -26,6 +26,7 @@ from sdprior.errors import SdpriorError, first_line
 from .. import registry
 from .._version import __version__
 from ..config import MASK_MODES, REFINE_INPUTS, VARIANTS
+from ..config.model import SD_INPUTS
 from ..errors import ConfigError, Interrupted, PMapNetError
 from . import args as a
 
@@ -74,6 +75,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sd-noise-yaw", type=a.number(), metavar="DEG", help="online SD misalignment std, degrees")
     p.add_argument(
         "--sd-dropout", type=a.number(), metavar="P", help="fraction of samples without SD input (model.sd_dropout)"
+    )
+    p.add_argument(
+        "--sd-input",
+        choices=SD_INPUTS,
+        help="SD map as raster, polyline tokens (cache built with --sd-vectors) or both (model.sd_input)",
     )
     p.add_argument("--train-bev", metavar="DIR", help="cached BEV features of --train-cache (default <cache>/bev)")
     p.add_argument("--val-bev", metavar="DIR", help="cached BEV features of --val-cache (default <cache>/bev)")
@@ -155,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--points", type=a.integer(1), default=81920, metavar="N", help="with --bev lidar: points per sample (81920)"
+    )
+    p.add_argument("--sd-input", choices=SD_INPUTS, help="SD map as raster, polyline tokens or both (default raster)")
+    p.add_argument(
+        "--tokens", type=a.integer(1), default=200, metavar="N", help="with --sd-input tokens/both: tokens (200)"
     )
     p.add_argument("--batch-size", type=a.integer(1), default=1, metavar="B", help="default 1")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="default cpu")
@@ -478,7 +488,8 @@ def _bench(args: argparse.Namespace) -> int:
     grid = EgoGrid.make(args.range_m, args.res)
     options = {"batch_size": args.batch_size, "device": args.device, "threads": args.threads, "repeats": args.repeats}
     if args.refine:
-        for flag, value in (("--fusion", args.fusion), ("--bev-channels", args.bev_channels), ("--bev", args.bev)):
+        for flag, value in (("--fusion", args.fusion), ("--bev-channels", args.bev_channels), ("--bev", args.bev),
+                            ("--sd-input", args.sd_input)):  # fmt: skip
             if value is not None:
                 raise UsageError(
                     f"bench: {flag} does not apply to --refine (the MAE head reads the 4-channel map only)"
@@ -486,9 +497,9 @@ def _bench(args: argparse.Namespace) -> int:
         result = bench_mae(cfg.override({"mae.variant": args.variant}).mae, grid, **options)
     else:
         changes = {"fusion": args.fusion, "variant": args.variant, "bev_channels": args.bev_channels,
-                   "bev_source": args.bev}  # fmt: skip
+                   "bev_source": args.bev, "sd_input": args.sd_input}  # fmt: skip
         model_cfg = cfg.override({f"model.{k}": v for k, v in changes.items()}).model
-        result = bench(model_cfg, grid, **options, bev=args.bev is not None, points=args.points)
+        result = bench(model_cfg, grid, **options, bev=args.bev is not None, points=args.points, tokens=args.tokens)
     print(json.dumps(result, indent=2) if args.json else bench_summary(result))
     return 0
 

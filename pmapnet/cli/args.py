@@ -27,6 +27,7 @@ CONFIG_FLAGS: dict[str, dict[str, tuple[str, tuple[str, ...]]]] = {
         "sd_noise_xy": ("--sd-noise-xy", ("data.sd_noise_xy_m",)),
         "sd_noise_yaw": ("--sd-noise-yaw", ("data.sd_noise_yaw_deg",)),
         "sd_dropout": ("--sd-dropout", ("model.sd_dropout",)),
+        "sd_input": ("--sd-input", ("model.sd_input",)),
         "refine": ("--refine", ("refine.mae_run",)),
         "freeze_sd": ("--freeze-sd", ("refine.freeze_sd",)),
         "init_sd": ("--init-sd", ("refine.init_sd",)),

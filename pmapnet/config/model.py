@@ -21,6 +21,8 @@ from . import fields as f
 VARIANTS: tuple[str, ...] = ("reference", "fast")
 #: built-in SD fusion modes (the paper's ablation; :data:`pmapnet.registry.FUSIONS`)
 FUSION_MODES: tuple[str, ...] = tuple(registry.FUSIONS)
+#: how the SD map enters the fusion (``model.sd_input``)
+SD_INPUTS: tuple[str, ...] = ("raster", "tokens", "both")
 #: built-in BEV sources (:data:`pmapnet.registry.BEV_SOURCES`)
 BEV_SOURCES: tuple[str, ...] = tuple(registry.BEV_SOURCES)
 #: instance embedding size and direction classes (36 bins of 10 degrees + "none") of P-MapNet's heads
@@ -215,7 +217,14 @@ class ModelConfig(f.Table):
     - ``lidar``: the PointPillars encoder (:class:`LidarConfig`); ``camera``: the camera encoder
       (:class:`CameraConfig`).
     - ``sd_dropout``: training only, the fraction of samples whose SD input is zeroed (seeded by
-      ``seed``, the sample index and the epoch). ``seed`` also seeds the observed simulation.
+      ``seed``, the sample index and the epoch; polyline tokens: all masked). ``seed`` also seeds the
+      observed simulation.
+    - ``sd_input``: how the SD map enters the fusion (:data:`SD_INPUTS`): ``raster`` (P-MapNet), ``tokens``
+      (polyline tokens, :mod:`pmapnet.models.sd_tokens`; the cache must be built with ``sdprior cache
+      --sd-vectors``), ``both`` (raster and token keys together); tokens need the ``cross-attn`` fusion.
+      ``token_layers``: transformer layers over the tokens (0: none); ``token_attributes``: embed the OSM
+      attributes (False: geometry only, the ablation); ``token_vocab``: the attribute vocabulary sizes
+      (empty: sdprior's, recorded in a run when it starts).
     """
 
     TABLE: ClassVar[str] = "model"
@@ -242,6 +251,10 @@ class ModelConfig(f.Table):
     sd_dropout: float = 0.0
     seed: int = 0
     bev_split: tuple[int, ...] = ()
+    sd_input: str = "raster"
+    token_layers: int = 0
+    token_attributes: bool = True
+    token_vocab: tuple[int, ...] = ()
     observed: ObservedConfig = field(default_factory=ObservedConfig)
     lidar: LidarConfig = field(default_factory=LidarConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
@@ -295,6 +308,21 @@ class ModelConfig(f.Table):
             raise f.fail(self, "bev_split", f"must be a list of integers (channels per source); got {self.bev_split!r}")
         f.setfield(self, "bev_split", tuple(self.bev_split))
         self.bev_parts()  # validates the split
+        f.choice(self, "sd_input", SD_INPUTS)
+        f.int_at_least(self, "token_layers", 0)
+        f.boolean(self, "token_attributes")
+        if not isinstance(self.token_vocab, (list, tuple)) or not all(
+            isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in self.token_vocab
+        ):
+            raise f.fail(self, "token_vocab", f"must be a list of positive integers; got {self.token_vocab!r}")
+        f.setfield(self, "token_vocab", tuple(self.token_vocab))
+        if self.sd_input != "raster" and self.fusion in ("none", "concat", "cnn-concat"):
+            raise f.fail(
+                self,
+                "sd_input",
+                f"{self.sd_input!r} needs the cross-attn fusion (fusion {self.fusion!r} reads the SD raster only); "
+                "use model.fusion 'cross-attn' or model.sd_input 'raster'",
+            )
 
     def bev_parts(self) -> tuple[tuple[str, int], ...]:
         """(source name, its channels) of each part of ``bev_source`` (one part: all ``bev_channels``);

@@ -19,7 +19,12 @@ below) is a dict of tensors, the model's batch keys (``pmapnet.models.PMapNet.fo
   sample's camera images, decoded in the loader's workers and resized to ``image_size`` with their
   intrinsics adjusted, in the order ``cameras`` (only with ``cameras``: for a BEV source that requires
   ``"images"``, the built-in ``camera``; the cache must be built with ``sdprior cache ... --cameras``;
-  :mod:`pmapnet.data.cameras`).
+  :mod:`pmapnet.data.cameras`);
+- ``"sd_points"`` (P, K, 2) float32 ego metres, ``"sd_attributes"`` (P, A) int64, ``"sd_mask"`` (P,) bool:
+  the SD polyline tokens (only with ``tokens=True``: for ``model.sd_input`` tokens / both; the cache must
+  be built with ``sdprior cache ... --sd-vectors``), under the same SD input mode as the raster
+  (:mod:`pmapnet.data.tokens`: ``none`` masks them all, ``noise``/``shifted`` cut them at the pose the
+  raster is re-drawn at). :func:`pmapnet.data.collate_batch` pads them per batch.
 
 **SD input** (:class:`SDInput`): ``cached`` uses the cache's rasters as they are; ``none`` zeroes them
 (the prior-reliance diagnostic of ``pmapnet eval --sd none``); ``noise`` re-draws every sample's raster
@@ -57,12 +62,13 @@ import torch
 from torch.utils.data import Dataset
 
 from sdprior.cache import CacheDataset
-from sdprior.errors import first_line
+from sdprior.errors import SdpriorError, first_line
 from sdprior.grid import EgoGrid, PoseNoise
 
 from ..errors import DataError
 from .cameras import camera_tensors
 from .points import cap_points, check_points, crop_to_grid
+from .tokens import check_tokens, token_item
 
 #: modes of :class:`SDInput`
 SD_MODES = ("cached", "none", "noise", "shifted")
@@ -113,7 +119,7 @@ def open_cache(path: str | Path, role: str, require_gt: bool = True, why: str = 
     if not path.is_dir():
         raise DataError(f"{role} cache not found: {path} (build one with 'sdprior cache ... --hdmap SRC')")
     cache = CacheDataset(path, copy=False)
-    if cache.has_points or cache.has_cameras:  # read by MapDataset, only for a source that needs them
+    if cache.has_points or cache.has_cameras or cache.has_sd_vectors:  # read by MapDataset, only when needed
         cache = CacheDataset(path, arrays=list(cache.available), copy=False)
     if require_gt and not cache.has("gt"):
         raise DataError(
@@ -206,6 +212,8 @@ class MapDataset(Dataset):
         points_seed: int = 0,
         cameras: Sequence[str] | None = None,
         image_size: tuple[int, int] = (128, 352),
+        tokens: bool = False,
+        token_vocab: Sequence[int] = (),
     ) -> None:
         self.cache = cache if isinstance(cache, CacheDataset) else open_cache(cache, role, require_gt)
         self.grid = self.cache.grid
@@ -240,6 +248,15 @@ class MapDataset(Dataset):
                 f"{role} cache {self.cache.path} has no camera images; the BEV source reads them: rebuild it "
                 "with 'sdprior cache ... --cameras'"
             )
+        self.tokens = bool(tokens)
+        self.token_vocab = tuple(int(v) for v in token_vocab)
+        if self.tokens and not getattr(self.cache, "has_sd_vectors", False):
+            raise DataError(
+                f"{role} cache {self.cache.path} has no SD vectors; model.sd_input tokens/both reads them: rebuild "
+                "it with 'sdprior cache ... --sd-vectors'"
+            )
+        if self.tokens and sd is None:
+            raise DataError("SD tokens need an SD input mode (sd=SDInput(...))")
 
     def __len__(self) -> int:
         return len(self.cache)
@@ -264,14 +281,42 @@ class MapDataset(Dataset):
             item["points"] = torch.from_numpy(self.read_points(int(index), int(epoch)))
         if self.cameras is not None:
             item.update(self.read_cameras(int(index)))
+        if self.tokens:
+            item.update(self.read_tokens(int(index), i, int(epoch)))
         return item
+
+    # -- SD polyline tokens -----------------------------------------------------------------------------
+    def read_tokens(self, index: int, sample: int | None = None, epoch: int = 0) -> dict[str, torch.Tensor]:
+        """Sample ``index``'s SD tokens under the dataset's SD input mode at ``epoch``, as
+        ``ds[(epoch, index)]`` gives them (:mod:`pmapnet.data.tokens`); ``sample``: its global index (seeds
+        the noise; default: read). ``cached`` reads them at the pose the cached raster was drawn at;
+        ``noise``/``shifted`` at the recorded pose moved by the offset the raster is re-drawn with
+        (``CacheDataset.read_sd_tokens(i, offset)``: the pieces re-cut to the moved patch)."""
+        sd = self.sd if self.sd is not None else SDInput()
+        offset: tuple[float, float, float] | None = None
+        if sd.mode == "shifted":
+            offset = (float(sd.shift[0]), float(sd.shift[1]), float(sd.shift[2]))
+        elif sd.redraws:  # online noise
+            if sample is None:
+                sample = int(self.cache[int(index)]["index"])
+            dx, dy, dyaw = PoseNoise(sd.xy_m, sd.yaw_deg, sd.seed + epoch).offsets([sample])[0]
+            offset = (float(dx), float(dy), float(dyaw))
+        elif sd.mode == "noise":  # no noise drawn: the raster is the cached one, so are the tokens
+            offset = None
+        what = f"cache {self.cache.path} sample {index}"
+        try:
+            raw = self.cache.read_sd_tokens(int(index), offset)  # a MarginWarning when beyond the cached margin
+        except (OSError, ValueError, KeyError, SdpriorError) as exc:
+            raise DataError(f"{what}: cannot read the SD tokens ({first_line(exc)})") from None
+        arrays = check_tokens(
+            {"sd_points": raw.points, "sd_attributes": raw.attributes, "sd_mask": raw.mask}, what, self.token_vocab
+        )
+        return token_item(arrays, sd.mode)
 
     # -- cameras ----------------------------------------------------------------------------------------
     def read_cameras(self, index: int) -> dict[str, torch.Tensor]:
         """Sample ``index``'s ``images``, ``intrinsics`` and ``cam_to_ego`` as ``ds[index]`` gives them
         (decoded, ordered as ``cameras``, resized to ``image_size``)."""
-        from sdprior.errors import SdpriorError
-
         cameras = self.cameras if self.cameras is not None else ()
         try:
             # resized while decoding (a reduced JPEG decode where the image is large enough: ~5x faster)
@@ -389,6 +434,7 @@ class MapDataset(Dataset):
             "bev_dir": str(self.bev_dir.resolve()) if self.bev_dir is not None else None,
             **({"points": True, "max_points": self.max_points} if self.points else {}),
             **({"cameras": list(self.cameras), "image_size": list(self.image_size)} if self.cameras else {}),
+            **({"sd_tokens": True} if self.tokens else {}),
         }
 
 

@@ -62,9 +62,11 @@ from ..data import (
     open_cache,
 )
 from ..data.checks import check_sd_coverage, verify_caches
+from ..data.tokens import reads_tokens
 from ..devices import autocast, resolve_device
 from ..errors import ConfigError, DataError, DivergedError, Interrupted, RunError
 from ..models.bev import BEVSource, bev_source_class, init_pretrained
+from ..models.sd_tokens import token_vocab_sizes
 from ..report import epoch_summary
 from ..runs.checkpoint import (
     TrainState,
@@ -221,6 +223,8 @@ def _fit(
             cfg = cfg.override({"model.sd_channels": sd_channels}, "caches")
     if not resume:
         cfg = run_kind.prepare(cfg, grid)
+        if run_kind.reads_sd and reads_tokens(cfg.model) and not cfg.model.token_vocab:  # recorded in the run
+            cfg = cfg.override({"model.token_vocab": list(token_vocab_sizes())}, "sdprior")
 
     train_ds, val_ds = _datasets(cfg, run_kind, train_data, val_data, *bev_dirs)
     inputs = {"train_cache": train_ds.describe(), "val_cache": val_ds.describe()}
@@ -310,6 +314,8 @@ def _datasets(
         points_seed=cfg.train.seed,
         cameras=cameras,
         image_size=cfg.model.camera.image_size,
+        tokens=reads_tokens(cfg.model),
+        token_vocab=cfg.model.token_vocab,
     )
     val_ds = MapDataset(
         val_data,
@@ -321,6 +327,8 @@ def _datasets(
         points_seed=cfg.train.seed,
         cameras=cameras,
         image_size=cfg.model.camera.image_size,
+        tokens=reads_tokens(cfg.model),
+        token_vocab=cfg.model.token_vocab,
     )
     return train_ds, val_ds
 

@@ -2,7 +2,8 @@
 
 The parts are found by name in :mod:`pmapnet.registry`: ``model.bev_source`` (:mod:`.bev`) and
 ``model.fusion`` (:mod:`.fusion`; each mode documents its reference and fast variants). SD dropout
-(``sd_dropout``, training only): the SD input of a seeded fraction of the samples is zeroed in
+(``sd_dropout``, training only): the SD input of a seeded fraction of the samples is zeroed (their
+polyline tokens all masked) in
 :meth:`PMapNet.forward` (not in :meth:`PMapNet.forward_post_bev`, which is what ``bench`` times).
 """
 
@@ -16,11 +17,12 @@ from torch import Tensor, nn
 from sdprior.grid import EgoGrid
 
 from ..config import ModelConfig
-from ..errors import DataError
+from ..errors import ConfigError, DataError
 from .bev import BEVSource, batch_size, check_bev, make_bev_source, sample_index
 from .fusion import Fusion, make_fusion
 from .hashing import Stream, uniform
 from .heads import HEAD_KEYS, to_memory_format
+from .sd_tokens import TOKEN_KEYS
 
 
 class PMapNet(nn.Module):
@@ -46,6 +48,12 @@ class PMapNet(nn.Module):
         self.grid = grid
         self.bev_source: BEVSource = make_bev_source(cfg, grid) if bev_source is None else bev_source
         self.post_bev: Fusion = make_fusion(cfg)
+        self.post_bev.range_m = (float(grid.range_x), float(grid.range_y))
+        if cfg.sd_input != "raster" and not self.post_bev.reads_tokens:
+            raise ConfigError(
+                f"model.sd_input {cfg.sd_input!r}: fusion {cfg.fusion!r} reads no SD polyline tokens; use 'cross-attn'",
+                key="model.sd_input",
+            )
         if cfg.variant == "fast":
             to_memory_format(self.bev_source, torch.channels_last)
         self.register_buffer("epoch", torch.zeros((), dtype=torch.int64), persistent=False)
@@ -70,20 +78,37 @@ class PMapNet(nn.Module):
         bev, extras = self.bev_source.forward_with_extras(batch)
         check_bev(self.bev_source, bev, batch_size(batch), self.cfg.bev_channels, self.grid.shape)
         sd: Tensor | None = None
-        if self.uses_sd:
+        tokens: dict[str, Tensor] | None = None
+        dropout = self.training and self.cfg.sd_dropout > 0
+        keep = self.sd_keep(batch) if dropout and self.uses_sd else None
+        if self.uses_sd and self.cfg.sd_input != "tokens":
             if "sd" not in batch:
                 raise DataError(f"fusion {self.cfg.fusion!r} needs batch['sd'] (B, C_sd, H, W)")
             sd = batch["sd"].to(torch.float32)
-            if self.training and self.cfg.sd_dropout > 0:
-                sd = sd * self.sd_keep(batch)
-        out = self.forward_post_bev(bev, sd)
+            if keep is not None:
+                sd = sd * keep
+        if self.uses_sd and self.cfg.sd_input != "raster":
+            missing = [k for k in TOKEN_KEYS if k not in batch]
+            if missing:
+                raise DataError(
+                    f"model.sd_input {self.cfg.sd_input!r} needs the SD polyline tokens (batch {', '.join(missing)}); "
+                    "build the cache with 'sdprior cache ... --sd-vectors'"
+                )
+            tokens = {k: batch[k] for k in TOKEN_KEYS}
+            if keep is not None:  # SD dropout masks every token of a dropped sample
+                tokens["sd_mask"] = tokens["sd_mask"].to(torch.bool) & keep.view(-1, 1).to(torch.bool)
+        out = self.forward_post_bev(bev, sd, tokens)
         out["bev"] = bev
         out.update(extras)
         return out
 
-    def forward_post_bev(self, bev: Tensor, sd: Tensor | None = None) -> dict[str, Tensor]:
-        """The post-BEV model alone (what ``bench`` times): BEV map (B, C, H, W) + SD raster → the heads."""
-        outputs = self.post_bev(bev, sd)
+    def forward_post_bev(
+        self, bev: Tensor, sd: Tensor | None = None, tokens: dict[str, Tensor] | None = None
+    ) -> dict[str, Tensor]:
+        """The post-BEV model alone (what ``bench`` times): BEV map (B, C, H, W) + SD raster (+ the SD
+        polyline tokens, ``sd_points``/``sd_attributes``/``sd_mask``, with ``model.sd_input`` tokens or
+        both) → the heads."""
+        outputs = self.post_bev(bev, sd, tokens=tokens) if self.cfg.sd_input != "raster" else self.post_bev(bev, sd)
         return {key: x.contiguous() for key, x in zip(HEAD_KEYS, outputs)}
 
     def post_bev_parameters(self) -> int:

@@ -28,11 +28,15 @@ class Fusion(nn.Module):
     """Base of the fusion modes (see the module docstring). ``uses_sd``: whether ``forward`` reads the SD raster."""
 
     uses_sd: ClassVar[bool] = True
+    #: whether ``forward`` takes ``tokens=`` (the SD polyline tokens, ``model.sd_input`` tokens / both)
+    reads_tokens: ClassVar[bool] = False
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
         self.cfg = cfg
         self.fast = cfg.variant == "fast"
+        #: the patch (X forward, Y lateral) metres; set by PMapNet (polyline tokens are normalised by it)
+        self.range_m: tuple[float, float] | None = None
 
     @classmethod
     def from_config(cls, cfg: ModelConfig) -> Fusion:

@@ -96,11 +96,17 @@ class CrossAttentionLayer(nn.Module):
         self.dropout2 = nn.Dropout(dropout)
         self.dropout3 = nn.Dropout(dropout)
 
-    def forward(self, q: Tensor, sd: Tensor, pos: Tensor) -> Tensor:
-        """``q`` (B, N, d) BEV queries, ``sd`` (B, M, d) SD tokens, ``pos`` (1, N, d) (N = M)."""
+    def forward(
+        self, q: Tensor, sd: Tensor, pos: Tensor, sd_pos: Tensor | None = None, sd_pad: Tensor | None = None
+    ) -> Tensor:
+        """``q`` (B, N, d) BEV queries, ``sd`` (B, M, d) SD keys/values, ``pos`` (1, N, d) the queries'
+        position encoding; ``sd_pos`` (B or 1, M, d) the keys' (None: ``pos``, the raster's grid, N = M);
+        ``sd_pad`` (B, M) bool, True at keys to ignore."""
         qp = q + pos
+        keys = sd + (pos if sd_pos is None else sd_pos)
         q = self.norm1(q + self.dropout1(self.self_attn(qp, qp, q, need_weights=False)[0]))
-        q = self.norm2(q + self.dropout2(self.cross_attn(q + pos, sd + pos, sd, need_weights=False)[0]))
+        attended = self.cross_attn(q + pos, keys, sd, key_padding_mask=sd_pad, need_weights=False)[0]
+        q = self.norm2(q + self.dropout2(attended))
         ff = self.linear2(self.dropout(torch.relu(self.linear1(q))))
         return self.norm3(q + self.dropout3(ff))
 
@@ -128,11 +134,36 @@ class SDCrossAttention(nn.Module):
             if p.dim() > 1:
                 nn.init.xavier_uniform_(p)
 
-    def forward(self, bev: Tensor, sd: Tensor) -> Tensor:
+    def forward(
+        self,
+        bev: Tensor,
+        sd: Tensor | None,
+        tokens: Tensor | None = None,
+        token_pos: Tensor | None = None,
+        token_pad: Tensor | None = None,
+    ) -> Tensor:
+        """``bev`` (B, d, h, w) queries; ``sd`` (B, d, h, w) SD raster tokens on the same grid (or None);
+        ``tokens`` (B, P, d) SD polyline tokens with their key positions ``token_pos`` (B, P, d) and
+        padding ``token_pad`` (B, P) bool (True: ignore). With both, the queries attend to the raster and
+        the polyline keys together (one softmax)."""
         b, d, h, w = bev.shape
         pos = self.pos(h, w, bev.device).flatten(2).transpose(1, 2)  # (1, N, d)
         q = bev.flatten(2).transpose(1, 2)
-        mem = sd.flatten(2).transpose(1, 2)
+        if tokens is None:
+            if sd is None:
+                raise ValueError("SDCrossAttention needs SD raster tokens, polyline tokens, or both")
+            mem = sd.flatten(2).transpose(1, 2)
+            for layer in self.layers:
+                q = layer(q, mem, pos)
+            return self.norm(q).transpose(1, 2).reshape(b, d, h, w)
+        if token_pos is None or token_pad is None:
+            raise ValueError("polyline tokens need their key positions and padding mask")
+        mem, mem_pos, pad = tokens, token_pos, token_pad
+        if sd is not None:
+            raster = sd.flatten(2).transpose(1, 2)
+            mem = torch.cat([raster, tokens], dim=1)
+            mem_pos = torch.cat([pos.expand(b, -1, -1), token_pos], dim=1)
+            pad = torch.cat([token_pad.new_zeros((b, raster.shape[1])), token_pad], dim=1)
         for layer in self.layers:
-            q = layer(q, mem, pos)
+            q = layer(q, mem, pos, mem_pos, pad)
         return self.norm(q).transpose(1, 2).reshape(b, d, h, w)
