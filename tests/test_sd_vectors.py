@@ -184,32 +184,59 @@ def _map(lines: list, oneway: list | None = None) -> SDMap:
 coordinate = st.floats(-60, 60, allow_nan=False)
 
 
+def _clip_segment(a: np.ndarray, b: np.ndarray, hx: float, hy: float) -> tuple[float, float] | None:
+    """The fractions (t0, t1) of segment a-b inside |x| <= hx, |y| <= hy (Liang-Barsky), or None."""
+    d = b - a
+    t0, t1 = 0.0, 1.0
+    for p, q in ((-d[0], a[0] + hx), (d[0], hx - a[0]), (-d[1], a[1] + hy), (d[1], hy - a[1])):
+        if p == 0:
+            if q < 0:
+                return None
+        elif p < 0:
+            t0 = max(t0, q / p)
+        else:
+            t1 = min(t1, q / p)
+    return (t0, t1) if (t1 - t0) * np.hypot(*d) > 1e-9 else None
+
+
+def _expected_pieces(line: np.ndarray, hx: float, hy: float) -> list[np.ndarray]:
+    """The line cut to the box segment by segment, the parts that meet end to start chained into pieces."""
+    pieces: list[list[np.ndarray]] = []
+    joins = False  # the previous segment's part ends at its own end point, inside the box
+    for a, b in zip(line[:-1], line[1:]):
+        part = _clip_segment(a, b, hx, hy)
+        if part is None:
+            joins = False
+            continue
+        t0, t1 = part
+        end = a + t1 * (b - a)
+        if joins and t0 == 0.0:
+            pieces[-1].append(end)
+        else:
+            pieces.append([a + t0 * (b - a), end])
+        joins = t1 == 1.0
+    return [np.array(p) for p in pieces]
+
+
 @settings(max_examples=40)
 @given(
     st.lists(st.tuples(coordinate, coordinate), min_size=2, max_size=6, unique=True),
     st.tuples(st.floats(-10, 10), st.floats(-10, 10), st.floats(-180, 180)),
 )
 def test_clipping_keeps_what_lies_in_the_patch_in_its_direction(points, pose):
+    from sdprior.geometry import resample_by_count
+
     line = np.asarray(points)
+    pose = (pose[0] + 0.0137, pose[1] - 0.0071, pose[2] + 0.123)  # generic: no vertex exactly on the edge
     grid = EgoGrid(40.0, 20.0, 0.5)
     ((pieces, codes),) = sd_patch_vectors(_map([line]), np.array([pose]), grid)
     assert len(codes) == len(pieces)
-    ego_line = shapely.linestrings(perturb_points(line, pose))  # the ego frame of the pose: a rigid motion
-    inside = shapely.intersection(ego_line, shapely.box(-20, -10, 20, 10))
-    expected = shapely.length(inside)
-    assert sum(shapely.length(shapely.linestrings(p)) for p in pieces) == pytest.approx(expected, abs=1e-6)
-    for piece in pieces:
+    ego = perturb_points(line, pose)  # the ego frame of the pose: a rigid motion of the city frame
+    expected = _expected_pieces(ego, 20.0, 10.0)
+    assert len(pieces) == len(expected)
+    for piece, want in zip(pieces, expected):  # the same stretch of road, in the same direction
         assert np.all(np.abs(piece[:, 0]) <= 20 + 1e-9) and np.all(np.abs(piece[:, 1]) <= 10 + 1e-9)
-        assert shapely.distance(ego_line, shapely.points(piece)).max() < 1e-6
-        ends = [piece[0], piece[-1]]
-        for end in ends:  # a piece ends at the line's own end or at the patch edge
-            at_edge = math.isclose(abs(end[0]), 20, abs_tol=1e-6) or math.isclose(abs(end[1]), 10, abs_tol=1e-6)
-            own_end = min(np.hypot(*(end - perturb_points(line[[0, -1]], pose)).T)) < 1e-6
-            assert at_edge or own_end
-        if ego_line.is_simple:  # in the line's drawing direction
-            middle = [ego_line.project(shapely.Point((piece[0] + piece[1]) / 2)),
-                      ego_line.project(shapely.Point((piece[-1] + piece[-2]) / 2))]  # fmt: skip
-            assert middle[0] <= middle[1] + 1e-9
+        assert np.allclose(resample_by_count(piece, 16), resample_by_count(want, 16), atol=1e-6)
 
 
 # -- the vocabulary ---------------------------------------------------------------------------------------

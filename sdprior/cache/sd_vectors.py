@@ -49,9 +49,10 @@ from .layout import SD_VECTORS_NAME
 SD_VECTORS_FORMAT_VERSION = 1
 _META_KEY = b"sdprior_sd_vectors"
 
-#: default margin (metres) around the patch the pieces are kept for: room for online noise of a few
-#: metres and degrees (a 3 degree turn moves a 120 x 60 m patch's corners by 3.5 m)
-DEFAULT_MARGIN_M = 10.0
+#: default margin (metres) around the patch the pieces are kept for: room for online noise of a few metres
+#: and degrees (a turn of 9 degrees, 3 sigma of 3-degree noise, moves a 120 x 60 m patch's corners by 10.5 m,
+#: a 240 x 60 m one's by 19.4 m); bytes per sample grow little with it (see the README)
+DEFAULT_MARGIN_M = 20.0
 
 
 @dataclass(frozen=True)

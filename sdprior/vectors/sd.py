@@ -569,9 +569,9 @@ def perturb_vectors(
     with a margin of at least :func:`margin_needed` (``margin_m``: the margin they were clipped with;
     a :class:`MarginWarning` when it is too small)."""
     if margin_m is not None and margin_needed(offset, grid) > margin_m + 1e-9:
-        warnings.warn(
-            f"a perturbation of {margin_needed(offset, grid):.1f} m at the patch corners exceeds the "
-            f"{margin_m:g} m margin the SD vectors were clipped with; lines from beyond it are missing",
+        warnings.warn(  # one text per margin, so that Python shows it once, not once per sample
+            f"a pose perturbation moved the patch corners beyond the {margin_m:g} m margin the SD vectors were "
+            "clipped with: lines from beyond it are missing (a cache: rebuild it with a larger --sd-vectors-margin)",
             MarginWarning,
             stacklevel=2,
         )
