@@ -437,8 +437,11 @@ def test_cache_without_sd_vectors(sd_cache):
     assert "sd_points" not in only[0] and not only.has("sd_vectors")
 
 
-def test_verify_finds_sd_vectors_of_other_samples(sd_cache, tmp_path):
+def test_verify_finds_sd_vectors_of_other_samples(sd_cache, tmp_path, capsys):
     import shutil
+
+    status, _, err = run_cli(capsys, "cache", "verify", sd_cache / "c", "--sd-tokens-cap", "5")
+    assert_one_line_error(status, err, "--sd-tokens-cap", "rerun the build command")
 
     copy = tmp_path / "c"
     shutil.copytree(sd_cache / "c", copy)

@@ -88,6 +88,10 @@ _BUILD_ONLY = {
     "lidar": "--lidar",
     "cameras": "--cameras",
     "sd_vectors": "--sd-vectors",
+    "sd_tokens_cap": "--sd-tokens-cap",
+    "sd_token_points": "--sd-token-points",
+    "sd_token_length": "--sd-token-length",
+    "sd_vectors_margin": "--sd-vectors-margin",
 }
 
 
