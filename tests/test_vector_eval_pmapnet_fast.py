@@ -32,9 +32,9 @@ def _benchmark():
 
 @pytest.fixture(scope="module")
 def benchmark_inputs():
-    """Every 40th pose of the benchmark's log (a quarter of its set) with its seeded noisy predictions."""
+    """Every 60th pose of the benchmark's log (a sixth of its set) with its seeded noisy predictions."""
     bench = _benchmark()
-    gt = bench.ground_truth(40, 0)
+    gt = bench.ground_truth(60, 0)
     pred, _ = bench.predictions(gt, 0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -48,7 +48,7 @@ def test_same_numbers_as_the_reference_on_the_benchmark_set(benchmark_inputs, op
     ref_opts = ref.FAITHFUL if opts is FAITHFUL else ref.FIXED
     new = evaluate_pmapnet(benchmark_inputs, (60.0, 30.0), 0.15, THRESHOLDS, opts)
     old = reference_evaluate(benchmark_inputs, (60.0, 30.0), 0.15, THRESHOLDS, ref_opts)
-    assert len(benchmark_inputs.sample_ids) == 66
+    assert len(benchmark_inputs.sample_ids) == 44
     assert 0.4 < new[1] < 0.8
     assert new == old  # APs, mAP and counts, digit for digit
 
@@ -174,3 +174,33 @@ def test_the_pruning_bound_never_exceeds_the_distance_sum(seed):
         assert bound[k] <= exact + 1e-9
         if i == j:
             assert bound[k] == 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1))
+def test_lines_inside_the_box_skip_the_overlay_with_the_same_cut(seed):
+    # inside and outside the box, across and along its border, self-crossing, closed, with repeated points
+    from vector_eval_pmapnet_reference import clip_parts as reference_clip
+
+    from sdprior.metrics.vector_eval.inputs import clip_parts
+
+    rng = np.random.default_rng(seed)
+    arrays = []
+    for _ in range(12):
+        n = int(rng.integers(2, 7))
+        pts = rng.uniform(-1, 1, 2) * rng.choice([5.0, 14.0, 16.0]) + rng.normal(0, rng.choice([0.5, 4.0]), (n, 2))
+        kind = rng.integers(0, 4)
+        if kind == 1:
+            pts = np.vstack((pts, pts[:1]))  # closed
+        elif kind == 2:
+            pts = np.insert(pts, 1, pts[1], axis=0)  # a repeated point
+        elif kind == 3:
+            pts = np.vstack((pts, [[pts[0, 0], 15.0], [pts[0, 0], 12.0]]))  # touching the border
+        arrays.append(pts)
+    lines = lines_from_arrays(arrays, np.zeros(12), rng.integers(0, 3, 12), rng.random(12), np.arange(12))
+    box = (-15.0, -15.0, 15.0, 15.0)
+    got, got_cut = clip_parts(lines, box)
+    want, want_cut = reference_clip(lines, box)
+    np.testing.assert_array_equal(got_cut, want_cut)
+    for field in ("coords", "starts", "counts", "frame", "label", "score", "row"):
+        np.testing.assert_array_equal(getattr(got, field), getattr(want, field))

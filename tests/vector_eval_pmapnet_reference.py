@@ -1,5 +1,5 @@
 """The P-MapNet protocols' implementation before the speed-up of issue 17 (commit 57202c0), kept verbatim
-(imports made absolute) as the reference that ``tests/test_vector_eval_pmapnet_fast.py`` and
+(imports made absolute; with ``inputs.clip_parts`` as it was then) as the reference that ``tests/test_vector_eval_pmapnet_fast.py`` and
 ``benchmarks/vector_eval.py --reference`` compare the current one with: the same results, digit for digit.
 
 Its docstring as it was:
@@ -47,6 +47,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import shapely
 
 from sdprior.classes import CLASSES
 from sdprior.errors import ConfigError
@@ -54,10 +55,29 @@ from sdprior.metrics.vector_eval.inputs import (
     EvalInputs,
     Lines,
     VectorEvalWarning,
-    clip_parts,
     interpolate,
     lines_from_arrays,
+    lines_from_geoms,
 )
+
+_LINE_TYPES = (1, 2)  # LineString, LinearRing
+
+
+def clip_parts(lines: Lines, box: tuple[float, float, float, float]) -> tuple[Lines, np.ndarray]:
+    """``inputs.clip_parts`` as it was (every line through shapely's intersection)."""
+    if not len(lines):
+        return lines, np.zeros(0, dtype=bool)
+    cut = shapely.intersection(lines.geoms(), shapely.box(*box))
+    non_empty = ~shapely.is_empty(cut)
+    parts, owner = shapely.get_parts(cut, return_index=True)
+    parts, inner = shapely.get_parts(parts, return_index=True)  # a collection of lines and points
+    owner = owner[inner]
+    keep = np.isin(shapely.get_type_id(parts), _LINE_TYPES) & ~shapely.is_empty(parts)
+    parts, owner = parts[keep], owner[keep]
+    out = lines_from_geoms(parts, lines.frame[owner], lines.label[owner], lines.score[owner], lines.row[owner])
+    two = out.counts >= 2
+    return (out if two.all() else out.select(two)), non_empty
+
 
 #: ``torch.linspace(0.1, 1, 10)`` as float32 values (evaluate_json.py:14): the 7th is 0.70000005
 SAMPLED_RECALLS = np.array(

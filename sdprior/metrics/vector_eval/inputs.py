@@ -159,7 +159,19 @@ def clip_parts(lines: Lines, box: tuple[float, float, float, float]) -> tuple[Li
     whether its cut is non-empty (P-MapNet appends a confidence for every non-empty cut, even a point)."""
     if not len(lines):
         return lines, np.zeros(0, dtype=bool)
-    cut = shapely.intersection(lines.geoms(), shapely.box(*box))
+    geoms = lines.geoms()
+    area = shapely.box(*box)
+    # a simple open line strictly inside the box, without repeated points, is its own cut (GEOS gives back
+    # the same vertices in the same order): only the others go through the overlay
+    seg = np.diff(lines.coords, axis=0)
+    repeated = np.zeros(len(lines), dtype=bool)
+    zero = np.flatnonzero((seg == 0).all(axis=1))
+    owner = np.searchsorted(lines.starts, zero, side="right") - 1
+    repeated[owner[zero + 1 < lines.starts[owner] + lines.counts[owner]]] = True
+    inside = ~repeated & shapely.contains_properly(area, geoms) & ~shapely.is_closed(geoms)
+    inside[inside] = shapely.is_simple(geoms[inside])
+    cut = geoms.copy()
+    cut[~inside] = shapely.intersection(geoms[~inside], area)
     non_empty = ~shapely.is_empty(cut)
     parts, owner = shapely.get_parts(cut, return_index=True)
     parts, inner = shapely.get_parts(parts, return_index=True)  # a collection of lines and points

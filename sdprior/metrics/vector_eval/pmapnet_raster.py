@@ -81,18 +81,26 @@ class TableBuilder:
         return InstanceTable(group, starts, sizes, boxes, rows, cols, conf)
 
 
-def _row_bands(
-    boxes: np.ndarray, owner: np.ndarray, n_bands: int, shape: tuple[int, int], pad: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Canvas rows [y0, y1) of each band (the parts ``owner == band``: their rows padded by ``pad``, on the
-    canvas; empty for a band without parts) and where each band starts in a stack of the bands."""
+def _row_bands(boxes: np.ndarray, first: np.ndarray, shape: tuple[int, int], pad: int) -> tuple[np.ndarray, np.ndarray]:
+    """Canvas rows [y0, y1) of each band (the parts ``first[b] .. first[b + 1] - 1``: their rows padded by
+    ``pad``, on the canvas; empty for a band without parts) and where each band starts in a stack of them."""
+    n_bands = len(first) - 1
     y0 = np.full(n_bands, shape[0], np.int64)
     y1 = np.zeros(n_bands, np.int64)
-    np.minimum.at(y0, owner, boxes[:, 1] - pad)
-    np.maximum.at(y1, owner, boxes[:, 3] + pad + 1)
+    some = first[1:] > first[:-1]
+    if some.any():
+        starts = first[:-1][some]
+        y0[some] = np.minimum.reduceat(boxes[:, 1], starts) - pad
+        y1[some] = np.maximum.reduceat(boxes[:, 3], starts) + pad + 1
     y0, y1 = np.maximum(y0, 0), np.minimum(y1, shape[0])
     heights = np.maximum(y1 - y0, 0)
     return np.column_stack((y0, y0 + heights)), np.cumsum(heights) - heights
+
+
+def _per_band(rows: np.ndarray, bands: np.ndarray, band_start: np.ndarray) -> np.ndarray:
+    """Pixel count of each band of a stack, from the row-major pixels' stack rows (each band is one run)."""
+    ends = np.searchsorted(rows, band_start + (bands[:, 1] - bands[:, 0]), side="left")
+    return ends - np.concatenate(([0], ends[:-1]))
 
 
 def _draw_bands(
@@ -163,8 +171,9 @@ def draw_overwriting(
     if not len(idx):
         return empty, empty, empty, np.zeros(0, np.float32)
     width = shape[1]
-    labels = parts.label[idx]
-    bands, band_start = _row_bands(boxes[idx], labels, n_classes, shape, thickness + 2)
+    labels = parts.label[idx]  # ascending: the parts class by class
+    first = np.searchsorted(labels, np.arange(n_classes + 1), side="left")
+    bands, band_start = _row_bands(boxes[idx], first, shape, thickness + 2)
     ids = np.arange(1, len(idx) + 1)
     colours = (np.minimum(ids, 255) if uint8_ids else ids).tolist()
     stack = _draw_bands(
@@ -173,7 +182,7 @@ def draw_overwriting(
     rows, cols = _stack_pixels(stack)
     values = stack[stack != 0]  # row-major, as the rows and cols
     # the stack is row-major, so each band is one run of its pixels
-    per_band = np.diff(np.searchsorted(rows, band_start + (bands[:, 1] - bands[:, 0]), side="left"), prepend=0)
+    per_band = _per_band(rows, bands, band_start)
     band = np.repeat(np.arange(n_classes, dtype=np.int16 if uint8_ids else np.int64), per_band)
     span = 256 if uint8_ids else len(idx) + 1
     key = band * np.int16(span) + values if uint8_ids else band * span + values.astype(np.int64)
@@ -203,10 +212,10 @@ def draw_separately(
         return empty, empty, empty, np.zeros(0)
     width = shape[1]
     own = np.arange(len(idx))
-    bands, band_start = _row_bands(boxes[idx], own, len(idx), shape, thickness + 2)
+    bands, band_start = _row_bands(boxes[idx], np.arange(len(idx) + 1), shape, thickness + 2)
     stack = _draw_bands(pix, parts, idx, own, bands, band_start, [1] * len(idx), width, thickness, np.uint8)
     rows, cols = _stack_pixels(stack)  # row-major: part by part
-    sizes = np.diff(np.searchsorted(rows, band_start + (bands[:, 1] - bands[:, 0]), side="left"), prepend=0)
+    sizes = _per_band(rows, bands, band_start)
     pixels = (rows + np.repeat(bands[:, 0] - band_start, sizes)) * width + cols
     drawn = sizes > 0
     return parts.label[idx][drawn], sizes[drawn], np.asarray(conf_of_part)[drawn], pixels
