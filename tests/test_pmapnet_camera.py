@@ -103,7 +103,10 @@ def test_a_point_feature_lands_in_the_bev_cell_its_camera_puts_it(camera, row, c
     assert np.hypot(*(centroid - point[:2])) < 0.1
     peak_row, peak_col = np.unravel_index(int(np.argmax(w)), w.shape)
     assert np.hypot(x[peak_row, peak_col] - point[0], y[peak_row, peak_col] - point[1]) <= 0.3
-    assert float(np.sqrt((x - point[0]) ** 2 + (y - point[1]) ** 2)[w > 0].max()) <= math.sqrt(2) * s + 0.3
+    # nothing beyond the 1 m bilinear footprint, widened by one step of the half-resolution lookup (0.62 m)
+    spacing = GRID.resolution * (GRID.shape[1] - 1) / (source.ipm.coarse[1] - 1)
+    reach = math.sqrt(2) * (s + spacing)
+    assert float(np.sqrt((x - point[0]) ** 2 + (y - point[1]) ** 2)[w > 0].max()) <= reach
 
 
 def test_nothing_lands_behind_a_camera_and_each_camera_uses_its_own_calibration():

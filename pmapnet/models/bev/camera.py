@@ -27,15 +27,17 @@ Input (:func:`pmapnet.data.cameras` puts these in the batch, in the order of ``m
    (``cam_to_ego``⁻¹); its lateral x_c and depth z_c (metres) index that camera's top-down map, row
    x_c/s + Hb/2, column z_c/s - Wb/8 (bilinear, 0 outside: points behind a camera or beyond its map see
    nothing); the cameras are merged by a maximum. s, the top-down cell, is the reference's 1 m at
-   120 x 60 m and 240 x 60 m (in general X / (1.5 Wb)).
+   120 x 60 m and 240 x 60 m (in general X / (1.5 Wb)). As the reference, the lookup is made at half the
+   grid's resolution and upsampled x2 (bilinear, corners aligned), ~4x fewer samples.
 
 Differences from the reference (``model/hdmapnet.py``, ``model/utils/homography.py``):
 
-- the projection lands **on the model's grid** at its resolution: the reference projects onto a fixed
+- the projection lands **on the model's grid**: the reference projects onto a fixed
   ±60 x ±30 m grid at 0.6 m (±120 x ±60 m at 240 m) and upsamples it x2, so at its 60 x 30 m setting the
   camera map covers twice the patch and is misaligned with the LiDAR map and the labels; here s scales
   with the patch (0.5 m at 60 x 30 m), which is the reference's geometry at its own 120 m scale;
-- cell centres, not ``linspace`` end points, and one bilinear step instead of projection + x2 upsampling;
+- the coarse (half-resolution) lookup's points upsample exactly onto cell centres (the reference's
+  ``linspace`` runs from edge to edge);
 - no hard-coded ``.cuda()``: any device.
 
 ``variant``: ``reference`` — P-MapNet's structure and size (6 cameras, 128 x 352 images, 64 channels,
@@ -231,23 +233,30 @@ class GroundProjection(nn.Module):
     """Per-camera top-down maps (B, N, C, Hb, Wb) → the BEV map (B, C, H, W) on ``grid`` (the module
     docstring, 3.): each cell centre on the ego plane z = 0 in each camera's frame, looked up at row
     x_c/s + Hb/2, column z_c/s - Wb/8 (bilinear, zeros outside), maximum over the cameras. ``cell_m``:
-    s in metres (0: X / (1.5 Wb), the reference's 1 m at 120 x 60 m)."""
+    s in metres (0: X / (1.5 Wb), the reference's 1 m at 120 x 60 m). ``upsample``: as the reference, the
+    lookup is made on a grid ``upsample`` times coarser (points evenly spaced from the first to the last
+    cell centre) and bilinearly upsampled (corners aligned) onto the grid's cell centres: ~4x fewer samples
+    at 2, a small loss since a top-down cell (1 m) spans several grid cells (0.3 m); 1: every cell."""
 
-    def __init__(self, grid: EgoGrid, bv_size: tuple[int, int], cell_m: float = 0.0) -> None:
+    def __init__(self, grid: EgoGrid, bv_size: tuple[int, int], cell_m: float = 0.0, upsample: int = 2) -> None:
         super().__init__()
         self.grid, self.bv_size = grid, bv_size
         self.cell_m = float(cell_m) if cell_m > 0 else grid.range_x / (1.5 * bv_size[1])
         h, w = grid.shape
+        self.coarse = (min(h, max(2, -(-h // upsample))), min(w, max(2, -(-w // upsample))))
         r = float(grid.resolution)
-        x = -grid.range_x / 2 + (torch.arange(w, dtype=torch.float64) + 0.5) * r
-        y = -grid.range_y / 2 + (torch.arange(h, dtype=torch.float64) + 0.5) * r
+        # fine cell centres at index i: -X/2 + (i + 0.5) r; coarse point k sits at fine index k (W-1)/(w_c-1)
+        fx = torch.linspace(0, w - 1, self.coarse[1], dtype=torch.float64) if w > 1 else torch.zeros(1)
+        fy = torch.linspace(0, h - 1, self.coarse[0], dtype=torch.float64) if h > 1 else torch.zeros(1)
+        x = -grid.range_x / 2 + (fx.double() + 0.5) * r
+        y = -grid.range_y / 2 + (fy.double() + 0.5) * r
         yy, xx = torch.meshgrid(y, x, indexing="ij")
         plane = torch.stack([xx, yy, torch.zeros_like(xx), torch.ones_like(xx)], dim=-1).reshape(-1, 4)
         self.register_buffer("plane", plane.to(torch.float32), persistent=False)
 
     def sample_grid(self, cam_to_ego: Tensor) -> Tensor:
-        """(B·N, H, W, 2) ``grid_sample`` coordinates (x: column, y: row, -1..1, corners aligned) of the
-        grid's cells in each camera's top-down map, from ``cam_to_ego`` (B, N, 4, 4)."""
+        """(B·N, Hc, Wc, 2) ``grid_sample`` coordinates (x: column, y: row, -1..1, corners aligned) of the
+        coarse grid's points in each camera's top-down map, from ``cam_to_ego`` (B, N, 4, 4)."""
         b, n = cam_to_ego.shape[:2]
         hb, wb = self.bv_size
         ego_to_cam = torch.linalg.inv(cam_to_ego.to(torch.float64)).to(torch.float32)
@@ -257,7 +266,7 @@ class GroundProjection(nn.Module):
         col = cam[..., 2] / self.cell_m - wb / 8
         gx = 2 * col / max(wb - 1, 1) - 1
         gy = 2 * row / max(hb - 1, 1) - 1
-        return torch.stack([gx, gy], dim=-1).reshape(b * n, *self.grid.shape, 2)
+        return torch.stack([gx, gy], dim=-1).reshape(b * n, *self.coarse, 2)
 
     def forward(self, views: Tensor, cam_to_ego: Tensor) -> Tensor:
         with torch.autocast(views.device.type, enabled=False):
@@ -269,7 +278,7 @@ class GroundProjection(nn.Module):
         # float32 sampling coordinates and values whatever the autocast dtype (bf16 would move them by
         # up to ~0.2 top-down cells)
         views = views.float()
-        coords = self.sample_grid(cam_to_ego).view(b, n, *self.grid.shape, 2)
+        coords = self.sample_grid(cam_to_ego).view(b, n, *self.coarse, 2)
         out: Tensor | None = None
         for i in range(n):  # a running maximum: one camera's (B, C, H, W) at a time, not all N at once
             sampled = F.grid_sample(
@@ -277,6 +286,8 @@ class GroundProjection(nn.Module):
             )
             out = sampled if out is None else torch.maximum(out, sampled)
         assert out is not None
+        if self.coarse != tuple(self.grid.shape):
+            out = F.interpolate(out, size=self.grid.shape, mode="bilinear", align_corners=True)
         return out.to(dtype)
 
 
