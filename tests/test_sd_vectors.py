@@ -384,6 +384,18 @@ def test_perturb_points_is_the_pose_perturbation():
         perturb_points(ego, [1.0, 2.0])
 
 
+def test_perturb_points_matches_pmapnets_redraw_pose():
+    pytest.importorskip("torch")
+    from pmapnet.data.dataset import shift_poses  # how pmapnet eval --sd shifted moves the pose it re-draws at
+    from sdprior.raster.poses import city_to_ego
+
+    pose = np.array([[-310.0, 75.0, -121.0]])
+    shift = (3.0, -2.0, 7.5)
+    city = np.random.default_rng(1).uniform(-300, 300, (15, 2)) + pose[0, :2]
+    ego = city_to_ego(city, np.repeat(pose, 15, axis=0))
+    assert np.allclose(perturb_points(ego, shift), city_to_ego(city, np.repeat(shift_poses(pose, shift), 15, axis=0)))
+
+
 # -- the cache --------------------------------------------------------------------------------------------
 
 
