@@ -45,7 +45,7 @@ from ...classes import CLASSES
 from ...errors import ConfigError
 from .inputs import EvalInputs, Lines, VectorEvalWarning, clip_parts, interpolate, lines_from_arrays
 from .pmapnet_chamfer import Pairs, pair_distances
-from .pmapnet_raster import InstanceTable, TableBuilder, draw_overwriting, draw_separately, part_boxes
+from .pmapnet_raster import InstanceTable, draw_overwriting, draw_separately, make_table, part_boxes
 
 #: ``torch.linspace(0.1, 1, 10)`` as float32 values (evaluate_json.py:14): the 7th is 0.70000005
 SAMPLED_RECALLS = np.array(
@@ -314,17 +314,11 @@ def evaluate_pmapnet(
     bar = tqdm(total=n_frames, desc=opts.name, unit=" samples", disable=None if progress is None else not progress)
     for f0 in range(0, n_frames, CHUNK_FRAMES):
         f1 = min(f0 + CHUNK_FRAMES, n_frames)
-        pred_b, gt_b = TableBuilder(shape[1]), TableBuilder(shape[1])
-        for f in range(f0, f1):
-            rows_f = cut_order[c_bounds[f] : c_bounds[f + 1]]
-            draw = _FrameDrawer(shape, opts, data.pred.row[rows_f], data.pred.score[rows_f])
-            draw.frame(
-                pred_b, (f - f0) * n_cls, pred_pix, pred_parts, pred_boxes, p_order[p_bounds[f] : p_bounds[f + 1]]
-            )
-            draw = _FrameDrawer(shape, opts, np.zeros(0, np.int64), np.zeros(0))
-            draw.frame(gt_b, (f - f0) * n_cls, gt_pix, gt_parts, gt_boxes, g_order[g_bounds[f] : g_bounds[f + 1]])
-        conf_dtype = np.float32 if opts.overwrite else np.float64
-        pred_t, gt_t = pred_b.build(conf_dtype), gt_b.build(np.float64)
+        p_idx = p_order[p_bounds[f0] : p_bounds[f1]]
+        g_idx = g_order[g_bounds[f0] : g_bounds[f1]]
+        cut = cut_order[c_bounds[f0] : c_bounds[f1]]
+        pred_t = _draw(pred_pix, pred_parts, pred_boxes, p_idx, f0, f1, shape, opts, data.pred, cut, c_bounds)
+        gt_t = _draw(gt_pix, gt_parts, gt_boxes, g_idx, f0, f1, shape, opts, None, cut[:0], c_bounds)
         n_groups = (f1 - f0) * n_cls
         num_pred = np.bincount(pred_t.group, minlength=n_groups).reshape(-1, n_cls)
         num_gt = np.bincount(gt_t.group, minlength=n_groups)
@@ -353,31 +347,50 @@ def evaluate_pmapnet(
     return ap_out, mean, counts
 
 
-class _FrameDrawer:
-    """Draws one frame's parts class by class into a :class:`TableBuilder` (steps 3-5).
-
-    ``cut_rows`` / ``cut_scores``: the rows of the frame whose cut is non-empty (in class, then row order)
-    with their scores: P-MapNet appends one confidence per such row."""
-
-    def __init__(self, shape: tuple[int, int], opts: PMapNetOptions, cut_rows: np.ndarray, cut_scores: np.ndarray):
-        self.shape, self.opts = shape, opts
-        self.cut_rows, self.cut_scores = cut_rows, cut_scores
-
-    def frame(
-        self, builder: TableBuilder, group0: int, pix: np.ndarray, parts: Lines, boxes: np.ndarray, idx: np.ndarray
-    ) -> None:
-        """Adds the instances of the parts ``idx`` (class by class, rows in file order) as groups ``group0 + c``."""
-        opts = self.opts
-        if opts.overwrite:
-            line_conf = np.full(max(opts.max_line_count, len(self.cut_scores) + 1), -1.0, np.float32)
-            line_conf[1 : len(self.cut_scores) + 1] = self.cut_scores
-            cls, sizes, conf, pixels = draw_overwriting(
-                pix, parts, boxes, idx, len(CLASSES), line_conf, self.shape, opts.thickness_px, opts.uint8_ids
-            )
-        else:
-            score_of_row = dict(zip(self.cut_rows.tolist(), self.cut_scores.tolist()))
-            conf_of_part = np.asarray([score_of_row.get(r, -1.0) for r in parts.row[idx].tolist()], np.float64)
-            cls, sizes, conf, pixels = draw_separately(
-                pix, parts, boxes, idx, conf_of_part, self.shape, opts.thickness_px
-            )
-        builder.add(group0 + cls, pixels, sizes, conf)
+def _draw(
+    pix: np.ndarray,
+    parts: Lines,
+    boxes: np.ndarray,
+    idx: np.ndarray,
+    f0: int,
+    f1: int,
+    shape: tuple[int, int],
+    opts: PMapNetOptions,
+    rows: Lines | None,
+    cut: np.ndarray,
+    c_bounds: np.ndarray,
+) -> InstanceTable:
+    """The instances of frames ``f0 .. f1 - 1``: their parts ``idx`` drawn (steps 3-5), frame by frame and
+    class by class. ``rows``: the PRED rows (None for GT) and ``cut`` those of the frames whose cut is not
+    empty (by frame, class, row; ``c_bounds``: where each frame's begin): P-MapNet appends one confidence
+    per such row."""
+    n_cls, n_frames = len(CLASSES), f1 - f0
+    frame = parts.frame[idx] - f0
+    if opts.overwrite:
+        per_frame = np.diff(c_bounds[f0 : f1 + 1]) if rows is not None else np.zeros(n_frames, np.int64)
+        conf_len = np.maximum(opts.max_line_count, per_frame + 1)
+        line_conf = np.full((n_frames, int(conf_len.max(initial=1))), -1.0, np.float32)
+        if rows is not None and len(cut):
+            at = np.arange(len(cut)) - np.repeat(np.cumsum(per_frame) - per_frame, per_frame) + 1
+            line_conf[np.repeat(np.arange(n_frames), per_frame), at] = rows.score[cut]
+        group, sizes, conf, pixels = draw_overwriting(
+            pix,
+            parts,
+            boxes,
+            idx,
+            frame,
+            n_frames,
+            n_cls,
+            line_conf,
+            conf_len,
+            shape,
+            opts.thickness_px,
+            opts.uint8_ids,
+        )
+        return make_table(group, sizes, conf, pixels, shape[1], np.float32)
+    # every part comes from a row with a non-empty cut, whose score is the part's confidence
+    conf_of_part = rows.score[parts.row[idx]] if rows is not None else np.full(len(idx), -1.0)
+    group, sizes, conf, pixels = draw_separately(
+        pix, parts, boxes, idx, frame, n_cls, conf_of_part, shape, opts.thickness_px
+    )
+    return make_table(group, sizes, conf, pixels, shape[1], np.float64)

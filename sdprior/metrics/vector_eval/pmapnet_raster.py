@@ -44,41 +44,24 @@ def part_boxes(pix: np.ndarray, parts: Lines) -> np.ndarray:
     return np.concatenate((lo, hi), axis=1).astype(np.int64)
 
 
-class TableBuilder:
-    """Collects the instances of a chunk's frames in group order and builds the :class:`InstanceTable`."""
-
-    def __init__(self, width: int) -> None:
-        self.width = width
-        self._group: list[np.ndarray] = []
-        self._sizes: list[np.ndarray] = []
-        self._pixels: list[np.ndarray] = []
-        self._conf: list[np.ndarray] = []
-
-    def add(self, group: np.ndarray, pixels: np.ndarray, sizes: np.ndarray, conf: np.ndarray) -> None:
-        """Instances of ``group`` (ascending) with ``sizes[k]`` pixels each in ``pixels`` (row * width + col)."""
-        if len(sizes):
-            self._group.append(group)
-            self._sizes.append(sizes)
-            self._pixels.append(pixels)
-            self._conf.append(conf)
-
-    def build(self, conf_dtype: type[np.floating]) -> InstanceTable:
-        if not self._sizes:
-            empty, none = np.zeros(0, np.int64), np.zeros(0, np.int32)
-            return InstanceTable(empty, empty, empty, np.zeros((0, 4), np.int64), none, none, np.zeros(0, conf_dtype))
-        sizes = np.concatenate(self._sizes).astype(np.int64)
-        starts = np.cumsum(sizes) - sizes
-        pixels = np.concatenate(self._pixels).astype(np.int32)  # a canvas has < 2^31 pixels
-        rows = pixels // np.int32(self.width)
-        cols = pixels - rows * np.int32(self.width)
-        ends = starts + sizes - 1
-        # rows ascend inside an instance (row-major pixel order)
-        boxes = np.column_stack(
-            (rows[starts], np.minimum.reduceat(cols, starts), rows[ends], np.maximum.reduceat(cols, starts))
-        ).astype(np.int64)
-        conf = np.concatenate(self._conf).astype(conf_dtype)
-        group = np.concatenate(self._group).astype(np.int64)
-        return InstanceTable(group, starts, sizes, boxes, rows, cols, conf)
+def make_table(
+    group: np.ndarray, sizes: np.ndarray, conf: np.ndarray, pixels: np.ndarray, width: int, conf_dtype: type
+) -> InstanceTable:
+    """The table of instances given in group order: ``sizes[k]`` pixels each in ``pixels`` (row * width + col,
+    instance by instance, row-major inside one)."""
+    sizes = sizes.astype(np.int64)
+    starts = np.cumsum(sizes) - sizes
+    pixels = pixels.astype(np.int32)  # a canvas has < 2^31 pixels
+    rows = pixels // np.int32(width)
+    cols = pixels - rows * np.int32(width)
+    if not len(sizes):
+        return InstanceTable(group, starts, sizes, np.zeros((0, 4), np.int64), rows, cols, conf.astype(conf_dtype))
+    ends = starts + sizes - 1
+    # rows ascend inside an instance (row-major pixel order)
+    boxes = np.column_stack(
+        (rows[starts], np.minimum.reduceat(cols, starts), rows[ends], np.maximum.reduceat(cols, starts))
+    ).astype(np.int64)
+    return InstanceTable(group.astype(np.int64), starts, sizes, boxes, rows, cols, conf.astype(conf_dtype))
 
 
 def _row_bands(boxes: np.ndarray, first: np.ndarray, shape: tuple[int, int], pad: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,9 +80,10 @@ def _row_bands(boxes: np.ndarray, first: np.ndarray, shape: tuple[int, int], pad
     return np.column_stack((y0, y0 + heights)), np.cumsum(heights) - heights
 
 
-def _per_band(rows: np.ndarray, bands: np.ndarray, band_start: np.ndarray) -> np.ndarray:
-    """Pixel count of each band of a stack, from the row-major pixels' stack rows (each band is one run)."""
-    ends = np.searchsorted(rows, band_start + (bands[:, 1] - bands[:, 0]), side="left")
+def _per_band(flat: np.ndarray, bands: np.ndarray, band_start: np.ndarray, width: int) -> np.ndarray:
+    """Pixel count of each band of a stack, from its non-zero pixels' flat indices (row-major: each band is
+    one run of them)."""
+    ends = np.searchsorted(flat, (band_start + (bands[:, 1] - bands[:, 0])) * width, side="left")
     return ends - np.concatenate(([0], ends[:-1]))
 
 
@@ -138,16 +122,10 @@ def _point_index(first: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.
     return np.repeat(first - starts, counts) + np.arange(int(counts.sum())), starts
 
 
-def _stack_pixels(stack: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, cols) of the non-zero pixels of ``stack``, row-major (OpenCV's scan for uint8: ~8x numpy's)."""
-    if stack.dtype == np.uint8:
-        found = cv2.findNonZero(stack)
-        if found is None:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        xy = found.reshape(-1, 2).T
-        return xy[1], xy[0]
-    rows, cols = np.nonzero(stack)
-    return rows, cols
+def _stack_pixels(stack: np.ndarray) -> np.ndarray:
+    """Flat indices of the non-zero pixels of ``stack``, row-major (a scan of a boolean mask: ~5x faster than
+    OpenCV's findNonZero on these dense stacks)."""
+    return np.flatnonzero(stack != 0)
 
 
 def draw_overwriting(
@@ -155,44 +133,51 @@ def draw_overwriting(
     parts: Lines,
     boxes: np.ndarray,
     idx: np.ndarray,
+    frame: np.ndarray,
+    n_frames: int,
     n_classes: int,
     line_conf: np.ndarray,
+    conf_len: np.ndarray,
     shape: tuple[int, int],
     thickness: int,
     uint8_ids: bool,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """P-MapNet's masks of one frame, one per class: parts ``idx`` (class by class, rows in order) drawn
-    with ids 1, 2, ... counting on across the classes (saturating at 255 when ``uint8_ids``), later lines
-    overwriting earlier ones. Each class is drawn on the canvas rows its lines can touch.
+    """P-MapNet's masks of a chunk of frames, one per frame and class: parts ``idx`` (frame by frame, class
+    by class, rows in order; ``frame``: their frame in the chunk) drawn with ids 1, 2, ... counting on across
+    the classes of a frame (saturating at 255 when ``uint8_ids``), later lines overwriting earlier ones.
+    Each (frame, class) is drawn on the canvas rows its lines can touch, all in one stack.
 
-    Returns, per instance (class by class, ascending ids): its class, pixel count and confidence
-    ``line_conf[id]`` (float32), and the pixels (row * width + col) instance by instance, row-major."""
+    Returns, per instance (group by group, ascending ids): its group (frame * n_classes + class), pixel
+    count and confidence ``line_conf[frame, min(id, conf_len[frame] - 1)]`` (float32), and the pixels
+    (row * width + col) instance by instance, row-major."""
     empty = np.zeros(0, np.int64)
     if not len(idx):
-        return empty, empty, empty, np.zeros(0, np.float32)
+        return empty, empty, np.zeros(0, np.float32), empty
     width = shape[1]
-    labels = parts.label[idx]  # ascending: the parts class by class
-    first = np.searchsorted(labels, np.arange(n_classes + 1), side="left")
+    band_of_part = frame * n_classes + parts.label[idx]  # ascending
+    n_bands = n_frames * n_classes
+    first = np.searchsorted(band_of_part, np.arange(n_bands + 1), side="left")
     bands, band_start = _row_bands(boxes[idx], first, shape, thickness + 2)
-    ids = np.arange(1, len(idx) + 1)
+    ids = np.arange(len(idx)) - np.searchsorted(frame, frame, side="left") + 1
     colours = (np.minimum(ids, 255) if uint8_ids else ids).tolist()
     stack = _draw_bands(
-        pix, parts, idx, labels, bands, band_start, colours, width, thickness, np.uint8 if uint8_ids else np.int32
+        pix, parts, idx, band_of_part, bands, band_start, colours, width, thickness, np.uint8 if uint8_ids else np.int32
     )
-    rows, cols = _stack_pixels(stack)
-    values = stack[stack != 0]  # row-major, as the rows and cols
-    # the stack is row-major, so each band is one run of its pixels
-    per_band = _per_band(rows, bands, band_start)
-    band = np.repeat(np.arange(n_classes, dtype=np.int16 if uint8_ids else np.int64), per_band)
-    span = 256 if uint8_ids else len(idx) + 1
-    key = band * np.int16(span) + values if uint8_ids else band * span + values.astype(np.int64)
-    order = np.argsort(key, kind="stable")  # pixels grouped by (class, id), row-major inside a group (radix)
-    shift = np.repeat(bands[:, 0] - band_start, per_band)
-    pixels = ((rows + shift) * width + cols)[order]
+    flat = _stack_pixels(stack)
+    values = stack.reshape(-1)[flat]
+    per_band = _per_band(flat, bands, band_start, width)
+    span = 256 if uint8_ids else int(ids.max()) + 1
+    small = n_bands * span < 2**15  # a 16-bit key sorts by radix
+    band = np.repeat(np.arange(n_bands, dtype=np.int16 if small else np.int64), per_band)
+    key = band * (np.int16(span) if small else span) + values.astype(np.int16 if small else np.int64)
+    order = np.argsort(key, kind="stable")  # pixels grouped by (frame, class, id), row-major inside a group
+    pixels = (flat + np.repeat((bands[:, 0] - band_start) * width, per_band))[order]  # stack -> canvas
     counts = np.bincount(key)
     present = np.flatnonzero(counts)
-    conf = line_conf[np.minimum(present % span, len(line_conf) - 1)]
-    return present // span, counts[present], conf.astype(np.float32), pixels
+    group, value = present // span, present % span
+    inst_frame = group // n_classes
+    conf = line_conf[inst_frame, np.minimum(value, conf_len[inst_frame] - 1)]
+    return group, counts[present], conf.astype(np.float32), pixels
 
 
 def draw_separately(
@@ -200,22 +185,26 @@ def draw_separately(
     parts: Lines,
     boxes: np.ndarray,
     idx: np.ndarray,
+    frame: np.ndarray,
+    n_classes: int,
     conf_of_part: np.ndarray,
     shape: tuple[int, int],
     thickness: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Each part of ``idx`` drawn alone (``pmapnet-fixed``: no overwriting, no id limit), on the canvas rows
-    it can touch; parts without a pixel on the canvas are left out. Returns, per instance (in part order):
-    its class, pixel count and confidence, and the pixels (row * width + col), instance by instance."""
+    """Each part of ``idx`` (``frame``: its frame in the chunk) drawn alone (``pmapnet-fixed``: no
+    overwriting, no id limit), on the canvas rows it can touch; parts without a pixel on the canvas are left
+    out. Returns, per instance (in part order): its group (frame * n_classes + class), pixel count and
+    confidence, and the pixels (row * width + col), instance by instance, row-major."""
     empty = np.zeros(0, np.int64)
     if not len(idx):
-        return empty, empty, empty, np.zeros(0)
+        return empty, empty, np.zeros(0), empty
     width = shape[1]
     own = np.arange(len(idx))
     bands, band_start = _row_bands(boxes[idx], np.arange(len(idx) + 1), shape, thickness + 2)
     stack = _draw_bands(pix, parts, idx, own, bands, band_start, [1] * len(idx), width, thickness, np.uint8)
-    rows, cols = _stack_pixels(stack)  # row-major: part by part
-    sizes = _per_band(rows, bands, band_start)
-    pixels = (rows + np.repeat(bands[:, 0] - band_start, sizes)) * width + cols
+    flat = _stack_pixels(stack)  # row-major: part by part
+    sizes = _per_band(flat, bands, band_start, width)
+    pixels = flat + np.repeat((bands[:, 0] - band_start) * width, sizes)  # stack -> canvas
     drawn = sizes > 0
-    return parts.label[idx][drawn], sizes[drawn], np.asarray(conf_of_part)[drawn], pixels
+    group = frame * n_classes + parts.label[idx]
+    return group[drawn], sizes[drawn], np.asarray(conf_of_part)[drawn], pixels
