@@ -63,57 +63,65 @@ def test_same_numbers_as_the_reference_at_120_by_60(benchmark_inputs):
 
 
 def _full_canvas_instances(pix, parts, idx, shape, thickness, overwrite):
-    """Instances drawn the plain way, on the whole canvas: {(class, id or part): sorted flat pixels}."""
+    """Instances drawn the plain way, frame by frame on the whole canvas: {(group, id or part): flat pixels}."""
     out = {}
-    for c in range(3):
-        mine = idx[parts.label[idx] == c]
-        if overwrite:
-            mask = np.zeros(shape, np.uint8)
-            for k in mine:
-                first = 1 + int(np.flatnonzero(idx == k)[0])
-                pts = pix[parts.starts[k] : parts.starts[k] + parts.counts[k]]
-                cv2.polylines(mask, [pts], False, color=min(first, 255), thickness=thickness)
-            for v in np.unique(mask[mask > 0]):
-                out[(c, int(v))] = np.flatnonzero(mask.reshape(-1) == v)
-        else:
-            for k in mine:
+    for f in range(2):
+        in_frame = idx[parts.frame[idx] == f]
+        for c in range(3):
+            mine = in_frame[parts.label[in_frame] == c]
+            if overwrite:
                 mask = np.zeros(shape, np.uint8)
-                pts = pix[parts.starts[k] : parts.starts[k] + parts.counts[k]]
-                cv2.polylines(mask, [pts], False, color=1, thickness=thickness)
-                if mask.any():
-                    out[(c, int(k))] = np.flatnonzero(mask.reshape(-1))
+                for k in mine:
+                    first = 1 + int(np.flatnonzero(in_frame == k)[0])  # ids count on over the frame's classes
+                    pts = pix[parts.starts[k] : parts.starts[k] + parts.counts[k]]
+                    cv2.polylines(mask, [pts], False, color=min(first, 255), thickness=thickness)
+                for v in np.unique(mask[mask > 0]):
+                    out[(3 * f + c, int(v))] = np.flatnonzero(mask.reshape(-1) == v)
+            else:
+                for k in mine:
+                    mask = np.zeros(shape, np.uint8)
+                    pts = pix[parts.starts[k] : parts.starts[k] + parts.counts[k]]
+                    cv2.polylines(mask, [pts], False, color=1, thickness=thickness)
+                    if mask.any():
+                        out[(3 * f + c, int(k))] = np.flatnonzero(mask.reshape(-1))
     return out
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.sampled_from([1, 2, 5, 7]), st.booleans())
 def test_band_drawing_is_whole_canvas_drawing(seed, thickness, overwrite):
-    # lines across the canvas, along and off its borders (pixel coordinates 0..W inclusive, as clipped parts
-    # give), short ones, overlapping ones
+    # two frames of lines across the canvas, along and off its borders (pixel coordinates 0..W inclusive, as
+    # clipped parts give), short ones, overlapping ones
     rng = np.random.default_rng(seed)
     shape = (40, 80)
     arrays = []
-    for _ in range(int(rng.integers(1, 12))):
+    n_lines = int(rng.integers(1, 16))
+    for _ in range(n_lines):
         n = int(rng.integers(2, 6))
         centre = rng.uniform([-2, -2], [82, 42])
         pts = centre + rng.normal(0, rng.choice([2.0, 15.0, 40.0]), (n, 2))
         arrays.append(np.clip(pts, [0, 0], [80, 40]))
-    labels = rng.integers(0, 3, len(arrays))
-    parts = lines_from_arrays(arrays, np.zeros(len(arrays)), labels, np.full(len(arrays), 0.5), np.arange(len(arrays)))
+    frame, labels = rng.integers(0, 2, n_lines), rng.integers(0, 3, n_lines)
+    parts = lines_from_arrays(arrays, frame, labels, np.full(n_lines, 0.5), np.arange(n_lines))
     pix = parts.coords.astype(np.int32)
-    idx = np.lexsort((parts.row, parts.label))
+    idx = np.lexsort((parts.row, parts.label, parts.frame))
     boxes = part_boxes(pix, parts)
     expected = _full_canvas_instances(pix, parts, idx, shape, thickness, overwrite)
     if overwrite:
-        line_conf = np.arange(300, dtype=np.float32)
-        cls, sizes, conf, pixels = draw_overwriting(pix, parts, boxes, idx, 3, line_conf, shape, thickness, True)
-        keys = [(int(c), int(v)) for c, v in zip(cls, conf)]  # conf = line_conf[id] = id
+        line_conf = np.tile(np.arange(300, dtype=np.float32), (2, 1))  # the confidence of id k: k
+        conf_len = np.array([300, 300])
+        group, sizes, conf, pixels = draw_overwriting(
+            pix, parts, boxes, idx, parts.frame[idx], 2, 3, line_conf, conf_len, shape, thickness, True
+        )
     else:
-        conf_of_part = idx.astype(np.float64)
-        cls, sizes, conf, pixels = draw_separately(pix, parts, boxes, idx, conf_of_part, shape, thickness)
-        keys = [(int(c), int(k)) for c, k in zip(cls, conf)]
+        conf_of_part = idx.astype(np.float64)  # the confidence of a part: its index
+        group, sizes, conf, pixels = draw_separately(
+            pix, parts, boxes, idx, parts.frame[idx], 3, conf_of_part, shape, thickness
+        )
+    keys = [(int(g), int(v)) for g, v in zip(group, conf)]
     got = dict(zip(keys, np.split(pixels, np.cumsum(sizes)[:-1])))
     assert got.keys() == expected.keys()
+    assert list(group) == sorted(group)
     for key, flat in expected.items():
         np.testing.assert_array_equal(got[key], flat)  # the same pixels, row-major
 
