@@ -26,8 +26,8 @@ with each step that is a bug corrected (``--protocol pmapnet-fixed``).
 10. Per frame and class (skipped when neither side has an instance), AP summed in float32 and divided by
     the count of frames (AP.py:113-143, evaluate_json.py:68); a class absent everywhere is NaN.
 
-What our code cannot reproduce digit for digit, and why: distances are exact Euclidean distances
-(OpenCV's exact distance transform, float32) where ``torch.cdist`` uses a float32 matrix-product form
+What our code cannot reproduce digit for digit, and why: distances are exact Euclidean pixel distances
+(the correctly rounded float32 of each, :mod:`.pmapnet_chamfer`) where ``torch.cdist`` uses a float32 matrix-product form
 above 25 points whose rounding (~1e-2 m at 60 m coordinates) depends on the GPU's BLAS; a line cut into
 a collection of lines and points (touching a patch corner) has its lines drawn, where P-MapNet's code
 fails.
