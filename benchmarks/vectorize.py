@@ -56,7 +56,7 @@ def main() -> None:
         assert sdprior_main(argv) == 0
         ds = CacheDataset(out)
         grid = ds.config.spec.grid
-        stages = {name: 0.0 for name in ("find_instances", "centre_pixels", "trace", "join_pieces")}
+        stages = {name: 0.0 for name in ("find_instances", "centre_pixels", "trace", "_extended", "join_pieces")}
         for name in stages:  # time each stage through the pipeline module's own references
             original = getattr(pipeline, name)
 
@@ -88,7 +88,12 @@ def main() -> None:
         gt.attrs = {k: dict(v, sample_ids=list(pred)) if isinstance(v, dict) and "sample_ids" in v else v
                     for k, v in gt.attrs.items()}  # fmt: skip
         frame = vectors_frame(pred, role="pred")
-        maps = {p: evaluate_vectors(frame, gt, protocol=p, range_m=grid.range_m)["map"] for p in ("maptr", "pmapnet")}
+        merged = vectors_frame(merged_outlines(gt, list(pred)), role="gt", range_m=grid.range_m)
+        scores = {
+            (which, p): evaluate_vectors(frame, truth, protocol=p, range_m=grid.range_m)
+            for which, truth in (("gt", gt), ("merged", merged))
+            for p in ("maptr", "pmapnet")
+        }
         if args.png:
             picture(args.png, ds, grid, gt, pred, min(args.png_sample, n - 1))
     runs = n * max(1, args.repeat)
@@ -105,7 +110,38 @@ def main() -> None:
         "per stage, ms/sample (mean of all runs): " + ", ".join(f"{k} {1000 * v / runs:.1f}" for k, v in stages.items())
     )
     print(f"elements per sample: median {statistics.median(counts):.0f} (GT rows: {len(gt) / n:.1f} per sample)")
-    print(f"oracle vector mAP against the HD map's polylines: maptr {maps['maptr']:.3f}, pmapnet {maps['pmapnet']:.3f}")
+    labels = {
+        "gt": f"the HD map's polylines cut to the patch ({len(gt)} GT rows)",
+        "merged": f"the same, a cut outline's parts that meet merged as MapTR's/P-MapNet's GT code does "
+        f"({len(merged)} rows)",
+    }
+    for which in ("gt", "merged"):
+        print(f"oracle vector AP against {labels[which]}:")
+        for p in ("maptr", "pmapnet"):
+            r = scores[which, p]
+            per_class = "; ".join(
+                f"{c} " + "/".join(f"{r['ap'][c][t]:.3f}" for t in ("0.5", "1.0", "1.5")) for c in r["ap"]
+            )
+            print(f"  {p:8s} mAP {r['map']:.3f}  ({per_class}; AP at 0.5/1.0/1.5 m)")
+
+
+def merged_outlines(gt, sample_ids):  # type: ignore[no-untyped-def]
+    """GT elements per sample with the parts of one cut outline joined where they meet: a closed
+    boundary or ped-crossing outline that the patch cuts is split by shapely at the outline's first
+    vertex as well, into two parts sharing that end point exactly; MapTR's and P-MapNet's GT code
+    (``poly_geoms_to_vectors``: ``ops.linemerge`` of the clipped exterior) joins them, sdprior's
+    ``gt_vectors`` does not. Dividers are not merged (their GT code does not)."""
+    import shapely
+
+    out = {sid: [] for sid in sample_ids}
+    for sid, frame in gt.groupby("sample_id"):
+        for cls, geoms in frame.groupby("class").geometry:
+            if cls == "divider":
+                out[sid].extend((cls, np.asarray(g.coords)) for g in geoms)
+                continue
+            merged = shapely.line_merge(shapely.multilinestrings(list(geoms)))
+            out[sid].extend((cls, np.asarray(g.coords)) for g in shapely.get_parts(merged))
+    return out
 
 
 def picture(path: str, ds, grid, gt, pred, index: int) -> None:  # type: ignore[no-untyped-def]

@@ -25,6 +25,9 @@ class VectorizeConfig(f.Table):
     - ``min_area_px``: 8-connected components of a class mask with at most this many pixels are removed;
     - ``dbscan_eps`` / ``dbscan_min_samples``: DBSCAN on the StandardScaler'd instance embedding of a
       class's pixels (embedding units after scaling; pixels);
+    - ``dbscan_small_px``: DBSCAN's noise pixels are clustered again with this ``min_samples``, so that an
+      instance smaller than ``dbscan_min_samples`` pixels (a line reaching 1 m into the patch) is kept
+      (0: not, P-MapNet's: noise is dropped);
     - ``dbscan_min_scale``: the scaler divides each embedding dimension by at least this (0: P-MapNet's
       StandardScaler exactly; see :mod:`pmapnet.vectorize.instances`);
     - ``dbscan_pool_px`` / ``dbscan_pool_tol``: pixels of a tile this size whose scaled embeddings lie
@@ -43,6 +46,11 @@ class VectorizeConfig(f.Table):
       becomes a polyline of its own; shorter ones (thinning spurs) are dropped;
     - ``join_px``: pieces of one instance whose facing ends are at most this far apart inside the patch
       (not on its border) are chained into one polyline (a line cut by another class's pixels; 0: never);
+    - ``cover_join_px``: such ends farther apart than ``join_px`` are still chained (and a line's own two
+      ends closed into a ring) when at least ``cover_fraction`` of the straight gap lies on pixels of some
+      class and the gap is at most this long: the line is hidden there by the arg-max, not absent
+      (:mod:`pmapnet.vectorize.cover`; 0: never);
+    - ``cover_fraction``: see ``cover_join_px``;
     - ``min_length_px``: polylines shorter than this (pixels, along the line) are dropped;
     - ``simplify_px``: Douglas-Peucker tolerance of the output polylines (pixels; 0: every pixel kept).
     """
@@ -54,6 +62,7 @@ class VectorizeConfig(f.Table):
     dbscan_eps: float = 1.5
     dbscan_min_samples: int = 50
     dbscan_min_scale: float = 1.0
+    dbscan_small_px: int = 10
     dbscan_pool_px: int = 8
     dbscan_pool_tol: float = 0.75
     dbscan_max_points: int = 4000
@@ -62,6 +71,8 @@ class VectorizeConfig(f.Table):
     max_turn_deg: float = 30.0
     branch_min_px: float = 10.0
     join_px: float = 30.0
+    cover_join_px: float = 80.0
+    cover_fraction: float = 0.9
     min_length_px: float = 5.0
     simplify_px: float = 1.0
 
@@ -70,6 +81,7 @@ class VectorizeConfig(f.Table):
         f.setfield(self, "min_area_px", f.non_negative_int(self, "min_area_px"))
         f.setfield(self, "dbscan_eps", f.positive_float(self, "dbscan_eps"))
         f.setfield(self, "dbscan_min_samples", f.positive_int(self, "dbscan_min_samples"))
+        f.setfield(self, "dbscan_small_px", f.non_negative_int(self, "dbscan_small_px"))
         f.setfield(self, "dbscan_min_scale", f.non_negative_float(self, "dbscan_min_scale"))
         f.setfield(self, "dbscan_pool_px", f.positive_int(self, "dbscan_pool_px"))
         f.setfield(self, "dbscan_pool_tol", f.non_negative_float(self, "dbscan_pool_tol"))
@@ -77,5 +89,6 @@ class VectorizeConfig(f.Table):
         f.choice(self, "ridge", RIDGES)
         f.setfield(self, "connect_px", f.float_in(self, "connect_px", 1.5))
         f.setfield(self, "max_turn_deg", f.float_in(self, "max_turn_deg", 0.0, 90.0))
-        for name in ("branch_min_px", "join_px", "min_length_px", "simplify_px"):
+        f.setfield(self, "cover_fraction", f.float_in(self, "cover_fraction", 0.0, 1.0))
+        for name in ("branch_min_px", "join_px", "cover_join_px", "min_length_px", "simplify_px"):
             f.setfield(self, name, f.non_negative_float(self, name))

@@ -23,15 +23,13 @@ _NEIGHBOURS = ((-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1,
 
 def part_instances(ids: np.ndarray) -> np.ndarray:
     """(H, W) bool: the pixels of ``ids`` (0: none) without those that touch (8-neighbourhood) a pixel
-    of another instance with a smaller id."""
-    h, w = ids.shape
-    padded = np.zeros((h + 2, w + 2), ids.dtype)
-    padded[1:-1, 1:-1] = ids
-    keep = ids > 0
-    for dr, dc in _NEIGHBOURS:
-        nb = padded[1 + dr : 1 + dr + h, 1 + dc : 1 + dc + w]
-        keep &= ~((nb > 0) & (nb < ids))
-    return keep
+    of another instance with a smaller id. One 3×3 minimum filter (OpenCV's erosion, exact on float32
+    for ids < 2**24) of the ids with background as +inf."""
+    import cv2
+
+    keyed = np.where(ids > 0, ids, np.inf).astype(np.float32)
+    smallest = cv2.erode(keyed, np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    return (ids > 0) & (smallest >= keyed)
 
 
 def directional_nms(prob: np.ndarray) -> np.ndarray:

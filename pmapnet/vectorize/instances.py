@@ -95,18 +95,25 @@ def pool_pixels(
     if block <= 1 or n == 0:
         return scaled, np.ones(n, np.int64), np.arange(n)
     tile = (rows // block).astype(np.int64) * (int(cols.max()) // block + 1) + cols // block
-    group = np.full(n, -1, np.int64)
+    # one stable sort by tile: the free pixels of a tile stay contiguous, in pixel order, every round
+    order = np.argsort(tile, kind="stable")
+    sorted_tile, sorted_scaled = tile[order], scaled[order]
+    group = np.full(n, -1, np.int64)  # per sorted position: the seed's pixel index
+    free = np.arange(n)
     for _ in range(POOL_ROUNDS):
-        free = np.flatnonzero(group < 0)
+        free = free[group[free] < 0]
         if free.size == 0:
             break
-        _, first, inverse = np.unique(tile[free], return_index=True, return_inverse=True)
-        seed = free[first][inverse]
-        near = np.sum((scaled[free] - scaled[seed]) ** 2, axis=1) <= tol * tol
-        group[free[near]] = seed[near]  # a group is named by its seed pixel
-    alone = group < 0
-    group[alone] = np.flatnonzero(alone)
-    _, point, weight = np.unique(group, return_inverse=True, return_counts=True)
+        t = sorted_tile[free]
+        first = np.r_[True, t[1:] != t[:-1]]
+        seed = free[np.flatnonzero(first)[np.cumsum(first) - 1]]
+        near = np.sum((sorted_scaled[free] - sorted_scaled[seed]) ** 2, axis=1) <= tol * tol
+        group[free[near]] = order[seed[near]]  # a group is named by its seed pixel
+    by_pixel = np.empty(n, np.int64)
+    by_pixel[order] = group
+    alone = by_pixel < 0
+    by_pixel[alone] = np.flatnonzero(alone)
+    _, point, weight = np.unique(by_pixel, return_inverse=True, return_counts=True)
     order = np.argsort(point, kind="stable")
     starts = np.r_[0, np.cumsum(weight)[:-1]]
     points = np.add.reduceat(scaled[order], starts, axis=0)
@@ -218,12 +225,47 @@ def standard_scale(features: np.ndarray, min_scale: float = 0.0) -> np.ndarray:
     return (x - x.mean(axis=0)) / np.maximum(std, min_scale)
 
 
-def find_instances(probs: np.ndarray, embedding: np.ndarray, cfg: VectorizeConfig) -> Instances:
+def _small_instances(
+    labels: np.ndarray, features: np.ndarray, rows: np.ndarray, cols: np.ndarray, cfg: VectorizeConfig
+) -> np.ndarray:
+    """``labels`` with DBSCAN's noise clustered again with ``dbscan_small_px`` as ``min_samples``: an
+    instance with fewer pixels than ``dbscan_min_samples`` (a lane divider that reaches 1 m into the
+    patch: ~40 px at 0.15 m) has no core point and would be lost as noise. The new clusters are
+    numbered after the first pass's."""
+    noise = np.flatnonzero(labels < 0)
+    if cfg.dbscan_small_px <= 0 or cfg.dbscan_small_px >= cfg.dbscan_min_samples or noise.size < cfg.dbscan_small_px:
+        return labels
+    from dataclasses import replace
+
+    small = cluster_embedding(
+        features[noise], rows[noise], cols[noise], replace(cfg, dbscan_min_samples=cfg.dbscan_small_px)
+    )
+    out = labels.copy()
+    found = small >= 0
+    out[noise[found]] = small[found] + (int(labels.max()) + 1)
+    return out
+
+
+def arg_max(scores: np.ndarray) -> np.ndarray:
+    """``scores.argmax(axis=0)`` of (C, H, W) scores, int64 (ties: the first channel), by C - 1 plane
+    comparisons: numpy's arg-max across the leading axis of a few planes is ~10x slower."""
+    best = scores[0].copy()
+    label = np.zeros(scores.shape[1:], np.int64)
+    for c in range(1, scores.shape[0]):
+        better = scores[c] > best
+        label[better] = c
+        np.maximum(best, scores[c], out=best)
+    return label
+
+
+def find_instances(
+    probs: np.ndarray, embedding: np.ndarray, cfg: VectorizeConfig, label: np.ndarray | None = None
+) -> Instances:
     """:class:`Instances` of one sample from (1 + C, H, W) probabilities (channel 0 background) and the
-    (E, H, W) instance embedding."""
+    (E, H, W) instance embedding (``label``: the arg-max of ``probs`` when already known)."""
     n_classes = probs.shape[0] - 1
     h, w = probs.shape[1:]
-    label = probs.argmax(axis=0)
+    label = arg_max(probs) if label is None else label
     ids = np.zeros((n_classes, h, w), np.int32)
     masks = np.zeros((n_classes, h, w), bool)
     classes: list[np.ndarray] = []
@@ -238,7 +280,9 @@ def find_instances(probs: np.ndarray, embedding: np.ndarray, cfg: VectorizeConfi
         rows, cols = np.nonzero(own)
         if rows.size == 0:
             continue
-        labels = cluster_embedding(embedding[:, rows, cols].T, rows, cols, cfg)
+        features = embedding[:, rows, cols].T
+        labels = cluster_embedding(features, rows, cols, cfg)
+        labels = _small_instances(labels, features, rows, cols, cfg)
         found = labels >= 0
         if not found.any():
             continue

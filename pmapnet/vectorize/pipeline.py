@@ -11,9 +11,10 @@ from sdprior.classes import CLASSES
 from sdprior.grid import EgoGrid
 
 from ..config.vectorize import VectorizeConfig
-from .centreline import centre_pixels, orientation
-from .instances import find_instances, softmax
-from .trace import _instance_space, extend_ends, join_pieces, simplify, trace
+from .centreline import centre_pixels, orientation, part_instances
+from .cover import covered, extend_ends
+from .instances import arg_max, find_instances, softmax
+from .trace import join_pieces, simplify, trace
 
 
 @dataclass(frozen=True)
@@ -40,7 +41,8 @@ def vectorize_heads(
     :class:`~sdprior.grid.EgoGrid`. Elements are listed class by class, then by instance and piece."""
     cfg = cfg or VectorizeConfig()
     probs = softmax(seg)
-    instances = find_instances(probs, np.asarray(embedding), cfg)
+    label = arg_max(probs)
+    instances = find_instances(probs, np.asarray(embedding), cfg, label)
     if instances.count == 0:
         return []
     # centre-line pixels of every class, then ONE graph for the whole sample (ids are unique over classes)
@@ -58,10 +60,17 @@ def vectorize_heads(
         return []
     piece_scores = _piece_scores(instances.ids, probs, points, ids, traced.node_piece)
     lengths = np.array([np.hypot(*np.diff(line, axis=0).T).sum() for line in traced.lines])
+    pieces = _extended(traced.lines, traced.instance, traced.branch, instances, label)
     lines, line_ids, scores = join_pieces(
-        traced.lines, traced.instance, lengths, traced.branch, piece_scores[traced.piece], grid.shape, cfg
+        pieces,
+        traced.instance,
+        lengths,
+        traced.branch,
+        piece_scores[traced.piece],
+        grid.shape,
+        cfg,
+        bridgeable=_bridgeable(label, cfg),
     )
-    lines = _extended(lines, line_ids, instances)
     lines = simplify(lines, cfg.simplify_px)
     res, x0, y0 = grid.resolution, 0.5 * grid.range_x, 0.5 * grid.range_y
     out = []
@@ -72,24 +81,61 @@ def vectorize_heads(
     return out
 
 
-def _extended(lines: list[np.ndarray], line_ids: np.ndarray, instances: Any) -> list[np.ndarray]:
-    """:func:`~.trace.extend_ends` with each line's class's distance transform (pixels to the mask's edge)."""
+def _extended(
+    lines: list[np.ndarray], line_ids: np.ndarray, branch: np.ndarray, instances: Any, label: np.ndarray
+) -> list[np.ndarray]:
+    """:func:`~.cover.extend_ends` of the main lines (a branch's inner end is on its line), with each
+    line's class's distance transform (pixels to the edge of its instance: touching instances parted)."""
     import cv2
 
     classes = instances.classes[line_ids - 1]
     dist = {
-        int(c): cv2.distanceTransform((instances.ids[int(c)] > 0).astype(np.uint8), cv2.DIST_L2, 3)
+        int(c): cv2.distanceTransform(part_instances(instances.ids[int(c)]).astype(np.uint8), cv2.DIST_L2, 3)
         for c in np.unique(classes)
     }
-    return extend_ends(lines, [dist[int(c)] for c in classes], instances.ids.shape[1:])
+    instance = np.zeros(label.shape, np.int64)
+    for c in range(instances.ids.shape[0]):
+        own = label == c + 1
+        instance[own] = instances.ids[c][own]
+    mains = np.flatnonzero(~branch)
+    moved = extend_ends(
+        [lines[k] for k in mains],
+        line_ids[mains],
+        classes[mains] + 1,
+        label,
+        instance,
+        [dist[int(classes[k])] for k in mains],
+    )
+    out = list(lines)
+    for k, line in zip(mains.tolist(), moved):
+        out[k] = line
+    return out
+
+
+def _bridgeable(label: np.ndarray, cfg: VectorizeConfig) -> Any:
+    """The test :func:`~.trace.join_pieces` applies to gaps longer than ``join_px``: at most
+    ``cover_join_px`` long and covered by some class's pixels (:func:`~.cover.covered`)."""
+    if cfg.cover_join_px <= 0:
+        return None
+
+    def test(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        ok = np.hypot(*(b - a).T) <= cfg.cover_join_px
+        out = np.zeros(a.shape[0], bool)
+        if ok.any():
+            out[ok] = covered(label, a[ok], b[ok]) >= cfg.cover_fraction
+        return out
+
+    return test
 
 
 def _piece_scores(
     ids: np.ndarray, probs: np.ndarray, points: np.ndarray, node_ids: np.ndarray, node_piece: np.ndarray
 ) -> np.ndarray:
     """Per piece, the mean class probability over the pixels of its instance (P-MapNet's confidence); an
-    instance in several pieces gives each piece the mean over the instance pixels nearest to that
-    piece's centre line (its own pixels, not the other piece's)."""
+    instance in several pieces gives each piece the mean over the instance's pixels within 2 px of that
+    piece's centre line (a 5 × 5 window: a line's width), its own pixels, not the other pieces'."""
+    import cv2
+
     n_pieces = int(node_piece.max()) + 1
     kept = node_piece >= 0
     # the pieces of each instance: one (the usual case) -> the instance mean
@@ -104,20 +150,27 @@ def _piece_scores(
     scores = mean[inst_of_piece]
     split = np.flatnonzero(per_instance > 1)
     if split.size:
-        from scipy.spatial import cKDTree
-
-        c, rows, cols = np.nonzero(np.isin(ids, split))
-        pix_ids = ids[c, rows, cols]
-        pix_prob = probs[c + 1, rows, cols]
-        on = kept & np.isin(node_ids, split)
-        pix = np.ones(pix_ids.size, bool)
-        reach = float(max(ids.shape[1:]))
-        tree = cKDTree(_instance_space(points[on], node_ids[on], reach))
-        xy = np.column_stack([cols[pix], rows[pix]]).astype(np.float64)
-        _, nearest = tree.query(_instance_space(xy, pix_ids[pix], reach))
-        piece = node_piece[on][nearest]
-        total = np.bincount(piece, weights=pix_prob[pix], minlength=n_pieces)
-        count = np.bincount(piece, minlength=n_pieces)
+        is_split = np.zeros(n_inst, bool)
+        is_split[split] = True
+        on = kept & is_split[node_ids]
+        rows, cols = points[on, 1].astype(np.int64), points[on, 0].astype(np.int64)
+        mass = np.zeros(rows.size)
+        weight = np.zeros(rows.size)
+        node = node_ids[on]
+        for c in range(ids.shape[0]):
+            # windowed sums over the pixels of the class's split instances (where two of them touch, a
+            # window near both counts both: a few pixels of a line's width)
+            here = ids[c][rows, cols] == node
+            if not here.any():
+                continue
+            member = is_split[ids[c]].astype(np.float32)
+            prob = probs[c + 1] * member
+            for into, plane in ((mass, prob), (weight, member)):
+                summed = cv2.boxFilter(plane, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
+                into[here] = summed[rows[here], cols[here]]
+        piece = node_piece[on]
+        total = np.bincount(piece, weights=mass, minlength=n_pieces)
+        count = np.bincount(piece, weights=weight, minlength=n_pieces)
         has = count > 0
         scores[has] = total[has] / count[has]
     return scores

@@ -178,6 +178,7 @@ def join_pieces(
     scores: np.ndarray,
     shape: tuple[int, int],
     cfg: VectorizeConfig,
+    bridgeable: Any = None,
 ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """Join the pieces of one instance across gaps inside the patch: the main lines of an instance are
     chained, nearest facing ends first, while the gap is at most ``join_px`` and neither end lies on the
@@ -190,8 +191,17 @@ def join_pieces(
     are."""
     h, w = shape
 
-    def on_border(p: np.ndarray) -> bool:
-        return bool(p[0] < BORDER_PX or p[1] < BORDER_PX or p[0] > w - 1 - BORDER_PX or p[1] > h - 1 - BORDER_PX)
+    def on_border(line: np.ndarray, end: int) -> bool:
+        """Whether ``line``'s end (0 or -1) is where the patch cut it: within BORDER_PX of an edge and
+        heading out through it (a line running along the edge is not cut there)."""
+        p = line[end]
+        q = line[min(3, len(line) - 1)] if end == 0 else line[max(len(line) - 4, 0)]
+        d = p - q
+        norm = float(np.hypot(*d))
+        u = d / norm if norm > 0 else np.array([np.nan, np.nan])
+        out = [(p[0] < BORDER_PX, -u[0]), (p[1] < BORDER_PX, -u[1]), (p[0] > w - 1 - BORDER_PX, u[0]),
+               (p[1] > h - 1 - BORDER_PX, u[1])]  # fmt: skip
+        return any(near and not (heading < 0.3) for near, heading in out)
 
     out_lines: list[np.ndarray] = []
     out_inst: list[int] = []
@@ -200,7 +210,7 @@ def join_pieces(
     groups = np.split(order, np.flatnonzero(np.diff(instance[order])) + 1) if order.size else []
     for group in groups:
         mains = [k for k in group.tolist() if not branch[k]]
-        for chain in _chains([lines[k] for k in mains], cfg.join_px, on_border):
+        for chain in _chains([lines[k] for k in mains], cfg.join_px, on_border, bridgeable):
             length = sum(float(weight[mains[m]]) for m in chain.members)
             mass = sum(float(scores[mains[m]] * weight[mains[m]]) for m in chain.members)
             out_lines.append(chain.line)
@@ -224,21 +234,28 @@ class _Chain:
     members: list[int]
 
 
-def _chains(pieces: list[np.ndarray], join_px: float, on_border: Any) -> list[_Chain]:
-    """Chain the ``pieces`` of one instance (see :func:`join_pieces`): end pairs closer than ``join_px``,
-    off the border, nearest first, each end used once, no cycle; then close a chain whose free ends meet."""
+def _chains(pieces: list[np.ndarray], join_px: float, on_border: Any, bridgeable: Any = None) -> list[_Chain]:
+    """Chain the ``pieces`` of one instance (see :func:`join_pieces`): end pairs closer than ``join_px``
+    (or that ``bridgeable`` allows), off the border, nearest first, each end used once, no cycle; then
+    close a chain whose free ends meet."""
     k = len(pieces)
-    if k < 2 or join_px <= 0:
+    if join_px <= 0 or (k < 2 and bridgeable is None):
         return [_Chain(p, [m]) for m, p in enumerate(pieces)]
+    if k == 1:  # one piece: only whether it closes into a ring
+        return [_Chain(_closed(pieces[0], join_px, on_border, bridgeable, 1), [0])]
     ends = np.array([[p[0], p[-1]] for p in pieces]).reshape(-1, 2)  # end 2m: start of piece m, 2m+1: its end
-    free = np.array([not on_border(e) for e in ends])
+    free = np.array([not on_border(p, end) for p in pieces for end in (0, -1)])
     gap = np.hypot(*(ends[:, None] - ends[None]).transpose(2, 0, 1))
-    a, b = np.nonzero(
-        np.triu(gap <= join_px, 1)
-        & free[:, None]
-        & free[None]
-        & ((np.arange(2 * k)[:, None] // 2) != (np.arange(2 * k)[None] // 2))
+    candidate = np.triu(
+        free[:, None] & free[None] & ((np.arange(2 * k)[:, None] // 2) != (np.arange(2 * k)[None] // 2)), 1
     )
+    near = candidate & (gap <= join_px)
+    if bridgeable is not None:
+        ia, ib = np.nonzero(candidate & ~near)
+        if ia.size:
+            ok = bridgeable(ends[ia], ends[ib])
+            near[ia[ok], ib[ok]] = True
+    a, b = np.nonzero(near)
     link = np.full(2 * k, -1, np.int64)
     root = list(range(k))
 
@@ -268,14 +285,23 @@ def _chains(pieces: list[np.ndarray], join_px: float, on_border: Any) -> list[_C
             if link[other] < 0:
                 break
             end = int(link[other])
-        line = np.concatenate(parts)
-        if len(members) > 1:
-            closing = float(np.hypot(*(line[0] - line[-1])))
-            length = float(np.hypot(*np.diff(line, axis=0).T).sum())
-            if closing <= join_px and closing <= 0.5 * length and not on_border(line[0]) and not on_border(line[-1]):
-                line = np.concatenate([line, line[:1]])
-        chains.append(_Chain(line, members))
+        chains.append(_Chain(_closed(np.concatenate(parts), join_px, on_border, bridgeable, len(members)), members))
     return chains
+
+
+def _closed(line: np.ndarray, join_px: float, on_border: Any, bridgeable: Any, members: int) -> np.ndarray:
+    """``line`` (a chain of ``members`` pieces) closed into a ring when its free ends meet: within
+    ``join_px`` (a chain of several pieces) or across a gap ``bridgeable`` allows, at most half its
+    length apart, neither on the patch border."""
+    if len(line) < 3 or np.array_equal(line[0], line[-1]):
+        return line
+    closing = float(np.hypot(*(line[0] - line[-1])))
+    if closing > 0.5 * float(np.hypot(*np.diff(line, axis=0).T).sum()) or on_border(line, 0) or on_border(line, -1):
+        return line
+    meets = closing <= join_px and members > 1
+    if not meets and bridgeable is not None:
+        meets = bool(bridgeable(line[:1], line[-1:])[0])
+    return np.concatenate([line, line[:1]]) if meets else line
 
 
 def _has(sorted_keys: np.ndarray, key: int) -> bool:

@@ -1,0 +1,134 @@
+"""Line ends hidden under another class's pixels.
+
+P-MapNet's segmentation keeps one class per pixel (soft-max, arg-max), so where lines of two classes
+overlap only one is seen: a ped crossing's short sides lie along the curb and vanish under the
+boundary, a divider vanishes under every crossing it passes. The centre line of the visible part then
+stops where the other class's pixels begin. Two steps use the arg-max ``label`` map to give those
+parts back (all in pixels, ``(column, row)`` coordinates):
+
+- :func:`extend_ends`: an open line's end is moved outwards along its end direction by the half width
+  thinning eats; where the line runs into another class's pixels (a *cover*) it goes on under it, to the
+  middle of the covered run (a crossing's side ends on the curb's centre line; the run is the
+  other line's width), and to the patch edge where the cover reaches it;
+- :func:`covered`: how much of a straight gap between two ends lies on pixels of some class; a gap
+  that is covered is bridged however long it is (:func:`pmapnet.vectorize.trace.join_pieces`), as the
+  line is only hidden there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: an end's direction is that of its last this many pixels (a thinned line's last few pixels bend
+#: towards a corner of the line's end)
+END_PX = 8
+
+#: sampling step along a march or a gap (pixels)
+STEP_PX = 0.5
+
+#: farthest a line end is followed under a cover (pixels; a boundary or crossing is ~5 px wide)
+MAX_COVER_PX = 24.0
+
+
+def _sample(label: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``label`` at the pixels nearest ``xy`` (..., 2) (column, row); -1 outside the patch."""
+    h, w = label.shape
+    c = np.floor(xy[..., 0] + 0.5).astype(np.int64)
+    r = np.floor(xy[..., 1] + 0.5).astype(np.int64)
+    inside = (c >= 0) & (c < w) & (r >= 0) & (r < h)
+    out = np.full(c.shape, -1, np.int64)
+    out[inside] = label[r[inside], c[inside]]
+    return out
+
+
+def extend_ends(
+    lines: list[np.ndarray],
+    line_ids: np.ndarray,
+    channels: np.ndarray,
+    label: np.ndarray,
+    instance: np.ndarray,
+    half_width: list[np.ndarray],
+) -> list[np.ndarray]:
+    """Each open line of ``lines`` with both ends moved outwards along its end direction (the last
+    ~3 pixels): past its own mask's remaining half width (``half_width[k]``: the distance transform of
+    the line's class mask with touching instances parted, pixels), less half a pixel; and where its own
+    instance's pixels (``instance`` == ``line_ids[k]``; ``instance``: (H, W) the instance of each
+    pixel's arg-max class) give way to another class's (``label`` > 0, not ``channels[k]``, the line's
+    arg-max channel), to the middle of that covered run, or to the patch edge if the cover reaches it.
+    Another instance of the line's own class stops it (lines that meet). Rings are left as they are;
+    ends stay inside the patch."""
+    h, w = label.shape
+    out = [np.asarray(line, np.float64).copy() for line in lines]
+    tips, dirs, owner, which = [], [], [], []
+    for k, line in enumerate(out):
+        if len(line) < 2 or np.array_equal(line[0], line[-1]):
+            continue
+        if len(line) > 2 * END_PX:  # the last pixels put back on the end's axis (thinning bends them)
+            for end, skip in ((0, 1), (-1, -1)):
+                axis = line[end + 3 * skip] - line[end + END_PX * skip]
+                span = float(np.hypot(*(line[end] - line[end + END_PX * skip])))
+                norm = float(np.hypot(*axis))
+                if norm > 0:
+                    line[end] = line[end + END_PX * skip] + axis / norm * span
+                    line[end + skip] = line[end + 2 * skip] = line[end + 3 * skip]
+            out[k] = line = line[np.r_[True, np.any(np.diff(line, axis=0) != 0, axis=1)]]
+        back = min(END_PX, (len(line) - 1) // 2) or 1
+        for end, inner in ((0, back), (len(line) - 1, len(line) - 1 - back)):
+            d = line[end] - line[inner]
+            norm = float(np.hypot(*d))
+            if norm > 0:
+                tips.append(line[end])
+                dirs.append(d / norm)
+                owner.append(k)
+                which.append(end)
+    if not tips:
+        return out
+    tip, unit, own = np.array(tips), np.array(dirs), np.asarray(channels)[owner]
+    own_id = np.asarray(line_ids)[owner]
+    steps = np.arange(0.0, MAX_COVER_PX + STEP_PX, STEP_PX)
+    xy = tip[:, None, :] + steps[None, :, None] * unit[:, None, :]  # (n, s, 2)
+    seen = _sample(label, xy)
+    mine = _sample(instance, xy) == own_id[:, None]
+    # the visible end: the first sample off the line's own class (past the tip itself)
+    off = ~mine
+    off[:, 0] = False
+    first_off = np.where(off.any(axis=1), off.argmax(axis=1), steps.size - 1)
+    cover = (seen > 0) & (seen != own[:, None])
+    n = tip.shape[0]
+    rows = np.arange(n)
+    starts_cover = cover[rows, first_off]
+    # the covered run from first_off on: its first sample that is not cover (background, own, outside)
+    run = cover.copy()
+    run[steps[None, :] < steps[first_off][:, None]] = True
+    not_run = ~run
+    has_end = not_run.any(axis=1)
+    run_end = np.where(has_end, not_run.argmax(axis=1), steps.size - 1)
+    outside = seen[rows, run_end] < 0
+    visible = steps[first_off] - STEP_PX  # the last own sample
+    under = np.where(outside, steps[run_end], visible + 0.5 * (steps[run_end] - visible))
+    # without a cover: the own mask's remaining half width (thinning eats it), less half a pixel
+    grow = np.array(
+        [
+            float(half_width[k][min(max(int(round(t[1])), 0), h - 1), min(max(int(round(t[0])), 0), w - 1)])
+            for k, t in zip(owner, tip)
+        ]
+    )
+    plain = np.maximum(grow - 0.5, 0.0)
+    reach = np.where(starts_cover & has_end, np.maximum(under, plain), plain)
+    moved = np.clip(tip + unit * reach[:, None], [-0.5, -0.5], [w - 0.5, h - 0.5])
+    for k, end, point in zip(owner, which, moved):
+        out[k][end] = point
+    return out
+
+
+def covered(label: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """For each pair of points ``a`` (n, 2), ``b`` (n, 2) (column, row), the fraction of the straight
+    segment between them that lies on pixels of some class (``label`` > 0) or outside the patch."""
+    if a.shape[0] == 0:
+        return np.zeros(0)
+    length = np.hypot(*(b - a).T)
+    count = int(np.ceil(length.max() / STEP_PX)) + 1
+    t = np.linspace(0.0, 1.0, max(count, 2))
+    xy = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
+    seen = _sample(label, xy)
+    return ((seen != 0).sum(axis=1)) / t.size
