@@ -124,14 +124,14 @@ def test_nothing_lands_behind_a_camera_and_each_camera_uses_its_own_calibration(
     assert float(both_front[0, :, :2].max()) == 0.0  # beyond its lateral reach (|y| > 5.4 m)
     # the second camera turned round lights the rear half, and only it changed
     assert float(split[0, :, reach, : half - 5].min()) > 0.0
-    torch.testing.assert_close(split[..., half:], both_front[..., half:])
+    assert torch.equal(split[..., half:], both_front[..., half:])
 
 
 def test_uint8_images_are_normalised_as_imagenet():
     source = CameraBEV(4, TINY_GRID, "fast", TWO, (64, 64))
     images = torch.randint(0, 256, (3, 3, 64, 64), dtype=torch.uint8)
     mean, std = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    torch.testing.assert_close(source.normalise(images), (images.float() / 255 - mean) / std)
+    assert torch.allclose(source.normalise(images), (images.float() / 255 - mean) / std, atol=1e-6)
     floats = torch.randn(3, 3, 64, 64)
     assert torch.equal(source.normalise(floats), floats)  # already normalised
 
@@ -236,19 +236,20 @@ def test_trunk_weights_load_from_a_file_and_bad_files_are_one_line_errors(tmp_pa
     assert not torch.equal(source.camencode.trunk._conv_stem.weight, donor.trunk._conv_stem.weight)
     source.init_pretrained()
     for name, value in donor.trunk.state_dict().items():
-        torch.testing.assert_close(source.camencode.trunk.state_dict()[name], value)
+        assert torch.equal(source.camencode.trunk.state_dict()[name], value), name
 
     garbage = tmp_path / "garbage.pth"
     garbage.write_bytes(b"not a torch file")
+    fast = CameraBEV(8, TINY_GRID, "fast", TWO, (64, 64))
     cases = [
-        (tmp_path / "missing.pth", "reference", r"EfficientNet weights file not found"),
-        (garbage, "reference", r"is not a readable torch weights file"),
-        (good, "fast", r"the fast variant's half-width trunk cannot take EfficientNet-B0 weights"),
+        (source, tmp_path / "missing.pth", r"EfficientNet weights file not found"),
+        (source, garbage, r"is not a readable torch weights file"),
+        (fast, good, r"the fast variant's half-width trunk cannot take EfficientNet-B0 weights"),
     ]
-    for path, variant, message in cases:
-        other = CameraBEV(8, TINY_GRID, variant, TWO, (64, 64), weights=str(path))
+    for target, path, message in cases:
+        target.weights = str(path)
         with pytest.raises(ConfigError, match=message) as info:
-            other.init_pretrained()
+            target.init_pretrained()
         assert "\n" not in str(info.value) and info.value.key == "model.camera.weights"
 
 
@@ -272,7 +273,7 @@ def test_camera_items_are_ordered_resized_with_their_intrinsics_and_stack():
     poses = [_level_camera(-30, 1, -0.5, 1.5), _level_camera(30, 1, 0.5, 1.5)]
     item = camera_tensors(names, images, [k_right, k_left], poses, TWO, (64, 96))
     assert item["images"].shape == (2, 3, 64, 96) and item["images"].dtype == torch.uint8
-    torch.testing.assert_close(item["cam_to_ego"][0], torch.from_numpy(poses[1]).float())  # "left" first
+    assert torch.equal(item["cam_to_ego"][0], torch.from_numpy(poses[1]).float())  # "left" first
     # 160 x 90 -> 96 x 64: focal lengths scale, pixel centres stay aligned (u' = sx (u + 0.5) - 0.5)
     sx, sy = 96 / 160, 64 / 90
     kl = item["intrinsics"][0].double()
@@ -355,7 +356,7 @@ def test_dataset_gives_the_cameras_of_the_cache(camera_cache):
     by_name = {f.name: f for f in frames}
     for slot, name in enumerate(NUSCENES_CAMERAS):  # P-MapNet's order, whatever the cache's
         expected = torch.from_numpy(by_name[name].sample_ego_from_camera).float()
-        torch.testing.assert_close(item["cam_to_ego"][slot], expected)
+        assert torch.equal(item["cam_to_ego"][slot], expected), name
         assert float(item["intrinsics"][slot, 0, 0]) == pytest.approx(by_name[name].intrinsic[0, 0] * 64 / 640)
     assert "images" not in MapDataset(camera_cache)[0]  # read only when asked for
     assert pickle.loads(pickle.dumps(ds))[1]["images"].equal(item["images"])  # as a DataLoader worker reads it
