@@ -1,28 +1,44 @@
-"""The far-seeing benchmark: does the SD prior help beyond the (simulated) sensor range, and does
-cross-attention cope with SD misalignment better than concatenation? On real maps we have.
+"""The far-seeing benchmark: does the SD prior help beyond the (simulated) sensor range, as a raster, as
+polyline tokens with their OSM attributes, or both? Made to decide: several seeds per variant and paired
+intervals. On real maps we have.
 
 Data: the real Argoverse 2 Pittsburgh log in fixtures/ (HD map: ground truth) and the OSM SD map of
-Pittsburgh (fixtures/av2_sd/PIT.geojson). Patches of 120 x 60 m at 0.3 m are sampled along the HD
-lanes every --spacing metres; the map is cut by a north-south line into two halves and a patch is kept
-for training only if its whole footprint (the rotated 120 x 60 m rectangle) lies west of the line, for
-validation only if it lies wholly east of it, so no training footprint overlaps a validation one.
+Pittsburgh (fixtures/av2_sd/PIT.geojson). Patches of 120 x 60 m (--range 240x60: 240 x 60 m) at 0.3 m are
+sampled along the HD lanes every --spacing metres; the map is cut by a north-south line into two halves
+and a patch is kept for training only if its whole footprint (the rotated patch rectangle) lies west of
+the line, for validation only if it lies wholly east of it, so no training footprint overlaps a
+validation one. The caches are built with --sd-vectors (the raster and the tokens of the same poses).
 
 BEV input: the `observed` source, a SIMULATION of onboard perception built from the ground truth (visible
 only within 30 m ahead and behind, with instance dropout, occlusion, blur and false positives; see
-pmapnet.models.bev). Every variant gets the same budget (steps, batch, seed, config
-configs/cpu-small.toml): `none` (no SD), `cnn-concat`, `cross-attn`, and `cross-attn` trained with
-online SD misalignment noise (2 m / 3°). Each is evaluated on the clean validation cache and on one
-whose SD rasters carry a fixed seeded misalignment of 2 m / 3°.
+pmapnet.models.bev). Variants (configs/cpu-small.toml, the same steps, batch and seeds for each): `none`
+(no SD), `cross-attn raster` (P-MapNet), `cross-attn tokens` (model.sd_input tokens), `cross-attn both`
+and `tokens, no attributes` (tokens with model.token_attributes false: geometry only, so the difference
+to `cross-attn tokens` is what the OSM attributes buy). Each is trained once per seed (--seeds N: seeds
+0..N-1) and evaluated on the clean validation cache (and, with --misaligned, on one whose SD prior
+carries a fixed seeded misalignment of 2 m / 3°).
 
-Writes <work>/far_seeing.md (the table) and <work>/far_seeing.png (predictions vs GT) and prints the
-table. Usage: .venv/bin/python benchmarks/far_seeing.py [--steps 150] [--spacing 4] [--work benchmarks/_work/far_seeing]
+The table: per variant the mean ± standard deviation over seeds of mIoU overall and per band; then the
+PAIRED difference to `none` per band: for each seed, variant minus `none` (trained with the same seed,
+scored on the same validation patches), and a 95 % Student's t-interval over the seeds of those
+differences (n - 1 degrees of freedom; :func:`paired_interval`). A variant is "better"/"worse" than
+`none` only when the interval excludes 0. A t-interval over seeds rather than a bootstrap over patches:
+the patches of one run share its weights, so they are not independent draws of what a seed changes.
+
+Writes <work>/far_seeing.md (the table) and <work>/far_seeing.png (the first seed's predictions vs GT)
+and prints the table. Usage: .venv/bin/python benchmarks/far_seeing.py [--steps 100] [--seeds 3]
+[--range 120x60|240x60] [--misaligned] [--spacing 4] [--work benchmarks/_work/far_seeing]
+
+Budget: the default (--steps 80 --seeds 3, 15 runs) is sized to stay within 60 minutes on 2 shared CPU cores
+(docs/far_seeing.md: the per-step and per-run costs it was set from); on a GPU use e.g. --steps 3000
+--seeds 5 --batch-size 8 (ibid.).
 
 --hd-prior adds the HD-prior part (P-MapNet's S+H), on the same split and after the part above (whose
 runs it reuses when they are done): the masked autoencoder of configs/cpu-small.toml ([mae]) is
 pre-trained on ground truth alone with `random`, `grid` and `none` masking (the same --mae-steps, seed
 and batch for each; GT patches of the WEST half only, every --spacing/2 m along the lanes), then put after
-the `cross-attn` SD model above (--init-sd) and trained end to end for --refine-steps. Compared: S (the SD
-model alone), S continued for the same --refine-steps alone (a control: does refinement beat just
+the `cross-attn raster` SD model of the first seed above (--init-sd) and trained end to end for
+--refine-steps. Compared: S (the SD model alone), S continued for the same --refine-steps alone (a control: does refinement beat just
 training longer?), and per mask the refined S+H and that run's own S branch. Measures: mIoU overall
 and per band, and realism without learned weights (sdprior.metrics.realism: divider skeleton-length
 ratio prediction/GT and divider fragments per 100 m of GT divider, GT's own rate as the reference).
@@ -34,10 +50,12 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -50,14 +68,20 @@ BIN = Path(sys.executable).parent
 CONFIG = REPO / "configs" / "cpu-small.toml"
 RANGE, RES = (120.0, 60.0), 0.3
 NOISE_XY_M, NOISE_YAW_DEG = 2.0, 3.0
+DEFAULT_WORK = REPO / "benchmarks" / "_work" / "far_seeing"
+#: training steps per run at the default budget (docs/far_seeing.md: how it was set)
+DEFAULT_STEPS = 80
 
-#: (name, fusion, trained with SD misalignment noise)
+#: (name, fusion, model.sd_input, OSM attributes embedded); every variant trains without SD noise
 VARIANTS = (
-    ("none", "none", False),
-    ("cnn-concat", "cnn-concat", False),
-    ("cross-attn", "cross-attn", False),
-    ("cross-attn + noise", "cross-attn", True),
+    ("none", "none", "raster", True),
+    ("cross-attn raster", "cross-attn", "raster", True),
+    ("cross-attn tokens", "cross-attn", "tokens", True),
+    ("cross-attn both", "cross-attn", "both", True),
+    ("tokens, no attributes", "cross-attn", "tokens", False),
 )
+#: the variant every other is compared with (paired: same seeds, same validation patches)
+BASELINE = "none"
 
 
 def run(*argv: object, quiet: bool = True) -> str:
@@ -72,7 +96,7 @@ def run(*argv: object, quiet: bool = True) -> str:
 
 
 def footprints(poses: np.ndarray) -> np.ndarray:
-    """(N, 4, 2) city-frame corners of each pose's 120 x 60 m patch."""
+    """(N, 4, 2) city-frame corners of each pose's patch (RANGE: 120 x 60 m, or --range)."""
     half = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * np.array(RANGE) / 2
     yaw = np.radians(poses[:, 2])
     cos, sin = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -102,7 +126,7 @@ def write_poses(path: Path, poses: np.ndarray, prefix: str) -> None:
             writer.writerow([f"{x:.4f}", f"{y:.4f}", f"{yaw:.4f}", "PIT", f"{prefix}{i:05d}"])
 
 
-def build_data(work: Path, spacing: float) -> dict[str, Path]:
+def build_data(work: Path, spacing: float, misaligned: bool = True) -> dict[str, Path]:
     from sdprior.hdmap import load_hdmap, sample_lane_poses
 
     store = work / "PIT.parquet"
@@ -117,38 +141,59 @@ def build_data(work: Path, spacing: float) -> dict[str, Path]:
     write_poses(work / "train.csv", poses[train_rows], "train")
     write_poses(work / "val.csv", poses[val_rows], "val")
     caches = {"train": work / "train", "val": work / "val", "val-noisy": work / "val-noisy"}
-    common = ["--hdmap", LOG, "--sdmap", store, "--range", "120x60", "--res", RES, "--instances"]
-    run(BIN / "sdprior", "cache", "--poses", work / "train.csv", *common, "--out", caches["train"])
-    run(BIN / "sdprior", "cache", "--poses", work / "val.csv", *common, "--out", caches["val"])
+    common = ["--hdmap", LOG, "--sdmap", store, "--range", range_text(), "--res", RES, "--instances", "--sd-vectors"]
     noise = ["--noise-xy", NOISE_XY_M, "--noise-yaw", NOISE_YAW_DEG, "--seed", 1]
-    run(BIN / "sdprior", "cache", "--poses", work / "val.csv", *common, *noise, "--out", caches["val-noisy"])
+    for key, poses_csv, extra in (("train", "train.csv", []), ("val", "val.csv", []), ("val-noisy", "val.csv", noise)):
+        if key == "val-noisy" and not misaligned:
+            del caches[key]
+        elif not (caches[key] / "manifest.json").exists():
+            run(BIN / "sdprior", "cache", "--poses", work / poses_csv, *common, *extra, "--out", caches[key])
     return caches
 
 
+def eval_keys(caches: dict[str, Path]) -> list[str]:
+    """The validation caches every run is scored on: clean, and misaligned with --misaligned."""
+    return [k for k in ("val", "val-noisy") if k in caches]
+
+
+def range_text() -> str:
+    return f"{RANGE[0]:g}x{RANGE[1]:g}"
+
+
+def run_name(variant: str, seed: int) -> str:
+    return f"{variant.replace(', ', '-').replace(' ', '-')}-s{seed}"
+
+
 def train_and_eval(work: Path, caches: dict[str, Path], args: argparse.Namespace) -> list[dict]:
+    """One row per (variant, seed): each variant trained once per seed (the same seeds for all), evaluated
+    on the clean and the misaligned validation caches; runs and evaluations are reused when done."""
     rows = []
-    for name, fusion, noisy in VARIANTS:
-        run_dir = work / "runs" / name.replace(" + ", "-").replace(" ", "-")
-        extra = ["--sd-noise-xy", NOISE_XY_M, "--sd-noise-yaw", NOISE_YAW_DEG] if noisy else []
-        seconds = _train_once(
-            run_dir,
-            [BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"],
-             "--config", CONFIG, "--fusion", fusion, "--bev", "observed",
-             "--max-steps", args.steps, "--batch-size", args.batch_size, "--seed", args.seed,
-             "--out", run_dir, "--quiet", *extra],
-        )  # fmt: skip
-        row = {"variant": name, "fusion": fusion, "trained_noisy": noisy, "train_s": seconds, "run": run_dir}
-        for key in ("val", "val-noisy"):
-            saved = run_dir / f"eval-{key}.json"  # kept with the run, so a rerun only redoes what is missing
-            if not saved.exists():
-                saved.write_text(
-                    run(BIN / "pmapnet", "eval", "--run", run_dir, "--cache", caches[key], "--json", "--fps-runs", 0)
-                )
-            row[key] = json.loads(saved.read_text())
-        rows.append(row)
-        print(
-            f"  {name}: trained in {seconds:.0f} s; mIoU clean {pct(row['val']['miou'])}, misaligned {pct(row['val-noisy']['miou'])}"
-        )
+    grid_flags = [] if RANGE == (120.0, 60.0) else ["--set", f"data.range_m=[{RANGE[0]:g}, {RANGE[1]:g}]"]
+    for seed in args.seeds:
+        for name, fusion, sd_input, attributes in VARIANTS:
+            run_dir = work / "runs" / run_name(name, seed)
+            extra = ["--sd-input", sd_input] if fusion != "none" else []
+            if not attributes:
+                extra += ["--set", "model.token_attributes=false"]
+            seconds = _train_once(
+                run_dir,
+                [BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"],
+                 "--config", CONFIG, "--fusion", fusion, "--bev", "observed", *extra, *grid_flags,
+                 "--max-steps", args.steps, "--batch-size", args.batch_size, "--seed", seed,
+                 "--out", run_dir, "--quiet"],
+            )  # fmt: skip
+            row = {"variant": name, "fusion": fusion, "seed": seed, "train_s": seconds, "run": run_dir}
+            for key in eval_keys(caches):
+                saved = run_dir / f"eval-{key}.json"  # kept with the run, so a rerun only redoes what is missing
+                if not saved.exists():
+                    evaluation = [BIN / "pmapnet", "eval", "--run", run_dir, "--cache", caches[key], "--json"]
+                    saved.write_text(run(*evaluation, "--fps-runs", 0, "--no-ap"))  # the table reads IoU only
+                row[key] = json.loads(saved.read_text())
+            rows.append(row)
+            misaligned = f", misaligned {pct(row['val-noisy']['miou'])}" if "val-noisy" in row else ""
+            print(
+                f"  {name} (seed {seed}): trained in {seconds:.0f} s; mIoU clean {pct(row['val']['miou'])}{misaligned}"
+            )
     return rows
 
 
@@ -204,35 +249,91 @@ def band(result: dict, label: str) -> float | None:
     return result["iou_by_band"].get(label, {}).get("mean")
 
 
+def paired_interval(differences: Sequence[float], level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high) of the paired differences (one per seed: variant minus baseline, trained with the
+    same seed and scored on the same patches): Student's t-interval over the seeds (n - 1 degrees of
+    freedom). With one seed the interval is unbounded (-inf, inf): a single run decides nothing."""
+    from scipy.special import stdtrit  # Student's t quantile (scipy.stats would cost seconds to import)
+
+    d = np.asarray(differences, dtype=np.float64)
+    if d.size == 0 or not np.isfinite(d).all():
+        raise ValueError(f"paired differences must be finite numbers, at least one; got {list(differences)!r}")
+    mean = float(d.mean())
+    if d.size < 2:
+        return mean, -math.inf, math.inf
+    half = float(stdtrit(d.size - 1, 0.5 + level / 2) * d.std(ddof=1) / math.sqrt(d.size))
+    return mean, mean - half, mean + half
+
+
+def verdict(low: float, high: float) -> str:
+    """ "better" / "worse" when the interval excludes 0, else "no difference shown"."""
+    return "better" if low > 0 else "worse" if high < 0 else "no difference shown"
+
+
+def bands_of(rows: list[dict]) -> list[str]:
+    """The distance bands the evaluations report, in order ("0-30", "30-60", ...)."""
+    labels = rows[0]["val"]["iou_by_band"].keys()
+    return sorted(labels, key=lambda b: float(b.split("-")[0]))
+
+
+def _scores(rows: list[dict], variant: str, key: str, band_label: str | None) -> dict[int, float]:
+    """seed -> mIoU (overall, or of one band) of ``variant`` on ``key``."""
+    out = {}
+    for r in rows:
+        if r["variant"] == variant:
+            value = r[key]["miou"] if band_label is None else band(r[key], band_label)
+            out[r["seed"]] = float("nan") if value is None else float(value)
+    return out
+
+
+def _mean_sd(values: Sequence[float]) -> str:
+    v = np.asarray([x for x in values if np.isfinite(x)], dtype=np.float64)
+    if not v.size:
+        return "–"
+    spread = f" ± {100 * v.std(ddof=1):.1f}" if v.size > 1 else ""
+    return f"{100 * v.mean():.1f}{spread}"
+
+
 def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) -> str:
-    head = (
-        "| variant | SD noise in training | mIoU | 0–30 m | 30–60 m | mIoU (SD misaligned 2 m/3°) | 0–30 m | 30–60 m |\n"
-        "|---|---|---|---|---|---|---|---|\n"
-    )
-    lines = []
-    for row in rows:
-        clean, noisy = row["val"], row["val-noisy"]
-        lines.append(
-            f"| {row['variant']} | {'2 m / 3°' if row['trained_noisy'] else 'none'} | {pct(clean['miou'])} | "
-            f"{pct(band(clean, '0-30'))} | {pct(band(clean, '30-60'))} | {pct(noisy['miou'])} | "
-            f"{pct(band(noisy, '0-30'))} | {pct(band(noisy, '30-60'))} |"
+    variants = list(dict.fromkeys(r["variant"] for r in rows))
+    labels = [None, *bands_of(rows)]
+    names = ["mIoU"] + [f"{b.replace('-', '–')} m" for b in labels[1:]]
+    out = []
+    titles = {"val": "clean SD prior", "val-noisy": f"SD misaligned {NOISE_XY_M:g} m / {NOISE_YAW_DEG:g}°"}
+    for key, title in ((k, titles[k]) for k in titles if all(k in r for r in rows)):
+        out.append(f"**Validation, {title}: mean ± standard deviation over seeds (mIoU %)**\n")
+        out.append("| variant | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n")
+        for v in variants:
+            cells = [_mean_sd(list(_scores(rows, v, key, b).values())) for b in labels]
+            out.append(f"| {v} | " + " | ".join(cells) + " |\n")
+        out.append(
+            f"\n**Paired difference to `{BASELINE}` ({title}; points, mean [95 % interval]; "
+            "better/worse only when the interval excludes 0)**\n"
         )
-    base = next(r for r in rows if r["fusion"] == "none")["val"]
-    gains = []
-    for row in rows:
-        if row["fusion"] == "none":
-            continue
-        near = (band(row["val"], "0-30") or 0) - (band(base, "0-30") or 0)
-        far = (band(row["val"], "30-60") or 0) - (band(base, "30-60") or 0)
-        gains.append(
-            f"- {row['variant']}: SD gain over `none` {100 * near:+.1f} points at 0–30 m, {100 * far:+.1f} at 30–60 m"
-        )
-    note = (
-        f"\nPittsburgh AV2 log, {n_train} training / {n_val} validation patches (spatially disjoint halves), "
-        f"120×60 m @0.3 m, BEV = observed (**simulated** perception, 30 m range), configs/cpu-small.toml, "
-        f"{args.steps} steps × batch {args.batch_size}, seed {args.seed}; mIoU in %, bands by |x| ahead/behind.\n"
+        out.append("| variant | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n")
+        for v in variants:
+            if v == BASELINE:
+                continue
+            cells = []
+            for b in labels:
+                base, mine = _scores(rows, BASELINE, key, b), _scores(rows, v, key, b)
+                seeds = [s for s in mine if s in base and np.isfinite(mine[s]) and np.isfinite(base[s])]
+                if not seeds:
+                    cells.append("–")
+                    continue
+                mean, lo, hi = paired_interval([mine[s] - base[s] for s in seeds])
+                cells.append(f"{100 * mean:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] {verdict(lo, hi)}")
+            out.append(f"| {v} | " + " | ".join(cells) + " |\n")
+        out.append("\n")
+    seconds = sum(r["train_s"] for r in rows)
+    out.append(
+        f"Pittsburgh AV2 log, {n_train} training / {n_val} validation patches (spatially disjoint halves), "
+        f"{range_text()} m @{RES:g} m, BEV = observed (**simulated** perception, 30 m range), configs/cpu-small.toml, "
+        f"{args.steps} steps × batch {args.batch_size} per run, seeds {', '.join(map(str, args.seeds))} (every variant "
+        f"the same seeds); bands by |x| ahead/behind; interval: Student's t over the {len(args.seeds)} seeds' "
+        f"paired differences. Training {seconds:.0f} s in all.\n"
     )
-    return head + "\n".join(lines) + "\n" + note + "\n".join(gains) + "\n"
+    return "".join(out)
 
 
 # -- HD prior (--hd-prior) ------------------------------------------------------------------------------
@@ -254,7 +355,7 @@ def build_pretrain_cache(work: Path, split_spacing: float, spacing: float) -> Pa
     out = work / "pretrain"
     if not (out / "manifest.json").exists():
         write_poses(work / "pretrain.csv", poses[west], "pre")
-        common = ["--hdmap", LOG, "--sdmap", work / "PIT.parquet", "--range", "120x60", "--res", RES, "--instances"]
+        common = ["--hdmap", LOG, "--sdmap", work / "PIT.parquet", "--range", range_text(), "--res", RES, "--instances"]
         run(BIN / "sdprior", "cache", "--poses", work / "pretrain.csv", *common, "--out", out)
     print(f"MAE pre-training: {len(west)} GT patches of the west half, every {spacing:g} m (split at x = {line:.1f} m)")
     return out
@@ -296,11 +397,12 @@ def _scores(pred_path: Path, val_cache: Path) -> dict:
 
 
 def hd_prior(work: Path, caches: dict[str, Path], args: argparse.Namespace) -> tuple[list[dict], str]:
-    sd_run = work / "runs" / "cross-attn"
+    args.seed = args.seeds[0]  # the HD part is one seed: the first
+    sd_run = work / "runs" / run_name("cross-attn raster", args.seed)
     pre_cache = build_pretrain_cache(work, args.spacing, args.spacing / 2)
     config = CONFIG
     common = ["--batch-size", args.batch_size, "--seed", args.seed, "--quiet"]
-    rows = [{"variant": "S (cross-attn)", "pred": work / "predict" / "cross-attn" / "pred.npy", "seconds": None}]
+    rows = [{"variant": "S (cross-attn)", "pred": work / "predict" / sd_run.name / "pred.npy", "seconds": None}]
     # control: the SD model alone, trained --refine-steps more (an exact resume of a copy of its run)
     cont = work / "runs" / "cross-attn-continued"
     seconds = _train_once(
@@ -420,25 +522,46 @@ def _labelled(image: np.ndarray, text: str) -> np.ndarray:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--work", type=Path, default=REPO / "benchmarks" / "_work" / "far_seeing")
-    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--work", type=Path, default=DEFAULT_WORK)
+    parser.add_argument(
+        "--steps", type=int, default=DEFAULT_STEPS, help=f"training steps per run (default {DEFAULT_STEPS})"
+    )
     parser.add_argument("--batch-size", type=int, default=4)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seeds", type=int, default=3, help="seeds per variant, 0..N-1 (default 3; at least 3 to decide)"
+    )
+    parser.add_argument(
+        "--range", dest="range_m", default="120x60", help="patch XxY metres: 120x60 (default) or 240x60"
+    )
+    parser.add_argument(
+        "--misaligned", action="store_true", help=f"also score on SD misaligned {NOISE_XY_M:g} m / {NOISE_YAW_DEG:g}°"
+    )
     parser.add_argument("--spacing", type=float, default=4.0, help="lane-pose spacing, metres (default 4)")
     parser.add_argument("--hd-prior", action="store_true", help="also the HD-prior part (MAE pre-training, S vs S+H)")
     parser.add_argument("--mae-steps", type=int, default=300, help="MAE pre-training steps per mask (default 300)")
     parser.add_argument("--refine-steps", type=int, default=60, help="S+H fine-tuning steps (default 60)")
     args = parser.parse_args()
+    global RANGE
+    try:
+        rx, ry = (float(v) for v in args.range_m.lower().split("x"))
+    except ValueError:
+        parser.error(f"--range must be XxY metres (120x60, 240x60); got {args.range_m!r}")
+    RANGE = (rx, ry)
+    if args.seeds < 1:
+        parser.error("--seeds must be at least 1")
+    args.seeds = list(range(args.seeds))
+    if RANGE != (120.0, 60.0) and args.work == DEFAULT_WORK:
+        args.work = DEFAULT_WORK.with_name(f"far_seeing_{range_text()}")
     args.work.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    caches = build_data(args.work, args.spacing)
+    caches = build_data(args.work, args.spacing, args.misaligned)
     n_train = len((args.work / "train.csv").read_text().splitlines()) - 1
     n_val = len((args.work / "val.csv").read_text().splitlines()) - 1
     rows = train_and_eval(args.work, caches, args)
     text = table(rows, args, n_train, n_val)
     (args.work / "far_seeing.md").write_text(text)
     print(text)
-    print(f"picture: {picture(args.work, caches, rows)}")
+    print(f"picture: {picture(args.work, caches, [r for r in rows if r['seed'] == args.seeds[0]])}")
     if args.hd_prior:
         hd_start = time.perf_counter()
         hd_rows, hd_text = hd_prior(args.work, caches, args)

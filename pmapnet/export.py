@@ -199,6 +199,11 @@ def export_module(model: nn.Module, batch_size: int = 1) -> tuple[ExportModule, 
     source = sd_model.bev_source
     cfg = sd_model.cfg
     uses_sd = bool(sd_model.uses_sd)
+    if uses_sd and getattr(cfg, "sd_input", "raster") != "raster":
+        raise ExportError(
+            f"the run reads the SD map as polyline tokens (model.sd_input {cfg.sd_input!r}); export takes the SD "
+            "raster only (a run with model.sd_input 'raster' exports)"
+        )
     h, w = sd_model.grid.shape
     b = int(batch_size)
     name = cfg.bev_source

@@ -256,6 +256,9 @@ def test_train_two_steps_then_eval_sd_none_and_shifted(vector_caches, capsys, tm
         results[mode] = json.loads(text)
     assert results["none"]["sd_mode"] == "none" and results["shifted"]["sd_mode"] == "shifted"
     assert all(0.0 <= r["miou"] <= 1.0 for r in results.values())
+    status, _, err = run_pmapnet(capsys, "export", "--run", out, "--out", tmp_path / "model.pt2")
+    assert_one_line_error(status, err, "polyline tokens", "raster", prog="pmapnet")
+    assert not (tmp_path / "model.pt2").exists()
 
 
 def test_collate_pads_tokens_to_the_batch_largest_real_count():
