@@ -360,8 +360,8 @@ def test_dataset_gives_the_cameras_of_the_cache(camera_cache):
         assert float(item["intrinsics"][slot, 0, 0]) == pytest.approx(by_name[name].intrinsic[0, 0] * 64 / 640)
     assert "images" not in MapDataset(camera_cache)[0]  # read only when asked for
     assert pickle.loads(pickle.dumps(ds))[1]["images"].equal(item["images"])  # as a DataLoader worker reads it
-    with pytest.raises(DataError, match=r"no image of camera CAM_TOP") as info:
-        MapDataset(camera_cache, cameras=("CAM_FRONT", "CAM_TOP"), image_size=(32, 64))[0]
+    with pytest.raises(DataError, match=r"has no camera CAM_TOP \(model.camera.cameras\); it records CAM_") as info:
+        MapDataset(camera_cache, cameras=("CAM_FRONT", "CAM_TOP"), image_size=(32, 64))  # before any worker starts
     assert "\n" not in str(info.value)
 
 

@@ -248,6 +248,14 @@ class MapDataset(Dataset):
                 f"{role} cache {self.cache.path} has no camera images; the BEV source reads them: rebuild it "
                 "with 'sdprior cache ... --cameras'"
             )
+        if self.cameras is not None:
+            recorded = tuple(self.cache.camera_names)
+            missing = [c for c in self.cameras if c not in recorded]
+            if missing:
+                raise DataError(
+                    f"{role} cache {self.cache.path} has no camera {missing[0]} (model.camera.cameras); it records "
+                    f"{', '.join(recorded) or 'none'}: set model.camera.cameras or rebuild with --cameras"
+                )
         self.tokens = bool(tokens)
         self.token_vocab = tuple(int(v) for v in token_vocab)
         if self.tokens and not getattr(self.cache, "has_sd_vectors", False):
