@@ -43,7 +43,7 @@ import numpy as np
 
 from ...classes import CLASSES
 from ...errors import ConfigError
-from .inputs import EvalInputs, Lines, VectorEvalWarning, clip_parts, interpolate, lines_from_arrays
+from .inputs import EvalInputs, Lines, VectorEvalWarning, clip_parts, interpolate
 from .pmapnet_chamfer import Pairs, pair_distances
 from .pmapnet_raster import InstanceTable, draw_overwriting, draw_separately, make_table, part_boxes
 
@@ -133,9 +133,16 @@ def resample_step(lines: Lines, step: float) -> Lines:
     owner = owner[keep_pts]
     counts = np.bincount(owner, minlength=len(lines))
     keep = counts >= 2
-    splits = np.split(pts, np.cumsum(counts)[:-1])
-    arrays = [splits[i] for i in np.flatnonzero(keep)]
-    return lines_from_arrays(arrays, lines.frame[keep], lines.label[keep], lines.score[keep], lines.row[keep])
+    counts = counts[keep].astype(np.int64)
+    return Lines(
+        pts[keep[owner]].astype(np.float64),
+        np.cumsum(counts) - counts,
+        counts,
+        lines.frame[keep].astype(np.int64),
+        lines.label[keep].astype(np.int64),
+        lines.score[keep].astype(np.float64),
+        lines.row[keep].astype(np.int64),
+    )
 
 
 def _pixel_coords(points: np.ndarray, range_m: tuple[float, float], shape: tuple[int, int]) -> np.ndarray:
