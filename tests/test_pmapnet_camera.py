@@ -287,6 +287,19 @@ def test_camera_items_are_ordered_resized_with_their_intrinsics_and_stack():
     assert batch["images"].shape == (2, 2, 3, 64, 96) and batch["cam_to_ego"].shape == (2, 2, 4, 4)
 
 
+def test_cameras_of_different_sizes_become_one_stack():
+    # Argoverse 2: the portrait ring_front_center (1550 x 2048) beside landscape cameras (2048 x 1550)
+    portrait, landscape = np.full((64, 48, 3), 10, np.uint8), np.full((48, 64, 3), 200, np.uint8)
+    k_p = np.array([[50.0, 0.0, 23.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0]])
+    k_l = np.array([[50.0, 0.0, 31.5], [0.0, 50.0, 23.5], [0.0, 0.0, 1.0]])
+    item = camera_tensors(TWO, [portrait, landscape], [k_p, k_l], [np.eye(4), np.eye(4)], TWO, (32, 64))
+    assert item["images"].shape == (2, 3, 32, 64)
+    assert int(item["images"][0].max()) == 10 and int(item["images"][1].min()) == 200
+    # the portrait image is squeezed (aspect not kept, as the reference): its focal lengths scale unequally
+    assert float(item["intrinsics"][0, 0, 0]) == pytest.approx(50 * 64 / 48)
+    assert float(item["intrinsics"][0, 1, 1]) == pytest.approx(50 * 32 / 64)
+
+
 def test_a_camera_the_model_expects_but_the_sample_lacks_is_one_line():
     image = np.zeros((32, 32, 3), dtype=np.uint8)
     with pytest.raises(DataError, match=r"sample 7: no image of camera right .*the cache has left") as info:
