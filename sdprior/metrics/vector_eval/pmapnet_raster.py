@@ -159,26 +159,17 @@ def draw_overwriting(
     first = np.searchsorted(band_of_part, np.arange(n_bands + 1), side="left")
     bands, band_start = _row_bands(boxes[idx], first, shape, thickness + 2)
     ids = np.arange(len(idx)) - np.searchsorted(frame, frame, side="left") + 1
-    # each line drawn with its key (band, id) as colour: overwriting keeps the last line's key, and the key
-    # of a pixel names its instance (ids saturating at 255 share one key per band, as they share one id)
-    span = 256 if uint8_ids else int(ids.max()) + 1
-    small = n_bands * span < 2**16  # a 16-bit key image sorts by radix
-    keys = band_of_part * span + (np.minimum(ids, 255) if uint8_ids else ids)
+    colours = (np.minimum(ids, 255) if uint8_ids else ids).tolist()
     stack = _draw_bands(
-        pix,
-        parts,
-        idx,
-        band_of_part,
-        bands,
-        band_start,
-        keys.tolist(),
-        width,
-        thickness,
-        np.uint16 if small else np.int32,
+        pix, parts, idx, band_of_part, bands, band_start, colours, width, thickness, np.uint8 if uint8_ids else np.int32
     )
     flat = _stack_pixels(stack)
-    key = stack.reshape(-1)[flat]
+    values = stack.reshape(-1)[flat]
     per_band = _per_band(flat, bands, band_start, width)
+    span = 256 if uint8_ids else int(ids.max()) + 1
+    small = n_bands * span < 2**15  # a 16-bit key sorts by radix
+    band = np.repeat(np.arange(n_bands, dtype=np.int16 if small else np.int64), per_band)
+    key = band * (np.int16(span) if small else span) + values.astype(np.int16 if small else np.int64)
     order = np.argsort(key, kind="stable")  # pixels grouped by (frame, class, id), row-major inside a group
     pixels = (flat + np.repeat((bands[:, 0] - band_start) * width, per_band))[order]  # stack -> canvas
     counts = np.bincount(key)
