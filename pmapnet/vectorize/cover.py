@@ -6,10 +6,11 @@ boundary, a divider vanishes under every crossing it passes. The centre line of 
 stops where the other class's pixels begin. Two steps use the arg-max ``label`` map to give those
 parts back (all in pixels, ``(column, row)`` coordinates):
 
-- :func:`extend_ends`: an open line's end is moved outwards along its end direction by the half width
-  thinning eats; where the line runs into another class's pixels (a *cover*) it goes on under it, to the
-  middle of the covered run (a crossing's side ends on the curb's centre line; the run is the
-  other line's width), and to the patch edge where the cover reaches it;
+- :func:`extend_ends`: where an open line runs into another class's pixels (a *cover*) its end goes on
+  under it, along its end direction, to the middle of the covered run (a crossing's side ends on the
+  curb's centre line; the run is the other line's width), and to the patch edge where the cover
+  reaches it. Elsewhere the end stays where thinning leaves it: at the centre of the line's round cap
+  (OpenCV's thick lines, as the GT rasters are drawn), which is the line's own end;
 - :func:`covered`: how much of a straight gap between two ends lies on pixels of some class; a gap
   that is covered is bridged however long it is (:func:`pmapnet.vectorize.trace.join_pieces`), as the
   line is only hidden there.
@@ -47,7 +48,6 @@ def extend_ends(
     channels: np.ndarray,
     label: np.ndarray,
     instance: np.ndarray,
-    half_width: list[np.ndarray],
 ) -> list[np.ndarray]:
     """Each open line of ``lines`` with both ends moved outwards along its end direction (the last
     ~3 pixels): past its own mask's remaining half width (``half_width[k]``: the distance transform of
@@ -63,14 +63,14 @@ def extend_ends(
     for k, line in enumerate(out):
         if len(line) < 2 or np.array_equal(line[0], line[-1]):
             continue
-        if len(line) > 2 * END_PX:  # the last pixels put back on the end's axis (thinning bends them)
+        if len(line) > 3 * END_PX:  # the last pixels put back on the end's axis (thinning forks them)
             for end, skip in ((0, 1), (-1, -1)):
-                axis = line[end + 3 * skip] - line[end + END_PX * skip]
-                span = float(np.hypot(*(line[end] - line[end + END_PX * skip])))
-                norm = float(np.hypot(*axis))
+                near, far = line[end + END_PX * skip], line[end + 2 * END_PX * skip]
+                norm = float(np.hypot(*(near - far)))
                 if norm > 0:
-                    line[end] = line[end + END_PX * skip] + axis / norm * span
-                    line[end + skip] = line[end + 2 * skip] = line[end + 3 * skip]
+                    unit = (near - far) / norm
+                    line[end] = near + unit * max(float(np.dot(line[end] - near, unit)), 0.0)
+                    line[end + skip : end + END_PX * skip : skip] = near
             out[k] = line = line[np.r_[True, np.any(np.diff(line, axis=0) != 0, axis=1)]]
         back = min(END_PX, (len(line) - 1) // 2) or 1
         for end, inner in ((0, back), (len(line) - 1, len(line) - 1 - back)):
@@ -106,15 +106,9 @@ def extend_ends(
     outside = seen[rows, run_end] < 0
     visible = steps[first_off] - STEP_PX  # the last own sample
     under = np.where(outside, steps[run_end], visible + 0.5 * (steps[run_end] - visible))
-    # without a cover: the own mask's remaining half width (thinning eats it), less half a pixel
-    grow = np.array(
-        [
-            float(half_width[k][min(max(int(round(t[1])), 0), h - 1), min(max(int(round(t[0])), 0), w - 1)])
-            for k, t in zip(owner, tip)
-        ]
-    )
-    plain = np.maximum(grow - 0.5, 0.0)
-    reach = np.where(starts_cover & has_end, np.maximum(under, plain), plain)
+    # without a cover the end stays: thinning leaves a round-capped line's end (cv2.polylines' caps, as
+    # P-MapNet's and sdprior's rasters draw them) at the cap's centre, which is the line's own end
+    reach = np.where(starts_cover & has_end, np.maximum(under, 0.0), 0.0)
     moved = np.clip(tip + unit * reach[:, None], [-0.5, -0.5], [w - 0.5, h - 0.5])
     for k, end, point in zip(owner, which, moved):
         out[k][end] = point

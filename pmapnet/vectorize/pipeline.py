@@ -11,7 +11,7 @@ from sdprior.classes import CLASSES
 from sdprior.grid import EgoGrid
 
 from ..config.vectorize import VectorizeConfig
-from .centreline import centre_pixels, orientation, part_instances
+from .centreline import centre_pixels, orientation
 from .cover import covered, extend_ends
 from .instances import arg_max, find_instances, softmax
 from .trace import join_pieces, simplify, trace
@@ -71,6 +71,7 @@ def vectorize_heads(
         cfg,
         bridgeable=_bridgeable(label, cfg),
     )
+    lines, line_ids, scores = _with_short_instances(lines, line_ids, scores, instances, probs, cfg)
     lines = simplify(lines, cfg.simplify_px)
     res, x0, y0 = grid.resolution, 0.5 * grid.range_x, 0.5 * grid.range_y
     out = []
@@ -81,31 +82,64 @@ def vectorize_heads(
     return out
 
 
+def _with_short_instances(
+    lines: list[np.ndarray],
+    line_ids: np.ndarray,
+    scores: np.ndarray,
+    instances: Any,
+    probs: np.ndarray,
+    cfg: VectorizeConfig,
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """``lines`` plus a straight segment for each instance that gave no line: one barely longer than its
+    width (a line reaching ~1 m into the patch), which thinning shrinks to a dot. The segment runs along
+    the principal axis of its pixels, between their extremes less the round caps (half the width);
+    kept when at least ``min_length_px`` long. Score: the instance's mean class probability."""
+    ids = instances.ids
+    lost = np.ones(instances.count + 1, bool)
+    lost[0] = False
+    lost[line_ids] = False
+    if not lost.any():
+        return lines, line_ids, scores
+    flat = ids.ravel()
+    nonzero = np.flatnonzero(flat)
+    chosen = nonzero[lost[flat[nonzero]]]
+    if chosen.size == 0:
+        return lines, line_ids, scores
+    owner = flat[chosen]
+    _, rows, cols = np.unravel_index(chosen, ids.shape)
+    prob = probs[1:].reshape(-1)[chosen]
+    order = np.argsort(owner, kind="stable")
+    starts = np.flatnonzero(np.r_[True, np.diff(owner[order]) != 0])
+    new_lines, new_ids, new_scores = list(lines), list(line_ids.tolist()), list(scores.tolist())
+    for group in np.split(order, starts[1:]):
+        if group.size < max(cfg.dbscan_small_px, 3):
+            continue
+        xy = np.column_stack([cols[group], rows[group]]).astype(np.float64)
+        centre = xy.mean(axis=0)
+        _, vectors = np.linalg.eigh(np.cov((xy - centre).T))
+        major, minor = vectors[:, 1], vectors[:, 0]
+        along, across = (xy - centre) @ major, (xy - centre) @ minor
+        cap = 0.5 * float(across.max() - across.min())
+        low, high = float(along.min()) + cap, float(along.max()) - cap
+        if high - low < cfg.min_length_px:
+            continue
+        new_lines.append(np.array([centre + low * major, centre + high * major]))
+        new_ids.append(int(owner[group[0]]))
+        new_scores.append(float(prob[group].mean()))
+    return new_lines, np.array(new_ids, np.int64), np.array(new_scores, np.float64)
+
+
 def _extended(
     lines: list[np.ndarray], line_ids: np.ndarray, branch: np.ndarray, instances: Any, label: np.ndarray
 ) -> list[np.ndarray]:
-    """:func:`~.cover.extend_ends` of the main lines (a branch's inner end is on its line), with each
-    line's class's distance transform (pixels to the edge of its instance: touching instances parted)."""
-    import cv2
-
+    """:func:`~.cover.extend_ends` of the main lines (a branch's inner end is on its line)."""
     classes = instances.classes[line_ids - 1]
-    dist = {
-        int(c): cv2.distanceTransform(part_instances(instances.ids[int(c)]).astype(np.uint8), cv2.DIST_L2, 3)
-        for c in np.unique(classes)
-    }
     instance = np.zeros(label.shape, np.int64)
     for c in range(instances.ids.shape[0]):
         own = label == c + 1
         instance[own] = instances.ids[c][own]
     mains = np.flatnonzero(~branch)
-    moved = extend_ends(
-        [lines[k] for k in mains],
-        line_ids[mains],
-        classes[mains] + 1,
-        label,
-        instance,
-        [dist[int(classes[k])] for k in mains],
-    )
+    moved = extend_ends([lines[k] for k in mains], line_ids[mains], classes[mains] + 1, label, instance)
     out = list(lines)
     for k, line in zip(mains.tolist(), moved):
         out[k] = line
