@@ -149,8 +149,14 @@ def test_reference_has_p_mapnets_camera_branch_size():
     # EfficientNet-B0 without its classifier head (P-MapNet builds 1,693,160 more, never run) + Up(432 -> 64)
     assert count(source.camencode.trunk) == 3_595_388 and count(source.camencode.up1) == 285_952
     assert count(source) == 68_738_940
-    names = {name for name, _ in source.named_parameters()}
-    assert {"camencode.trunk._conv_stem.weight", "view_fusion.hw_mat.5.2.weight"} <= names
+    # the names and shapes of P-MapNet's own camera branch (its classes built at 120 x 60 m,
+    # fixtures/pmapnet), but for EfficientNet's classifier head, which it never runs
+    doc = json.loads((FIXTURES / "pmapnet" / "pmapnet_sd_cam_keys.json").read_text())
+    head = ("camencode.trunk._conv_head.", "camencode.trunk._bn1.", "camencode.trunk._fc.")
+    theirs = {k: tuple(shape) for k, shape, _ in doc["keys"] if k.startswith(("camencode.", "view_fusion."))}
+    ours = {k: tuple(v.shape) for k, v in source.state_dict().items()}
+    assert ours == {k: v for k, v in theirs.items() if not k.startswith(head)}
+    assert len(theirs) - len(ours) == 8  # the head: its conv (1), batch norm (5 tensors), linear layer (2)
     fast = CameraBEV(64, grid, "fast")
     assert len(fast.view_fusion.hw_mat) == 1 and count(fast) < count(source) / 25
 
