@@ -42,8 +42,9 @@ Differences from the reference (``model/hdmapnet.py``, ``model/utils/homography.
 
 ``variant``: ``reference`` — P-MapNet's structure and size (6 cameras, 128 x 352 images, 64 channels,
 120 x 60 m @ 0.3 m: CamEncode 3,881,340 + view MLPs 64,857,600 = 68,738,940 parameters; P-MapNet's module
-has 70,432,100, the 1,693,160 more being the unused classifier head). The parameter names follow the
-reference (``camencode.trunk._blocks...``, ``view_fusion.hw_mat.i...``). ``fast``: EfficientNet at half
+has 70,432,100, the 1,693,160 more being the unused classifier head). The parameters and buffers
+have P-MapNet's names and shapes (``camencode.trunk._blocks...``, ``view_fusion.hw_mat.i...``; tested
+against the key list of its own classes, fixtures/pmapnet), the head's excepted. ``fast``: EfficientNet at half
 width and half depth (width/depth coefficients 0.5) and ONE view MLP shared by all cameras, through
 ``view_hidden`` (512) hidden units: Linear(fv → hidden) + ReLU + Linear(hidden → Hb·Wb) + ReLU; same
 inputs and outputs. A shared MLP is one mapping for every camera: where the cameras' intrinsics differ
