@@ -187,7 +187,8 @@ def test_the_pruning_bound_never_exceeds_the_distance_sum(seed):
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 2**31 - 1))
 def test_lines_inside_the_box_skip_the_overlay_with_the_same_cut(seed):
-    # inside and outside the box, across and along its border, self-crossing, closed, with repeated points
+    # inside and outside the box, across, along and ending on its border, self-crossing, closed, with
+    # repeated points
     from vector_eval_pmapnet_reference import clip_parts as reference_clip
 
     from sdprior.metrics.vector_eval.inputs import clip_parts
@@ -197,7 +198,10 @@ def test_lines_inside_the_box_skip_the_overlay_with_the_same_cut(seed):
     for _ in range(12):
         n = int(rng.integers(2, 7))
         pts = rng.uniform(-1, 1, 2) * rng.choice([5.0, 14.0, 16.0]) + rng.normal(0, rng.choice([0.5, 4.0]), (n, 2))
-        kind = rng.integers(0, 4)
+        kind = rng.integers(0, 5)
+        if kind == 4:  # ending on the border, as GT lines cut to the patch do
+            pts[0, int(rng.integers(0, 2))] = rng.choice([-15.0, 15.0])
+            pts[-1, int(rng.integers(0, 2))] = rng.choice([-15.0, 15.0])
         if kind == 1:
             pts = np.vstack((pts, pts[:1]))  # closed
         elif kind == 2:

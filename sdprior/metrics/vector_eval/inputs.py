@@ -161,14 +161,23 @@ def clip_parts(lines: Lines, box: tuple[float, float, float, float]) -> tuple[Li
         return lines, np.zeros(0, dtype=bool)
     geoms = lines.geoms()
     area = shapely.box(*box)
-    # a simple open line strictly inside the box, without repeated points, is its own cut (GEOS gives back
-    # the same vertices in the same order): only the others go through the overlay
+    # a simple open line without repeated points whose vertices lie strictly inside the box, but for its ends,
+    # which may lie on its border (as the lines of a GT file cut to the patch do), is its own cut: GEOS gives
+    # back the same vertices in the same order (tested against the overlay); only the others go through it
+    x, y = lines.coords[:, 0], lines.coords[:, 1]
+    strict = (x > box[0]) & (x < box[2]) & (y > box[1]) & (y < box[3])
+    closed = (x >= box[0]) & (x <= box[2]) & (y >= box[1]) & (y <= box[3])
+    ends = lines.starts + lines.counts - 1
+    is_end = np.zeros(len(x), dtype=bool)
+    is_end[lines.starts] = True
+    is_end[ends] = True
+    inside = np.logical_and.reduceat(np.where(is_end, closed, strict), lines.starts)
+    inside &= (lines.counts > 2) | strict[lines.starts] | strict[ends]  # not a chord along the border
     seg = np.diff(lines.coords, axis=0)
-    repeated = np.zeros(len(lines), dtype=bool)
     zero = np.flatnonzero((seg == 0).all(axis=1))
     owner = np.searchsorted(lines.starts, zero, side="right") - 1
-    repeated[owner[zero + 1 < lines.starts[owner] + lines.counts[owner]]] = True
-    inside = ~repeated & shapely.contains_properly(area, geoms) & ~shapely.is_closed(geoms)
+    inside[owner[zero + 1 <= ends[owner]]] = False  # a repeated point
+    inside[inside] = ~shapely.is_closed(geoms[inside])
     inside[inside] = shapely.is_simple(geoms[inside])
     cut = geoms.copy()
     cut[~inside] = shapely.intersection(geoms[~inside], area)
