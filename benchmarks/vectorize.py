@@ -36,7 +36,7 @@ def main() -> None:
     from cli.sdprior import main as sdprior_main
     from pmapnet.vectorize import pipeline, vectorize_heads
     from pmapnet.vectorize.oracle import oracle_heads
-    from pmapnet.vectors import cache_gt_vectors
+    from pmapnet.vectors import cache_gt_vectors, merged_outlines
     from sdprior.cache import CacheDataset
     from sdprior.metrics.vector_eval import evaluate_vectors
     from sdprior.vectors import vectors_frame
@@ -123,25 +123,6 @@ def main() -> None:
                 f"{c} " + "/".join(f"{r['ap'][c][t]:.3f}" for t in ("0.5", "1.0", "1.5")) for c in r["ap"]
             )
             print(f"  {p:8s} mAP {r['map']:.3f}  ({per_class}; AP at 0.5/1.0/1.5 m)")
-
-
-def merged_outlines(gt, sample_ids):  # type: ignore[no-untyped-def]
-    """GT elements per sample with the parts of one cut outline joined where they meet: a closed
-    boundary or ped-crossing outline that the patch cuts is split by shapely at the outline's first
-    vertex as well, into two parts sharing that end point exactly; MapTR's and P-MapNet's GT code
-    (``poly_geoms_to_vectors``: ``ops.linemerge`` of the clipped exterior) joins them, sdprior's
-    ``gt_vectors`` does not. Dividers are not merged (their GT code does not)."""
-    import shapely
-
-    out = {sid: [] for sid in sample_ids}
-    for sid, frame in gt.groupby("sample_id"):
-        for cls, geoms in frame.groupby("class").geometry:
-            if cls == "divider":
-                out[sid].extend((cls, np.asarray(g.coords)) for g in geoms)
-                continue
-            merged = shapely.line_merge(shapely.multilinestrings(list(geoms)))
-            out[sid].extend((cls, np.asarray(g.coords)) for g in shapely.get_parts(merged))
-    return out
 
 
 def picture(path: str, ds, grid, gt, pred, index: int) -> None:  # type: ignore[no-untyped-def]

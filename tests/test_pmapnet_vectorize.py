@@ -84,6 +84,83 @@ def test_an_instance_in_pieces_far_apart_keeps_every_piece_and_a_small_gap_is_jo
     assert len(apart) == 2
 
 
+def _nearest(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    """For each target point, the distance to the nearest of ``points``."""
+    return np.min(np.linalg.norm(points[None] - targets[:, None], axis=2), axis=1)
+
+
+def test_a_crossing_whose_short_sides_lie_under_the_curbs_is_one_ring_on_the_curbs():
+    # the arg-max hides the crossing's short sides under the two boundaries (boundary > ped_crossing)
+    corners = np.array([(-2.0, -3.0), (2.0, -3.0), (2.0, 3.0), (-2.0, 3.0)])
+    ring = np.vstack([corners, corners[:1]])
+    curbs = [(2, 2, line(-9, 3, 9, 3)), (2, 3, line(-9, -3, 9, -3))]
+    heads = heads_of([(1, 1, ring), *curbs])
+    crossings = [e for e in vectorize_heads(*heads, GRID) if e.cls == "ped_crossing"]
+    assert len(crossings) == 1
+    points = crossings[0].points
+    assert np.array_equal(points[0], points[-1])  # closed
+    assert _nearest(points, corners).max() < 0.15  # its corners on the curbs' centre lines, not inside them
+    assert _nearest(corners, points[:-1]).max() < 0.15
+    # not bridged across the curbs: two open sides, still reaching the curbs' centre lines
+    sides = [e for e in vectorize_heads(*heads, GRID, VectorizeConfig(cover_join_px=0)) if e.cls == "ped_crossing"]
+    assert len(sides) == 2
+    for e in sides:
+        assert sorted(np.round(e.points[[0, -1], 1], 1).tolist()) == pytest.approx([-3.0, 3.0], abs=0.15)
+
+
+def test_a_divider_hidden_under_another_class_is_bridged_where_the_gap_is_covered():
+    # two touching boundaries hide 10 px of the divider (more than the trace's 7 px bridges)
+    curbs = [(2, 2, line(-0.25, -4, -0.25, 4)), (2, 3, line(0.25, -4, 0.25, 4))]
+    heads = heads_of([(0, 1, line(-9, 0, 9, 0)), *curbs])
+    cfg = VectorizeConfig(join_px=2)  # too short for a plain join: only the cover rule bridges it
+    dividers = [e for e in vectorize_heads(*heads, GRID, cfg) if e.cls == "divider"]
+    assert len(dividers) == 1
+    assert dividers[0].points[[0, -1], 0] == pytest.approx([-9.0, 9.0], abs=0.15)
+    assert np.abs(dividers[0].points[:, 1]).max() < 0.1
+    # never joined: two pieces, each hidden end carried to the middle of the cover (x = 0), not left at
+    # its near edge (so that with a join they meet)
+    apart = [e for e in vectorize_heads(*heads, GRID, VectorizeConfig(join_px=0)) if e.cls == "divider"]
+    assert len(apart) == 2
+    assert sorted(abs(float(e.points[k, 0])) for e in apart for k in (0, -1))[:2] == pytest.approx([0, 0], abs=0.2)
+
+
+def test_an_instance_smaller_than_min_samples_is_kept_and_its_neighbour_ends_straight():
+    # a 0.5 m divider continuing a 14 m one (another map polyline): ~45 px, under DBSCAN's min_samples (50)
+    heads = heads_of([(0, 1, line(-9, 0, 5, 0)), (0, 2, line(5, 0, 5.5, 0))])
+    elements = sorted(vectorize_heads(*heads, GRID), key=lambda e: float(e.points[0, 0]))
+    assert [e.cls for e in elements] == ["divider", "divider"]
+    long, short = elements
+    assert long.points[[0, -1], 0] == pytest.approx([-9.0, 5.0], abs=0.1)  # its ends: the line's own ends
+    assert np.abs(long.points[:, 1]).max() < 0.1  # not bent into a thinning fork at the junction
+    assert short.points[[0, -1], 0] == pytest.approx([5.0, 5.5], abs=0.1)
+
+
+def test_a_line_along_the_patch_edge_is_joined_across_a_gap_not_taken_for_a_cut():
+    crossing = np.array([(-1.0, 3.0), (-1.0, 6.0), (1.0, 6.0), (1.0, 3.0), (-1.0, 3.0)])  # cut by the edge
+    heads = heads_of([(0, 1, line(-9, 4.85, 9, 4.85)), (1, 2, crossing)])
+    dividers = [e for e in vectorize_heads(*heads, GRID) if e.cls == "divider"]
+    assert len(dividers) == 1
+    assert dividers[0].points[[0, -1], 0] == pytest.approx([-9.0, 9.0], abs=0.15)
+
+
+def test_the_fast_arg_max_and_instance_parting_equal_their_definitions():
+    from pmapnet.vectorize.centreline import part_instances
+    from pmapnet.vectorize.instances import arg_max
+
+    rng = np.random.default_rng(4)
+    scores = rng.normal(size=(4, 30, 40)).astype(np.float32)
+    scores[1:3, :5] = 7.0  # ties: the first channel wins
+    assert np.array_equal(arg_max(scores), scores.argmax(axis=0))
+    ids = rng.integers(0, 6, (30, 40)).astype(np.int32)
+    padded = np.pad(ids, 1)
+    expected = ids > 0
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            nb = padded[1 + dr : 31 + dr, 1 + dc : 41 + dc]
+            expected &= ~((nb > 0) & (nb < ids))
+    assert np.array_equal(part_instances(ids), expected)
+
+
 def test_more_than_255_instances_are_all_found():
     grid = EgoGrid.make((60.0, 30.0), 0.15)  # 200 x 400 px
     lines = []
@@ -176,7 +253,7 @@ def nuscenes_cache(tmp_path_factory):
 
 
 def test_oracle_heads_of_the_gt_rasters_vectorise_close_to_the_gt_vectors(nuscenes_cache):
-    from pmapnet.vectors import cache_gt_vectors, hd_sources
+    from pmapnet.vectors import cache_gt_vectors, hd_sources, merged_outlines
     from sdprior.cache import CacheDataset
     from sdprior.metrics.vector_eval import evaluate_vectors
     from sdprior.vectors import vectors_frame
@@ -194,12 +271,18 @@ def test_oracle_heads_of_the_gt_rasters_vectorise_close_to_the_gt_vectors(nuscen
     gt = gt[gt["sample_id"].isin(pred)]
     gt.attrs = {k: dict(v, sample_ids=list(pred)) if isinstance(v, dict) and "sample_ids" in v else v
                 for k, v in gt.attrs.items()}  # fmt: skip
-    result = evaluate_vectors(vectors_frame(pred, role="pred"), gt, protocol="maptr", range_m=(60.0, 30.0))
-    # Measured 0.71 on these 7 samples (0.64 on every 5th). Not the issue's 0.9: the arg-max of
-    # P-MapNet's 4-way soft-max keeps one class per pixel, so every divider is cut where a crossing or a
-    # boundary covers it and ped-crossing outlines lose their short sides; see docs/vectors.md.
-    assert result["map"] >= 0.65
-    assert result["ap"]["divider"]["1.5"] >= 0.85
+    frame = vectors_frame(pred, role="pred")
+    result = evaluate_vectors(frame, gt, protocol="maptr", range_m=(60.0, 30.0))
+    # Against sdprior's GT as it is: measured 0.79 on these 7 samples (0.74 on all 70). What is left is
+    # sdprior.vectors.gt_vectors's own split of a cut outline at its first vertex, which no heads show
+    # (pmapnet.vectors.merged_outlines); against the GT as MapTR's code builds it (those parts merged):
+    # measured 0.96 here, 0.90 on all 70 (benchmarks/vectorize.py, docs/vectors.md).
+    assert result["map"] >= 0.75
+    assert result["ap"]["divider"]["0.5"] >= 0.9
+    merged = vectors_frame(merged_outlines(gt, list(pred)), role="gt", range_m=(60.0, 30.0))
+    fair = evaluate_vectors(frame, merged, protocol="maptr", range_m=(60.0, 30.0))
+    assert fair["map"] >= 0.9
+    assert min(fair["ap"][c]["1.5"] for c in fair["ap"]) >= 0.9
 
 
 # -- the commands ------------------------------------------------------------------------------------------

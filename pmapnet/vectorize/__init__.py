@@ -11,7 +11,11 @@ confidence = mean class probability. What differs from P-MapNet's code, and why:
 - an instance in several pieces (a line clipped by the patch, or broken) gives one polyline per piece,
   each with its own score, where P-MapNet's walk keeps what it reaches from a random pixel;
 - deterministic: no random start pixel; side branches and rings are kept (P-MapNet's walk stops at both);
-- class masks may overlap after closing: each class keeps its own instance map.
+- class masks may overlap after closing: each class keeps its own instance map;
+- what the arg-max hides is given back (:mod:`.cover`): a line end that runs into another class's
+  pixels goes on under them (a ped crossing's sides reach the curb), gaps covered by other classes are
+  bridged and rings closed across them; instances smaller than DBSCAN's ``min_samples`` are clustered
+  in a second pass, and one too short to thin becomes a segment along its pixels.
 
 Parameters: :class:`pmapnet.config.vectorize.VectorizeConfig` (``[vectorize]``). Torch-free: heads are
 numpy arrays (:func:`vectorize_outputs` takes a batch of tensors).

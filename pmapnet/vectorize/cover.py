@@ -9,8 +9,9 @@ parts back (all in pixels, ``(column, row)`` coordinates):
 - :func:`extend_ends`: where an open line runs into another class's pixels (a *cover*) its end goes on
   under it, along its end direction, to the middle of the covered run (a crossing's side ends on the
   curb's centre line; the run is the other line's width), and to the patch edge where the cover
-  reaches it. Elsewhere the end stays where thinning leaves it: at the centre of the line's round cap
-  (OpenCV's thick lines, as the GT rasters are drawn), which is the line's own end;
+  reaches it. Elsewhere the end goes to the centre of the line's round cap (OpenCV's thick lines, as
+  the GT rasters are drawn), which is the line's own end: thinning leaves some ends there and eats
+  into others;
 - :func:`covered`: how much of a straight gap between two ends lies on pixels of some class; a gap
   that is covered is bridged however long it is (:func:`pmapnet.vectorize.trace.join_pieces`), as the
   line is only hidden there.
@@ -48,6 +49,7 @@ def extend_ends(
     channels: np.ndarray,
     label: np.ndarray,
     instance: np.ndarray,
+    half_width: list[np.ndarray],
 ) -> list[np.ndarray]:
     """Each open line of ``lines`` with both ends moved outwards along its end direction (the last
     ~3 pixels): past its own mask's remaining half width (``half_width[k]``: the distance transform of
@@ -59,7 +61,7 @@ def extend_ends(
     ends stay inside the patch."""
     h, w = label.shape
     out = [np.asarray(line, np.float64).copy() for line in lines]
-    tips, dirs, owner, which = [], [], [], []
+    tips, dirs, owner, which, inners = [], [], [], [], []
     for k, line in enumerate(out):
         if len(line) < 2 or np.array_equal(line[0], line[-1]):
             continue
@@ -78,6 +80,7 @@ def extend_ends(
             norm = float(np.hypot(*d))
             if norm > 0:
                 tips.append(line[end])
+                inners.append(line[inner])
                 dirs.append(d / norm)
                 owner.append(k)
                 which.append(end)
@@ -106,9 +109,16 @@ def extend_ends(
     outside = seen[rows, run_end] < 0
     visible = steps[first_off] - STEP_PX  # the last own sample
     under = np.where(outside, steps[run_end], visible + 0.5 * (steps[run_end] - visible))
-    # without a cover the end stays: thinning leaves a round-capped line's end (cv2.polylines' caps, as
-    # P-MapNet's and sdprior's rasters draw them) at the cap's centre, which is the line's own end
-    reach = np.where(starts_cover & has_end, np.maximum(under, 0.0), 0.0)
+    # without a cover: the end goes to the centre of the line's round cap (cv2.polylines' caps, as
+    # P-MapNet's and sdprior's rasters draw them), the line's own end: the last own pixel less the line's
+    # half width (its distance transform at the end's inner point, less the pixel it counts itself);
+    # thinning leaves some ends there already and eats into others (Zhang-Suen is not symmetric)
+    inner = np.array(inners)
+    r = np.clip(np.round(inner[:, 1]).astype(np.int64), 0, h - 1)
+    c = np.clip(np.round(inner[:, 0]).astype(np.int64), 0, w - 1)
+    half = np.array([float(half_width[k][ri, ci]) for k, ri, ci in zip(owner, r, c)]) - 1.0
+    plain = np.maximum(visible - np.maximum(half, 0.0), 0.0)
+    reach = np.where(starts_cover & has_end, np.maximum(under, plain), plain)
     moved = np.clip(tip + unit * reach[:, None], [-0.5, -0.5], [w - 0.5, h - 0.5])
     for k, end, point in zip(owner, which, moved):
         out[k][end] = point

@@ -11,7 +11,7 @@ from sdprior.classes import CLASSES
 from sdprior.grid import EgoGrid
 
 from ..config.vectorize import VectorizeConfig
-from .centreline import centre_pixels, orientation
+from .centreline import centre_pixels, orientation, part_instances
 from .cover import covered, extend_ends
 from .instances import arg_max, find_instances, softmax
 from .trace import join_pieces, simplify, trace
@@ -132,14 +132,28 @@ def _with_short_instances(
 def _extended(
     lines: list[np.ndarray], line_ids: np.ndarray, branch: np.ndarray, instances: Any, label: np.ndarray
 ) -> list[np.ndarray]:
-    """:func:`~.cover.extend_ends` of the main lines (a branch's inner end is on its line)."""
+    """:func:`~.cover.extend_ends` of the main lines (a branch's inner end is on its line), with each
+    line's class's distance transform (pixels to the edge of its instance: touching instances parted)."""
+    import cv2
+
     classes = instances.classes[line_ids - 1]
+    dist = {
+        int(c): cv2.distanceTransform(part_instances(instances.ids[int(c)]).astype(np.uint8), cv2.DIST_L2, 3)
+        for c in np.unique(classes)
+    }
     instance = np.zeros(label.shape, np.int64)
     for c in range(instances.ids.shape[0]):
         own = label == c + 1
         instance[own] = instances.ids[c][own]
     mains = np.flatnonzero(~branch)
-    moved = extend_ends([lines[k] for k in mains], line_ids[mains], classes[mains] + 1, label, instance)
+    moved = extend_ends(
+        [lines[k] for k in mains],
+        line_ids[mains],
+        classes[mains] + 1,
+        label,
+        instance,
+        [dist[int(classes[k])] for k in mains],
+    )
     out = list(lines)
     for k, line in zip(mains.tolist(), moved):
         out[k] = line

@@ -317,31 +317,6 @@ def _oriented(line: np.ndarray) -> np.ndarray:
     return line
 
 
-def extend_ends(lines: list[np.ndarray], half_width: list[np.ndarray], shape: tuple[int, int]) -> list[np.ndarray]:
-    """Each open line with both ends moved outwards along its end direction by the local half width of its
-    mask there (``half_width[k]``: that line's class's distance transform, pixels): thinning eats about
-    half a line width at each end of a line, which this gives back. Ends stay inside the patch."""
-    h, w = shape
-    out = []
-    for line, dist in zip(lines, half_width):
-        if len(line) < 2 or np.array_equal(line[0], line[-1]):
-            out.append(line)
-            continue
-        line = line.astype(np.float64).copy()
-        for end, inner in ((0, min(3, len(line) - 1)), (-1, max(-4, -len(line)))):
-            tip = line[end]
-            direction = tip - line[inner]
-            norm = float(np.hypot(*direction))
-            if norm == 0:
-                continue
-            r, c = int(round(tip[1])), int(round(tip[0]))
-            grow = float(dist[min(max(r, 0), h - 1), min(max(c, 0), w - 1)])
-            moved = tip + direction / norm * max(grow - 0.5, 0.0)
-            line[end] = np.clip(moved, [-0.5, -0.5], [w - 0.5, h - 0.5])
-        out.append(line)
-    return out
-
-
 def simplify(lines: list[np.ndarray], tolerance: float) -> list[np.ndarray]:
     """Douglas-Peucker (shapely, topology not preserved: a line may not cross itself anyway) of every
     line at once; ``tolerance`` 0 returns them unchanged."""
