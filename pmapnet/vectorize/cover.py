@@ -113,10 +113,10 @@ def extend_ends(
     # P-MapNet's and sdprior's rasters draw them), the line's own end: the last own pixel less the line's
     # half width (its distance transform at the end's inner point, less the pixel it counts itself);
     # thinning leaves some ends there already and eats into others (Zhang-Suen is not symmetric)
-    inner = np.array(inners)
-    r = np.clip(np.round(inner[:, 1]).astype(np.int64), 0, h - 1)
-    c = np.clip(np.round(inner[:, 0]).astype(np.int64), 0, w - 1)
-    half = np.array([float(half_width[k][ri, ci]) for k, ri, ci in zip(owner, r, c)]) - 1.0
+    inner_xy = np.array(inners)
+    at_row = np.clip(np.round(inner_xy[:, 1]).astype(np.int64), 0, h - 1).tolist()
+    at_col = np.clip(np.round(inner_xy[:, 0]).astype(np.int64), 0, w - 1).tolist()
+    half = np.array([float(half_width[k][r, c]) for k, r, c in zip(owner, at_row, at_col)]) - 1.0
     plain = np.maximum(visible - np.maximum(half, 0.0), 0.0)
     reach = np.where(starts_cover & has_end, np.maximum(under, plain), plain)
     moved = np.clip(tip + unit * reach[:, None], [-0.5, -0.5], [w - 0.5, h - 0.5])
