@@ -24,15 +24,19 @@ The mapping (P-MapNet name → ours) is the table of :class:`Rule` rows below: :
 (1, N + 1, D) table, of which P-MapNet's forward adds ``pos_embed[:, :-1]`` to the N tokens (so it is
 the LAST row that goes unused, not the class token's first row); ours is (1, N, D) = that slice.
 
-P-MapNet's LiDAR encoder (``pp.*``, PointPillars) is imported by :data:`POINT_PILLARS` when
-``model.bev_source`` ends with a ``lidar`` part (``camera+lidar``, ``observed+lidar``: P-MapNet
-concatenates camera then LiDAR channels, and its post-BEV weights expect that order) of the reference
-variant; otherwise it is reported.
+P-MapNet's sensor encoders are imported when ``model.bev_source`` has them, of the reference variant, in
+P-MapNet's channel order (camera, then LiDAR: its post-BEV weights expect it): its LiDAR encoder
+(``pp.*``, PointPillars, by :data:`POINT_PILLARS`) into a ``lidar`` part named last (``camera+lidar``,
+``observed+lidar``), its camera branch (``camencode.*``, ``view_fusion.*``, by :data:`CAMERA_BRANCH`;
+EfficientNet's classifier head, which it never runs, reported as unused) into a ``camera`` part named
+first (``camera``, ``camera+lidar``). The view MLPs' shapes depend on the grid; P-MapNet's 60 m models
+project onto a 2x-scaled camera grid, so their view weights fit a 120 x 60 m grid, not our 60 x 30 m
+one (a one-line shape misfit). Otherwise the encoders are reported.
 
 Not imported, and REPORTED (counted by prefix in the command's output and in ``run.json``), never
 dropped silently: P-MapNet's camera encoder (``camencode.*``: EfficientNet-B0 + Up; ``view_fusion.*``:
-the per-camera MLP view transformer; its IPM holds no tensors), its LiDAR encoder when the BEV source
-has no ``lidar`` part, and what
+the per-camera MLP view transformer; its IPM holds no tensors) when the BEV source has no ``camera``
+part, its LiDAR encoder when it has no ``lidar`` part, and what
 P-MapNet's forward never reads: timm's own ``patch_embed.*`` (the MAE uses ``map_patch_embed``), the
 classifier ``head.*``, ``cls_token`` and the last ``pos_embed`` row; plus the part of a ``PMapNet_HD``
 checkpoint that the chosen kind does not hold. Any other name is an error (not a P-MapNet checkpoint, or
@@ -228,6 +232,16 @@ POINT_PILLARS: tuple[Rule, ...] = (
     Rule("{rest*}", "trunk.{rest*}", "swap-xy"),
 )
 
+#: P-MapNet's camera branch (model/pmapnet_sd.py: ``camencode`` = CamEncode, EfficientNet-B0 ``trunk`` + ``up1``;
+#: ``view_fusion`` = ViewTransformation, one MLP per camera) → our reference
+#: :class:`~pmapnet.models.bev.camera.CameraBEV`, which uses the same names (its IPM holds no tensors)
+CAMERA_BRANCH: tuple[Rule, ...] = (
+    Rule("camencode.{rest*}", "camencode.{rest*}"),
+    Rule("view_fusion.{rest*}", "view_fusion.{rest*}"),
+)
+#: EfficientNet-B0's classifier head, which P-MapNet builds and never runs (``extract_endpoints``)
+CAMERA_HEAD_PREFIXES = ("camencode.trunk._conv_head.", "camencode.trunk._bn1.", "camencode.trunk._fc.")
+
 #: the name prefixes of PMapNet_SD's post-BEV modules (what SD_MODEL maps)
 SD_PREFIXES = ("conv_osm.", "conv_bev.", "input_proj.", "sdmap_crossattn.", "conv_up.", "bevencode.")
 
@@ -247,9 +261,14 @@ class Part:
 
 CAMERA = Part(
     "camera encoder",
-    "EfficientNet-B0 image encoder and per-camera MLP view transformer; pmapnet has none, its BEV map comes "
-    "from model.bev_source",
+    "EfficientNet-B0 image encoder and per-camera MLP view transformer; imported only when model.bev_source "
+    "has a 'camera' part (of the reference variant)",
     ("camencode.", "view_fusion."),
+)
+CAMERA_HEAD = Part(
+    "unused camera head",
+    "EfficientNet-B0's conv head, batch norm and classifier: built by P-MapNet, never run",
+    CAMERA_HEAD_PREFIXES,
 )
 LIDAR = Part(
     "LiDAR encoder",
@@ -296,6 +315,22 @@ def detect(state: Mapping[str, Any], source: str = "checkpoint") -> Layout:
     )
 
 
+def camera_prefix(bev_source: str) -> str | None:
+    """Where the ``camera`` part of a BEV source lives in the SD model's state dict (``bev_source.`` alone,
+    ``bev_source.parts.0.`` first in a combination), None without one; it must come first (P-MapNet's
+    channel order: camera, then LiDAR), a one-line ConfigError otherwise."""
+    parts = registry.bev_parts(bev_source)
+    if "camera" not in parts:
+        return None
+    if parts[0] != "camera" or parts.count("camera") > 1:
+        raise ConfigError(
+            f"model.bev_source is {bev_source!r}: P-MapNet concatenates its camera BEV then its LiDAR BEV, so the "
+            "'camera' part must come first, once (e.g. 'camera+lidar')",
+            key="model.bev_source",
+        )
+    return "bev_source." if len(parts) == 1 else "bev_source.parts.0."
+
+
 def lidar_prefix(bev_source: str) -> str | None:
     """Where the ``lidar`` part of a BEV source lives in the SD model's state dict (``bev_source.`` alone,
     ``bev_source.parts.K.`` in a combination), None without one.
@@ -316,14 +351,25 @@ def lidar_prefix(bev_source: str) -> str | None:
 
 
 def tables(
-    kind: str, layout: Layout, source: str = "checkpoint", lidar_at: str | None = None
+    kind: str,
+    layout: Layout,
+    source: str = "checkpoint",
+    lidar_at: str | None = None,
+    camera_at: str | None = None,
 ) -> tuple[tuple[Rule, ...], tuple[Part, ...]]:
     """The rules that map a ``layout`` checkpoint onto a run of ``kind``, and the parts not imported.
-    ``lidar_at``: the prefix of the SD model's LiDAR encoder (:func:`lidar_prefix`), whose weights then
-    come from P-MapNet's ``pp.*``."""
+    ``lidar_at`` / ``camera_at``: the prefixes of the SD model's LiDAR / camera encoders
+    (:func:`lidar_prefix`, :func:`camera_prefix`), whose weights then come from P-MapNet's ``pp.*`` /
+    ``camencode.*`` and ``view_fusion.*``."""
     mae = layout.mae_prefix
-    not_imported = [CAMERA] + ([LIDAR] if lidar_at is None or kind == "mae-pretrain" else [])
-    sd_rules = SD_MODEL if lidar_at is None else SD_MODEL + _nest("pp.", lidar_at, POINT_PILLARS)
+    if kind == "mae-pretrain":
+        lidar_at = camera_at = None
+    not_imported = ([CAMERA] if camera_at is None else [CAMERA_HEAD]) + ([LIDAR] if lidar_at is None else [])
+    sd_rules = SD_MODEL
+    if lidar_at is not None:
+        sd_rules += _nest("pp.", lidar_at, POINT_PILLARS)
+    if camera_at is not None:
+        sd_rules += _nest("", camera_at, CAMERA_BRANCH)
     if mae is not None and kind != "sd":
         not_imported.append(_unused(mae))
     if kind in ("sd", "refine") and not layout.has_sd:
@@ -341,7 +387,7 @@ def tables(
         )
     if kind == "mae-pretrain":
         if layout.has_sd:
-            sd_parts = SD_PREFIXES + ("pp.",) if lidar_at is not None else SD_PREFIXES
+            sd_parts = SD_PREFIXES
             not_imported.append(Part("SD-prior model", "an import as an 'sd' or 'refine' run holds it", sd_parts))
         return _nest(mae, "mae.", MAE_HEAD), tuple(not_imported)
     if kind == "refine":
@@ -661,20 +707,29 @@ def _resolve_config(config: RunConfig | str | Path | None) -> RunConfig:
     return cfg
 
 
-def _fresh_prefixes(kind: str, bev_source: str, lidar_at: str | None) -> tuple[str, ...]:
+def _fresh_prefixes(kind: str, bev_source: str, imported: tuple[str | None, ...]) -> tuple[str, ...]:
     """The BEV-source keys a P-MapNet checkpoint does not hold (seeded initialisation): all of the BEV
-    source, except its LiDAR part (imported from ``pp.*``)."""
+    source, except its parts whose prefixes are ``imported`` (the LiDAR and camera encoders)."""
     if kind == "mae-pretrain":
         return ()
     within = "sd_model." if kind == "refine" else ""
-    if lidar_at is None:
+    if "bev_source." in imported:  # a single source, imported whole
+        return ()
+    if not any(imported):
         return (within + "bev_source.",)
     n = len(registry.bev_parts(bev_source))
-    return tuple(f"{within}bev_source.parts.{k}." for k in range(n) if f"bev_source.parts.{k}." != lidar_at)
+    return tuple(f"{within}bev_source.parts.{k}." for k in range(n) if f"bev_source.parts.{k}." not in imported)
 
 
-def _check_config(cfg: RunConfig, kind: str, lidar: bool = False) -> EgoGrid:
+def _check_config(cfg: RunConfig, kind: str, lidar: bool = False, camera: bool = False) -> EgoGrid:
     required = REQUIRED[kind]
+    if camera:
+        variant = cfg.model.camera.variant or cfg.model.variant
+        if variant != "reference":
+            raise ConfigError(
+                f"model.camera.variant is {variant!r}; P-MapNet's camera weights need the 'reference' variant",
+                key="model.camera.variant",
+            )
     if lidar:
         required += (
             ("model.lidar.width", 64, "P-MapNet's PointPillarEncoder: PointNet 15 -> 64"),
@@ -727,7 +782,8 @@ def import_checkpoint(
     layout = detect(state, str(checkpoint))
     kind = kind or default_kind(layout)
     lidar_at = lidar_prefix(cfg.model.bev_source) if kind != "mae-pretrain" else None
-    rules, parts = tables(kind, layout, str(checkpoint), lidar_at)
+    camera_at = camera_prefix(cfg.model.bev_source) if kind != "mae-pretrain" else None
+    rules, parts = tables(kind, layout, str(checkpoint), lidar_at, camera_at)
     if kind == "refine" and not cfg.refine.mae_run:  # the MAE's weights come from this checkpoint
         cfg = cfg.override({"refine.mae_run": os.path.abspath(checkpoint)}, "import")
     elif kind != "refine" and cfg.refine.enabled:
@@ -735,7 +791,7 @@ def import_checkpoint(
             f"refine.mae_run is set: the configuration describes a 'refine' run, not an {kind!r} run (drop [refine])",
             key="refine.mae_run",
         )
-    grid = _check_config(cfg, kind, lidar_at is not None)
+    grid = _check_config(cfg, kind, lidar_at is not None, camera_at is not None)
     inputs: dict[str, Any] = {}
     if kind != "mae-pretrain" and registry.is_plugin(cfg.model.bev_source):
         from .models.bev import bev_source_class
@@ -744,7 +800,7 @@ def import_checkpoint(
         inputs["bev_source"] = {"class": cfg.model.bev_source, "file": file}
     model = KINDS[kind].build(cfg, grid)
     target = model.state_dict()
-    fresh = _fresh_prefixes(kind, cfg.model.bev_source, lidar_at)
+    fresh = _fresh_prefixes(kind, cfg.model.bev_source, (lidar_at, camera_at))
     tables_used = {"sd": ("model.",), "refine": ("model.", "mae."), "mae-pretrain": ("mae.",)}[kind]
     sizes = {k: v for k, v in checkpoint_sizes(state, layout).items() if k.startswith(tables_used)}
     result_plan = plan(

@@ -265,6 +265,37 @@ def test_every_key_of_the_reference_model_has_one_p_mapnet_key_at_its_real_sizes
     assert plan.mapped_keys + sum(c.keys for c in plan.not_imported) == len(source)  # nothing dropped silently
 
 
+@pytest.mark.parametrize(
+    ("fixture", "bev", "channels", "mapped"),
+    [
+        ("pmapnet_sd_cam_keys.json", "camera", 64, 220 + 388),  # camera only
+        ("pmapnet_sd_keys.json", "camera+lidar", 192, 220 + 388 + 86),  # C+L
+    ],
+)
+def test_p_mapnets_sensor_encoders_map_onto_ours_at_their_real_sizes(fixture, bev, channels, mapped):
+    """With a camera (and LiDAR) BEV source every key of P-MapNet's checkpoint is imported but for the
+    EfficientNet classifier head it never runs (8 keys); on the meta device (no memory, no time)."""
+    doc = key_list(fixture)
+    source = {k: tuple(s) for k, s, _ in doc["keys"]}
+    rules, parts = convert.tables(
+        "sd", convert.detect(source), "x", convert.lidar_prefix(bev), convert.camera_prefix(bev)
+    )
+    cfg = RunConfig().override({"model.bev_source": bev, "model.bev_channels": channels})
+    with torch.device("meta"):
+        model = KINDS["sd"].build(cfg, EgoGrid.make((120.0, 60.0), 0.3))
+    target = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    plan = convert.plan(source, target, rules, parts)
+    assert plan.mapped_keys == len(target) == mapped
+    assert [(c.name, c.keys) for c in plan.not_imported] == [("unused camera head", 8)]
+    assert plan.mapped_keys + 8 == len(source) and not plan.fresh
+    pairs = plan.pairs
+    first = "bev_source." if bev == "camera" else "bev_source.parts.0."
+    assert pairs[f"{first}view_fusion.hw_mat.5.2.weight"] == ("view_fusion.hw_mat.5.2.weight", "")
+    assert pairs[f"{first}camencode.trunk._conv_stem.weight"][0] == "camencode.trunk._conv_stem.weight"
+    with pytest.raises(ConfigError, match="'camera' part must come first"):
+        convert.camera_prefix("lidar+camera")
+
+
 def test_the_checkpoints_sizes_are_p_mapnets_configuration():
     state = {k: torch.empty(s, device="meta") for k, s, _ in key_list("pmapnet_hd_keys.json")["keys"]}
     sizes = convert.checkpoint_sizes(state, convert.detect(state))
