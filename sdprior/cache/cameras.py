@@ -17,7 +17,6 @@ the functions.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,13 +24,23 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import CacheError, ConfigError, DatasetError
 from ..sensors.cameras import CameraFrame
 from .layout import CAMERAS_NAME
 from .samples import CacheSamples
+from .side_tables import (
+    SideTable,
+    av2_sample,
+    fixed_matrices,
+    missing_files,
+    missing_files_error,
+    no_sensor_data,
+    square_matrices,
+)
 
 CAMERAS_FORMAT_VERSION = 1
-_META_KEY = b"sdprior_cameras"
+CAMERAS_TABLE = SideTable(
+    CAMERAS_NAME, b"sdprior_cameras", CAMERAS_FORMAT_VERSION, "camera", "cameras", "rebuild with --cameras"
+)
 
 
 @dataclass
@@ -74,56 +83,39 @@ def camera_records(
         logs = {d.name: d for d in find_av2_log_dirs(root)}
         rigs: dict[str, cams.AV2CameraRig] = {}
         for sample_id in tqdm(ids, **bar):
-            log_id, _, stamp = sample_id.rpartition("_")
-            if log_id not in logs or not stamp.isdigit():
-                raise DatasetError(f"sample {sample_id!r} is not <log_id>_<timestamp_ns> of a log under {root}")
+            log_id, stamp = av2_sample(sample_id, logs, root)
             if log_id not in rigs:
                 rigs[log_id] = cams.AV2CameraRig(logs[log_id], root=root)
-            frames.append(rigs[log_id].frames(int(stamp), names))
+            frames.append(rigs[log_id].frames(stamp, names))
         file_format = "av2"
     else:
-        raise ConfigError(
-            "cameras need samples of a dataset with images (--dataroot or --av2-root), not "
-            f"{source or 'bare poses'}: pose files and lane poses have no sensor data"
-        )
+        raise no_sensor_data("cameras need samples of a dataset with images", source)
     records = CacheCameras(root, file_format, tuple(names), frames)
     missing = missing_images(records)
     if missing:
-        raise DatasetError(
-            f"camera image not found: {missing[0]}"
-            + (f" ({len(missing)} of the samples' images are missing)" if len(missing) > 1 else "")
-        )
+        raise missing_files_error("camera image", "images", missing)
     return records
 
 
 def missing_images(records: CacheCameras, root: Path | None = None) -> list[Path]:
     """Image files of the records that are not under ``root`` (default: the recorded root)."""
     base = records.root if root is None else root
-    files = sorted({f.file for sample in records.frames for f in sample})
-    return [base / f for f in files if not (base / f).is_file()]
+    return missing_files(base, (f.file for sample in records.frames for f in sample))
 
 
 def write_cameras(out: str | Path, records: CacheCameras, samples_sha256: str) -> Path:
     """Write ``<out>/cameras.parquet`` atomically (replacing an older one) and return its path."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from ..atomicio import atomic_path
 
     rows = [(i, f) for i, sample in enumerate(records.frames) for f in sample]
-
-    def matrices(values: list[np.ndarray], n: int) -> Any:
-        flat = np.concatenate([v.reshape(-1) for v in values]) if values else np.zeros(0)
-        return pa.FixedSizeListArray.from_arrays(pa.array(flat, pa.float64()), n)
-
     table = pa.table(
         {
             "sample": pa.array([i for i, _ in rows], pa.int64()),
             "camera": pa.array([f.name for _, f in rows], pa.string()),
             "file": pa.array([f.file for _, f in rows], pa.string()),
-            "intrinsic": matrices([f.intrinsic for _, f in rows], 9),
-            "ego_from_camera": matrices([f.ego_from_camera for _, f in rows], 16),
-            "sample_ego_from_camera": matrices([f.sample_ego_from_camera for _, f in rows], 16),
+            "intrinsic": fixed_matrices([f.intrinsic for _, f in rows], 9),
+            "ego_from_camera": fixed_matrices([f.ego_from_camera for _, f in rows], 16),
+            "sample_ego_from_camera": fixed_matrices([f.sample_ego_from_camera for _, f in rows], 16),
             "width": pa.array([f.width for _, f in rows], pa.int32()),
             "height": pa.array([f.height for _, f in rows], pa.int32()),
             "timestamp_ns": pa.array([f.timestamp_ns for _, f in rows], pa.int64()),
@@ -131,60 +123,38 @@ def write_cameras(out: str | Path, records: CacheCameras, samples_sha256: str) -
         }
     )
     meta = {
-        "format_version": CAMERAS_FORMAT_VERSION,
         "root": str(records.root),
         "format": records.format,
         "cameras": list(records.cameras),
         "samples": len(records.frames),
         "samples_sha256": samples_sha256,
     }
-    table = table.replace_schema_metadata({_META_KEY: json.dumps(meta).encode()})
-    path = Path(out) / CAMERAS_NAME
-    with atomic_path(path, suffix=".parquet") as tmp:
-        pq.write_table(table, tmp, compression="zstd")
-    return path
+    return CAMERAS_TABLE.write(out, table, meta)
 
 
 class CameraIndex:
     """A cache's ``cameras.parquet`` read back: :meth:`frames` of sample i (O(1)), the recorded ``root``."""
 
     def __init__(self, path: str | Path, n_samples: int | None = None, samples_sha256: str | None = None) -> None:
-        import pyarrow.parquet as pq
-
         self.path = Path(path)
-        try:
-            table = pq.read_table(self.path)
-            meta: dict[str, Any] = json.loads((table.schema.metadata or {})[_META_KEY])
+        with CAMERAS_TABLE.reading(self.path):
+            table, meta = CAMERAS_TABLE.load(self.path)
             sample = table.column("sample").to_numpy()
             self.names: list[str] = table.column("camera").to_pylist()
             self.files: list[str] = table.column("file").to_pylist()
-            self.intrinsics = _matrices(table.column("intrinsic"), 3)
-            self.ego_from_camera = _matrices(table.column("ego_from_camera"), 4)
-            self.sample_ego_from_camera = _matrices(table.column("sample_ego_from_camera"), 4)
+            self.intrinsics = square_matrices(table.column("intrinsic"), 3)
+            self.ego_from_camera = square_matrices(table.column("ego_from_camera"), 4)
+            self.sample_ego_from_camera = square_matrices(table.column("sample_ego_from_camera"), 4)
             self.sizes = np.stack([table.column(c).to_numpy() for c in ("width", "height")], axis=1).astype(np.int64)
             self.stamps = np.stack(
                 [table.column(c).to_numpy() for c in ("timestamp_ns", "sample_timestamp_ns")], axis=1
             ).astype(np.int64)
-        except Exception as exc:  # pyarrow and json raise many kinds on a damaged file
-            raise CacheError(f"{self.path} is unreadable ({type(exc).__name__}); rebuild with --cameras") from None
-        if meta.get("format_version") != CAMERAS_FORMAT_VERSION:
-            raise CacheError(
-                f"{self.path} is of camera format {meta.get('format_version')}, not {CAMERAS_FORMAT_VERSION}"
-            )
+        CAMERAS_TABLE.check_version(self.path, meta)
         self.meta = meta
         self.root = Path(meta["root"])
         self.format: str = meta["format"]
         self.cameras: tuple[str, ...] = tuple(meta["cameras"])
-        n = int(meta["samples"])
-        if samples_sha256 is not None and meta.get("samples_sha256") != samples_sha256:
-            raise CacheError(f"{self.path} is of other samples than its cache; rebuild with --cameras")
-        if n_samples is not None and n != n_samples:
-            raise CacheError(f"{self.path} has cameras of {n} samples, the cache {n_samples}; rebuild with --cameras")
-        if len(sample) and (np.any(np.diff(sample) < 0) or sample[-1] >= n or sample[0] < 0):
-            raise CacheError(f"{self.path}: its sample column is not sorted sample indices")
-        self.starts = np.searchsorted(sample, np.arange(n + 1))
-        if np.any(np.diff(self.starts) == 0):
-            raise CacheError(f"{self.path}: sample {int(np.flatnonzero(np.diff(self.starts) == 0)[0])} has no image")
+        self.starts = CAMERAS_TABLE.sample_starts(self.path, meta, sample, n_samples, samples_sha256, row="image")
 
     def __len__(self) -> int:
         return len(self.starts) - 1
@@ -220,13 +190,6 @@ def _inverse(transform: np.ndarray) -> np.ndarray:
     return se3_inverse(transform)
 
 
-def _matrices(column: Any, n: int) -> np.ndarray:
-    import pyarrow as pa
-
-    flat = pa.concat_arrays(column.chunks) if column.num_chunks != 1 else column.chunk(0)
-    return flat.flatten().to_numpy().reshape(-1, n, n)
-
-
 def read_sample_cameras(frames: Sequence[CameraFrame], size: tuple[int, int] | None = None) -> dict[str, Any]:
     """What ``CacheDataset.read_cameras`` returns for one sample's frames (see there)."""
     from ..sensors.cameras import read_images, read_resized
@@ -251,21 +214,7 @@ def read_sample_cameras(frames: Sequence[CameraFrame], size: tuple[int, int] | N
 def cameras_problem(root: Path, n_samples: int, samples_sha256: str | None = None) -> str | None:
     """Why a cache's ``cameras.parquet`` is unreadable or names images that are gone, or ``None`` (also
     ``None`` for a cache without cameras)."""
-    path = root / CAMERAS_NAME
-    if not path.exists():
-        return None
-    try:
-        index = CameraIndex(path, n_samples, samples_sha256)
-    except CacheError as exc:
-        return str(exc)
-    files = index.all_files()
-    missing = [f for f in files if not (index.root / f).is_file()]
-    if missing:
-        return (
-            f"{CAMERAS_NAME}: {len(missing)} of its {len(files)} images are missing under {index.root} "
-            f"(first {missing[0]}): restore them, or rebuild with --cameras where the dataset is now"
-        )
-    return None
+    return CAMERAS_TABLE.problem(root, lambda path: CameraIndex(path, n_samples, samples_sha256), "images")
 
 
 def describe(records: CacheCameras) -> str:

@@ -16,21 +16,27 @@ manifest's, tying the file to its cache). pyarrow is imported inside the functio
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from ..errors import CacheError, ConfigError, DatasetError
 from ..sensors.recipe import LidarRecipe
 from .layout import LIDAR_NAME
 from .samples import CacheSamples
+from .side_tables import (
+    SideTable,
+    av2_sample,
+    fixed_matrices,
+    missing_files,
+    missing_files_error,
+    no_sensor_data,
+    square_matrices,
+)
 
 LIDAR_FORMAT_VERSION = 1
-_META_KEY = b"sdprior_lidar"
+LIDAR_TABLE = SideTable(LIDAR_NAME, b"sdprior_lidar", LIDAR_FORMAT_VERSION, "LiDAR", "recipes", "rebuild with --lidar")
 
 
 @dataclass
@@ -86,60 +92,43 @@ def lidar_recipes(
         logs = {d.name: d for d in find_av2_log_dirs(root)}
         poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         for sample_id in tqdm(ids, **bar):
-            log_id, _, stamp = sample_id.rpartition("_")
-            if log_id not in logs or not stamp.isdigit():
-                raise DatasetError(f"sample {sample_id!r} is not <log_id>_<timestamp_ns> of a log under {root}")
+            log_id, stamp = av2_sample(sample_id, logs, root)
             if log_id not in poses:
                 poses[log_id] = av2_city_from_ego(logs[log_id])
-            recipes.append(av2_recipe(logs[log_id], int(stamp), sweeps, min_distance, root=root, poses=poses[log_id]))
+            recipes.append(av2_recipe(logs[log_id], stamp, sweeps, min_distance, root=root, poses=poses[log_id]))
         file_format = "av2"
     else:
-        raise ConfigError(
-            "lidar needs samples of a dataset with sweep files (--dataroot or --av2-root), not "
-            f"{source or 'bare poses'}: pose files and lane poses have no sensor data"
-        )
+        raise no_sensor_data("lidar needs samples of a dataset with sweep files", source)
     lidar = CacheLidar(root, file_format, int(sweeps), float(min_distance), recipes)
     missing = missing_sweep_files(lidar)
     if missing:
-        raise DatasetError(
-            f"LiDAR sweep file not found: {missing[0]}"
-            + (f" ({len(missing)} of the samples' sweep files are missing)" if len(missing) > 1 else "")
-        )
+        raise missing_files_error("LiDAR sweep file", "sweep files", missing)
     return lidar
 
 
 def missing_sweep_files(lidar: CacheLidar, root: Path | None = None) -> list[Path]:
     """Sweep files of the recipes that are not under ``root`` (default: the recorded root)."""
     base = lidar.root if root is None else root
-    return [base / f for f in sorted({f for r in lidar.recipes for f in r.files}) if not (base / f).is_file()]
+    return missing_files(base, (f for r in lidar.recipes for f in r.files))
 
 
 def write_lidar(out: str | Path, lidar: CacheLidar, samples_sha256: str) -> Path:
     """Write ``<out>/lidar.parquet`` atomically (replacing an older one) and return its path."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from ..atomicio import atomic_path
 
     recipes = lidar.recipes
     counts = np.array([r.sweeps for r in recipes], dtype=np.int64)
-    flat16 = pa.list_(pa.float64(), 16)
     table = pa.table(
         {
             "sample": pa.array(np.repeat(np.arange(len(recipes), dtype=np.int64), counts)),
             "sweep": pa.array(np.concatenate([np.arange(c, dtype=np.int16) for c in counts])),
             "file": pa.array([f for r in recipes for f in r.files], pa.string()),
-            "transform": pa.FixedSizeListArray.from_arrays(
-                pa.array(np.concatenate([r.transforms.reshape(-1) for r in recipes])), 16
-            ).cast(flat16),
+            "transform": fixed_matrices([r.transforms for r in recipes], 16),
             "dt": pa.array(np.concatenate([r.dt for r in recipes])),
-            "filter": pa.FixedSizeListArray.from_arrays(
-                pa.array(np.concatenate([np.tile(r.filter_from_file.reshape(-1), r.sweeps) for r in recipes])), 16
-            ).cast(flat16),
+            "filter": fixed_matrices([np.tile(r.filter_from_file.reshape(-1), r.sweeps) for r in recipes], 16),
         }
     )
     meta = {
-        "format_version": LIDAR_FORMAT_VERSION,
         "root": str(lidar.root),
         "format": lidar.format,
         "sweeps": lidar.sweeps,
@@ -147,46 +136,27 @@ def write_lidar(out: str | Path, lidar: CacheLidar, samples_sha256: str) -> Path
         "samples": len(recipes),
         "samples_sha256": samples_sha256,
     }
-    table = table.replace_schema_metadata({_META_KEY: json.dumps(meta).encode()})
-    path = Path(out) / LIDAR_NAME
-    with atomic_path(path, suffix=".parquet") as tmp:
-        pq.write_table(table, tmp, compression="zstd")
-    return path
+    return LIDAR_TABLE.write(out, table, meta)
 
 
 class LidarIndex:
     """A cache's ``lidar.parquet`` read back: :meth:`recipe` of sample i (O(1)), the recorded ``root``."""
 
     def __init__(self, path: str | Path, n_samples: int | None = None, samples_sha256: str | None = None) -> None:
-        import pyarrow.parquet as pq
-
         self.path = Path(path)
-        try:
-            table = pq.read_table(self.path)
-            meta: dict[str, Any] = json.loads((table.schema.metadata or {})[_META_KEY])
+        with LIDAR_TABLE.reading(self.path):
+            table, meta = LIDAR_TABLE.load(self.path)
             sample = table.column("sample").to_numpy()
             self.files: list[str] = table.column("file").to_pylist()
-            self.transforms = _matrices(table.column("transform"))
-            self.filters = _matrices(table.column("filter"))
+            self.transforms = square_matrices(table.column("transform"), 4)
+            self.filters = square_matrices(table.column("filter"), 4)
             self.dt = table.column("dt").to_numpy().astype(np.float64)
-        except Exception as exc:  # pyarrow and json raise many kinds on a damaged file
-            raise CacheError(f"{self.path} is unreadable ({type(exc).__name__}); rebuild with --lidar") from None
-        if meta.get("format_version") != LIDAR_FORMAT_VERSION:
-            raise CacheError(f"{self.path} is of LiDAR format {meta.get('format_version')}, not {LIDAR_FORMAT_VERSION}")
+        LIDAR_TABLE.check_version(self.path, meta)
         self.meta = meta
         self.root = Path(meta["root"])
         self.format: str = meta["format"]
         self.min_distance = float(meta["min_distance"])
-        n = int(meta["samples"])
-        if samples_sha256 is not None and meta.get("samples_sha256") != samples_sha256:
-            raise CacheError(f"{self.path} is of other samples than its cache; rebuild with --lidar")
-        if n_samples is not None and n != n_samples:
-            raise CacheError(f"{self.path} has recipes of {n} samples, the cache {n_samples}; rebuild with --lidar")
-        if len(sample) and (np.any(np.diff(sample) < 0) or sample[-1] >= n or sample[0] < 0):
-            raise CacheError(f"{self.path}: its sample column is not sorted sample indices")
-        self.starts = np.searchsorted(sample, np.arange(n + 1))
-        if np.any(np.diff(self.starts) == 0):
-            raise CacheError(f"{self.path}: sample {int(np.flatnonzero(np.diff(self.starts) == 0)[0])} has no sweep")
+        self.starts = LIDAR_TABLE.sample_starts(self.path, meta, sample, n_samples, samples_sha256, row="sweep")
 
     def __len__(self) -> int:
         return len(self.starts) - 1
@@ -203,30 +173,10 @@ class LidarIndex:
         return sorted(set(self.files))
 
 
-def _matrices(column: Any) -> np.ndarray:
-    import pyarrow as pa
-
-    flat = pa.concat_arrays(column.chunks) if column.num_chunks != 1 else column.chunk(0)
-    return flat.flatten().to_numpy().reshape(-1, 4, 4)
-
-
 def lidar_problem(root: Path, n_samples: int, samples_sha256: str | None = None) -> str | None:
     """Why a cache's ``lidar.parquet`` is unreadable or names sweep files that are gone, or ``None``
     (also ``None`` for a cache without LiDAR)."""
-    path = root / LIDAR_NAME
-    if not path.exists():
-        return None
-    try:
-        index = LidarIndex(path, n_samples, samples_sha256)
-    except CacheError as exc:
-        return str(exc)
-    missing = [f for f in index.all_files() if not (index.root / f).is_file()]
-    if missing:
-        return (
-            f"{LIDAR_NAME}: {len(missing)} of its {len(index.all_files())} sweep files are missing under "
-            f"{index.root} (first {missing[0]}): restore them, or rebuild with --lidar where the dataset is now"
-        )
-    return None
+    return LIDAR_TABLE.problem(root, lambda path: LidarIndex(path, n_samples, samples_sha256), "sweep files")
 
 
 def describe(lidar: CacheLidar | Sequence[LidarRecipe]) -> str:

@@ -21,7 +21,6 @@ cache). pyarrow is imported inside the functions.
 
 from __future__ import annotations
 
-import json
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -45,9 +44,17 @@ from ..vectors.sd import (
     sd_tokens,
 )
 from .layout import SD_VECTORS_NAME
+from .side_tables import SideTable
 
 SD_VECTORS_FORMAT_VERSION = 1
-_META_KEY = b"sdprior_sd_vectors"
+SD_VECTORS_TABLE = SideTable(
+    SD_VECTORS_NAME,
+    b"sdprior_sd_vectors",
+    SD_VECTORS_FORMAT_VERSION,
+    "SD-vector",
+    "vectors",
+    "rebuild with 'sdprior cache ... --sd-vectors'",
+)
 
 #: default margin (metres) around the patch the pieces are kept for: room for online noise of a few metres
 #: and degrees (a turn of 9 degrees, 3 sigma of 3-degree noise, moves a 120 x 60 m patch's corners by 10.5 m,
@@ -129,9 +136,6 @@ def sd_vectors_of(
 def write_sd_vectors(out: str | Path, vectors: CacheSDVectors, samples_sha256: str) -> Path:
     """Write ``<out>/sd_vectors.parquet`` atomically (replacing an older one) and return its path."""
     import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from ..atomicio import atomic_path
 
     counts = np.array([len(p.pieces) for p in vectors.patches], dtype=np.int64)
     pieces = [piece for patch in vectors.patches for piece in patch.pieces]
@@ -149,7 +153,6 @@ def write_sd_vectors(out: str | Path, vectors: CacheSDVectors, samples_sha256: s
     for k, name in enumerate(SD_ATTRIBUTES):
         columns[name] = pa.array(codes[:, k].astype(np.int8))
     meta = {
-        "format_version": SD_VECTORS_FORMAT_VERSION,
         "vocabulary_version": SD_VOCABULARY_VERSION,
         "attributes": list(SD_ATTRIBUTES),
         "frame": "ego frame of each sample's recorded pose (x forward, y left, metres)",
@@ -160,35 +163,23 @@ def write_sd_vectors(out: str | Path, vectors: CacheSDVectors, samples_sha256: s
         "samples": len(vectors.patches),
         "samples_sha256": samples_sha256,
     }
-    table = pa.table(columns).replace_schema_metadata({_META_KEY: json.dumps(meta).encode()})
-    path = Path(out) / SD_VECTORS_NAME
-    with atomic_path(path, suffix=".parquet") as tmp:
-        pq.write_table(table, tmp, compression="zstd")
-    return path
+    return SD_VECTORS_TABLE.write(out, pa.table(columns), meta)
 
 
 class SDVectorIndex:
     """A cache's ``sd_vectors.parquet`` read back: :meth:`patch` of sample i (O(1))."""
 
     def __init__(self, path: str | Path, n_samples: int | None = None, samples_sha256: str | None = None) -> None:
-        import pyarrow.parquet as pq
-
         self.path = Path(path)
-        rebuild = "rebuild with 'sdprior cache ... --sd-vectors'"
-        try:
-            table = pq.read_table(self.path)
-            meta: dict[str, Any] = json.loads((table.schema.metadata or {})[_META_KEY])
+        rebuild = SD_VECTORS_TABLE.rebuild
+        with SD_VECTORS_TABLE.reading(self.path):
+            table, meta = SD_VECTORS_TABLE.load(self.path)
             sample = table.column("sample").to_numpy()
             points = table.column("points").combine_chunks()
             self._flat = points.values.to_numpy().astype(np.float64).reshape(-1, 2)
             self._bounds = points.offsets.to_numpy() // 2
             codes = [table.column(name).to_numpy().astype(np.int64) for name in meta["attributes"]]
-        except Exception as exc:  # pyarrow and json raise many kinds on a damaged file
-            raise CacheError(f"{self.path} is unreadable ({type(exc).__name__}); {rebuild}") from None
-        if meta.get("format_version") != SD_VECTORS_FORMAT_VERSION:
-            raise CacheError(
-                f"{self.path} is of SD-vector format {meta.get('format_version')}, not {SD_VECTORS_FORMAT_VERSION}"
-            )
+        SD_VECTORS_TABLE.check_version(self.path, meta)
         if tuple(meta["attributes"]) != SD_ATTRIBUTES or meta.get("vocabulary_version") != SD_VOCABULARY_VERSION:
             raise CacheError(
                 f"{self.path} holds attribute codes of vocabulary {meta.get('vocabulary_version')}, this sdprior "
@@ -198,14 +189,7 @@ class SDVectorIndex:
         self.margin_m = float(meta["margin_m"])
         self.tokens = TokenSettings(int(meta["points"]), float(meta["max_length_m"]), int(meta["cap"]))
         self.codes = np.stack(codes, axis=1) if codes else np.zeros((0, len(SD_ATTRIBUTES)), dtype=np.int64)
-        n = int(meta["samples"])
-        if samples_sha256 is not None and meta.get("samples_sha256") != samples_sha256:
-            raise CacheError(f"{self.path} is of other samples than its cache; {rebuild}")
-        if n_samples is not None and n != n_samples:
-            raise CacheError(f"{self.path} has vectors of {n} samples, the cache {n_samples}; {rebuild}")
-        if len(sample) and (np.any(np.diff(sample) < 0) or sample[-1] >= n or sample[0] < 0):
-            raise CacheError(f"{self.path}: its sample column is not sorted sample indices")
-        self.starts = np.searchsorted(sample, np.arange(n + 1))
+        self.starts = SD_VECTORS_TABLE.sample_starts(self.path, meta, sample, n_samples, samples_sha256)
 
     def __len__(self) -> int:
         return len(self.starts) - 1
@@ -232,14 +216,7 @@ class SDVectorIndex:
 def sd_vectors_problem(root: Path, n_samples: int, samples_sha256: str | None = None) -> str | None:
     """Why a cache's ``sd_vectors.parquet`` is unreadable or of other samples, or ``None`` (also ``None``
     for a cache without SD vectors)."""
-    path = root / SD_VECTORS_NAME
-    if not path.exists():
-        return None
-    try:
-        SDVectorIndex(path, n_samples, samples_sha256)
-    except CacheError as exc:
-        return str(exc)
-    return None
+    return SD_VECTORS_TABLE.problem(root, lambda path: SDVectorIndex(path, n_samples, samples_sha256))
 
 
 def describe(vectors: CacheSDVectors) -> str:
