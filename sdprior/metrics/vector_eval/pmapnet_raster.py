@@ -1,10 +1,12 @@
 """Step 3-5 of P-MapNet's protocol: the parts of a chunk of frames drawn into per-class instance masks, read
 back as one flat table of instances (their pixel sets, boxes and confidences).
 
-Each (frame, class) is drawn on a crop of the canvas around its lines (the lines' pixel box padded by more
-than the line's half thickness, cut to the canvas): OpenCV's rasterisation is translation-invariant and
-clips at the canvas border exactly as on the whole canvas (tested against whole-canvas drawing), and a
-crop is a fraction of the 200 x 400 px canvas to clear and scan.
+Each (frame, class) mask (``pmapnet``), or each part (``pmapnet-fixed``), is drawn on a band of the canvas
+rows its lines can touch (their pixel rows padded by more than the line's half thickness, cut to the
+canvas), full width, and the bands of a chunk are stacked in one array: OpenCV's rasterisation is
+translation-invariant and clips at the canvas border exactly as on the whole canvas (tested against
+whole-canvas drawing), so the stack is drawn, scanned and sorted once per chunk instead of clearing and
+scanning a 200 x 400 px canvas per mask.
 """
 
 from __future__ import annotations
