@@ -143,6 +143,15 @@ def test_a_line_along_the_patch_edge_is_joined_across_a_gap_not_taken_for_a_cut(
     assert dividers[0].points[[0, -1], 0] == pytest.approx([-9.0, 9.0], abs=0.15)
 
 
+def test_the_inner_rim_of_a_line_just_outside_the_patch_is_no_element():
+    # a boundary 0.1 m outside the left edge (y = 5 m) shows as a 1-2 px band: the GT, cut to the patch,
+    # has nothing there; one 0.3 m inside is kept
+    outside = vectorize_heads(*heads_of([(2, 1, line(-9, 5.1, 9, 5.1))]), GRID)
+    assert outside == []
+    inside = vectorize_heads(*heads_of([(2, 1, line(-9, 4.7, 9, 4.7))]), GRID)
+    assert len(inside) == 1 and inside[0].points[:, 1] == pytest.approx(4.7, abs=0.1)
+
+
 def test_the_fast_arg_max_and_instance_parting_equal_their_definitions():
     from pmapnet.vectorize.centreline import part_instances
     from pmapnet.vectorize.instances import arg_max

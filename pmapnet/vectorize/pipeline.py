@@ -72,6 +72,7 @@ def vectorize_heads(
         bridgeable=_bridgeable(label, cfg),
     )
     lines, line_ids, scores = _with_short_instances(lines, line_ids, scores, instances, probs, cfg)
+    lines, line_ids, scores = _without_edge_slivers(lines, line_ids, scores, grid.shape)
     lines = simplify(lines, cfg.simplify_px)
     res, x0, y0 = grid.resolution, 0.5 * grid.range_x, 0.5 * grid.range_y
     out = []
@@ -80,6 +81,34 @@ def vectorize_heads(
         xy = (lines[k] + 0.5) * res - np.array([x0, y0])
         out.append(VectorElement(cls, xy, float(np.clip(scores[k], 0.0, 1.0))))
     return out
+
+
+#: a line whose every point lies this close to one patch edge (pixels, from the outermost pixel centres)
+#: is the inner rim of a line that runs just outside the patch: its raster reaches a pixel or two in
+EDGE_SLIVER_PX = 1.0
+
+
+def _without_edge_slivers(
+    lines: list[np.ndarray], line_ids: np.ndarray, scores: np.ndarray, shape: tuple[int, int]
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """``lines`` without those that run along a patch edge within :data:`EDGE_SLIVER_PX` of it for their
+    whole length: a line whose centre lies just outside the patch shows as a band 1-2 px wide along the
+    edge, and the GT (cut to the patch) has no element there."""
+    h, w = shape
+    keep = []
+    for k, line in enumerate(lines):
+        col, row = line[:, 0], line[:, 1]
+        sliver = (
+            (col <= EDGE_SLIVER_PX).all()
+            or (row <= EDGE_SLIVER_PX).all()
+            or (col >= w - 1 - EDGE_SLIVER_PX).all()
+            or (row >= h - 1 - EDGE_SLIVER_PX).all()
+        )
+        if not sliver:
+            keep.append(k)
+    if len(keep) == len(lines):
+        return lines, line_ids, scores
+    return [lines[k] for k in keep], line_ids[keep], scores[keep]
 
 
 def _with_short_instances(
