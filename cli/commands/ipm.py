@@ -26,7 +26,7 @@ from typing import Any
 
 from sdprior.errors import ConfigError
 
-from .. import raster_args
+from .. import raster_args, sensor_args
 
 HELP = "project one sample's camera images onto the ground plane (nuScenes or Argoverse 2): .npy and a PNG"
 DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
@@ -38,14 +38,7 @@ DEFAULT_RANGE_M, DEFAULT_RESOLUTION_M = (60.0, 30.0), 0.15
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sample = parser.add_argument_group("sample (one of)")
-    sample.add_argument("--dataroot", metavar="DIR", help="nuScenes dataroot (with --token)")
-    sample.add_argument(
-        "--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)"
-    )
-    sample.add_argument("--token", metavar="SAMPLE_TOKEN", help="nuScenes sample token")
-    sample.add_argument("--av2-log", metavar="LOG_DIR", help="Argoverse 2 log directory (with --timestamp)")
-    sample.add_argument("--timestamp", metavar="NS", help="Argoverse 2 sample timestamp (a LiDAR sweep's), ns")
+    sample = sensor_args.add_sample_arguments(parser, "Argoverse 2 sample timestamp (a LiDAR sweep's), ns")
     sample.add_argument(
         "--cameras",
         metavar="NAME,...",
@@ -55,17 +48,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument("--out", metavar="BEV.npy", help="write the (3, H, W) uint8 RGB projection here")
     out.add_argument("--png", metavar="FILE.png", help="write a picture of it with the HD and SD maps over it")
     out.add_argument("--title", metavar="TEXT", help="the PNG's title (default: the sample and its cameras)")
-    maps = parser.add_argument_group("maps drawn over the PNG")
-    maps.add_argument(
-        "--hdmap",
-        default="auto",
-        metavar="SRC",
-        help="HD ground truth: a nuScenes map-expansion JSON or AV2 log dir, 'auto' (default: the dataset's "
-        "own where it has one) or 'none'",
-    )
-    maps.add_argument("--sdmap", metavar="STORE", help="SD-map store (default: the sample city's store, if any)")
-    maps.add_argument("--city", metavar="NAME", help="use this city's default SD-map store")
-    maps.add_argument("--no-sd", action="store_true", help="draw no SD prior")
+    sensor_args.add_map_arguments(parser)
     patch = parser.add_argument_group("patch")
     raster_args.add_range_argument(
         patch,
@@ -120,50 +103,17 @@ def _frames(args: argparse.Namespace) -> tuple[list[Any], dict[str, Any]]:
     from sdprior.sensors.cameras import AV2CameraRig, nuscenes_camera_frames, nuscenes_tables
     from sdprior.sensors.cameras import camera_names as parse_names
 
-    nusc, av2 = args.dataroot is not None, args.av2_log is not None
-    if nusc == av2:
-        raise ConfigError("give one sample: --dataroot DIR --token T, or --av2-log DIR --timestamp NS")
-    if nusc:
+    choice = sensor_args.chosen_sample(args)
+    if choice.token is not None:
         from sdprior.sensors.cameras import NUSCENES_CAMERAS
 
-        if args.timestamp:
-            raise ConfigError("--timestamp goes with --av2-log, not --dataroot")
-        if not args.token:
-            raise ConfigError("--dataroot needs --token SAMPLE_TOKEN")
-        token = args.token.strip()
         names = parse_names(args.cameras, NUSCENES_CAMERAS, NUSCENES_CAMERAS)
         tables = nuscenes_tables(args.dataroot, args.nuscenes_version, names)
-        frames = nuscenes_camera_frames(tables, token, names)
-        from sdprior.poses.nuscenes import NuScenesPoses
-
-        pose, city = NuScenesPoses(tables.dataroot, tables.version).pose(token)
-        hd = None
-        if args.hdmap == "auto":
-            from sdprior.hdmap.nuscenes import map_expansion_dir
-
-            candidate = map_expansion_dir(tables.dataroot) / f"{city}.json"
-            hd = str(candidate) if candidate.is_file() else None
-        name, short = f"nuScenes sample {token}", f"nuScenes {token[:12]}"
-    else:
-        if args.token or args.nuscenes_version:
-            raise ConfigError("--token and --version go with --dataroot, not --av2-log")
-        if not args.timestamp:
-            raise ConfigError("--av2-log needs --timestamp NS")
-        try:
-            stamp = int(str(args.timestamp).strip())
-        except ValueError:
-            raise ConfigError(f"--timestamp {args.timestamp!r}: expected an integer number of nanoseconds") from None
-        from sdprior.poses.av2 import AV2Log
-
-        rig = AV2CameraRig(args.av2_log)
-        frames = rig.frames(stamp, args.cameras)
-        log = AV2Log(args.av2_log)
-        pose, city = log.pose_at(stamp), log.city
-        hd = str(log.log_dir) if args.hdmap == "auto" else None
-        name, short = f"Argoverse 2 log {log.log_id} @ {stamp}", f"AV2 {log.log_id[:12]} @ {stamp}"
-    if args.hdmap not in ("auto", "none"):
-        hd = args.hdmap
-    return frames, {"name": name, "short": short, "pose": pose, "city": city, "hd": hd}
+        frames = nuscenes_camera_frames(tables, choice.token, names)
+        return frames, sensor_args.nuscenes_sample(args, tables.dataroot, tables.version, choice.token)
+    assert choice.stamp is not None
+    frames = AV2CameraRig(args.av2_log).frames(choice.stamp, args.cameras)
+    return frames, sensor_args.av2_sample(args, choice.stamp, id_chars=12)
 
 
 def _picture(
@@ -173,8 +123,6 @@ def _picture(
     import numpy as np
 
     from sdprior.raster.ipm_png import save_ipm_png
-
-    from .lidar import _sd  # the one "given store must work, the city's default if it exists" rule
 
     grid, pose = spec.grid, np.asarray(sample["pose"], dtype=np.float64)
     hd_raster, notes = None, []
@@ -188,9 +136,8 @@ def _picture(
         notes.append("no HD map")
     sd_raster = None
     if not args.no_sd:
-        sd_raster, sd_note = _sd(args, sample, pose, spec)
+        sd_raster, sd_note = sensor_args.sd_prior(args, sample, pose, spec)
         notes.append(sd_note)
-    x, y, yaw = pose
     save_ipm_png(
         path,
         bev,
@@ -199,7 +146,6 @@ def _picture(
         hd=hd_raster,
         sd=sd_raster,
         title=args.title or f"IPM {sample['short']}: {len(frames)} camera(s) on the ground plane z = 0",
-        label=f"{sample['city']}  pose x={x:.1f} m  y={y:.1f} m  yaw={yaw:.1f} deg   "
-        f"{grid.range_x:g} x {grid.range_y:g} m @ {grid.resolution:g} m/px",
+        label=sensor_args.pose_label(sample["city"], pose, grid),
     )
     return f" [{'; '.join(notes)}]"

@@ -22,13 +22,12 @@ points fall in the map's drivable area (a map that lines up puts far more ground
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
-from sdprior.errors import ConfigError, SdpriorError, first_line
+from sdprior.errors import ConfigError
 
-from .. import raster_args
+from .. import raster_args, sensor_args
 
 HELP = "read one sample's LiDAR sweeps (nuScenes or Argoverse 2) into its ego frame: .npy and a PNG"
 DESCRIPTION = __doc__.split("\n\n", 1)[1] if __doc__ else None
@@ -40,14 +39,7 @@ PNG_RANGE_M, PNG_RESOLUTION_M = (60.0, 30.0), 0.15
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    sample = parser.add_argument_group("sample (one of)")
-    sample.add_argument("--dataroot", metavar="DIR", help="nuScenes dataroot (with --token)")
-    sample.add_argument(
-        "--version", dest="nuscenes_version", metavar="V", help="nuScenes version (default: the only one)"
-    )
-    sample.add_argument("--token", metavar="SAMPLE_TOKEN", help="nuScenes sample token")
-    sample.add_argument("--av2-log", metavar="LOG_DIR", help="Argoverse 2 log directory (with --timestamp)")
-    sample.add_argument("--timestamp", metavar="NS", help="Argoverse 2 sweep timestamp, nanoseconds")
+    sensor_args.add_sample_arguments(parser, "Argoverse 2 sweep timestamp, nanoseconds")
     sweeps = parser.add_argument_group("sweeps")
     sweeps.add_argument(
         "--sweeps", type=int, metavar="N", help="sweeps: the sample's own and N-1 earlier (default 3 nuScenes, 1 AV2)"
@@ -65,17 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     out.add_argument(
         "--colour-by", choices=("height", "intensity"), default="height", help="colour of the points (default height)"
     )
-    maps = parser.add_argument_group("maps drawn over the PNG")
-    maps.add_argument(
-        "--hdmap",
-        default="auto",
-        metavar="SRC",
-        help="HD ground truth: a nuScenes map-expansion JSON or AV2 log dir, 'auto' (default: the dataset's "
-        "own where it has one) or 'none'",
-    )
-    maps.add_argument("--sdmap", metavar="STORE", help="SD-map store (default: the sample city's store, if any)")
-    maps.add_argument("--city", metavar="NAME", help="use this city's default SD-map store")
-    maps.add_argument("--no-sd", action="store_true", help="draw no SD prior")
+    sensor_args.add_map_arguments(parser)
     patch = parser.add_argument_group("PNG patch")
     raster_args.add_range_argument(
         patch, f"patch length forward x width sideways, metres (default {PNG_RANGE_M[0]:g}x{PNG_RANGE_M[1]:g})"
@@ -129,51 +111,20 @@ def _read(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     from sdprior.sensors.nuscenes_tables import NuScenesSensorTables
     from sdprior.sensors.recipe import read_recipe
 
-    nusc, av2 = args.dataroot is not None, args.av2_log is not None
-    if nusc == av2:
-        raise ConfigError("give one sample: --dataroot DIR --token T, or --av2-log DIR --timestamp NS")
-    if nusc:
-        if args.av2_log or args.timestamp:
-            raise ConfigError("--timestamp goes with --av2-log, not --dataroot")
-        if not args.token:
-            raise ConfigError("--dataroot needs --token SAMPLE_TOKEN")
-        from sdprior.poses.nuscenes import NuScenesPoses
-
+    choice = sensor_args.chosen_sample(args)
+    if choice.token is not None:
         sweeps = DEFAULT_NUSCENES_SWEEPS if args.sweeps is None else args.sweeps
         tables = NuScenesSensorTables(args.dataroot, args.nuscenes_version)
-        recipe = nuscenes_recipe(tables, args.token.strip(), sweeps, args.min_distance)
+        recipe = nuscenes_recipe(tables, choice.token, sweeps, args.min_distance)
         points = read_recipe(recipe, tables.dataroot)
-        pose, city = NuScenesPoses(tables.dataroot, tables.version).pose(args.token.strip())
-        hd = None
-        if args.hdmap == "auto":
-            from sdprior.hdmap.nuscenes import map_expansion_dir
-
-            candidate = map_expansion_dir(tables.dataroot) / f"{city}.json"
-            hd = str(candidate) if candidate.is_file() else None
-        name = f"nuScenes sample {args.token.strip()}"
-        short = f"nuScenes {args.token.strip()[:12]}"
+        sample = sensor_args.nuscenes_sample(args, tables.dataroot, tables.version, choice.token)
     else:
-        if args.token or args.nuscenes_version:
-            raise ConfigError("--token and --version go with --dataroot, not --av2-log")
-        if not args.timestamp:
-            raise ConfigError("--av2-log needs --timestamp NS")
-        try:
-            stamp = int(str(args.timestamp).strip())
-        except ValueError:
-            raise ConfigError(f"--timestamp {args.timestamp!r}: expected an integer number of nanoseconds") from None
-        from sdprior.poses.av2 import AV2Log
-
+        assert choice.stamp is not None
         sweeps = DEFAULT_AV2_SWEEPS if args.sweeps is None else args.sweeps
-        recipe = av2_recipe(args.av2_log, stamp, sweeps, args.min_distance)
+        recipe = av2_recipe(args.av2_log, choice.stamp, sweeps, args.min_distance)
         points = read_recipe(recipe, args.av2_log)
-        log = AV2Log(args.av2_log)
-        pose, city = log.pose_at(stamp), log.city
-        hd = str(log.log_dir) if args.hdmap == "auto" else None
-        name = f"Argoverse 2 log {log.log_id} @ {stamp}"
-        short = f"AV2 {log.log_id[:8]} @ {stamp}"
-    if args.hdmap not in ("auto", "none"):
-        hd = args.hdmap
-    return points, {"name": name, "short": short, "sweeps": recipe.sweeps, "pose": pose, "city": city, "hd": hd}
+        sample = sensor_args.av2_sample(args, choice.stamp, id_chars=8)
+    return points, {**sample, "sweeps": recipe.sweeps}
 
 
 def _picture(args: argparse.Namespace, path: Path, points: Any, sample: dict[str, Any], spec: Any) -> str:
@@ -199,9 +150,8 @@ def _picture(args: argparse.Namespace, path: Path, points: Any, sample: dict[str
         notes.append("no HD map")
     sd_raster = None
     if not args.no_sd:
-        sd_raster, sd_note = _sd(args, sample, pose, spec)
+        sd_raster, sd_note = sensor_args.sd_prior(args, sample, pose, spec)
         notes.append(sd_note)
-    x, y, yaw = pose
     save_points_png(
         path,
         points,
@@ -210,8 +160,7 @@ def _picture(args: argparse.Namespace, path: Path, points: Any, sample: dict[str
         sd=sd_raster,
         colour_by=args.colour_by,
         title=f"LiDAR {sample['short']}: {sample['sweeps']} sweep(s), {len(points):,} points",
-        label=f"{sample['city']}  pose x={x:.1f} m  y={y:.1f} m  yaw={yaw:.1f} deg   "
-        f"{grid.range_x:g} x {grid.range_y:g} m @ {grid.resolution:g} m/px",
+        label=sensor_args.pose_label(sample["city"], pose, grid),
     )
     note = f" [{'; '.join(notes)}]"
     if agreement is not None:
@@ -221,22 +170,3 @@ def _picture(args: argparse.Namespace, path: Path, points: Any, sample: dict[str
             + (f"(contrast {agreement.contrast:.2f})" if agreement.elevated_on_road > 0 else "(contrast n/a)")
         )
     return note
-
-
-def _sd(args: argparse.Namespace, sample: dict[str, Any], pose: Any, spec: Any) -> tuple[Any, str]:
-    """(SD raster or None, note): the given store must work; the city's default store is used if it exists."""
-    from sdprior import routing
-    from sdprior.raster.sd import rasterize
-
-    given = args.sdmap is not None or args.city is not None
-    try:
-        stores = routing.resolve_stores(
-            [sample["city"]], [args.sdmap] if args.sdmap else None, [args.city] if args.city else None
-        )
-    except SdpriorError as exc:
-        if given:
-            raise
-        print(f"sdprior: note: no SD prior drawn ({first_line(exc)})", file=sys.stderr)
-        return None, "no SD map"
-    store = next(iter(stores.values()))
-    return rasterize(str(store), pose[None], spec=spec)[0], f"SD {Path(store).name}"
