@@ -13,12 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..atomicio import atomic_path
-from ..classes import CLASSES
-from ..errors import ConfigError, OutputError
+from ..errors import ConfigError
 from ..grid import EgoGrid
 from . import colours
-from .png import _decorate, _text_strip
+from .sensor_png import draw_legend_entries, map_legend_entries, overlay_maps, picture_scale, save_sensor_png
 
 #: colour scales: height in metres (ego frame; the ground is near z = 0), intensity 0..255
 HEIGHT_RANGE_M = (-1.0, 3.0)
@@ -69,20 +67,8 @@ def render_points(
     """(H·scale, W·scale, 3) BGR picture, display orientation (left up): points, then the SD prior's lit
     pixels ((C, H, W), any channel; :data:`~sdprior.raster.colours.SD_BGR`), then the HD classes
     ((3, H, W) 0/1, :data:`~sdprior.raster.colours.HD_CLASS_BGR`) on top."""
-    import cv2
-
     image, lit = points_image(points, grid, colour_by)
-    canvas = np.where(lit[..., None], image, np.array(colours.BACKGROUND_BGR, dtype=np.uint8)).astype(np.uint8)
-    if sd is not None:
-        sd_lit = np.asarray(np.asarray(sd).reshape(-1, *grid.shape).astype(bool).any(axis=0))
-        blend = (0.35 * canvas + 0.65 * np.array(colours.SD_BGR)).astype(np.uint8)
-        canvas = np.where(sd_lit[..., None], blend, canvas)
-    if hd is not None:
-        planes = np.asarray(hd).reshape(-1, *grid.shape)
-        for name, plane in zip(CLASSES, planes):
-            canvas[plane.astype(bool)] = colours.HD_CLASS_BGR[name]
-    canvas = np.ascontiguousarray(canvas[::-1])  # row grows to the left (+y): flip so that left is up
-    return cv2.resize(canvas, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    return overlay_maps(image, lit, grid, hd, sd, scale)
 
 
 def save_points_png(
@@ -97,19 +83,11 @@ def save_points_png(
 ) -> Path:
     """Write the picture of :func:`render_points` with the ego box, scale bar, a title and a legend,
     atomically. Returns the path written."""
-    import cv2
-
-    scale = max(1, int(round(720 / grid.width)))
-    tile = _decorate(render_points(points, grid, hd, sd, colour_by, scale), grid, scale, label)
-    width = tile.shape[1]
-    header = _text_strip(title, width, 34, 0.6)
-    legend = _legend(width, colour_by, hd is not None, sd is not None)
-    image = np.concatenate([header, tile, legend], axis=0)
-    path = Path(path)
-    with atomic_path(path, suffix=".png") as tmp:
-        if not cv2.imwrite(str(tmp), image):
-            raise OutputError(f"cannot write {path}: OpenCV could not encode the PNG")
-    return path
+    scale = picture_scale(grid)
+    tile = render_points(points, grid, hd, sd, colour_by, scale)
+    return save_sensor_png(
+        path, tile, grid, scale, title, label, lambda width: _legend(width, colour_by, hd is not None, sd is not None)
+    )
 
 
 def _legend(width: int, colour_by: str, with_hd: bool, with_sd: bool) -> np.ndarray:
@@ -125,15 +103,5 @@ def _legend(width: int, colour_by: str, with_hd: bool, with_sd: bool) -> np.ndar
         else "points: mean intensity, low .. high"
     )
     cv2.putText(strip, scale_text, (178, 22), 0, 0.5, colours.TEXT_BGR, 1, cv2.LINE_AA)
-    entries: list[tuple[tuple[int, int, int], str]] = []
-    if with_hd:
-        entries += [(colours.HD_CLASS_BGR[name], f"HD {name}") for name in CLASSES]
-    if with_sd:
-        entries.append((colours.SD_BGR, "SD prior"))
-    entries.append((colours.EGO_BGR, "ego"))
-    x = 10
-    for colour, name in entries:
-        cv2.rectangle(strip, (x, 36), (x + 20, 50), colour, -1)
-        cv2.putText(strip, name, (x + 26, 48), 0, 0.5, colours.TEXT_BGR, 1, cv2.LINE_AA)
-        x += 40 + 9 * len(name)
+    draw_legend_entries(strip, map_legend_entries(with_hd, with_sd), top=36)
     return strip
