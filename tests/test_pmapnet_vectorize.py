@@ -282,10 +282,10 @@ def test_oracle_heads_of_the_gt_rasters_vectorise_close_to_the_gt_vectors(nuscen
                 for k, v in gt.attrs.items()}  # fmt: skip
     frame = vectors_frame(pred, role="pred")
     result = evaluate_vectors(frame, gt, protocol="maptr", range_m=(60.0, 30.0))
-    # Against sdprior's GT as it is: measured 0.79 on these 7 samples (0.74 on all 70). What is left is
+    # Against sdprior's GT as it is: measured 0.80 on these 7 samples (0.75 on all 70). What is left is
     # sdprior.vectors.gt_vectors's own split of a cut outline at its first vertex, which no heads show
     # (pmapnet.vectors.merged_outlines); against the GT as MapTR's code builds it (those parts merged):
-    # measured 0.96 here, 0.90 on all 70 (benchmarks/vectorize.py, docs/vectors.md).
+    # measured 0.97 here, 0.91 on all 70 (benchmarks/vectorize.py, docs/vectors.md).
     assert result["map"] >= 0.75
     assert result["ap"]["divider"]["0.5"] >= 0.9
     merged = vectors_frame(merged_outlines(gt, list(pred)), role="gt", range_m=(60.0, 30.0))
