@@ -4,8 +4,10 @@ Heads are oracle heads (pmapnet.vectorize.oracle) of the real nuScenes fixture (
 at P-MapNet's 60 x 30 m setting (0.15 m: 200 x 400 px), with the embedding spread a trained model's
 discriminative loss allows (0.125 per dimension); the cache is built into a temporary directory. Prints the
 median / p90 / max milliseconds per sample (wall and process CPU time) on ONE core (OpenCV, BLAS and torch limited to one thread), the
-median per stage, the elements per sample, and the MapTR / P-MapNet vector mAP of the oracle elements against
-the HD map's own polylines (what the post-processing alone loses).
+median per stage, the elements per sample, and the MapTR / P-MapNet vector AP (per class and threshold) of the
+oracle elements (what the post-processing alone loses) against two ground truths: the HD map's own polylines cut
+to the patch (sdprior's), and the same with a cut outline's parts merged where they meet, as MapTR's and
+P-MapNet's GT code does (pmapnet.vectors.merged_outlines).
 --png PATH also draws sample --png-sample (docs/vectors.png): the GT raster dimmed, the GT vectors (the HD map's
 polylines) in white, the oracle elements in their class colours.
 Usage: .venv/bin/python benchmarks/vectorize.py [--samples N] [--repeat 3] [--png docs/vectors.png]
