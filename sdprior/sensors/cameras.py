@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, InputFileError
+from .paths import relative_to_root
 from .se3 import se3_inverse
 
 if TYPE_CHECKING:
@@ -571,7 +572,7 @@ class AV2CameraRig:
                 CameraFrame(
                     name=name,
                     path=path,
-                    file=_relative(path, self.root),
+                    file=relative_to_root(path, self.root, "camera image"),
                     intrinsic=k.copy(),
                     ego_from_camera=self.extrinsics[name].copy(),
                     sample_ego_from_camera_ego=ego_ref_from_city @ self._pose(stamp, f"the {name} image's"),
@@ -581,13 +582,6 @@ class AV2CameraRig:
                 )
             )
         return frames
-
-
-def _relative(path: Path, root: Path) -> str:
-    try:
-        return path.resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        raise DatasetError(f"camera image {path} is not under the dataset root {root}") from None
 
 
 def av2_cameras(

@@ -28,6 +28,7 @@ import numpy as np
 
 from ..errors import ConfigError, DatasetError, InputFileError, first_line
 from .nuscenes_tables import NuScenesSensorTables
+from .paths import relative_to_root
 from .recipe import LidarRecipe, read_recipe
 from .se3 import se3_from_quaternion, se3_inverse
 
@@ -53,13 +54,6 @@ def check_sweep_options(sweeps: object, min_distance: object) -> tuple[int, floa
     if not (np.isfinite(distance) and distance >= 0):
         raise ConfigError(f"min_distance must be a finite number of metres >= 0, not {min_distance!r}")
     return int(sweeps), distance
-
-
-def _relative(path: Path, root: Path) -> str:
-    try:
-        return path.resolve().relative_to(root.resolve()).as_posix()
-    except ValueError:
-        raise DatasetError(f"sweep file {path} is not under the dataset root {root}") from None
 
 
 # -- nuScenes ----------------------------------------------------------------------------------------
@@ -191,7 +185,7 @@ def av2_recipe(
     transforms[0] = np.eye(4)  # the sample's own sweep: exactly the identity (not T^-1 T rounded)
     dt = (int(chain[0]) - chain.astype(np.int64)) * 1e-9
     base = Path(root) if root is not None else log_dir
-    files = tuple(_relative(log_dir / AV2_LIDAR_DIR / f"{int(t)}.feather", base) for t in chain)
+    files = tuple(relative_to_root(log_dir / AV2_LIDAR_DIR / f"{int(t)}.feather", base, "sweep file") for t in chain)
     return LidarRecipe(files, transforms, dt, min_distance, "av2", av2_filter_from_ego(log_dir))
 
 
