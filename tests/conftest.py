@@ -61,6 +61,17 @@ def boston_store(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def pit_store(tmp_path_factory) -> Path:
+    """A Pittsburgh (PIT) store of the Argoverse 2 fixture's vector data, extracted once per test session."""
+    from sdprior.osm.extract import extract
+    from sdprior.store import write_sdmap_store
+
+    out = tmp_path_factory.mktemp("stores") / "PIT.parquet"
+    write_sdmap_store(extract("PIT", AV2_SD / "PIT.geojson"), out)
+    return out
+
+
+@pytest.fixture(scope="session")
 def nuscenes_samples():
     """Every sample of the nuScenes fixture (Boston Seaport), in scene order: a PoseSet."""
     from sdprior.poses.nuscenes import NuScenesPoses

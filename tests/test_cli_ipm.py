@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import AV2_SD, BOSTON_MAP, FIXTURES, assert_one_line_error, run_cli
+from conftest import BOSTON_MAP, FIXTURES, assert_one_line_error, run_cli
 
 from sdprior import CacheDataset
 from sdprior.grid import EgoGrid
@@ -22,16 +22,6 @@ AV2_LOG = AV2_ROOT / "val" / "sdprior-rendered-av2-0001"
 AV2_SWEEP_NS = 315970000000000000
 SMALL = ("--range", "30x15", "--res", "0.25")
 TOKENS = [row["token"] for row in json.loads((NUSC / "v1.0-cameras-fixture" / "sample.json").read_text())]
-
-
-@pytest.fixture(scope="module")
-def pit_store(tmp_path_factory) -> Path:
-    from sdprior.osm.extract import extract
-    from sdprior.store import write_sdmap_store
-
-    out = tmp_path_factory.mktemp("pit") / "PIT.parquet"
-    write_sdmap_store(extract("PIT", AV2_SD / "PIT.geojson"), out)
-    return out
 
 
 def test_ipm_nuscenes_writes_the_projection_and_a_picture(capsys, tmp_path, boston_store):

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import re
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import AV2_SD, FIXTURES, assert_no_leftovers, assert_one_line_error, run_cli
+from conftest import FIXTURES, assert_no_leftovers, assert_one_line_error, run_cli
 
 from sdprior.grid import EgoGrid
 from sdprior.raster import colours
@@ -18,16 +17,6 @@ from sdprior.sensors import NuScenesSensorTables, read_av2_sweeps, read_nuscenes
 NUSC = FIXTURES / "nuscenes_lidar"
 AV2_LOG = FIXTURES / "av2_sensor" / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 AV2_SWEEP_NS = 315973157959879000
-
-
-@pytest.fixture(scope="module")
-def pit_store(tmp_path_factory) -> Path:
-    from sdprior.osm.extract import extract
-    from sdprior.store import write_sdmap_store
-
-    out = tmp_path_factory.mktemp("pit") / "PIT.parquet"
-    write_sdmap_store(extract("PIT", AV2_SD / "PIT.geojson"), out)
-    return out
 
 
 @pytest.fixture(scope="module")

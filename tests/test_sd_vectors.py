@@ -16,7 +16,7 @@ import pandas as pd
 import pyarrow as pa
 import pytest
 import shapely
-from conftest import AV2_SD, assert_no_leftovers, assert_one_line_error, run_cli
+from conftest import assert_no_leftovers, assert_one_line_error, run_cli
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -49,15 +49,6 @@ RANGE, RES = (60.0, 30.0), 0.3
 SPEC = RasterSpec.make(RANGE, RES, 5, channels="category")
 GRID = SPEC.grid
 ONEWAY = SD_ATTRIBUTES.index("oneway")
-
-
-@pytest.fixture(scope="module")
-def pit_store(tmp_path_factory) -> Path:
-    from sdprior.osm.extract import extract
-
-    out = tmp_path_factory.mktemp("pit") / "PIT.parquet"
-    write_sdmap_store(extract("PIT", AV2_SD / "PIT.geojson"), out)
-    return out
 
 
 def _within_one_pixel(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:

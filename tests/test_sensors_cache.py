@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import AV2_SD, FIXTURES, assert_one_line_error, run_cli
+from conftest import FIXTURES, assert_one_line_error, run_cli
 
 from sdprior import CacheDataset
 from sdprior.sensors import NuScenesSensorTables, read_av2_sweeps, read_nuscenes_sweeps
@@ -18,16 +18,6 @@ AV2_ROOT = FIXTURES / "av2_sensor"
 AV2_LOG = AV2_ROOT / "val" / "adcf7d18-0510-35b0-a2fa-b4cea13a6d76"
 AV2_SWEEP_NS = 315973157959879000
 SMALL = ("--range", "30x15", "--res", "0.5")
-
-
-@pytest.fixture(scope="module")
-def pit_store(tmp_path_factory) -> Path:
-    from sdprior.osm.extract import extract
-    from sdprior.store import write_sdmap_store
-
-    out = tmp_path_factory.mktemp("pit") / "PIT.parquet"
-    write_sdmap_store(extract("PIT", AV2_SD / "PIT.geojson"), out)
-    return out
 
 
 @pytest.fixture(scope="module")
