@@ -231,10 +231,13 @@ def _small_instances(
     """``labels`` with DBSCAN's noise clustered again with ``dbscan_small_px`` as ``min_samples``: an
     instance with fewer pixels than ``dbscan_min_samples`` (a lane divider that reaches 1 m into the
     patch: ~40 px at 0.15 m) has no core point and would be lost as noise. The new clusters are
-    numbered after the first pass's."""
+    numbered after the first pass's. More noise pixels than ``dbscan_max_points`` (an untrained
+    embedding) are left as they are."""
     noise = np.flatnonzero(labels < 0)
     if cfg.dbscan_small_px <= 0 or cfg.dbscan_small_px >= cfg.dbscan_min_samples or noise.size < cfg.dbscan_small_px:
         return labels
+    if cfg.dbscan_max_points and noise.size > cfg.dbscan_max_points:
+        return labels  # noise by the thousand is an embedding not learnt, not small instances
     from dataclasses import replace
 
     small = cluster_embedding(
