@@ -103,6 +103,36 @@ def _with_hd(args: argparse.Namespace, name: str, short: str, pose: Any, city: A
     return {"name": name, "short": short, "pose": pose, "city": city, "hd": hd}
 
 
+@dataclass
+class PictureMaps:
+    """The maps drawn over a sensor picture: the loaded HD map and its raster (or ``None``), the SD raster
+    (or ``None``) and the notes for the summary line."""
+
+    hdmap: Any
+    hd_raster: Any
+    sd_raster: Any
+    notes: list[str]
+
+
+def picture_maps(args: argparse.Namespace, sample: dict[str, Any], pose: Any, spec: Any) -> PictureMaps:
+    """The HD ground truth of ``sample["hd"]`` (where there is one) and the SD prior (unless ``--no-sd``)
+    rasterised at ``pose`` (city x, y m, yaw deg) on ``spec``."""
+    hdmap = hd_raster = sd_raster = None
+    if sample["hd"] is not None:
+        from sdprior.hdmap import load_hdmap
+        from sdprior.raster.hd import rasterize_hdmap
+
+        hdmap = load_hdmap(sample["hd"])
+        hd_raster = rasterize_hdmap(hdmap, pose[None], spec=spec).semantic[0]
+        notes = [f"HD map {Path(sample['hd']).name}"]
+    else:
+        notes = ["no HD map"]
+    if not args.no_sd:
+        sd_raster, sd_note = sd_prior(args, sample, pose, spec)
+        notes.append(sd_note)
+    return PictureMaps(hdmap, hd_raster, sd_raster, notes)
+
+
 def sd_prior(args: argparse.Namespace, sample: dict[str, Any], pose: Any, spec: Any) -> tuple[Any, str]:
     """(SD raster or None, note): the given store must work; the city's default store is used if it exists."""
     from sdprior import routing

@@ -125,27 +125,15 @@ def _picture(
     from sdprior.raster.ipm_png import save_ipm_png
 
     grid, pose = spec.grid, np.asarray(sample["pose"], dtype=np.float64)
-    hd_raster, notes = None, []
-    if sample["hd"] is not None:
-        from sdprior.hdmap import load_hdmap
-        from sdprior.raster.hd import rasterize_hdmap
-
-        hd_raster = rasterize_hdmap(load_hdmap(sample["hd"]), pose[None], spec=spec).semantic[0]
-        notes.append(f"HD map {Path(sample['hd']).name}")
-    else:
-        notes.append("no HD map")
-    sd_raster = None
-    if not args.no_sd:
-        sd_raster, sd_note = sensor_args.sd_prior(args, sample, pose, spec)
-        notes.append(sd_note)
+    maps = sensor_args.picture_maps(args, sample, pose, spec)
     save_ipm_png(
         path,
         bev,
         grid,
         seen=seen,
-        hd=hd_raster,
-        sd=sd_raster,
+        hd=maps.hd_raster,
+        sd=maps.sd_raster,
         title=args.title or f"IPM {sample['short']}: {len(frames)} camera(s) on the ground plane z = 0",
         label=sensor_args.pose_label(sample["city"], pose, grid),
     )
-    return f" [{'; '.join(notes)}]"
+    return f" [{'; '.join(maps.notes)}]"

@@ -134,35 +134,23 @@ def _picture(args: argparse.Namespace, path: Path, points: Any, sample: dict[str
     from sdprior.raster.points import save_points_png
 
     grid, pose = spec.grid, np.asarray(sample["pose"], dtype=np.float64)
-    hd_raster, notes = None, []
+    maps = sensor_args.picture_maps(args, sample, pose, spec)
     agreement = None
-    if sample["hd"] is not None:
-        from sdprior.hdmap import load_hdmap
-        from sdprior.raster.hd import rasterize_hdmap
+    if maps.hdmap is not None and maps.hdmap.drivable_area is not None:
         from sdprior.sensors.agreement import road_agreement
 
-        hdmap = load_hdmap(sample["hd"])
-        hd_raster = rasterize_hdmap(hdmap, pose[None], spec=spec).semantic[0]
-        notes.append(f"HD map {Path(sample['hd']).name}")
-        if hdmap.drivable_area is not None:
-            agreement = road_agreement(points, hdmap.drivable_area, pose, grid)
-    else:
-        notes.append("no HD map")
-    sd_raster = None
-    if not args.no_sd:
-        sd_raster, sd_note = sensor_args.sd_prior(args, sample, pose, spec)
-        notes.append(sd_note)
+        agreement = road_agreement(points, maps.hdmap.drivable_area, pose, grid)
     save_points_png(
         path,
         points,
         grid,
-        hd=hd_raster,
-        sd=sd_raster,
+        hd=maps.hd_raster,
+        sd=maps.sd_raster,
         colour_by=args.colour_by,
         title=f"LiDAR {sample['short']}: {sample['sweeps']} sweep(s), {len(points):,} points",
         label=sensor_args.pose_label(sample["city"], pose, grid),
     )
-    note = f" [{'; '.join(notes)}]"
+    note = f" [{'; '.join(maps.notes)}]"
     if agreement is not None:
         note += (
             f"; in the drivable area: {100 * agreement.ground_on_road:.1f}% of {agreement.ground_points:,} ground "
