@@ -5,9 +5,9 @@ at P-MapNet's 60 x 30 m setting (0.15 m: 200 x 400 px), with the embedding sprea
 discriminative loss allows (0.125 per dimension); the cache is built into a temporary directory. Prints the
 median / p90 / max milliseconds per sample (wall and process CPU time) on ONE core (OpenCV, BLAS and torch limited to one thread), the
 median per stage, the elements per sample, and the MapTR / P-MapNet vector AP (per class and threshold) of the
-oracle elements (what the post-processing alone loses) against two ground truths: the HD map's own polylines cut
-to the patch (sdprior's), and the same with a cut outline's parts merged where they meet, as MapTR's and
-P-MapNet's GT code does (pmapnet.vectors.merged_outlines).
+oracle elements (what the post-processing alone loses) against the ground truth of `sdprior gt --vectors`: the
+HD map's own polylines cut to the patch (a cut outline's parts rejoined where its first vertex split them, as
+MapTR's and P-MapNet's GT code does).
 --png PATH also draws sample --png-sample (docs/vectors.png): the GT raster dimmed, the GT vectors (the HD map's
 polylines) in white, the oracle elements in their class colours.
 Usage: .venv/bin/python benchmarks/vectorize.py [--samples N] [--repeat 3] [--png docs/vectors.png]
@@ -38,7 +38,7 @@ def main() -> None:
     from cli.sdprior import main as sdprior_main
     from pmapnet.vectorize import pipeline, vectorize_heads
     from pmapnet.vectorize.oracle import oracle_heads
-    from pmapnet.vectors import cache_gt_vectors, merged_outlines
+    from pmapnet.vectors import cache_gt_vectors
     from sdprior.cache import CacheDataset
     from sdprior.metrics.vector_eval import evaluate_vectors
     from sdprior.vectors import vectors_frame
@@ -90,11 +90,8 @@ def main() -> None:
         gt.attrs = {k: dict(v, sample_ids=list(pred)) if isinstance(v, dict) and "sample_ids" in v else v
                     for k, v in gt.attrs.items()}  # fmt: skip
         frame = vectors_frame(pred, role="pred")
-        merged = vectors_frame(merged_outlines(gt, list(pred)), role="gt", range_m=grid.range_m)
         scores = {
-            (which, p): evaluate_vectors(frame, truth, protocol=p, range_m=grid.range_m)
-            for which, truth in (("gt", gt), ("merged", merged))
-            for p in ("maptr", "pmapnet")
+            ("gt", p): evaluate_vectors(frame, gt, protocol=p, range_m=grid.range_m) for p in ("maptr", "pmapnet")
         }
         if args.png:
             picture(args.png, ds, grid, gt, pred, min(args.png_sample, n - 1))
@@ -112,13 +109,8 @@ def main() -> None:
         "per stage, ms/sample (mean of all runs): " + ", ".join(f"{k} {1000 * v / runs:.1f}" for k, v in stages.items())
     )
     print(f"elements per sample: median {statistics.median(counts):.0f} (GT rows: {len(gt) / n:.1f} per sample)")
-    labels = {
-        "gt": f"the HD map's polylines cut to the patch ({len(gt)} GT rows)",
-        "merged": f"the same, a cut outline's parts that meet merged as MapTR's/P-MapNet's GT code does "
-        f"({len(merged)} rows)",
-    }
-    for which in ("gt", "merged"):
-        print(f"oracle vector AP against {labels[which]}:")
+    print(f"oracle vector AP against sdprior's GT, the HD map's polylines cut to the patch ({len(gt)} GT rows):")
+    for which in ("gt",):
         for p in ("maptr", "pmapnet"):
             r = scores[which, p]
             per_class = "; ".join(

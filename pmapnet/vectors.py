@@ -140,29 +140,6 @@ def cache_gt_vectors(cache: Any, grid: EgoGrid) -> Any:
     )
 
 
-def merged_outlines(gt: Any, sample_ids: Sequence[str]) -> dict[str, list[tuple[str, np.ndarray]]]:
-    """The elements of a GT frame per sample (``sample_ids``; those without rows get none) with the parts
-    of one cut outline joined where they meet. Shapely cuts a closed boundary or ped-crossing outline
-    that leaves the patch at the patch edge *and* at the outline's first vertex, into parts that share
-    that end point exactly; MapTR's and P-MapNet's GT code (``poly_geoms_to_vectors``: ``ops.linemerge``
-    of the clipped exterior) joins them, :func:`sdprior.vectors.gt_vectors` does not (yet). No heads can
-    tell where an outline's first vertex lies, so this is the GT the post-processing is measured against
-    besides sdprior's (``benchmarks/vectorize.py``, the oracle test). Dividers are not merged (their GT
-    code does not)."""
-    import shapely
-
-    out: dict[str, list[tuple[str, np.ndarray]]] = {str(sid): [] for sid in sample_ids}
-    for sid, frame in gt.groupby("sample_id"):
-        if sid not in out:
-            continue
-        for cls, geoms in frame.groupby("class").geometry:
-            parts = list(geoms)
-            if cls != "divider":
-                parts = list(shapely.get_parts(shapely.line_merge(shapely.multilinestrings(parts))))
-            out[sid].extend((str(cls), np.asarray(shapely.get_coordinates(g))) for g in parts)
-    return out
-
-
 def score_vectors(
     collector: VectorCollector, cache: Any, protocol: str, range_m: Sequence[float] | None = None
 ) -> dict[str, Any]:

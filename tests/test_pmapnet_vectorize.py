@@ -262,7 +262,7 @@ def nuscenes_cache(tmp_path_factory):
 
 
 def test_oracle_heads_of_the_gt_rasters_vectorise_close_to_the_gt_vectors(nuscenes_cache):
-    from pmapnet.vectors import cache_gt_vectors, hd_sources, merged_outlines
+    from pmapnet.vectors import cache_gt_vectors, hd_sources
     from sdprior.cache import CacheDataset
     from sdprior.metrics.vector_eval import evaluate_vectors
     from sdprior.vectors import vectors_frame
@@ -282,16 +282,8 @@ def test_oracle_heads_of_the_gt_rasters_vectorise_close_to_the_gt_vectors(nuscen
                 for k, v in gt.attrs.items()}  # fmt: skip
     frame = vectors_frame(pred, role="pred")
     result = evaluate_vectors(frame, gt, protocol="maptr", range_m=(60.0, 30.0))
-    # Against sdprior's GT as it is: measured 0.80 on these 7 samples (0.75 on all 70). What is left is
-    # sdprior.vectors.gt_vectors's own split of a cut outline at its first vertex, which no heads show
-    # (pmapnet.vectors.merged_outlines); against the GT as MapTR's code builds it (those parts merged):
-    # measured 0.97 here, 0.91 on all 70 (benchmarks/vectorize.py, docs/vectors.md).
-    assert result["map"] >= 0.75
-    assert result["ap"]["divider"]["0.5"] >= 0.9
-    merged = vectors_frame(merged_outlines(gt, list(pred)), role="gt", range_m=(60.0, 30.0))
-    fair = evaluate_vectors(frame, merged, protocol="maptr", range_m=(60.0, 30.0))
-    assert fair["map"] >= 0.9
-    assert min(fair["ap"][c]["1.5"] for c in fair["ap"]) >= 0.9
+    assert result["map"] >= 0.9
+    assert min(result["ap"][c]["1.5"] for c in result["ap"]) >= 0.9
 
 
 # -- the commands ------------------------------------------------------------------------------------------

@@ -108,10 +108,10 @@ def test_empty_and_false_positive_only_frames():
 def test_gt_as_pred_is_pinned_below_one():
     # GT's 1 m resampling drops the last < 1 m of every GT line and its < 1 m pieces, so the predictions
     # (the full lines) hold instances GT lacks (FP) and reach a little past GT's ends; with the (seeded random)
-    # scores ascending, the FPs cost precision: 0.99468 on 25 samples of the nuScenes fixture. MapTR: exactly 1.
+    # scores ascending, the FPs cost precision: 0.99413 on 25 samples of the nuScenes fixture. MapTR: exactly 1.
     gt = nuscenes_gt(25)
     result = evaluate_vectors(as_pred(gt), gt, "pmapnet")
-    assert result["map"] == pytest.approx(0.994683, abs=1e-5)
+    assert result["map"] == pytest.approx(0.994129, abs=1e-5)
     fixed = evaluate_vectors(as_pred(gt), gt, "pmapnet-fixed")
     assert fixed["map"] == 1.0
     assert result["counts"]["divider"]["gt"] < fixed["counts"]["divider"]["gt"]

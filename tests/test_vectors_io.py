@@ -205,6 +205,32 @@ def test_gt_vectors_are_the_map_lines_cut_to_the_patch():
         assert shapely.distance(pts, lines).max() < 1e-6
 
 
+def test_a_cut_outline_is_one_element_wherever_its_ring_starts():
+    """A ring cut by the patch edge is also split at its first vertex by the intersection; the two parts
+    that meet there are one element (MapTR's / P-MapNet's linemerge of a clipped exterior), for any start."""
+    from types import SimpleNamespace
+
+    from sdprior.grid import EgoGrid
+    from sdprior.vectors.gt import clipped_ego_lines
+
+    square = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0], [0.0, 10.0]])
+    grid = EgoGrid.make((10.0, 10.0), 0.5)  # the pose at (0, 5) sees the square's left half
+    for start in range(4):
+        ring = np.roll(square, -start, axis=0)
+        hd = SimpleNamespace(class_lines={"boundary": [np.vstack([ring, ring[:1]])]})
+        (elements,) = clipped_ego_lines(hd, [[0.0, 5.0, 0.0]], grid)
+        assert len(elements) == 1
+        line = shapely.linestrings(elements[0][1])
+        expected = shapely.linestrings([[5.0, 5.0], [0.0, 5.0], [0.0, -5.0], [5.0, -5.0]])
+        assert shapely.equals(line, expected)
+    # two separate outlines that touch stay two elements
+    left = np.array([[-4.0, 4.0], [-1.0, 4.0], [-1.0, 6.0], [-4.0, 6.0], [-4.0, 4.0]])
+    right = left + [3.0, 0.0]
+    hd = SimpleNamespace(class_lines={"ped_crossing": [left, right]})
+    (elements,) = clipped_ego_lines(hd, [[0.0, 5.0, 0.0]], grid)
+    assert len(elements) == 2
+
+
 def test_gt_vectors_on_the_av2_log():
     gt = av2_gt()
     assert gt["geometry_city"].crs == get_city("PIT").crs() and len(gt) > 200

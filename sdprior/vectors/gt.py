@@ -2,7 +2,9 @@
 
 Each map polyline of a class (:attr:`sdprior.hdmap.HDMap.class_lines`; closed outlines are closed lines) is
 moved into the ego frame of each pose whose patch it reaches and cut to the patch box, as MapTR's and
-P-MapNet's ground truth is (``line.intersection(patch)``); every part of a cut line is one element. Rows
+P-MapNet's ground truth is (``line.intersection(patch)``); every part of a cut line is one element, but
+for the two parts of a closed outline that the cut also splits at its first vertex, which are joined
+(their ``ops.linemerge``). Rows
 come pose by pose, then class by class (:data:`~sdprior.classes.CLASSES` order), then in map order.
 """
 
@@ -90,6 +92,12 @@ def clipped_ego_lines(hdmap: object, poses: npt.ArrayLike, grid: EgoGrid) -> lis
     dx, dy = pts[:, 0] - p[:, 0], pts[:, 1] - p[:, 1]
     ego = np.column_stack((cos * dx + sin * dy, -sin * dx + cos * dy))
     clipped = shapely.intersection(shapely.linestrings(ego, indices=pair), shapely.box(*box))
+    # A closed outline (a boundary or crossing ring) that leaves the patch is cut at the patch edge AND at
+    # its first vertex (where the ring starts and ends): rejoin the parts that meet there, as MapTR's and
+    # P-MapNet's GT code does (``ops.linemerge`` of the clipped exterior), one outline at a time.
+    closed = np.all(all_coords[starts[line_idx]] == all_coords[starts[line_idx] + sizes[line_idx] - 1], axis=1)
+    split = closed & (shapely.get_type_id(clipped) == 5)  # MultiLineString
+    clipped[split] = shapely.line_merge(clipped[split])
     parts, owner = shapely.get_parts(clipped, return_index=True)
     parts, inner = shapely.get_parts(parts, return_index=True)  # collections of lines and points
     owner = owner[inner]
