@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..errors import ConfigError, DatasetError, InputFileError
+from .feather_tables import read_feather_columns
 from .paths import relative_to_root
 from .se3 import se3_inverse
 
@@ -479,20 +480,9 @@ class AV2CameraRig:
     @cached_property
     def intrinsics(self) -> dict[str, tuple[np.ndarray, tuple[int, int]]]:
         """Camera name -> (K 3x3, (width, height)) from ``calibration/intrinsics.feather``."""
-        import pyarrow as pa
-        import pyarrow.feather as feather
-
         path = self.log_dir / AV2_INTRINSICS_FILE
         columns = ("sensor_name", "fx_px", "fy_px", "cx_px", "cy_px", "width_px", "height_px")
-        try:
-            table = feather.read_table(path)
-        except FileNotFoundError:
-            raise DatasetError(f"Argoverse 2 camera intrinsics not found: {path}") from None
-        except (pa.ArrowException, OSError) as exc:
-            raise InputFileError(f"{path} is not a readable feather file: {str(exc).splitlines()[0]}") from None
-        missing = [c for c in columns if c not in table.column_names]
-        if missing:
-            raise InputFileError(f"{path} lacks column(s) {', '.join(missing)} (Argoverse 2 camera intrinsics)")
+        table = read_feather_columns(path, columns, "Argoverse 2 camera intrinsics")
         col = {c: table.column(c).to_pylist() for c in columns}
         out = {}
         for i, name in enumerate(col["sensor_name"]):

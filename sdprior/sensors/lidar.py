@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, DatasetError, InputFileError, first_line
+from ..errors import ConfigError, DatasetError
+from .feather_tables import read_feather_columns
 from .nuscenes_tables import NuScenesSensorTables
 from .paths import relative_to_root
 from .recipe import LidarRecipe, read_recipe
@@ -100,18 +101,7 @@ def read_nuscenes_sweeps(
 
 def _read_se3_table(path: Path, key: str, what: str) -> tuple[np.ndarray, np.ndarray]:
     """(keys (N,), transforms (N, 4, 4)) of a feather of rigid transforms (qw..qz, tx_m..tz_m)."""
-    import pyarrow as pa
-    import pyarrow.feather as feather
-
-    try:
-        table = feather.read_table(path)
-    except FileNotFoundError:
-        raise DatasetError(f"{what} not found: {path}") from None
-    except (pa.ArrowException, OSError) as exc:
-        raise InputFileError(f"{path} is not a readable feather file: {first_line(exc)}") from None
-    missing = [c for c in (key, *_SE3_COLUMNS) if c not in table.column_names]
-    if missing:
-        raise InputFileError(f"{path} lacks column(s) {', '.join(missing)} ({what})")
+    table = read_feather_columns(path, (key, *_SE3_COLUMNS), what)
     col = {c: table.column(c).to_numpy(zero_copy_only=False) for c in (key, *_SE3_COLUMNS)}
     quats = np.stack([col[c] for c in ("qw", "qx", "qy", "qz")], axis=1).astype(np.float64)
     trans = np.stack([col[c] for c in ("tx_m", "ty_m", "tz_m")], axis=1).astype(np.float64)
