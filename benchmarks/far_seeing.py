@@ -26,12 +26,13 @@ differences (n - 1 degrees of freedom; :func:`paired_interval`). A variant is "b
 the patches of one run share its weights, so they are not independent draws of what a seed changes.
 
 Writes <work>/far_seeing.md (the table) and <work>/far_seeing.png (the first seed's predictions vs GT)
-and prints the table. Usage: .venv/bin/python benchmarks/far_seeing.py [--steps 100] [--seeds 3]
-[--range 120x60|240x60] [--misaligned] [--spacing 4] [--work benchmarks/_work/far_seeing]
+and prints the table. Usage: .venv/bin/python benchmarks/far_seeing.py [--steps 25] [--seeds 3]
+[--val-stride 3] [--range 120x60|240x60] [--misaligned] [--spacing 4] [--work benchmarks/_work/far_seeing]
 
-Budget: the default (--steps 80 --seeds 3, 15 runs) is sized to stay within 60 minutes on 2 shared CPU cores
-(docs/far_seeing.md: the per-step and per-run costs it was set from); on a GPU use e.g. --steps 3000
---seeds 5 --batch-size 8 (ibid.).
+Budget: the default (--steps 25 --seeds 3 --val-stride 3, 15 runs) is sized from a measured per-step cost
+to stay within about 60 minutes on 2 shared CPU cores, and is far too short to learn much
+(docs/far_seeing.md: the costs it was set from); on a GPU use e.g. --steps 3000 --seeds 5 --batch-size 8
+--val-stride 1 (ibid.).
 
 --hd-prior adds the HD-prior part (P-MapNet's S+H), on the same split and after the part above (whose
 runs it reuses when they are done): the masked autoencoder of configs/cpu-small.toml ([mae]) is
@@ -52,6 +53,7 @@ import csv
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -69,8 +71,9 @@ CONFIG = REPO / "configs" / "cpu-small.toml"
 RANGE, RES = (120.0, 60.0), 0.3
 NOISE_XY_M, NOISE_YAW_DEG = 2.0, 3.0
 DEFAULT_WORK = REPO / "benchmarks" / "_work" / "far_seeing"
-#: training steps per run at the default budget (docs/far_seeing.md: how it was set)
-DEFAULT_STEPS = 80
+#: training steps per run and validation-patch stride of the default budget (docs/far_seeing.md: how set)
+DEFAULT_STEPS = 25
+DEFAULT_VAL_STRIDE = 3
 
 #: (name, fusion, model.sd_input, OSM attributes embedded); every variant trains without SD noise
 VARIANTS = (
@@ -126,7 +129,9 @@ def write_poses(path: Path, poses: np.ndarray, prefix: str) -> None:
             writer.writerow([f"{x:.4f}", f"{y:.4f}", f"{yaw:.4f}", "PIT", f"{prefix}{i:05d}"])
 
 
-def build_data(work: Path, spacing: float, misaligned: bool = True) -> dict[str, Path]:
+def build_data(work: Path, spacing: float, misaligned: bool = True, val_stride: int = 1) -> dict[str, Path]:
+    """The store and the caches: training patches (west), validation patches (east; every ``val_stride``-th
+    of them), and with ``misaligned`` the validation patches with a misaligned SD prior."""
     from sdprior.hdmap import load_hdmap, sample_lane_poses
 
     store = work / "PIT.parquet"
@@ -139,16 +144,34 @@ def build_data(work: Path, spacing: float, misaligned: bool = True) -> dict[str,
         f"{len(train_rows)} train (west), {len(val_rows)} validation (east), footprints disjoint"
     )
     write_poses(work / "train.csv", poses[train_rows], "train")
-    write_poses(work / "val.csv", poses[val_rows], "val")
+    write_poses(work / "val.csv", poses[val_rows[::val_stride]], "val")
     caches = {"train": work / "train", "val": work / "val", "val-noisy": work / "val-noisy"}
     common = ["--hdmap", LOG, "--sdmap", store, "--range", range_text(), "--res", RES, "--instances", "--sd-vectors"]
     noise = ["--noise-xy", NOISE_XY_M, "--noise-yaw", NOISE_YAW_DEG, "--seed", 1]
     for key, poses_csv, extra in (("train", "train.csv", []), ("val", "val.csv", []), ("val-noisy", "val.csv", noise)):
         if key == "val-noisy" and not misaligned:
             del caches[key]
-        elif not (caches[key] / "manifest.json").exists():
+        elif not _cache_matches(caches[key], work / poses_csv):
+            shutil.rmtree(caches[key], ignore_errors=True)  # a cache of other poses, or without SD vectors
             run(BIN / "sdprior", "cache", "--poses", work / poses_csv, *common, *extra, "--out", caches[key])
+            # what was made from the old cache is stale: runs (training cache) or their scores (validation)
+            if key == "train":
+                shutil.rmtree(work / "runs", ignore_errors=True)
+            for stale in work.glob(f"runs/*/eval-{key}.json"):
+                stale.unlink()
+            shutil.rmtree(work / "predict", ignore_errors=True)
     return caches
+
+
+def _cache_matches(cache: Path, poses_csv: Path) -> bool:
+    """Whether ``cache`` was built (with SD vectors) from the poses in ``poses_csv``, same sample ids."""
+    from sdprior.cache import CacheDataset
+
+    if not (cache / "manifest.json").exists() or not (cache / "sd_vectors.parquet").exists():
+        return False
+    with poses_csv.open() as f:
+        ids = [row["sample_id"] for row in csv.DictReader(f)]
+    return list(CacheDataset(cache, arrays=[]).sample_ids) == ids
 
 
 def eval_keys(caches: dict[str, Path]) -> list[str]:
@@ -175,11 +198,12 @@ def train_and_eval(work: Path, caches: dict[str, Path], args: argparse.Namespace
             extra = ["--sd-input", sd_input] if fusion != "none" else []
             if not attributes:
                 extra += ["--set", "model.token_attributes=false"]
+            # no validation while training (--val-every-epochs 0): `pmapnet eval` below scores every run once
             seconds = _train_once(
                 run_dir,
                 [BIN / "pmapnet", "train", "--train-cache", caches["train"], "--val-cache", caches["val"],
                  "--config", CONFIG, "--fusion", fusion, "--bev", "observed", *extra, *grid_flags,
-                 "--max-steps", args.steps, "--batch-size", args.batch_size, "--seed", seed,
+                 "--max-steps", args.steps, "--batch-size", args.batch_size, "--seed", seed, "--val-every-epochs", 0,
                  "--out", run_dir, "--quiet"],
             )  # fmt: skip
             row = {"variant": name, "fusion": fusion, "seed": seed, "train_s": seconds, "run": run_dir}
@@ -276,7 +300,7 @@ def bands_of(rows: list[dict]) -> list[str]:
     return sorted(labels, key=lambda b: float(b.split("-")[0]))
 
 
-def _scores(rows: list[dict], variant: str, key: str, band_label: str | None) -> dict[int, float]:
+def _seed_scores(rows: list[dict], variant: str, key: str, band_label: str | None) -> dict[int, float]:
     """seed -> mIoU (overall, or of one band) of ``variant`` on ``key``."""
     out = {}
     for r in rows:
@@ -304,7 +328,7 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
         out.append(f"**Validation, {title}: mean ± standard deviation over seeds (mIoU %)**\n")
         out.append("| variant | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n")
         for v in variants:
-            cells = [_mean_sd(list(_scores(rows, v, key, b).values())) for b in labels]
+            cells = [_mean_sd(list(_seed_scores(rows, v, key, b).values())) for b in labels]
             out.append(f"| {v} | " + " | ".join(cells) + " |\n")
         out.append(
             f"\n**Paired difference to `{BASELINE}` ({title}; points, mean [95 % interval]; "
@@ -316,7 +340,7 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
                 continue
             cells = []
             for b in labels:
-                base, mine = _scores(rows, BASELINE, key, b), _scores(rows, v, key, b)
+                base, mine = _seed_scores(rows, BASELINE, key, b), _seed_scores(rows, v, key, b)
                 seeds = [s for s in mine if s in base and np.isfinite(mine[s]) and np.isfinite(base[s])]
                 if not seeds:
                     cells.append("–")
@@ -365,7 +389,6 @@ def _train_once(run_dir: Path, argv: list[object], start_from: Path | None = Non
     """Run ``argv`` (a pmapnet training command writing ``run_dir``) unless it finished before (its ``done``
     marker holds the seconds it took); ``start_from``: a finished run copied to ``run_dir`` first (the
     command then resumes it). Returns the seconds."""
-    import shutil
 
     done = run_dir / "done"
     if not done.exists():
@@ -534,6 +557,12 @@ def main() -> None:
         "--range", dest="range_m", default="120x60", help="patch XxY metres: 120x60 (default) or 240x60"
     )
     parser.add_argument(
+        "--val-stride",
+        type=int,
+        default=DEFAULT_VAL_STRIDE,
+        help=f"score every N-th validation patch (they overlap, 'spacing' m apart; default {DEFAULT_VAL_STRIDE})",
+    )
+    parser.add_argument(
         "--misaligned", action="store_true", help=f"also score on SD misaligned {NOISE_XY_M:g} m / {NOISE_YAW_DEG:g}°"
     )
     parser.add_argument("--spacing", type=float, default=4.0, help="lane-pose spacing, metres (default 4)")
@@ -554,7 +583,7 @@ def main() -> None:
         args.work = DEFAULT_WORK.with_name(f"far_seeing_{range_text()}")
     args.work.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    caches = build_data(args.work, args.spacing, args.misaligned)
+    caches = build_data(args.work, args.spacing, args.misaligned, args.val_stride)
     n_train = len((args.work / "train.csv").read_text().splitlines()) - 1
     n_val = len((args.work / "val.csv").read_text().splitlines()) - 1
     rows = train_and_eval(args.work, caches, args)
