@@ -8,6 +8,7 @@ concurrency cases at the end run real ``sdprior`` processes.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -105,6 +106,18 @@ CASES: list[tuple[str, list[str], list[str], Setup]] = [
     ("eval-batch-float", ["eval-rasters", "p.npy", "g.npy", "--batch", "1.5"], ["--batch", "'1.5'"], None),
     ("eval-negative-range", ["eval-rasters", "p.npy", "g.npy", "--range", "-60x30"], ["--range=-60x30"], None),
     ("gt-threshold-flag-unknown", ["gt", "--pose", POSE, "--threshold", "1"], ["unrecognized arguments"], None),
+    ("lidar-no-out", ["lidar"], ["give --out POINTS.npy"], None),
+    ("lidar-sweeps-syntax", ["lidar", "--dataroot", "d", "--token", "t", "--sweeps", "two", "--out", "p.npy"],
+     ["--sweeps: invalid int value: 'two'"], None),
+    ("lidar-timestamp-syntax", ["lidar", "--av2-log", "x", "--timestamp", "abc", "--out", "p.npy"],
+     ["--timestamp 'abc'", "integer number of nanoseconds"], None),
+    ("ipm-no-out", ["ipm"], ["give --out BEV.npy"], None),
+    ("ipm-range-syntax", ["ipm", "--av2-log", "x", "--timestamp", "5", "--range", "60by30", "--out", "b.npy"],
+     ["--range", "LENGTHxWIDTH"], None),
+    ("ipm-typo-flag", ["ipm", "--dataroot", "d", "--token", "t", "--outt", "b.npy"], ["did you mean --out"], None),
+    ("eval-vectors-no-files", ["eval-vectors"], ["required: PRED.parquet, GT.parquet"], None),
+    ("eval-vectors-protocol-choice", ["eval-vectors", "p.parquet", "g.parquet", "--protocol", "mapt"],
+     ["invalid choice: 'mapt'", "did you mean 'maptr'?"], None),
     # -- rasterize: numbers and options --------------------------------------------------------------
     ("r-range-syntax", [*R, "--pose", POSE, "--range", "120by60"], ["--range", "LENGTHxWIDTH"], None),
     ("r-range-zero", [*R, "--pose", POSE, "--range", "0x60"], ["--range", "positive"], None),
@@ -297,7 +310,15 @@ def test_a_killed_run_leaves_a_temporary_that_the_rerun_removes(tmp_path, capsys
     )
     try:
         deadline = time.monotonic() + 60
-        while not any((p / "r.npy").is_file() for p in work.iterdir() if p.name.startswith(".r.npy.")):
+
+        def writing() -> bool:  # the staged array is open at its full size (not just its npy header)
+            for staged in (p / "r.npy" for p in work.iterdir() if p.name.startswith(".r.npy.")):
+                with contextlib.suppress(OSError):  # gone or not yet there: look again
+                    if staged.stat().st_size > 100_000_000:
+                        return True
+            return False
+
+        while not writing():
             assert process.poll() is None, process.stderr.read() if process.stderr else ""
             assert time.monotonic() < deadline, "the run never started writing"
             time.sleep(0.01)
