@@ -14,7 +14,9 @@ from conftest import BOSTON_MAP, FIXTURES, assert_one_line_error, run_cli
 
 from sdprior import CacheDataset
 from sdprior.grid import EgoGrid
-from sdprior.sensors.cameras import av2_cameras, ipm, nuscenes_cameras, read_images
+from sdprior.sensors.cameras import av2_cameras, nuscenes_cameras
+from sdprior.sensors.ground_projection import ipm
+from sdprior.sensors.images import read_images
 
 NUSC = FIXTURES / "nuscenes_cameras"
 AV2_ROOT = FIXTURES / "av2_cameras"

@@ -26,18 +26,12 @@ from sdprior.sensors.cameras import (
     AV2CameraRig,
     av2_cameras,
     camera_names,
-    ground_pixel_maps,
-    ipm,
     nuscenes_camera_frames,
     nuscenes_cameras,
     nuscenes_tables,
-    project_to_image,
-    read_image,
-    read_images,
-    read_resized,
-    resize_image,
-    resize_intrinsic,
 )
+from sdprior.sensors.ground_projection import ground_pixel_maps, ipm, project_to_image
+from sdprior.sensors.images import read_image, read_images, read_resized, resize_image, resize_intrinsic
 from sdprior.sensors.lidar import av2_city_from_ego
 
 NUSC = FIXTURES / "nuscenes_cameras"

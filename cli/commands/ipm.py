@@ -71,7 +71,9 @@ def run(args: argparse.Namespace) -> int:
 
     from sdprior.atomicio import AtomicOutputs
     from sdprior.grid import RasterSpec
-    from sdprior.sensors.cameras import check_images_exist, ground_pixel_maps, ipm, read_images
+    from sdprior.sensors.cameras import check_images_exist
+    from sdprior.sensors.ground_projection import ground_pixel_maps, ipm
+    from sdprior.sensors.images import read_images
 
     if not args.out:
         raise ConfigError("give --out BEV.npy")

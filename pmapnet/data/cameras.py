@@ -8,7 +8,7 @@ sample's ego frame x forward, y left, z up, metres; each camera through its own 
 :func:`camera_tensors` orders them as ``model.camera.cameras`` (the model has one view MLP per slot,
 so the order matters; a camera the model expects but the sample lacks is a one-line DataError), resizes
 each image to ``model.camera.image_size`` (P-MapNet: 128 x 352 from nuScenes' 900 x 1600, the aspect ratio
-not kept, as the reference) with :func:`sdprior.sensors.cameras.resize_image` (``cv2.INTER_AREA`` when
+not kept, as the reference) with :func:`sdprior.sensors.images.resize_image` (``cv2.INTER_AREA`` when
 shrinking) and adjusts K to the resized pixels; :class:`~pmapnet.data.MapDataset` has the cache resize them
 while decoding (``read_cameras(i, size=...)``: a reduced JPEG decode, ~5x faster), so this step then only
 orders them. The item keys:
@@ -46,7 +46,7 @@ def camera_tensors(
     """The item tensors (see the module docstring) of one sample's cameras ``names`` with their decoded
     ``images``, ``intrinsics`` (N, 3, 3) and ``cam_to_ego`` (N, 4, 4), in the order of ``cameras``, the
     images resized to ``image_size`` = (height, width) pixels. ``what`` names the sample in messages."""
-    from sdprior.sensors.cameras import resize_image
+    from sdprior.sensors.images import resize_image
 
     index = {str(n): i for i, n in enumerate(names)}
     missing = [c for c in cameras if c not in index]

@@ -192,7 +192,7 @@ def _inverse(transform: np.ndarray) -> np.ndarray:
 
 def read_sample_cameras(frames: Sequence[CameraFrame], size: tuple[int, int] | None = None) -> dict[str, Any]:
     """What ``CacheDataset.read_cameras`` returns for one sample's frames (see there)."""
-    from ..sensors.cameras import read_images, read_resized
+    from ..sensors.images import read_images, read_resized
 
     if size is None:
         images = read_images(frames)

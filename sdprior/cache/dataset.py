@@ -251,7 +251,7 @@ class CacheDataset:
 
         ``size`` = (width, height): every image resized to it (always stacked) with its intrinsic adjusted,
         through a reduced JPEG decode where that is large enough
-        (:func:`~sdprior.sensors.cameras.read_resized`: 1600x900 to 352x128 about 5x faster than a full
+        (:func:`~sdprior.sensors.images.read_resized`: 1600x900 to 352x128 about 5x faster than a full
         decode and a resize). ``ds[i]["cameras"]`` is at the original size."""
         from .cameras import read_sample_cameras
 

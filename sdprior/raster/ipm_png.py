@@ -1,6 +1,6 @@
 """Bird's-eye pictures of a camera ground-plane projection (IPM), with the HD ground truth and SD prior over it.
 
-The IPM image ((3, H, W) uint8 RGB in the HDMapNet patch layout, :func:`sdprior.sensors.cameras.ipm`) is
+The IPM image ((3, H, W) uint8 RGB in the HDMapNet patch layout, :func:`sdprior.sensors.ground_projection.ipm`) is
 shown as it is where a camera sees the ground and in :data:`~sdprior.raster.colours.BACKGROUND_BGR`
 elsewhere; the SD prior is blended over it and the HD classes drawn on top, in the colours of
 :mod:`sdprior.raster.colours`. Layout of every sdprior picture (:mod:`sdprior.raster.png`): forward to

@@ -9,21 +9,23 @@
 - :mod:`~sdprior.sensors.lidar`: :func:`read_nuscenes_sweeps`, :func:`read_av2_sweeps` -> (N, 5) float32
   x, y, z, intensity, dt in the sample's ego frame.
 - :mod:`~sdprior.sensors.cameras`: :class:`CameraFrame` (one camera's image, calibration and ego motion),
-  :func:`nuscenes_cameras`, :func:`av2_cameras`, :func:`read_image`, :func:`resize_image`,
-  :func:`read_resized` (reduced decode + resize, intrinsic adjusted), and the
-  ground-plane projection :func:`ground_pixel_maps` / :func:`ipm`.
+  :func:`nuscenes_cameras`, :func:`av2_cameras`.
+- :mod:`~sdprior.sensors.images`: :func:`read_image`, :func:`resize_image`, :func:`read_resized` (reduced
+  decode + resize, intrinsic adjusted).
+- :mod:`~sdprior.sensors.ground_projection`: :func:`ground_pixel_maps` / :func:`ipm`, the ground plane as
+  the cameras see it.
 """
 
 from __future__ import annotations
 
 from .cameras import CameraFrame as CameraFrame
 from .cameras import av2_cameras as av2_cameras
-from .cameras import ground_pixel_maps as ground_pixel_maps
-from .cameras import ipm as ipm
 from .cameras import nuscenes_cameras as nuscenes_cameras
-from .cameras import read_image as read_image
-from .cameras import read_resized as read_resized
-from .cameras import resize_image as resize_image
+from .ground_projection import ground_pixel_maps as ground_pixel_maps
+from .ground_projection import ipm as ipm
+from .images import read_image as read_image
+from .images import read_resized as read_resized
+from .images import resize_image as resize_image
 from .lidar import av2_recipe as av2_recipe
 from .lidar import nuscenes_recipe as nuscenes_recipe
 from .lidar import read_av2_sweeps as read_av2_sweeps

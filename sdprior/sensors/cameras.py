@@ -24,8 +24,8 @@ with integer coordinates at pixel centres (OpenCV's convention, nuScenes' and AV
 [0, w-1], row v in [0, h-1]. AV2's distortion coefficients (k1..k3) are not applied, as av2-api's
 ``PinholeCamera.project_ego_to_img`` does not apply them.
 
-Images: :func:`read_image` decodes by content (JPEG or PNG, whatever the name) into (H, W, 3) uint8 RGB;
-:func:`resize_image` resizes (and optionally crops) with the intrinsic adjusted to match.
+Images: :mod:`sdprior.sensors.images` (decoding, resizing with the intrinsic adjusted); the ground-plane
+projection of a sample's cameras: :mod:`sdprior.sensors.ground_projection`.
 """
 
 from __future__ import annotations
@@ -38,13 +38,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import ConfigError, DatasetError, InputFileError
+from ..errors import ConfigError, DatasetError
 from .feather_tables import read_feather_columns
 from .paths import relative_to_root
 from .se3 import se3_inverse
 
 if TYPE_CHECKING:
-    from ..grid import EgoGrid
     from .nuscenes_tables import NuScenesSensorTables
 
 #: nuScenes' six cameras, in HDMapNet's / P-MapNet's order (``data/const.py`` CAMS)
@@ -67,9 +66,6 @@ AV2_IMAGE_SUFFIXES = (".jpg", ".png")
 #: an AV2 camera's image is the nearest to the sample's timestamp, if it is at most this far (ns):
 #: half a 10 Hz LiDAR period (ring cameras run at 20 Hz, so the nearest is normally <= 25 ms away)
 AV2_MAX_IMAGE_GAP_NS = 50_000_000
-
-#: ground points closer than this to a camera's image plane (metres, along its optical axis) are not seen
-MIN_DEPTH_M = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -174,226 +170,6 @@ def check_images_exist(frames: Sequence[CameraFrame]) -> None:
     if missing:
         more = f" (and {len(missing) - 1} more of the {len(frames)} images)" if len(missing) > 1 else ""
         raise DatasetError(f"camera image not found: {missing[0]}{more}")
-
-
-# -- images ------------------------------------------------------------------------------------------
-
-
-#: OpenCV's reduced decodes (JPEG: scaled in the DCT, several times faster than a full decode)
-_REDUCED_FLAGS = {
-    1: "IMREAD_COLOR",
-    2: "IMREAD_REDUCED_COLOR_2",
-    4: "IMREAD_REDUCED_COLOR_4",
-    8: "IMREAD_REDUCED_COLOR_8",
-}
-
-
-def read_image(path: str | Path, reduction: int = 1) -> np.ndarray:
-    """The image file as (H, W, 3) uint8 RGB, decoded by its content (JPEG, PNG, ...) with OpenCV.
-
-    ``reduction`` 2, 4 or 8 decodes at 1/2, 1/4, 1/8 of the size (ceil; for JPEG in the DCT, much faster
-    than decoding all and resizing); pixel k of the result is centred on original pixel (k + 0.5) r - 0.5,
-    so its intrinsic is ``resize_intrinsic(K, (1/r, 1/r))`` (:func:`read_resized` does both).
-    :class:`DatasetError` for a missing file, :class:`InputFileError` for one OpenCV cannot decode.
-    """
-    import cv2
-
-    if reduction not in _REDUCED_FLAGS:
-        raise ConfigError(f"reduction must be one of {', '.join(map(str, _REDUCED_FLAGS))}, not {reduction!r}")
-
-    path = Path(path)
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except FileNotFoundError:
-        raise DatasetError(f"camera image not found: {path}") from None
-    except IsADirectoryError:
-        raise InputFileError(f"{path} is a directory, not an image") from None
-    except OSError as exc:
-        raise InputFileError(f"cannot read {path}: {exc.strerror or exc}") from None
-    image = cv2.imdecode(data, getattr(cv2, _REDUCED_FLAGS[reduction])) if data.size else None
-    if image is None:
-        raise InputFileError(f"{path} is not a readable image (OpenCV cannot decode its {data.size:,} bytes)")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
-def resize_intrinsic(
-    intrinsic: np.ndarray, scale_xy: tuple[float, float], crop_offset: tuple[float, float] = (0.0, 0.0)
-) -> np.ndarray:
-    """K of an image resized by (sx, sy) (pixel centres aligned, as ``cv2.resize``: u' = sx (u + 0.5) - 0.5)
-    and then cropped at (left, top) pixels of the resized image."""
-    sx, sy = scale_xy
-    left, top = crop_offset
-    post = np.array([[sx, 0.0, 0.5 * sx - 0.5 - left], [0.0, sy, 0.5 * sy - 0.5 - top], [0.0, 0.0, 1.0]])
-    return post @ np.asarray(intrinsic, dtype=np.float64)
-
-
-def resize_image(
-    image: np.ndarray,
-    intrinsic: np.ndarray,
-    size: tuple[int, int],
-    crop: tuple[int, int, int, int] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(image resized to ``size`` = (width, height) pixels, then cropped to ``crop`` = (left, top, right,
-    bottom) of the resized image if given; its intrinsic 3x3).
-
-    HDMapNet and P-MapNet (``sample_augmentation`` and ``image.py`` ``img_transform`` of their datasets)
-    resize nuScenes' 1600x900 images straight to 352x128 (x 0.22 and x 0.142: the aspect ratio is not
-    kept) and crop nothing; their ``post_rot`` is diag(sx, sy), which leaves out the half-pixel term
-    this function includes (<= 0.4 px at 352 wide). Downscaling uses ``cv2.INTER_AREA`` (no aliasing),
-    upscaling ``cv2.INTER_LINEAR``. The image keeps its dtype and channels.
-    """
-    import cv2
-
-    width, height = (int(v) for v in size)
-    if width < 1 or height < 1:
-        raise ConfigError(f"size must be positive (width, height) pixels, not {size!r}")
-    h0, w0 = image.shape[:2]
-    sx, sy = width / w0, height / h0
-    interpolation = cv2.INTER_AREA if sx < 1 and sy < 1 else cv2.INTER_LINEAR
-    out = cv2.resize(image, (width, height), interpolation=interpolation) if (sx, sy) != (1, 1) else image.copy()
-    left, top = 0, 0
-    if crop is not None:
-        left, top, right, bottom = (int(v) for v in crop)
-        if not (0 <= left < right <= width and 0 <= top < bottom <= height):
-            raise ConfigError(f"crop {crop!r} is not inside the resized {width}x{height} image")
-        out = np.ascontiguousarray(out[top:bottom, left:right])
-    return out, resize_intrinsic(intrinsic, (sx, sy), (left, top))
-
-
-def read_resized(
-    frame: CameraFrame, size: tuple[int, int], crop: tuple[int, int, int, int] | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """(frame's image at ``size`` = (width, height), then ``crop``ped; its intrinsic): what a loader feeding
-    a network wants (HDMapNet: 352x128). Decodes at the largest :func:`read_image` reduction that still
-    gives at least ``size`` (nuScenes' 1600x900 for 352x128: 1/4, 400x225), then
-    :func:`resize_image`; :class:`DatasetError` when the image is not the frame's size."""
-    width, height = (int(v) for v in size)
-    reduction = max(r for r in _REDUCED_FLAGS if r == 1 or (frame.width // r >= width and frame.height // r >= height))
-    image = read_image(frame.path, reduction)
-    expected = (-(-frame.width // reduction), -(-frame.height // reduction))
-    if (image.shape[1], image.shape[0]) != expected:
-        raise DatasetError(
-            f"camera {frame.name}: image {frame.path} is not {frame.size[0]}x{frame.size[1]} pixels as its calibration"
-        )
-    k = resize_intrinsic(frame.intrinsic, (1 / reduction, 1 / reduction))
-    return resize_image(image, k, (width, height), crop)
-
-
-# -- ground-plane projection -------------------------------------------------------------------------
-
-
-def project_to_image(frame: CameraFrame, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """((N, 2) float64 pixel (u, v), (N,) bool seen) of points (N, 3) in the sample's ego frame: seen =
-    at least :data:`MIN_DEPTH_M` in front of the camera and inside its image ([0, w-1] x [0, h-1])."""
-    cam = np.asarray(points, dtype=np.float64) @ frame.camera_from_sample_ego[:3, :3].T
-    cam += frame.camera_from_sample_ego[:3, 3]
-    depth = cam[:, 2]
-    front = depth > MIN_DEPTH_M
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uvw = cam @ frame.intrinsic.T
-        uv = uvw[:, :2] / np.where(front, uvw[:, 2], 1.0)[:, None]
-    width, height = frame.size
-    seen = front & (uv[:, 0] >= 0) & (uv[:, 0] <= width - 1) & (uv[:, 1] >= 0) & (uv[:, 1] <= height - 1)
-    return uv, seen
-
-
-def ground_pixel_maps(
-    frames: Sequence[CameraFrame], grid: EgoGrid, height_m: float = 0.0
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Per camera, ((H, W, 2) float32 pixel (u, v) of every cell centre of ``grid``, (H, W) bool seen).
-
-    Each cell centre (x, y, ``height_m``) of the sample's ego frame (the grid's layout: row i is
-    y = (i + 0.5) r - Y/2, column j is x = (j + 0.5) r - X/2) goes ego(sample) -> global -> ego(camera
-    time) -> camera -> pixel (:attr:`CameraFrame.camera_from_sample_ego`, then K); it is seen when it is
-    at least :data:`MIN_DEPTH_M` in front of the camera and inside its image ([0, w-1] x [0, h-1]), as
-    :func:`project_to_image`. Unseen cells hold (-1, -1), which ``cv2.remap`` with a constant border
-    reads as 0. The learned encoder's extrinsic projection uses the same geometry.
-
-    The plane's projection is affine in (x, y) before the perspective division, so it is computed on
-    the grid's axes by broadcasting (a few (H, W) operations per camera, float64) rather than as a
-    point-cloud transform.
-    """
-    xs = grid.column_x().astype(np.float64)[None, :]
-    ys = grid.row_y().astype(np.float64)[:, None]
-    out = []
-    for frame in frames:
-        camera = frame.camera_from_sample_ego  # sample ego -> camera
-        projection = frame.intrinsic @ camera[:3, :]  # (3, 4): homogeneous pixel of an ego point
-        const = projection[:, 2] * float(height_m) + projection[:, 3]
-        depth = camera[2, 0] * xs + camera[2, 1] * ys + (camera[2, 2] * float(height_m) + camera[2, 3])
-        front = depth > MIN_DEPTH_M
-        w = projection[2, 0] * xs + projection[2, 1] * ys + const[2]
-        w = np.where(front, w, 1.0)
-        u = (projection[0, 0] * xs + projection[0, 1] * ys + const[0]) / w
-        v = (projection[1, 0] * xs + projection[1, 1] * ys + const[1]) / w
-        width, height = frame.size
-        seen = front & (u >= 0) & (u <= width - 1) & (v >= 0) & (v <= height - 1)
-        pixel_map = np.empty((*grid.shape, 2), dtype=np.float32)
-        pixel_map[..., 0] = np.where(seen, u, -1.0)
-        pixel_map[..., 1] = np.where(seen, v, -1.0)
-        out.append((pixel_map, seen))
-    return out
-
-
-def ipm(
-    frames: Sequence[CameraFrame],
-    images: Sequence[np.ndarray],
-    grid: EgoGrid,
-    maps: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
-) -> np.ndarray:
-    """The images projected onto the ground plane z = 0 of the sample's ego frame: (3, H, W) uint8 RGB in
-    the HDMapNet patch layout (:class:`~sdprior.grid.EgoGrid`), 0 where no camera sees.
-
-    ``images[k]`` is ``frames[k]``'s (H_k, W_k, 3) uint8 RGB at its original size (:func:`read_image`).
-    Each camera is sampled bilinearly at its :func:`ground_pixel_maps` (``maps``: precomputed ones for
-    ``grid``); where cameras overlap, the cell is the mean of the cameras that see it.
-    :class:`DatasetError` when an image's size is not its frame's.
-    """
-    import cv2
-
-    if len(images) != len(frames):
-        raise ConfigError(f"ipm needs one image per camera frame: {len(frames)} frames, {len(images)} images")
-    if maps is None:
-        maps = ground_pixel_maps(frames, grid)
-    elif len(maps) != len(frames) or any(m.shape[:2] != grid.shape for m, _ in maps):
-        raise ConfigError(f"ipm: maps must be {len(frames)} pixel maps of the grid's shape {grid.shape}")
-    total = np.zeros((*grid.shape, 3), dtype=np.uint16)  # <= 257 cameras of 255 each
-    count = np.zeros(grid.shape, dtype=np.uint16)
-    for frame, image, (pixel_map, seen) in zip(frames, images, maps, strict=True):
-        image = np.asarray(image)
-        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
-            raise ConfigError(
-                f"camera {frame.name}: the image must be (H, W, 3) uint8 RGB, not {image.dtype} {image.shape}"
-            )
-        if (image.shape[1], image.shape[0]) != frame.size:
-            raise DatasetError(
-                f"camera {frame.name}: image {frame.path} is {image.shape[1]}x{image.shape[0]} pixels, its "
-                f"calibration is for {frame.size[0]}x{frame.size[1]}"
-            )
-        if not seen.any():
-            continue
-        # unseen cells map to (-1, -1): the constant border, 0, so the whole warp can be added
-        warped = cv2.remap(image, pixel_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        np.add(total, warped, out=total, casting="unsafe")
-        count += seen
-    if count.max(initial=0) <= 1:  # no overlap: the sum is the image
-        return np.ascontiguousarray(total.astype(np.uint8).transpose(2, 0, 1))
-    mean = (total + count[..., None] // 2) // np.maximum(count, 1)[..., None]  # rounded integer mean
-    return np.ascontiguousarray(mean.astype(np.uint8).transpose(2, 0, 1))
-
-
-def read_images(frames: Sequence[CameraFrame]) -> list[np.ndarray]:
-    """Each frame's image (:func:`read_image`), checked against the frame's size."""
-    images = []
-    for frame in frames:
-        image = read_image(frame.path)
-        if (image.shape[1], image.shape[0]) != frame.size:
-            raise DatasetError(
-                f"camera {frame.name}: image {frame.path} is {image.shape[1]}x{image.shape[0]} pixels, its "
-                f"calibration is for {frame.size[0]}x{frame.size[1]}"
-            )
-        images.append(image)
-    return images
 
 
 # -- nuScenes ----------------------------------------------------------------------------------------
