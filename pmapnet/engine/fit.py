@@ -45,8 +45,6 @@ from torch import nn
 from torch.utils.data import default_collate
 
 from sdprior.cache import CacheDataset
-from sdprior.metrics.defaults import DEFAULT_BANDS_M
-from sdprior.metrics.iou import band_columns, parse_bands
 
 from .. import registry
 from ..config import RunConfig
@@ -89,8 +87,8 @@ from ..runs.layout import (
 )
 from ..runs.lock import RunLock
 from . import distributed as ddp
-from .history import StepLog, metric_columns, metrics_row, write_metrics
-from .retention import Keeper, Watch
+from .history import StepLog, metrics_row, write_metrics
+from .retention import Keeper, Watch, check_best_metric
 from .schedule import warmed_up, warmup_factor
 from .signals import StopRequests
 from .tensorboard import TensorBoardLog
@@ -394,7 +392,7 @@ def _run(
     if quiet or not ctx.is_main:
         say = _silent
     show_bar = (progress if progress is not None else (not quiet and sys.stderr.isatty())) and ctx.is_main
-    _check_best_metric(cfg, kind, train_ds.grid)
+    check_best_metric(cfg.train.best_metric, kind.name, train_ds.grid)
 
     _seed_everything(cfg.train.seed)
     model: Any = kind.build(cfg, train_ds.grid, bev_source)
@@ -436,7 +434,7 @@ def _run(
     max_epochs = cfg.train.epochs or math.inf
     result = TrainResult(out, state.step, state.epoch, history=state.history, kind=kind.name)
     watch = Watch.replay(cfg.train, state.history)
-    result.best = _best_info(watch)
+    result.best = watch.summary() if watch is not None else None
     keeper = Keeper(out, cfg.train) if ctx.is_main else None
     if keeper is not None and resume:  # also for a finished run: the links its last row may lack
         keeper.recover(state.history[-1] if state.history else None, state.step, watch)
@@ -505,7 +503,7 @@ def _run(
             board.metrics_row(row)
             if keeper is not None:
                 keeper.keep(row, best)
-        result.best = _best_info(watch)
+        result.best = watch.summary() if watch is not None else None
         return watch is not None and watch.stop
 
     stopping = False
@@ -617,27 +615,6 @@ def _pending_row(
     if every and state.step % every == 0 and 0 < state.batch_in_epoch < batches_per_epoch:
         return False, True
     return None
-
-
-def _check_best_metric(cfg: RunConfig, kind: RunKind, grid: Any) -> None:
-    """``train.best_metric`` is a column this run's ``metrics.csv`` has (refused before any training)."""
-    metric = cfg.train.best_metric
-    if not metric:
-        return
-    bands = tuple(band_columns(grid, parse_bands(DEFAULT_BANDS_M)))
-    columns = metric_columns(kind.name, bands)
-    if metric not in columns:
-        raise ConfigError(
-            f"train.best_metric {metric!r} is not a metrics.csv column of a {kind.name!r} run on this grid; use one "
-            f"of: {', '.join(columns)}",
-            key="train.best_metric",
-        )
-
-
-def _best_info(watch: Watch | None) -> dict[str, Any] | None:
-    if watch is None or watch.best is None:
-        return None
-    return {"metric": watch.metric, "value": watch.best, "step": watch.best_step, "epoch": watch.best_epoch}
 
 
 def _unused_parameters(

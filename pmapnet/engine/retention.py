@@ -20,9 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sdprior.metrics.defaults import DEFAULT_BANDS_M
+from sdprior.metrics.iou import band_columns, parse_bands
+
 from ..config import TrainConfig
+from ..errors import ConfigError
 from ..runs.checkpoint import keep_copy, same_file
 from ..runs.layout import BEST, CHECKPOINT, SNAPSHOTS
+from .history import metric_columns
 
 #: a kept checkpoint of a row: ``epoch-EEE-step-SSSSSSS.pt`` (the last ``train.keep_last`` rows)
 ROW_CHECKPOINT = re.compile(r"epoch-(\d+)-step-(\d+)\.pt")
@@ -36,6 +41,21 @@ def row_checkpoint_name(row: dict[str, Any]) -> str:
 def epoch_checkpoint_name(epoch: int) -> str:
     """The name of the kept checkpoint of the end of ``epoch`` (1-based; ``train.keep_every_epoch``)."""
     return f"epoch-{int(epoch):03d}.pt"
+
+
+def check_best_metric(metric: str, kind: str, grid: Any) -> None:
+    """``train.best_metric`` is a column that a ``kind`` run's ``metrics.csv`` has on ``grid`` (an
+    :class:`sdprior.grid.EgoGrid`); one-line ConfigError otherwise, before any training. "" = off."""
+    if not metric:
+        return
+    bands = tuple(band_columns(grid, parse_bands(DEFAULT_BANDS_M)))
+    columns = metric_columns(kind, bands)
+    if metric not in columns:
+        raise ConfigError(
+            f"train.best_metric {metric!r} is not a metrics.csv column of a {kind!r} run on this grid; use one "
+            f"of: {', '.join(columns)}",
+            key="train.best_metric",
+        )
 
 
 @dataclass
@@ -62,6 +82,12 @@ class Watch:
         if not train.best_metric:
             return None
         return cls(train.best_metric, train.goal, train.early_stop_min_delta, train.early_stop_patience)
+
+    def summary(self) -> dict[str, Any] | None:
+        """The best row so far (``metric``, ``value``, ``step``, ``epoch``; None before the first)."""
+        if self.best is None:
+            return None
+        return {"metric": self.metric, "value": self.best, "step": self.best_step, "epoch": self.best_epoch}
 
     @classmethod
     def replay(cls, train: TrainConfig, history: list[dict[str, Any]]) -> Watch | None:
