@@ -6,9 +6,10 @@
 - :meth:`VectorCollector.frame` builds the GeoParquet frame of :mod:`sdprior.vectors` (``sample_id``,
   ``class``, ``score``, ``geometry`` in the ego frame; ``geometry_city`` in the city frame's CRS from the
   cache's poses and cities);
-- :func:`cache_gt_vectors` is the cache's ground truth in the same schema, from the HD maps its index
-  records per sample (the map's own polylines, cut to the patch: :func:`sdprior.vectors.gt_vectors`'s
-  rule); a cache built without an HD map has none (one-line :class:`~pmapnet.errors.DataError`).
+- :func:`cache_gt_vectors` is the cache's ground truth in the same schema
+  (:func:`sdprior.vectors.cache_gt_vectors`: the HD maps its index records per sample, their own
+  polylines cut to the patch); a cache built without an HD map has none (one-line
+  :class:`~pmapnet.errors.DataError`).
 
 Torch-free (the heads may be tensors; they are converted).
 """
@@ -18,11 +19,11 @@ from __future__ import annotations
 import statistics
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from sdprior.errors import first_line
 from sdprior.grid import EgoGrid
 
 from .config.vectorize import VectorizeConfig
@@ -102,42 +103,16 @@ def _poses_and_cities(cache: Any) -> tuple[dict[str, tuple[float, float, float]]
     return poses, cities  # type: ignore[return-value]
 
 
-def hd_sources(cache: Any) -> list[str | None]:
-    """Per sample of a cache (index order), the HD map source its targets were drawn from (None: none)."""
-    import pyarrow.parquet as pq
-
-    table = pq.read_table(Path(cache.path) / "index.parquet", columns=["hd_source"])
-    return [s or None for s in table.column("hd_source").to_pylist()]
-
-
 def cache_gt_vectors(cache: Any, grid: EgoGrid) -> Any:
-    """Ground-truth vectors of every sample of ``cache`` that has an HD map source (the map's own
-    polylines cut to ``grid``'s patch, one element per part; :func:`sdprior.vectors.clipped_ego_lines`),
-    as a GT frame of :mod:`sdprior.vectors` with ``geometry_city``. A cache without HD map is refused."""
-    from sdprior.hdmap import load_hdmap
-    from sdprior.vectors import clipped_ego_lines, vectors_frame
+    """The cache's ground-truth vectors on ``grid``'s patch (:func:`sdprior.vectors.cache_gt_vectors`); a
+    cache without HD map is a one-line :class:`~pmapnet.errors.DataError`."""
+    from sdprior.errors import CacheError
+    from sdprior.vectors import cache_gt_vectors as gt_of_cache
 
-    sources = hd_sources(cache)
-    if not any(sources):
-        raise DataError(
-            f"cache {cache.path} has no HD map source (built without --hdmap): there are no ground-truth "
-            "vectors to score --vectors against"
-        )
-    elements: dict[str, list[Any]] = {}
-    for source in sorted({s for s in sources if s is not None}):
-        rows = [i for i, s in enumerate(sources) if s == source]
-        per_pose = clipped_ego_lines(load_hdmap(source), cache.poses[rows], grid)
-        for i, found in zip(rows, per_pose):
-            elements[cache.sample_ids[i]] = list(found)
-    order = [s for s in cache.sample_ids if s in elements]
-    poses, cities = _poses_and_cities(cache)
-    return vectors_frame(
-        {s: elements[s] for s in order},
-        role="gt",
-        poses={s: poses[s] for s in order},
-        cities={s: cities[s] for s in order},
-        range_m=grid.range_m,
-    )
+    try:
+        return gt_of_cache(cache, grid)
+    except CacheError as exc:
+        raise DataError(f"{first_line(exc)}; --vectors has nothing to score against") from None
 
 
 def score_vectors(
@@ -149,7 +124,7 @@ def score_vectors(
     from sdprior.metrics.vector_eval import evaluate_vectors
 
     gt = cache_gt_vectors(cache, collector.grid)
-    with_gt = [s for s, src in zip(cache.sample_ids, hd_sources(cache)) if src is not None]
+    with_gt = [s for s, src in zip(cache.sample_ids, cache.hd_sources) if src is not None]
     pred = collector.frame(cache, only=with_gt)
     result = evaluate_vectors(pred, gt, protocol=protocol, range_m=tuple(range_m or collector.grid.range_m))
     result["postprocess"] = collector.timing()
@@ -195,7 +170,7 @@ def eval_collector(run: Any, dataset: Any, protocol: str, vectorize: VectorizeCo
         raise RunError(f"{run.run_dir} is a {run.kind.name} run: it predicts no map to vectorise (--vectors)")
     if protocol not in PROTOCOLS:
         raise ConfigError(f"protocol: unknown {protocol!r}; use one of {', '.join(PROTOCOLS)}", key="protocol")
-    if not any(hd_sources(dataset.cache)):
+    if not any(dataset.cache.hd_sources):
         raise DataError(
             f"cache {dataset.cache.path} has no HD map source (built without --hdmap): there are no "
             "ground-truth vectors to score --vectors against"

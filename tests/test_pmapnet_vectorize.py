@@ -262,13 +262,13 @@ def nuscenes_cache(tmp_path_factory):
 
 
 def test_oracle_heads_of_the_gt_rasters_vectorise_close_to_the_gt_vectors(nuscenes_cache):
-    from pmapnet.vectors import cache_gt_vectors, hd_sources
+    from pmapnet.vectors import cache_gt_vectors
     from sdprior.cache import CacheDataset
     from sdprior.metrics.vector_eval import evaluate_vectors
     from sdprior.vectors import vectors_frame
 
     ds = CacheDataset(nuscenes_cache)
-    assert set(hd_sources(ds)) == {str(BOSTON_MAP.resolve())}
+    assert set(ds.hd_sources) == {str(BOSTON_MAP.resolve())}
     grid = ds.config.spec.grid
     picked = list(range(0, len(ds), 10))
     pred = {}

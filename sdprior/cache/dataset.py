@@ -135,6 +135,8 @@ class CacheDataset:
         self.poses: np.ndarray = np.column_stack([index.column(c).to_numpy() for c in ("x", "y", "yaw_deg")])
         self.sample_ids: list[str] = index.column("sample_id").to_pylist()
         self.cities: list[str] = [c or "" for c in index.column("city").to_pylist()]
+        #: per sample, the HD map source its targets were drawn from (absolute path; None: none)
+        self.hd_sources: list[str | None] = [s or None for s in index.column("hd_source").to_pylist()]
         if check_complete:
             n_chunks = self.manifest["n_chunks"]
             digest = configuration_digest(self.manifest)

@@ -3,14 +3,14 @@ line in the city frame), stored as GeoParquet. Torch-free.
 
 - :mod:`sdprior.vectors.schema`: the columns, :data:`VECTOR_CLASSES`, :func:`check_vectors`;
 - :mod:`sdprior.vectors.io`: :func:`vectors_frame`, :func:`write_vectors`, :func:`read_vectors`;
-- :mod:`sdprior.vectors.gt`: :func:`gt_vectors`, ground truth from an HD map's own polylines;
+- :mod:`sdprior.vectors.gt`: :func:`gt_vectors`, ground truth from an HD map's own polylines (:func:`cache_gt_vectors`: a cache's);
 - :mod:`sdprior.vectors.sd`: SD-map patches as vectors with OSM attributes (:func:`sd_patch_vectors`), their
   token batch (:func:`sd_tokens`) and pose perturbation (:func:`perturb_points`); the vocabulary.
 
 Evaluation under MapTR's and P-MapNet's protocols: :func:`sdprior.metrics.vector_eval.evaluate_vectors`.
 """
 
-from .gt import clipped_ego_lines, gt_vectors, patch_box
+from .gt import cache_gt_vectors, clipped_ego_lines, gt_vectors, patch_box
 from .io import Element, ego_to_city, frame_role, read_vectors, vectors_frame, write_vectors
 from .schema import (
     CITY,
@@ -53,6 +53,7 @@ __all__ = [
     "Element",
     "SDPatch",
     "SDTokens",
+    "cache_gt_vectors",
     "check_vectors",
     "clipped_ego_lines",
     "ego_to_city",

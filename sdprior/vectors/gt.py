@@ -12,14 +12,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
 import shapely
 
 from ..classes import CLASSES
-from ..errors import ConfigError, HDMapError
+from ..errors import CacheError, ConfigError, HDMapError
 from ..grid import EgoGrid
 from ..poses.check import as_poses
 from .io import Element, vectors_frame
@@ -143,4 +143,34 @@ def gt_vectors(
         city_frame=city_frame,
         range_m=grid.range_m,
         cities_file=cities_file,
+    )
+
+
+def cache_gt_vectors(cache: Any, grid: EgoGrid | None = None) -> gpd.GeoDataFrame:
+    """Ground-truth vectors of every sample of ``cache`` (a :class:`~sdprior.cache.CacheDataset`) that has
+    an HD map source (:attr:`CacheDataset.hd_sources`): each map's own polylines cut to ``grid``'s patch
+    (default: the cache's), as :func:`gt_vectors` cuts them, in the cache's sample order, with
+    ``geometry_city`` from the cache's poses and cities. One-line CacheError for a cache without HD map."""
+    from ..hdmap import load_hdmap
+
+    grid = grid if grid is not None else cache.config.spec.grid
+    sources = list(cache.hd_sources)
+    if not any(sources):
+        raise CacheError(
+            f"cache {cache.path} has no HD map source (built without --hdmap): it has no ground-truth vectors"
+        )
+    elements: dict[str, list[Element]] = {}
+    for source in sorted({s for s in sources if s is not None}):
+        rows = [i for i, s in enumerate(sources) if s == source]
+        per_pose = clipped_ego_lines(load_hdmap(source), cache.poses[rows], grid)
+        for i, found in zip(rows, per_pose):
+            elements[cache.sample_ids[i]] = list(found)
+    order = [s for s in cache.sample_ids if s in elements]
+    where = {sid: i for i, sid in enumerate(cache.sample_ids)}
+    return vectors_frame(
+        {s: elements[s] for s in order},
+        role="gt",
+        poses={s: tuple(float(v) for v in cache.poses[where[s]]) for s in order},
+        cities={s: cache.cities[where[s]] or None for s in order},
+        range_m=grid.range_m,
     )
