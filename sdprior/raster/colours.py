@@ -57,11 +57,6 @@ _NAMED: dict[str, BGR] = {
 }
 
 
-def colour_of(name: str) -> BGR | None:
-    """The key's colour of a channel called ``name`` (an HD class, an SD category, ...), None if it has none."""
-    return _NAMED.get(name)
-
-
 def colours_for(names: Sequence[str]) -> list[BGR]:
     """One colour per channel name: the key's where it has one, else the next unused of a fixed list."""
     spare = [c for c in _OTHER_BGR if c not in {_NAMED.get(n) for n in names}]
