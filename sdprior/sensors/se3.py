@@ -2,8 +2,9 @@
 
 A matrix ``T_a_from_b`` maps homogeneous points of frame b into frame a: ``p_a = R p_b + t``. Quaternions
 are [w, x, y, z] (scalar first, as nuScenes and Argoverse 2 store them). Hand-written (a few lines of
-algebra) because the project has no rotation-library dependency (scipy is not installed and would be
-its only use).
+algebra) because sdprior's own dependencies have no rotation library (scipy comes only with pmapnet's
+``model`` extra, and ``pip install sdprior`` must read sensors without it). Yaw-only helpers of the pose
+readers: :mod:`sdprior.poses.quaternion`.
 """
 
 from __future__ import annotations
