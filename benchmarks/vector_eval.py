@@ -1,7 +1,10 @@
 """Vector AP throughput of ``sdprior eval-vectors`` (maptr, pmapnet, pmapnet-fixed) at 60 x 30 m.
 
 Ground truth: ``sdprior gt --vectors`` of real poses (the Argoverse 2 fixture log, every ``--stride``-th
-pose; 60 x 30 m patch), keeping the samples with at least ``--min-elements`` elements. Predictions, seeded:
+pose; 60 x 30 m patch), keeping the samples with at least ``--min-elements`` elements. The log's samples hold
+17-24 elements (21 on average); ``--elements N`` brings each sample up to N by laying a second real patch
+over it: a seeded choice of the rows of the sample half the log's list away, in their own ego frame (their
+order kept, after the sample's own rows). Predictions, seeded:
 every GT element with Gaussian noise of 0.3 m on its vertices, a fifth moved 2 m sideways, a tenth
 dropped, plus one false positive per sample for each 10 elements, scores uniform. Times
 :func:`sdprior.metrics.vector_eval.evaluate_vectors` only (the files are read before), ``--repeats`` times
@@ -13,8 +16,8 @@ One core: OpenCV runs single-threaded (``cv2.setNumThreads(1)``), as numpy does 
 (``tests/vector_eval_pmapnet_reference.py``) on the same chunks, interleaved run by run with the current one,
 checks that both give the same result dict digit for digit on every chunk, and prints the speed-up.
 
-Usage: .venv/bin/python benchmarks/vector_eval.py [--stride 10] [--chunk 100] [--seed 0] [--repeats 3]
-       [--protocols maptr,pmapnet,pmapnet-fixed] [--reference]
+Usage: .venv/bin/python benchmarks/vector_eval.py [--stride 10] [--min-elements 0] [--elements 30] [--chunk 100]
+       [--seed 0] [--repeats 3] [--protocols maptr,pmapnet,pmapnet-fixed] [--reference]
 """
 
 from __future__ import annotations
@@ -56,6 +59,27 @@ def ground_truth(stride: int, min_elements: int):
         "sample_ids": [s for s in gt.attrs["sdprior_vectors"]["sample_ids"] if s in keep],
     }
     return gt
+
+
+def pad_elements(gt, elements: int, seed: int):
+    """GT with each sample brought up to ``elements`` rows (see the module docstring); unchanged at 0."""
+    import pandas as pd
+
+    ids = gt.attrs["sdprior_vectors"]["sample_ids"]
+    if elements <= 0 or not ids:
+        return gt
+    rng = np.random.default_rng(seed)
+    rows = {s: part for s, part in gt.groupby("sample_id", sort=False)}
+    parts = []
+    for k, sample in enumerate(ids):
+        own = rows[sample]
+        other = rows[ids[(k + len(ids) // 2) % len(ids)]]
+        need = min(max(elements - len(own), 0), len(other))
+        pick = np.sort(rng.choice(len(other), need, replace=False))
+        parts += [own, other.iloc[pick].assign(sample_id=sample)]
+    out = pd.concat(parts, ignore_index=True)
+    out.attrs = gt.attrs
+    return out
 
 
 def predictions(gt, seed: int):
@@ -104,7 +128,8 @@ def chunks(frame, ids, size):
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--stride", type=int, default=10)
-    parser.add_argument("--min-elements", type=int, default=0)
+    parser.add_argument("--min-elements", type=int, default=0, help="keep samples with at least this many elements")
+    parser.add_argument("--elements", type=int, default=0, help="pad each sample to this many GT elements (0: no)")
     parser.add_argument("--chunk", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--protocols", default="maptr,pmapnet,pmapnet-fixed")
@@ -117,7 +142,7 @@ def main() -> None:
     cv2.setNumThreads(1)
     from sdprior.metrics.vector_eval import evaluate_vectors
 
-    gt = ground_truth(args.stride, args.min_elements)
+    gt = pad_elements(ground_truth(args.stride, args.min_elements), args.elements, args.seed)
     pred, _ = predictions(gt, args.seed)
     ids = gt.attrs["sdprior_vectors"]["sample_ids"]
     print(
@@ -171,6 +196,7 @@ def _reference(protocol: str):
     spec = importlib.util.spec_from_file_location(
         "vector_eval_pmapnet_reference", REPO / "tests" / "vector_eval_pmapnet_reference.py"
     )
+    assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
