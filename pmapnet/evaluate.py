@@ -293,6 +293,7 @@ def evaluate_run(
     vectors: bool = False,
     protocol: str = "maptr",
     vectorize: Any = None,
+    vectors_out: str | Path | None = None,
 ) -> dict[str, Any]:
     """``pmapnet eval``: the ``sdprior eval-rasters --json`` object of the run's predictions on ``cache``
     plus ``fps`` (None when ``fps_runs`` is 0) and ``sd_mode`` (and ``sd_shift`` for ``shifted``).
@@ -304,7 +305,9 @@ def evaluate_run(
     ``realism=True`` to sdprior's Evaluator (its result gains ``"realism"``). ``vectors``: also
     post-process the heads into vectors (:mod:`pmapnet.vectorize`, parameters ``vectorize``) and score
     them against the cache's ground-truth vectors under ``protocol`` (:func:`pmapnet.vectors.score_vectors`):
-    the result (a refine run's ``"S+H"``) gains ``"vector"``."""
+    the result (a refine run's ``"S+H"``) gains ``"vector"``; ``vectors_out``: also write the scored
+    vectors there (GeoParquet, :func:`sdprior.vectors.write_vectors`; the result's ``"vector"`` names it as
+    ``"file"``)."""
     run = load_run(run_dir, device, checkpoint=checkpoint)
     dataset = eval_dataset(run, cache, sd, shift, bev_dir, verify=verify)
     scores = run.kind.scores(run.grid, ap=ap, realism=realism)
@@ -330,5 +333,5 @@ def evaluate_run(
     if collector is not None:
         from .vectors import score_vectors
 
-        result.get("S+H", result)["vector"] = score_vectors(collector, dataset.cache, protocol)
+        result.get("S+H", result)["vector"] = score_vectors(collector, dataset.cache, protocol, out=vectors_out)
     return result

@@ -16,6 +16,7 @@ Torch-free (the heads may be tensors; they are converted).
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Sequence
@@ -116,12 +117,18 @@ def cache_gt_vectors(cache: Any, grid: EgoGrid) -> Any:
 
 
 def score_vectors(
-    collector: VectorCollector, cache: Any, protocol: str, range_m: Sequence[float] | None = None
+    collector: VectorCollector,
+    cache: Any,
+    protocol: str,
+    range_m: Sequence[float] | None = None,
+    out: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """``evaluate_vectors`` of the collected predictions against :func:`cache_gt_vectors` under
     ``protocol`` on the run's patch (``range_m``: another one), over the samples with ground truth;
-    plus ``postprocess`` (:meth:`VectorCollector.timing`) and ``vectorize`` (the parameters)."""
+    plus ``postprocess`` (:meth:`VectorCollector.timing`) and ``vectorize`` (the parameters). ``out``:
+    also write the scored predictions there (GeoParquet; named in the result as ``file``)."""
     from sdprior.metrics.vector_eval import evaluate_vectors
+    from sdprior.vectors import write_vectors
 
     gt = cache_gt_vectors(cache, collector.grid)
     with_gt = [s for s, src in zip(cache.sample_ids, cache.hd_sources) if src is not None]
@@ -129,6 +136,8 @@ def score_vectors(
     result = evaluate_vectors(pred, gt, protocol=protocol, range_m=tuple(range_m or collector.grid.range_m))
     result["postprocess"] = collector.timing()
     result["vectorize"] = collector.cfg.to_dict()
+    if out is not None:
+        result["file"] = str(write_vectors(out, pred))
     return result
 
 

@@ -136,6 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
         default="maptr",
         help="with --vectors: the vector AP protocol (default maptr)",
     )
+    p.add_argument(
+        "--vectors-out",
+        metavar="FILE.parquet",
+        help="with --vectors: also write the scored vectors there (GeoParquet, as predict --vectors), to score "
+        "them again with 'sdprior eval-vectors' under another protocol without running the model",
+    )
     p.set_defaults(func=_eval)
 
     p = sub.add_parser("predict", help="write prediction rasters (and PNGs)", description=_DOC["predict"])
@@ -429,6 +435,10 @@ def _eval(args: argparse.Namespace) -> int:
     from ..report import format_result
 
     sd, shift = _shift(args)
+    if args.vectors_out and not args.vectors:
+        raise UsageError("eval: --vectors-out writes the vectors of --vectors; it is not given")
+    if args.vectors_out and not os.path.isdir(os.path.dirname(os.path.abspath(args.vectors_out))):
+        raise UsageError(f"eval: --vectors-out {args.vectors_out}: its directory does not exist")
     result = evaluate_run(
         args.run,
         args.cache,
@@ -445,6 +455,7 @@ def _eval(args: argparse.Namespace) -> int:
         vectors=args.vectors,
         protocol=args.protocol,
         vectorize=_vectorize(args),
+        vectors_out=args.vectors_out,
     )
     print(json.dumps(result, indent=2) if args.json else format_result(result))
     return 0
