@@ -97,27 +97,34 @@ def pool_pixels(
     tile = (rows // block).astype(np.int64) * (int(cols.max()) // block + 1) + cols // block
     # one stable sort by tile: the free pixels of a tile stay contiguous, in pixel order, every round
     order = np.argsort(tile, kind="stable")
-    sorted_tile, sorted_scaled = tile[order], scaled[order]
+    sorted_tile, sorted_scaled = tile[order], np.ascontiguousarray(scaled[order])
     group = np.full(n, -1, np.int64)  # per sorted position: the seed's pixel index
     free = np.arange(n)
-    for _ in range(POOL_ROUNDS):
-        free = free[group[free] < 0]
+    for round_ in range(POOL_ROUNDS):
+        if round_:
+            free = free[group[free] < 0]
         if free.size == 0:
             break
         t = sorted_tile[free]
         first = np.r_[True, t[1:] != t[:-1]]
         seed = free[np.flatnonzero(first)[np.cumsum(first) - 1]]
-        near = np.sum((sorted_scaled[free] - sorted_scaled[seed]) ** 2, axis=1) <= tol * tol
+        d = sorted_scaled[free] if round_ else sorted_scaled.copy()  # every pixel is free in the first round
+        d -= sorted_scaled[seed]
+        near = np.square(d, out=d).sum(axis=1) <= tol * tol
         group[free[near]] = order[seed[near]]  # a group is named by its seed pixel
     by_pixel = np.empty(n, np.int64)
     by_pixel[order] = group
     alone = by_pixel < 0
     by_pixel[alone] = np.flatnonzero(alone)
-    _, point, weight = np.unique(by_pixel, return_inverse=True, return_counts=True)
-    order = np.argsort(point, kind="stable")
-    starts = np.r_[0, np.cumsum(weight)[:-1]]
-    points = np.add.reduceat(scaled[order], starts, axis=0)
-    return points / weight[:, None], weight, point
+    # points numbered in the order of their names (np.unique's inverse), by a cumulative count: names are < n
+    named = np.zeros(n, bool)
+    named[by_pixel] = True
+    point = (np.cumsum(named) - 1)[by_pixel]
+    weight = np.bincount(point)
+    # per-dimension weighted bincounts: the sums of each point's pixels without sorting them
+    columns = np.asarray(scaled).T
+    sums = np.stack([np.bincount(point, weights=column, minlength=weight.size) for column in columns], axis=1)
+    return sums / weight[:, None], weight, point
 
 
 def dbscan(points: np.ndarray, weight: np.ndarray, eps: float, min_samples: int) -> np.ndarray:
@@ -131,7 +138,7 @@ def dbscan(points: np.ndarray, weight: np.ndarray, eps: float, min_samples: int)
     points, numbered by their first core point (scikit-learn expands clusters in that order); a non-core
     point with a core neighbour joins the lowest-numbered cluster among them (the first expansion that
     reaches it); the rest is noise (-1)."""
-    from scipy.sparse import coo_matrix
+    from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
 
@@ -141,8 +148,14 @@ def dbscan(points: np.ndarray, weight: np.ndarray, eps: float, min_samples: int)
     j = np.concatenate([pairs[:, 1], pairs[:, 0]])
     mass = weight + np.bincount(i, weights=weight[j], minlength=m)
     core = mass >= min_samples
-    both = core[i] & core[j]
-    graph = coo_matrix((np.ones(int(both.sum())), (i[both], j[both])), shape=(m, m))
+    # the core-core pairs once each (an undirected graph), built as CSR directly: rows by a stable sort,
+    # which skips scipy's COO -> CSR conversion and duplicate check
+    a, b = pairs[:, 0], pairs[:, 1]
+    linked = core[a] & core[b]
+    a, b = a[linked], b[linked]
+    by_row = np.argsort(a, kind="stable")
+    indptr = np.r_[0, np.cumsum(np.bincount(a, minlength=m))].astype(np.int32)
+    graph = csr_matrix((np.ones(a.size), b[by_row].astype(np.int32), indptr), shape=(m, m))
     _, component = connected_components(graph, directed=False)
     labels = np.full(m, -1, np.int64)
     if not core.any():
@@ -218,11 +231,15 @@ class VectorizeWarning(UserWarning):
 def standard_scale(features: np.ndarray, min_scale: float = 0.0) -> np.ndarray:
     """Per feature, minus the mean, divided by the (population) standard deviation or ``min_scale`` where
     that is larger; float64. ``min_scale = 0`` is scikit-learn's ``StandardScaler().fit_transform``
-    exactly (a zero deviation counts as 1)."""
-    x = features.astype(np.float64)
-    std = x.std(axis=0)
+    (to rounding; a zero deviation counts as 1)."""
+    # on the (E, n) transpose, where each feature is contiguous (the features are a transposed gather)
+    x = np.array(np.asarray(features).T, dtype=np.float64, order="C")
+    n = x.shape[1]
+    x -= x.sum(axis=1, keepdims=True) / n
+    std = np.sqrt(np.einsum("ij,ij->i", x, x) / n)
     std = np.where(std < 10 * np.finfo(np.float64).eps, 1.0, std)
-    return (x - x.mean(axis=0)) / np.maximum(std, min_scale)
+    x /= np.maximum(std, min_scale)[:, None]
+    return x.T
 
 
 def _small_instances(
