@@ -222,8 +222,10 @@ def _piece_scores(
     per_instance = np.bincount(inst_of_piece[np.unique(node_piece[kept])], minlength=n_inst)
     per_instance[0] = 0
     flat_ids = ids.ravel()
-    total = np.bincount(flat_ids, weights=probs[1:].ravel(), minlength=n_inst)
-    mean = total / np.maximum(np.bincount(flat_ids, minlength=n_inst), 1)
+    on_instance = np.flatnonzero(flat_ids)  # the sums over the instance pixels only (most pixels have none)
+    members = flat_ids[on_instance]
+    total = np.bincount(members, weights=probs[1:].reshape(-1)[on_instance], minlength=n_inst)
+    mean = total / np.maximum(np.bincount(members, minlength=n_inst), 1)
     scores = mean[inst_of_piece]
     split = np.flatnonzero(per_instance > 1)
     if split.size:
