@@ -97,7 +97,8 @@ def pool_pixels(
     tile = (rows // block).astype(np.int64) * (int(cols.max()) // block + 1) + cols // block
     # one stable sort by tile: the free pixels of a tile stay contiguous, in pixel order, every round
     order = np.argsort(tile, kind="stable")
-    sorted_tile, sorted_scaled = tile[order], np.ascontiguousarray(scaled[order])
+    sorted_tile = tile[order]
+    by_row = np.ascontiguousarray(scaled)  # (n, E) C order: np.take of whole rows (fewer, smaller temporaries)
     group = np.full(n, -1, np.int64)  # per sorted position: the seed's pixel index
     free = np.arange(n)
     for round_ in range(POOL_ROUNDS):
@@ -107,11 +108,19 @@ def pool_pixels(
             break
         t = sorted_tile[free]
         first = np.r_[True, t[1:] != t[:-1]]
-        seed = free[np.flatnonzero(first)[np.cumsum(first) - 1]]
-        d = sorted_scaled[free] if round_ else sorted_scaled.copy()  # every pixel is free in the first round
-        d -= sorted_scaled[seed]
+        seed = order[free[np.flatnonzero(first)[np.cumsum(first) - 1]]]  # per free position: its seed pixel
+        if round_:
+            d = np.take(by_row, order[free], axis=0)
+            d -= np.take(by_row, seed, axis=0)
+        else:  # every pixel is free: the differences in pixel order, then put in sorted order
+            seed_of_pixel = np.empty(n, np.int64)
+            seed_of_pixel[order] = seed
+            d = np.take(by_row, seed_of_pixel, axis=0)
+            np.subtract(by_row, d, out=d)
         near = np.square(d, out=d).sum(axis=1) <= tol * tol
-        group[free[near]] = order[seed[near]]  # a group is named by its seed pixel
+        if not round_:
+            near = near[order]
+        group[free[near]] = seed[near]  # a group is named by its seed pixel
     by_pixel = np.empty(n, np.int64)
     by_pixel[order] = group
     alone = by_pixel < 0
@@ -153,7 +162,8 @@ def dbscan(points: np.ndarray, weight: np.ndarray, eps: float, min_samples: int)
     a, b = pairs[:, 0], pairs[:, 1]
     linked = core[a] & core[b]
     a, b = a[linked], b[linked]
-    by_row = np.argsort(a, kind="stable")
+    # a stable sort of 16-bit keys is numpy's radix sort (~8x faster than of int64 keys)
+    by_row = np.argsort(a.astype(np.int16) if m < 2**15 else a, kind="stable")
     indptr = np.r_[0, np.cumsum(np.bincount(a, minlength=m))].astype(np.int32)
     graph = csr_matrix((np.ones(a.size), b[by_row].astype(np.int32), indptr), shape=(m, m))
     _, component = connected_components(graph, directed=False)
