@@ -74,6 +74,8 @@ def class_mask(label: np.ndarray, channel: int, cfg: VectorizeConfig) -> np.ndar
         near_others = cv2.dilate(others, np.ones((3, 3), np.uint8)) > 0
         touching = np.bincount(labels[near_others & (mask > 0)], minlength=n) > 0
         keep = (stats[:, cv2.CC_STAT_AREA] > cfg.min_area_px) | touching
+        if keep[1:].all():  # nothing removed (the usual case): no look-up of every pixel's component
+            return mask > 0
         keep[0] = False
         return keep[labels]
     return mask.astype(bool)

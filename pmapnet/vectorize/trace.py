@@ -126,7 +126,8 @@ def trace(
     if n < 2:
         return none
     i, j, _, cost = _links(points, instance, theta, conf, cfg)
-    graph = coo_matrix((cost, (i, j)), shape=(n, n)).tocsr()
+    graph = coo_matrix((cost, (i, j)), shape=(n, n)).tocsr()  # i < j: each link once
+    graph.sort_indices()  # (a no-op after tocsr's duplicate check) for _has's binary search
     mst = minimum_spanning_tree(graph).tocoo()
     d = points[mst.col] - points[mst.row]
     tree = coo_matrix((np.hypot(d[:, 0], d[:, 1]), (mst.row, mst.col)), shape=(n, n)).tocsr()
@@ -139,11 +140,10 @@ def trace(
     kept = dist[end] >= max(cfg.min_length_px, 1e-9)  # a lone pixel is no line
     lines: list[np.ndarray] = []
     owner: list[int] = []
-    linked = np.sort(np.concatenate([i * n + j, j * n + i]))
     tips = end[kept]
     for p, path in zip(np.flatnonzero(kept).tolist(), _paths(tree, dist, tips, piece)):
         a, b = int(path[-1]), int(path[0])
-        if dist[b] >= 3 * cfg.connect_px and _has(linked, a * n + b):
+        if dist[b] >= 3 * cfg.connect_px and _has(graph, a, b):
             path = np.append(path, a)  # a ring: the tree cut one of its links
         lines.append(path)
         owner.append(p)
@@ -304,9 +304,13 @@ def _closed(line: np.ndarray, join_px: float, on_border: Any, bridgeable: Any, m
     return np.concatenate([line, line[:1]]) if meets else line
 
 
-def _has(sorted_keys: np.ndarray, key: int) -> bool:
-    k = int(np.searchsorted(sorted_keys, key))
-    return k < sorted_keys.size and int(sorted_keys[k]) == key
+def _has(graph: Any, a: int, b: int) -> bool:
+    """Whether the CSR ``graph`` of the links (each once, from the smaller node, columns sorted) links
+    ``a`` and ``b``."""
+    lo, hi = min(a, b), max(a, b)
+    row = graph.indices[graph.indptr[lo] : graph.indptr[lo + 1]]
+    k = int(np.searchsorted(row, hi))
+    return k < row.size and int(row[k]) == hi
 
 
 def _oriented(line: np.ndarray) -> np.ndarray:
