@@ -47,15 +47,18 @@ def directional_nms(prob: np.ndarray) -> np.ndarray:
     return np.where(runs_along_rows, max_cols - p < 1e-4, max_rows - p < 1e-4)
 
 
-def centre_pixels(ids: np.ndarray, prob: np.ndarray, ridge: str) -> tuple[np.ndarray, np.ndarray]:
+def centre_pixels(
+    ids: np.ndarray, prob: np.ndarray, ridge: str, parted: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """(rows, cols) of the centre-line pixels of the instances ``ids`` (H, W) of one class whose
-    probability map is ``prob`` (H, W); ``ridge``: ``skeleton`` or ``nms`` (module docstring)."""
+    probability map is ``prob`` (H, W); ``ridge``: ``skeleton`` or ``nms`` (module docstring);
+    ``parted``: :func:`part_instances` of ``ids`` when already known."""
     from sdprior.metrics import thin
 
-    mask = part_instances(ids)
+    mask = part_instances(ids) if parted is None else parted
     if ridge == "nms":
-        mask &= directional_nms(np.where(ids > 0, prob, 0.0)) & (prob > 0)
-    rows, cols = np.nonzero(thin(mask) & (ids > 0))
+        mask = mask & directional_nms(np.where(ids > 0, prob, 0.0)) & (prob > 0)
+    rows, cols = np.divmod(np.flatnonzero(thin(mask) & (ids > 0)), ids.shape[1])  # np.nonzero, ~3x faster
     return rows, cols
 
 

@@ -73,7 +73,9 @@ def extend_ends(
                     unit = (near - far) / norm
                     line[end] = near + unit * max(float(np.dot(line[end] - near, unit)), 0.0)
                     line[end + skip : end + END_PX * skip : skip] = near
-            out[k] = line = line[np.r_[True, np.any(np.diff(line, axis=0) != 0, axis=1)]]
+            moved = np.ones(len(line), bool)  # consecutive repeats dropped
+            np.any(line[1:] != line[:-1], axis=1, out=moved[1:])
+            out[k] = line = line[moved]
         back = min(END_PX, (len(line) - 1) // 2) or 1
         for end, inner in ((0, back), (len(line) - 1, len(line) - 1 - back)):
             d = line[end] - line[inner]

@@ -69,11 +69,13 @@ def class_mask(label: np.ndarray, channel: int, cfg: VectorizeConfig) -> np.ndar
         kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (cfg.close_px, cfg.close_px))
         mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, kernel)
     if cfg.min_area_px > 0 and mask.any():
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_32S)
+        # the areas by a bincount: OpenCV's labelling with statistics is ~5x slower than without
+        n, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
+        area = np.bincount(labels.ravel(), minlength=n)
         others = ((label > 0) & (label != channel)).astype(np.uint8)
         near_others = cv2.dilate(others, np.ones((3, 3), np.uint8)) > 0
         touching = np.bincount(labels[near_others & (mask > 0)], minlength=n) > 0
-        keep = (stats[:, cv2.CC_STAT_AREA] > cfg.min_area_px) | touching
+        keep = (area > cfg.min_area_px) | touching
         if keep[1:].all():  # nothing removed (the usual case): no look-up of every pixel's component
             return mask > 0
         keep[0] = False
@@ -309,7 +311,7 @@ def find_instances(
         # the class (the loss never saw them) and would form clusters of their own; they take the instance
         # of a clustered neighbour instead (a max filter of the size of the closing kernel)
         own = mask & (label == c + 1)
-        rows, cols = np.nonzero(own)
+        rows, cols = np.divmod(np.flatnonzero(own), w)  # np.nonzero(own), ~3x faster
         if rows.size == 0:
             continue
         features = embedding[:, rows, cols].T

@@ -47,8 +47,9 @@ def vectorize_heads(
         return []
     # centre-line pixels of every class, then ONE graph for the whole sample (ids are unique over classes)
     rows_all, cols_all, ids_all = [], [], []
+    parted = [part_instances(class_ids) for class_ids in instances.ids]  # also the ends' half widths
     for c in range(instances.ids.shape[0]):
-        rows, cols = centre_pixels(instances.ids[c], probs[c + 1], cfg.ridge)
+        rows, cols = centre_pixels(instances.ids[c], probs[c + 1], cfg.ridge, parted[c])
         rows_all.append(rows)
         cols_all.append(cols)
         ids_all.append(instances.ids[c, rows, cols])
@@ -60,7 +61,7 @@ def vectorize_heads(
         return []
     piece_scores = _piece_scores(instances.ids, probs, points, ids, traced.node_piece)
     lengths = np.array([np.hypot(*np.diff(line, axis=0).T).sum() for line in traced.lines])
-    pieces = _extended(traced.lines, traced.instance, traced.branch, instances, label)
+    pieces = _extended(traced.lines, traced.instance, traced.branch, instances, label, parted)
     lines, line_ids, scores = join_pieces(
         pieces,
         traced.instance,
@@ -159,17 +160,20 @@ def _with_short_instances(
 
 
 def _extended(
-    lines: list[np.ndarray], line_ids: np.ndarray, branch: np.ndarray, instances: Any, label: np.ndarray
+    lines: list[np.ndarray],
+    line_ids: np.ndarray,
+    branch: np.ndarray,
+    instances: Any,
+    label: np.ndarray,
+    parted: list[np.ndarray],
 ) -> list[np.ndarray]:
     """:func:`~.cover.extend_ends` of the main lines (a branch's inner end is on its line), with each
-    line's class's distance transform (pixels to the edge of its instance: touching instances parted)."""
+    line's class's distance transform (pixels to the edge of its instance: touching instances parted,
+    ``parted[c]`` = :func:`~.centreline.part_instances` of class ``c``'s ids)."""
     import cv2
 
     classes = instances.classes[line_ids - 1]
-    dist = {
-        int(c): cv2.distanceTransform(part_instances(instances.ids[int(c)]).astype(np.uint8), cv2.DIST_L2, 3)
-        for c in np.unique(classes)
-    }
+    dist = {int(c): cv2.distanceTransform(parted[int(c)].astype(np.uint8), cv2.DIST_L2, 3) for c in np.unique(classes)}
     instance = np.zeros(label.shape, np.int64)
     for c in range(instances.ids.shape[0]):
         own = label == c + 1
