@@ -143,6 +143,21 @@ def test_gradients_reach_the_sd_encoder(variant, fusion):
     assert sum(float(g.abs().sum()) for g in grads) > 0
 
 
+@pytest.mark.parametrize("fusion,sd_input", [("cross-attn", "raster"), ("cross-attn", "tokens"), ("cross-attn", "both"),
+                                             ("concat", "raster"), ("cnn-concat", "raster")])  # fmt: skip
+def test_with_one_seed_every_fusion_decoder_starts_from_nones_weights(fusion, sd_input):
+    """A comparison of fusions trained with one seed differs by the SD path, not by the decoder's start."""
+    cfg = TINY.replace(variant="fast", bev_source="cached")
+
+    def decoder_weights(**change: str) -> dict:
+        torch.manual_seed(7)
+        state = build_model(cfg.replace(**change), SMALL).post_bev.decoder.state_dict()
+        return {k: v for k, v in state.items() if not k.endswith("num_batches_tracked")}
+
+    none, other = decoder_weights(fusion="none"), decoder_weights(fusion=fusion, sd_input=sd_input)
+    assert none.keys() == other.keys() and all(torch.equal(none[k], other[k]) for k in none)
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_fusion_none_ignores_the_sd_raster(variant):
     cfg = TINY.replace(variant=variant, fusion="none", bev_source="cached")

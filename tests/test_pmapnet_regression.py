@@ -22,7 +22,9 @@ epoch at batch 4, 8 validation samples, 40 x 80 px):
 - ``refine``: ``train --refine`` on that MAE run, 6 steps: metrics, weights, eval (both ``"S"`` and
   ``"S+H"``) and predict (``pred.npy`` = S+H, ``pred_S.npy`` = S).
 
-The expected values in :data:`EXPECTED` were recorded from commit 8ffb789's code on CPU with one torch
+The expected values in :data:`EXPECTED` were recorded from commit 8ffb789's code (the SD runs re-recorded
+when every fusion came to build its decoder first, so that one seed gives each fusion ``none``'s decoder
+weights; the MAE pins unchanged) on CPU with one torch
 thread (every training command passes ``--threads 1 --device cpu``; the module holds
 ``torch.set_num_threads(1)`` for eval and predict too), and are compared exactly: strings, ``==`` on
 floats, sha256 digests. A commit that changes this behaviour deliberately must update the recorded
@@ -274,46 +276,46 @@ EXPECTED: dict[str, Any] = {
                 "epoch": "1",
                 "step": "4",
                 "complete": "1",
-                "train_loss": "1.20753",
-                "val_miou": "0.078776",
-                "val_iou_divider": "0",
+                "train_loss": "1.18676",
+                "val_miou": "0.0767318",
+                "val_iou_divider": "0.230195",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.236328",
-                "val_miou_0-12": "0.078776",
+                "val_iou_boundary": "0",
+                "val_miou_0-12": "0.0767318",
                 "lr": "0.0005",
             },
             {
                 "epoch": "2",
                 "step": "6",
                 "complete": "0",
-                "train_loss": "1.18902",
-                "val_miou": "0.078776",
-                "val_iou_divider": "0",
+                "train_loss": "1.12394",
+                "val_miou": "0.0767318",
+                "val_iou_divider": "0.230195",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.236328",
-                "val_miou_0-12": "0.078776",
+                "val_iou_boundary": "0",
+                "val_miou_0-12": "0.0767318",
                 "lr": "0.0005",
             },
         ],
         "weights": {
             "tensors": 140,
             "names_sha256": "ca31ca9232ffb0d4b6342a5f8b88e0e020c6c5bf8700e36645607d00f25cc51d",
-            "sha256": "e2444b609ec14a80f8c8b7ce63c6f5748ecc6fb26dda6d5f98608afe6b4a2d36",
+            "sha256": "c028d243524a6106144b53e8a5a599bf9a753bd75b3858f00e33663006873612",
         },
     },
     "sd_eval": {
         "samples": 8,
-        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
-        "miou": 0.07877604166666667,
+        "iou": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0},
+        "miou": 0.07673177083333334,
         "iou_by_band": {
-            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
+            "0-12": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0, "mean": 0.07673177083333334}
         },
         "ap": {
-            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
+            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.05555555555555555},
             "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
         },
-        "map": 0.0,
+        "map": 0.006172839506172839,
         "config": {
             "range_m": [24.0, 12.0],
             "resolution_m": 0.3,
@@ -326,17 +328,17 @@ EXPECTED: dict[str, Any] = {
     },
     "sd_eval_sd_none": {
         "samples": 8,
-        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
-        "miou": 0.07877604166666667,
+        "iou": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0},
+        "miou": 0.07673177083333334,
         "iou_by_band": {
-            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
+            "0-12": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0, "mean": 0.07673177083333334}
         },
         "ap": {
-            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
+            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.05555555555555555},
             "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
         },
-        "map": 0.0,
+        "map": 0.006172839506172839,
         "config": {
             "range_m": [24.0, 12.0],
             "resolution_m": 0.3,
@@ -349,49 +351,49 @@ EXPECTED: dict[str, Any] = {
     },
     "sd_eval_shifted_realism": {
         "samples": 8,
-        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
-        "miou": 0.07877604166666667,
+        "iou": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0},
+        "miou": 0.07673177083333334,
         "iou_by_band": {
-            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
+            "0-12": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0, "mean": 0.07673177083333334}
         },
         "ap": {
-            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
+            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.05555555555555555},
             "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
         },
-        "map": 0.0,
+        "map": 0.006172839506172839,
         "realism": {
-            "length_ratio": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.40422853078753523},
-            "fragments_per_100m": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 3.4549447075857715},
+            "length_ratio": {"divider": 0.41562923236922694, "ped_crossing": 0.0, "boundary": 0.0},
+            "fragments_per_100m": {"divider": 3.552386601446384, "ped_crossing": 0.0, "boundary": 0.0},
             "gt_fragments_per_100m": {
                 "divider": 7.992869853254364,
                 "ped_crossing": 4.324545333896686,
                 "boundary": 6.478021326723321,
             },
-            "pred_length_m": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 93.6},
+            "pred_length_m": {"divider": 93.6, "ped_crossing": 0.0, "boundary": 0.0},
             "gt_length_m": {
                 "divider": 225.20071426749365,
                 "ped_crossing": 115.619090885901,
                 "boundary": 231.55218613006977,
             },
-            "pred_pieces": {"divider": 0, "ped_crossing": 0, "boundary": 8},
+            "pred_pieces": {"divider": 8, "ped_crossing": 0, "boundary": 0},
             "gt_pieces": {"divider": 18, "ped_crossing": 5, "boundary": 15},
             "by_band": {
                 "0-12": {
-                    "length_ratio": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.40422853078753523},
-                    "fragments_per_100m": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 3.4549447075857715},
+                    "length_ratio": {"divider": 0.41562923236922694, "ped_crossing": 0.0, "boundary": 0.0},
+                    "fragments_per_100m": {"divider": 3.552386601446384, "ped_crossing": 0.0, "boundary": 0.0},
                     "gt_fragments_per_100m": {
                         "divider": 7.992869853254364,
                         "ped_crossing": 4.324545333896686,
                         "boundary": 6.478021326723321,
                     },
-                    "pred_length_m": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 93.6},
+                    "pred_length_m": {"divider": 93.6, "ped_crossing": 0.0, "boundary": 0.0},
                     "gt_length_m": {
                         "divider": 225.20071426749365,
                         "ped_crossing": 115.619090885901,
                         "boundary": 231.55218613006977,
                     },
-                    "pred_pieces": {"divider": 0, "ped_crossing": 0, "boundary": 8},
+                    "pred_pieces": {"divider": 8, "ped_crossing": 0, "boundary": 0},
                     "gt_pieces": {"divider": 18, "ped_crossing": 5, "boundary": 15},
                 }
             },
@@ -407,26 +409,26 @@ EXPECTED: dict[str, Any] = {
         "sd_mode": "shifted",
         "sd_shift": {"dx_m": 1.5, "dy_m": -0.6, "dyaw_deg": 4.0},
     },
-    "sd_predict": {"pred.npy": "ce554e75c7860471920fc5597e05c7bc08a6473b6be8d8cd32ce9d9a180ad5b5"},
+    "sd_predict": {"pred.npy": "054b3a4f1b01fe38f4cb41d503b7fb4ac0610d3d089d0918eb6bff61ebc50532"},
     "sd_stopped": {
         "metrics": [
             {
                 "epoch": "1",
                 "step": "3",
                 "complete": "0",
-                "train_loss": "1.21032",
-                "val_miou": "0.078776",
-                "val_iou_divider": "0",
+                "train_loss": "1.19633",
+                "val_miou": "0.0767318",
+                "val_iou_divider": "0.230195",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.236328",
-                "val_miou_0-12": "0.078776",
+                "val_iou_boundary": "0",
+                "val_miou_0-12": "0.0767318",
                 "lr": "0.0005",
             }
         ],
         "weights": {
             "tensors": 140,
             "names_sha256": "ca31ca9232ffb0d4b6342a5f8b88e0e020c6c5bf8700e36645607d00f25cc51d",
-            "sha256": "db2a64945821dbb0c4b37dbf9f3814b0782644496669eb677ad54df923d14a0a",
+            "sha256": "806aa148282468043ce385f63db7489f32886c1ae4c125ebc1b0dbcaf733ab20",
         },
     },
     "concat": {
@@ -435,51 +437,46 @@ EXPECTED: dict[str, Any] = {
                 "epoch": "1",
                 "step": "4",
                 "complete": "1",
-                "train_loss": "1.265",
-                "val_miou": "0.125593",
-                "val_iou_divider": "0.0945028",
+                "train_loss": "1.18494",
+                "val_miou": "0.078776",
+                "val_iou_divider": "0",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.282275",
-                "val_miou_0-12": "0.125593",
+                "val_iou_boundary": "0.236328",
+                "val_miou_0-12": "0.078776",
                 "lr": "0.0005",
             },
             {
                 "epoch": "2",
                 "step": "6",
                 "complete": "0",
-                "train_loss": "1.24099",
-                "val_miou": "0.10037",
-                "val_iou_divider": "0.0487805",
+                "train_loss": "1.1668",
+                "val_miou": "0.078776",
+                "val_iou_divider": "0",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.252329",
-                "val_miou_0-12": "0.10037",
+                "val_iou_boundary": "0.236328",
+                "val_miou_0-12": "0.078776",
                 "lr": "0.0005",
             },
         ],
         "weights": {
             "tensors": 86,
             "names_sha256": "327128436953e51951497bb45f1b3cc5cffb43d66016e5a8be78ac51bb5f2940",
-            "sha256": "4680b96e6832f9d49d434909257913974c6c325df168cb31db9ae7bab7d3d372",
+            "sha256": "9af1279f88ebeab0dfbe78006217cce9092f78699d297b25831d253113534c4e",
         },
     },
     "concat_eval": {
         "samples": 8,
-        "iou": {"divider": 0.04878048780487805, "ped_crossing": 0.0, "boundary": 0.25232915890280366},
-        "miou": 0.1003698822358939,
+        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
+        "miou": 0.07877604166666667,
         "iou_by_band": {
-            "0-12": {
-                "divider": 0.04878048780487805,
-                "ped_crossing": 0.0,
-                "boundary": 0.25232915890280366,
-                "mean": 0.1003698822358939,
-            }
+            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
         },
         "ap": {
-            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0101010101010101},
+            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
         },
-        "map": 0.0011223344556677889,
+        "map": 0.0,
         "config": {
             "range_m": [24.0, 12.0],
             "resolution_m": 0.3,
@@ -492,10 +489,10 @@ EXPECTED: dict[str, Any] = {
     },
     "concat_eval_sd_none": {
         "samples": 8,
-        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.23630538407439244},
-        "miou": 0.07876846135813081,
+        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
+        "miou": 0.07877604166666667,
         "iou_by_band": {
-            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.23630538407439244, "mean": 0.07876846135813081}
+            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
         },
         "ap": {
             "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
@@ -515,22 +512,17 @@ EXPECTED: dict[str, Any] = {
     },
     "concat_eval_shifted": {
         "samples": 8,
-        "iou": {"divider": 0.04023624953857512, "ped_crossing": 0.0, "boundary": 0.2346774193548387},
-        "miou": 0.09163788963113795,
+        "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
+        "miou": 0.07877604166666667,
         "iou_by_band": {
-            "0-12": {
-                "divider": 0.04023624953857512,
-                "ped_crossing": 0.0,
-                "boundary": 0.2346774193548387,
-                "mean": 0.09163788963113795,
-            }
+            "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
         },
         "ap": {
-            "divider": {"0.5": 0.0, "1": 0.003968253968253968, "1.5": 0.012345679012345678},
+            "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
         },
-        "map": 0.0018126592200666273,
+        "map": 0.0,
         "config": {
             "range_m": [24.0, 12.0],
             "resolution_m": 0.3,
@@ -640,55 +632,55 @@ EXPECTED: dict[str, Any] = {
                 "epoch": "1",
                 "step": "4",
                 "complete": "1",
-                "train_loss": "1.13653",
-                "val_miou": "0.0769599",
-                "val_iou_divider": "0.230219",
+                "train_loss": "1.19832",
+                "val_miou": "0.0771098",
+                "val_iou_divider": "0.230339",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.00066072",
-                "val_miou_0-12": "0.0769599",
-                "val_miou_S": "0.078776",
-                "val_iou_S_divider": "0",
+                "val_iou_boundary": "0.000990099",
+                "val_miou_0-12": "0.0771098",
+                "val_miou_S": "0.0767318",
+                "val_iou_S_divider": "0.230195",
                 "val_iou_S_ped_crossing": "0",
-                "val_iou_S_boundary": "0.236328",
+                "val_iou_S_boundary": "0",
                 "lr": "0.0005",
             },
             {
                 "epoch": "2",
                 "step": "6",
                 "complete": "0",
-                "train_loss": "1.11067",
-                "val_miou": "0.0782846",
-                "val_iou_divider": "0.230905",
+                "train_loss": "1.11857",
+                "val_miou": "0.0770697",
+                "val_iou_divider": "0.230219",
                 "val_iou_ped_crossing": "0",
-                "val_iou_boundary": "0.00394867",
-                "val_miou_0-12": "0.0782846",
-                "val_miou_S": "0.078776",
-                "val_iou_S_divider": "0",
+                "val_iou_boundary": "0.000990099",
+                "val_miou_0-12": "0.0770697",
+                "val_miou_S": "0.0767318",
+                "val_iou_S_divider": "0.230195",
                 "val_iou_S_ped_crossing": "0",
-                "val_iou_S_boundary": "0.236328",
+                "val_iou_S_boundary": "0",
                 "lr": "0.0005",
             },
         ],
         "weights": {
             "tensors": 245,
             "names_sha256": "4a4270a7f2b6f6cd1fb9ac5de189fb6404fcb04d6e81390d912bc1cae350e301",
-            "sha256": "7737d946cfb3083839dfa932b4d91b4a23f23241d5a9d24401fbb1b9898c66d7",
+            "sha256": "083c5013eccd0d072c053b6b3b10a4c2289d5f5dc2362ebc9fa55c64ced4f7c4",
         },
     },
     "refine_eval": {
         "S": {
             "samples": 8,
-            "iou": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125},
-            "miou": 0.07877604166666667,
+            "iou": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0},
+            "miou": 0.07673177083333334,
             "iou_by_band": {
-                "0-12": {"divider": 0.0, "ped_crossing": 0.0, "boundary": 0.236328125, "mean": 0.07877604166666667}
+                "0-12": {"divider": 0.2301953125, "ped_crossing": 0.0, "boundary": 0.0, "mean": 0.07673177083333334}
             },
             "ap": {
-                "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
+                "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.05555555555555555},
                 "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
                 "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             },
-            "map": 0.0,
+            "map": 0.006172839506172839,
             "config": {
                 "range_m": [24.0, 12.0],
                 "resolution_m": 0.3,
@@ -701,22 +693,22 @@ EXPECTED: dict[str, Any] = {
         },
         "S+H": {
             "samples": 8,
-            "iou": {"divider": 0.23090502530304813, "ped_crossing": 0.0, "boundary": 0.003948667324777887},
-            "miou": 0.07828456420927533,
+            "iou": {"divider": 0.2302189210320563, "ped_crossing": 0.0, "boundary": 0.0009900990099009901},
+            "miou": 0.0770696733473191,
             "iou_by_band": {
                 "0-12": {
-                    "divider": 0.23090502530304813,
+                    "divider": 0.2302189210320563,
                     "ped_crossing": 0.0,
-                    "boundary": 0.003948667324777887,
-                    "mean": 0.07828456420927533,
+                    "boundary": 0.0009900990099009901,
+                    "mean": 0.0770696733473191,
                 }
             },
             "ap": {
-                "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.006944444444444444},
+                "divider": {"0.5": 0.0, "1": 0.0, "1.5": 0.011111111111111112},
                 "ped_crossing": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
                 "boundary": {"0.5": 0.0, "1": 0.0, "1.5": 0.0},
             },
-            "map": 0.0007716049382716049,
+            "map": 0.0012345679012345679,
             "config": {
                 "range_m": [24.0, 12.0],
                 "resolution_m": 0.3,
@@ -729,8 +721,8 @@ EXPECTED: dict[str, Any] = {
         },
     },
     "refine_predict": {
-        "pred.npy": "f99b8f1b66395e5e3fba9a9b2ecc1709ed37b78ce67d3843f23b6db5d44b85f3",
-        "pred_S.npy": "051920a509b2acd417cd40d665d3fcae9653f0cd705dd9db41c1ea988734671e",
+        "pred.npy": "79972c45ab372a71820b819b3e32c0b30b4dd8aa886edc19cac93cb5ca07ad2d",
+        "pred_S.npy": "84a1b314e657645983256adaf2a4ce173eb254690218ee00814c450cf4829c40",
     },
 }
 

@@ -50,7 +50,11 @@ class Fusion(nn.Module):
         return self.cfg.downsample.bit_length() - 1
 
     def make_decoder(self, c_in: int) -> FastDecoder | ReferenceDecoder:
-        """The variant's decoder on ``c_in`` channels with the three heads (seg, instance embedding, direction)."""
+        """The variant's decoder on ``c_in`` channels with the three heads (seg, instance embedding, direction).
+
+        Every fusion builds it before its own SD modules, so that with the same seed the decoder of each
+        fusion (of the same input width) starts from the same weights as ``none``'s: a comparison of fusions
+        trained with one seed then differs by the SD path, not by where the random stream put the decoder."""
         cfg = self.cfg
         heads = (cfg.seg_channels, cfg.instance_dim, cfg.n_direction)
         decoder = FastDecoder if self.fast else ReferenceDecoder

@@ -22,12 +22,10 @@ class CNNConcatFusion(Fusion):
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__(cfg)
         c, w, d = cfg.bev_channels, cfg.decoder_width, cfg.d_model
+        self.decoder = self.make_decoder(c if self.fast else c + d)  # first: see Fusion.make_decoder
         self.sd_encoder = sd_encoder(cfg.sd_channels, cfg.sd_hidden, d, self.steps)
         if self.fast:
             self.sd_stem = nn.Conv2d(d, w, 1, bias=False)  # on the SD features upsampled to H/2
-            self.decoder = self.make_decoder(c)
-        else:
-            self.decoder = self.make_decoder(c + d)
         self.finish_layout()
 
     def forward(self, bev: Tensor, sd: Tensor | None = None) -> list[Tensor]:

@@ -20,8 +20,8 @@ class ConcatFusion(Fusion):
         super().__init__(cfg)
         c, w = cfg.bev_channels, cfg.decoder_width
         if self.fast:
+            self.decoder = self.make_decoder(c)  # first: see Fusion.make_decoder
             self.sd_stem = nn.Conv2d(cfg.sd_channels, w, 3, 2, 1, bias=False)
-            self.decoder = self.make_decoder(c)
         else:
             self.decoder = self.make_decoder(c + cfg.sd_channels)
         self.finish_layout()

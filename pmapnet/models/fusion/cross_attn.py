@@ -46,9 +46,9 @@ class CrossAttentionFusion(Fusion):
         super().__init__(cfg)
         c, w, d, steps = cfg.bev_channels, cfg.decoder_width, cfg.d_model, self.steps
         self.uses_raster = cfg.sd_input in ("raster", "both")
+        self.decoder = self.make_decoder(c)  # first: see Fusion.make_decoder
         if self.uses_raster:
             self.sd_encoder = sd_encoder(cfg.sd_channels, cfg.sd_hidden, d, steps)
-        self.decoder = self.make_decoder(c)
         attn_dropout = cfg.attn_dropout if cfg.attn_dropout is not None else (0.0 if self.fast else cfg.dropout)
         self.attention = SDCrossAttention(d, cfg.heads, cfg.ffn, cfg.layers, cfg.dropout, attn_dropout)
         self.up: nn.Module
