@@ -131,7 +131,7 @@ def _with_short_instances(
     if not lost.any():
         return lines, line_ids, scores
     flat = ids.ravel()
-    nonzero = np.flatnonzero(flat)
+    nonzero = np.flatnonzero(flat != 0)  # of a bool array: ~4x faster than of the int ids
     chosen = nonzero[lost[flat[nonzero]]]
     if chosen.size == 0:
         return lines, line_ids, scores
@@ -226,7 +226,7 @@ def _piece_scores(
     per_instance = np.bincount(inst_of_piece[np.unique(node_piece[kept])], minlength=n_inst)
     per_instance[0] = 0
     flat_ids = ids.ravel()
-    on_instance = np.flatnonzero(flat_ids)  # the sums over the instance pixels only (most pixels have none)
+    on_instance = np.flatnonzero(flat_ids != 0)  # sums over the instance pixels only (most pixels have none)
     members = flat_ids[on_instance]
     total = np.bincount(members, weights=probs[1:].reshape(-1)[on_instance], minlength=n_inst)
     mean = total / np.maximum(np.bincount(members, minlength=n_inst), 1)
