@@ -304,6 +304,7 @@ def find_instances(
     masks = np.zeros((n_classes, h, w), bool)
     classes: list[np.ndarray] = []
     next_id = 1
+    by_pixel = embedding.reshape(embedding.shape[0], -1)  # (E, H·W)
     for c in range(n_classes):
         mask = class_mask(label, c + 1, cfg)
         masks[c] = mask
@@ -311,10 +312,11 @@ def find_instances(
         # the class (the loss never saw them) and would form clusters of their own; they take the instance
         # of a clustered neighbour instead (a max filter of the size of the closing kernel)
         own = mask & (label == c + 1)
-        rows, cols = np.divmod(np.flatnonzero(own), w)  # np.nonzero(own), ~3x faster
+        flat = np.flatnonzero(own)
+        rows, cols = np.divmod(flat, w)  # np.nonzero(own), ~3x faster
         if rows.size == 0:
             continue
-        features = embedding[:, rows, cols].T
+        features = np.take(by_pixel, flat, axis=1).T  # embedding[:, rows, cols].T, faster
         labels = cluster_embedding(features, rows, cols, cfg)
         labels = _small_instances(labels, features, rows, cols, cfg)
         found = labels >= 0

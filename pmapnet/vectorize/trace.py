@@ -21,6 +21,7 @@ direction head points, in both directions. Here all centre-line pixels of a samp
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,9 +69,10 @@ def _links(
         empty = np.zeros(0)
         return empty.astype(np.int64), empty.astype(np.int64), empty, empty
     i, j = pairs[:, 0], pairs[:, 1]
-    d = points[j] - points[i]
-    length = np.hypot(d[:, 0], d[:, 1])
-    angle = np.arctan2(d[:, 1], d[:, 0])
+    x, y = np.ascontiguousarray(points[:, 0]), np.ascontiguousarray(points[:, 1])  # 1-D gathers are faster
+    dx, dy = x[j] - x[i], y[j] - y[i]
+    length = np.hypot(dx, dy)
+    angle = np.arctan2(dy, dx)
     mis_i = np.abs(np.sin(angle - theta[i]))
     mis_j = np.abs(np.sin(angle - theta[j]))
     limit = np.sin(np.deg2rad(cfg.max_turn_deg))
@@ -194,13 +196,14 @@ def join_pieces(
     def on_border(line: np.ndarray, end: int) -> bool:
         """Whether ``line``'s end (0 or -1) is where the patch cut it: within BORDER_PX of an edge and
         heading out through it (a line running along the edge is not cut there)."""
-        p = line[end]
+        # on Python floats: numpy's per-call overhead on two points is most of the time
         q = line[min(3, len(line) - 1)] if end == 0 else line[max(len(line) - 4, 0)]
-        d = p - q
-        norm = float(np.hypot(*d))
-        u = d / norm if norm > 0 else np.array([np.nan, np.nan])
-        out = [(p[0] < BORDER_PX, -u[0]), (p[1] < BORDER_PX, -u[1]), (p[0] > w - 1 - BORDER_PX, u[0]),
-               (p[1] > h - 1 - BORDER_PX, u[1])]  # fmt: skip
+        (p0, p1), (q0, q1) = line[end].tolist(), q.tolist()
+        d0, d1 = p0 - q0, p1 - q1
+        norm = math.hypot(d0, d1)
+        u0, u1 = (d0 / norm, d1 / norm) if norm > 0 else (math.nan, math.nan)
+        out = [(p0 < BORDER_PX, -u0), (p1 < BORDER_PX, -u1), (p0 > w - 1 - BORDER_PX, u0),
+               (p1 > h - 1 - BORDER_PX, u1)]  # fmt: skip
         return any(near and not (heading < 0.3) for near, heading in out)
 
     out_lines: list[np.ndarray] = []
