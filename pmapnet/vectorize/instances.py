@@ -102,7 +102,8 @@ def pool_pixels(
     # one stable sort by tile: the free pixels of a tile stay contiguous, in pixel order, every round
     order = np.argsort(tile, kind="stable")
     sorted_tile = tile[order]
-    by_row = np.ascontiguousarray(scaled)  # (n, E) C order: np.take of whole rows (fewer, smaller temporaries)
+    # the (E, n) layout, each dimension contiguous (standard_scale's output is its transpose: no copy)
+    columns = np.ascontiguousarray(np.asarray(scaled).T)
     group = np.full(n, -1, np.int64)  # per sorted position: the seed's pixel index
     free = np.arange(n)
     for round_ in range(POOL_ROUNDS):
@@ -114,14 +115,14 @@ def pool_pixels(
         first = np.r_[True, t[1:] != t[:-1]]
         seed = order[free[np.flatnonzero(first)[np.cumsum(first) - 1]]]  # per free position: its seed pixel
         if round_:
-            d = np.take(by_row, order[free], axis=0)
-            d -= np.take(by_row, seed, axis=0)
+            d = np.take(columns, order[free], axis=1)
+            d -= np.take(columns, seed, axis=1)
         else:  # every pixel is free: the differences in pixel order, then put in sorted order
             seed_of_pixel = np.empty(n, np.int64)
             seed_of_pixel[order] = seed
-            d = np.take(by_row, seed_of_pixel, axis=0)
-            np.subtract(by_row, d, out=d)
-        near = np.square(d, out=d).sum(axis=1) <= tol * tol
+            d = np.take(columns, seed_of_pixel, axis=1)
+            np.subtract(columns, d, out=d)
+        near = np.square(d, out=d).sum(axis=0) <= tol * tol
         if not round_:
             near = near[order]
         group[free[near]] = seed[near]  # a group is named by its seed pixel
@@ -135,7 +136,6 @@ def pool_pixels(
     point = (np.cumsum(named) - 1)[by_pixel]
     weight = np.bincount(point)
     # per-dimension weighted bincounts: the sums of each point's pixels without sorting them
-    columns = np.asarray(scaled).T
     sums = np.stack([np.bincount(point, weights=column, minlength=weight.size) for column in columns], axis=1)
     return sums / weight[:, None], weight, point
 
