@@ -63,7 +63,7 @@ def extend_ends(
     out = [np.asarray(line, np.float64).copy() for line in lines]
     tips, dirs, owner, which, inners = [], [], [], [], []
     for k, line in enumerate(out):
-        if len(line) < 2 or np.array_equal(line[0], line[-1]):
+        if len(line) < 2 or line[0].tolist() == line[-1].tolist():  # a ring (np.array_equal, faster on two points)
             continue
         if len(line) > 3 * END_PX:  # the last pixels put back on the end's axis (thinning forks them)
             for end, skip in ((0, 1), (-1, -1)):

@@ -296,7 +296,7 @@ def _closed(line: np.ndarray, join_px: float, on_border: Any, bridgeable: Any, m
     """``line`` (a chain of ``members`` pieces) closed into a ring when its free ends meet: within
     ``join_px`` (a chain of several pieces) or across a gap ``bridgeable`` allows, at most half its
     length apart, neither on the patch border."""
-    if len(line) < 3 or np.array_equal(line[0], line[-1]):
+    if len(line) < 3 or line[0].tolist() == line[-1].tolist():  # a ring already (np.array_equal, faster)
         return line
     closing = float(np.hypot(*(line[0] - line[-1])))
     if closing > 0.5 * float(np.hypot(*np.diff(line, axis=0).T).sum()) or on_border(line, 0) or on_border(line, -1):
