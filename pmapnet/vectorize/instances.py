@@ -53,8 +53,10 @@ class Instances:
 def softmax(logits: np.ndarray) -> np.ndarray:
     """Soft-max over axis 0 of (C, H, W) logits, float32."""
     x = np.asarray(logits, dtype=np.float32)
-    e = np.exp(x - x.max(axis=0, keepdims=True))
-    return e / e.sum(axis=0, keepdims=True)
+    e = x - x.max(axis=0, keepdims=True)
+    np.exp(e, out=e)  # in place: one (C, H, W) temporary instead of three
+    e /= e.sum(axis=0, keepdims=True)
+    return e
 
 
 def class_mask(label: np.ndarray, channel: int, cfg: VectorizeConfig) -> np.ndarray:
