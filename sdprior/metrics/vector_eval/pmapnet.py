@@ -271,8 +271,8 @@ def _pr_ap(group: np.ndarray, is_tp: np.ndarray, num_gt: np.ndarray, n_groups: i
     return ap
 
 
-#: frames drawn and scored together (their pixels stay a few MB)
-CHUNK_FRAMES = 32
+#: frames drawn and scored together (16: ~20 % faster than 32 at ~30 elements per sample, its arrays smaller)
+CHUNK_FRAMES = 16
 
 
 def evaluate_pmapnet(
