@@ -7,7 +7,9 @@ Pittsburgh (fixtures/av2_sd/PIT.geojson). Patches of 120 x 60 m (--range 240x60:
 sampled along the HD lanes every --spacing metres; the map is cut by a north-south line into two halves
 and a patch is kept for training only if its whole footprint (the rotated patch rectangle) lies west of
 the line, for validation only if it lies wholly east of it, so no training footprint overlaps a
-validation one. The caches are built with --sd-vectors (the raster and the tokens of the same poses).
+validation one. The caches are built with --sd-vectors (the raster and the tokens of the same poses)
+and --instances --directions (the targets of P-MapNet's embedding and direction heads, which the vector
+post-processing reads).
 
 BEV input: the `observed` source, a SIMULATION of onboard perception built from the ground truth (visible
 only within 30 m ahead and behind, with instance dropout, occlusion, blur and false positives; see
@@ -18,8 +20,10 @@ to `cross-attn tokens` is what the OSM attributes buy). Each is trained once per
 0..N-1) and evaluated on the clean validation cache (and, with --misaligned, on one whose SD prior
 carries a fixed seeded misalignment of 2 m / 3°).
 
-The table: per variant the mean ± standard deviation over seeds of mIoU overall and per band; then the
-PAIRED difference to `none` per band: for each seed, variant minus `none` (trained with the same seed,
+The table: per variant the mean ± standard deviation over seeds of mIoU overall and per band, and of the
+vector mAP of the post-processed heads (pmapnet.vectorize) under MapTR's and P-MapNet's protocols
+(sdprior.metrics.vector_eval; against the HD map's own polylines cut to the patch); then the PAIRED
+difference to `none` per band and protocol: for each seed, variant minus `none` (trained with the same seed,
 scored on the same validation patches), and a 95 % Student's t-interval over the seeds of those
 differences (n - 1 degrees of freedom; :func:`paired_interval`). A variant is "better"/"worse" than
 `none` only when the interval excludes 0. A t-interval over seeds rather than a bootstrap over patches:
@@ -57,7 +61,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -146,13 +150,14 @@ def build_data(work: Path, spacing: float, misaligned: bool = True, val_stride: 
     write_poses(work / "train.csv", poses[train_rows], "train")
     write_poses(work / "val.csv", poses[val_rows[::val_stride]], "val")
     caches = {"train": work / "train", "val": work / "val", "val-noisy": work / "val-noisy"}
-    common = ["--hdmap", LOG, "--sdmap", store, "--range", range_text(), "--res", RES, "--instances", "--sd-vectors"]
+    common = ["--hdmap", LOG, "--sdmap", store, "--range", range_text(), "--res", RES]
+    common += ["--instances", "--directions", "--sd-vectors"]
     noise = ["--noise-xy", NOISE_XY_M, "--noise-yaw", NOISE_YAW_DEG, "--seed", 1]
     for key, poses_csv, extra in (("train", "train.csv", []), ("val", "val.csv", []), ("val-noisy", "val.csv", noise)):
         if key == "val-noisy" and not misaligned:
             del caches[key]
         elif not _cache_matches(caches[key], work / poses_csv):
-            shutil.rmtree(caches[key], ignore_errors=True)  # a cache of other poses, or without SD vectors
+            shutil.rmtree(caches[key], ignore_errors=True)  # other poses, or without SD vectors or directions
             run(BIN / "sdprior", "cache", "--poses", work / poses_csv, *common, *extra, "--out", caches[key])
             # what was made from the old cache is stale: runs (training cache) or their scores (validation)
             if key == "train":
@@ -164,14 +169,16 @@ def build_data(work: Path, spacing: float, misaligned: bool = True, val_stride: 
 
 
 def _cache_matches(cache: Path, poses_csv: Path) -> bool:
-    """Whether ``cache`` was built (with SD vectors) from the poses in ``poses_csv``, same sample ids."""
+    """Whether ``cache`` was built (with SD vectors and direction targets) from the poses in ``poses_csv``,
+    same sample ids."""
     from sdprior.cache import CacheDataset
 
     if not (cache / "manifest.json").exists() or not (cache / "sd_vectors.parquet").exists():
         return False
     with poses_csv.open() as f:
         ids = [row["sample_id"] for row in csv.DictReader(f)]
-    return list(CacheDataset(cache, arrays=[]).sample_ids) == ids
+    built = CacheDataset(cache, arrays=[])
+    return built.config.directions and list(built.sample_ids) == ids
 
 
 def eval_keys(caches: dict[str, Path]) -> list[str]:
@@ -208,17 +215,43 @@ def train_and_eval(work: Path, caches: dict[str, Path], args: argparse.Namespace
             )  # fmt: skip
             row = {"variant": name, "fusion": fusion, "seed": seed, "train_s": seconds, "run": run_dir}
             for key in eval_keys(caches):
-                saved = run_dir / f"eval-{key}.json"  # kept with the run, so a rerun only redoes what is missing
-                if not saved.exists():
-                    evaluation = [BIN / "pmapnet", "eval", "--run", run_dir, "--cache", caches[key], "--json"]
-                    saved.write_text(run(*evaluation, "--fps-runs", 0, "--no-ap"))  # the table reads IoU only
-                row[key] = json.loads(saved.read_text())
+                row[key] = _evaluate_once(run_dir, key, caches[key])
             rows.append(row)
             misaligned = f", misaligned {pct(row['val-noisy']['miou'])}" if "val-noisy" in row else ""
             print(
-                f"  {name} (seed {seed}): trained in {seconds:.0f} s; mIoU clean {pct(row['val']['miou'])}{misaligned}"
+                f"  {name} (seed {seed}): trained in {seconds:.0f} s; clean: mIoU {pct(row['val']['miou'])}, vector "
+                f"mAP {pct(row['val']['vector']['map'])} (MapTR) / {pct(row['val']['vector_pmapnet']['map'])} "
+                f"(P-MapNet){misaligned}"
             )
     return rows
+
+
+#: the vector AP protocols of the table: (result key, protocol, its name in the table)
+VECTOR_PROTOCOLS = (("vector", "maptr", "MapTR"), ("vector_pmapnet", "pmapnet", "P-MapNet"))
+
+
+def _evaluate_once(run_dir: Path, key: str, cache: Path) -> dict:
+    """``pmapnet eval`` of a run on one validation cache (kept with the run, so that a rerun only redoes
+    what is missing): the raster IoU, the vector AP under MapTR's protocol of the vectors the eval
+    post-processes (``"vector"``), and P-MapNet's protocol scored on the same vectors (``"vector_pmapnet"``)."""
+    saved = run_dir / f"eval-{key}.json"
+    if saved.exists():
+        return json.loads(saved.read_text())
+    from sdprior.cache import CacheDataset
+    from sdprior.metrics.vector_eval import evaluate_vectors
+    from sdprior.vectors import cache_gt_vectors, read_vectors
+
+    vectors = run_dir / f"vectors-{key}.parquet"
+    evaluation = [BIN / "pmapnet", "eval", "--run", run_dir, "--cache", cache, "--json", "--fps-runs", 0, "--no-ap"]
+    result = json.loads(run(*evaluation, "--vectors", "--protocol", "maptr", "--vectors-out", vectors))
+    val = CacheDataset(cache, arrays=[])
+    result["vector_pmapnet"] = evaluate_vectors(
+        read_vectors(vectors, "pred"), cache_gt_vectors(val, val.grid), protocol="pmapnet", range_m=RANGE
+    )
+    tmp = saved.with_suffix(".tmp")
+    tmp.write_text(json.dumps(result, indent=2))
+    tmp.replace(saved)
+    return result
 
 
 def picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples: int = 3) -> Path:
@@ -236,8 +269,9 @@ def picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples: in
     preds = {}
     for row in rows:
         out = work / "predict" / row["run"].name
-        if not (out / "pred.npy").exists():
-            run(BIN / "pmapnet", "predict", "--run", row["run"], "--cache", caches["val"], "--out", out)
+        if not (out / "vectors.parquet").exists():  # with the vectors drawn over prediction and GT, 3 PNGs
+            argv = [BIN / "pmapnet", "predict", "--run", row["run"], "--cache", caches["val"], "--out", out]
+            run(*argv, "--vectors", "--png", "--png-limit", 3)
         preds[row["variant"]] = np.load(out / "pred.npy", mmap_mode="r")
 
     def one_hot(prob: np.ndarray) -> np.ndarray:
@@ -300,12 +334,34 @@ def bands_of(rows: list[dict]) -> list[str]:
     return sorted(labels, key=lambda b: float(b.split("-")[0]))
 
 
-def _seed_scores(rows: list[dict], variant: str, key: str, band_label: str | None) -> dict[int, float]:
-    """seed -> mIoU (overall, or of one band) of ``variant`` on ``key``."""
+Score = Callable[[dict], "float | None"]
+
+
+def _metrics(rows: list[dict]) -> list[tuple[str, Score]]:
+    """The table's columns: (header, score of one evaluation): mIoU, mIoU per distance band, and the vector
+    mAP under each of :data:`VECTOR_PROTOCOLS` (None where an evaluation lacks it)."""
+
+    def miou(result: dict) -> float | None:
+        return result["miou"]
+
+    def of_band(label: str) -> Score:
+        return lambda result: band(result, label)
+
+    def vector_map(field: str) -> Score:
+        return lambda result: result.get(field, {}).get("map")
+
+    columns: list[tuple[str, Score]] = [("mIoU", miou)]
+    columns += [(f"{b.replace('-', '–')} m", of_band(b)) for b in bands_of(rows)]
+    columns += [(f"vector mAP {name}", vector_map(field)) for field, _, name in VECTOR_PROTOCOLS]
+    return columns
+
+
+def _seed_scores(rows: list[dict], variant: str, key: str, score: Score) -> dict[int, float]:
+    """seed -> ``score`` (a column of :func:`_metrics`) of ``variant``'s evaluation on ``key``."""
     out = {}
     for r in rows:
         if r["variant"] == variant:
-            value = r[key]["miou"] if band_label is None else band(r[key], band_label)
+            value = score(r[key])
             out[r["seed"]] = float("nan") if value is None else float(value)
     return out
 
@@ -320,15 +376,15 @@ def _mean_sd(values: Sequence[float]) -> str:
 
 def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) -> str:
     variants = list(dict.fromkeys(r["variant"] for r in rows))
-    labels = [None, *bands_of(rows)]
-    names = ["mIoU"] + [f"{b.replace('-', '–')} m" for b in labels[1:]]
+    columns = _metrics(rows)
+    names = [name for name, _ in columns]
     out = []
     titles = {"val": "clean SD prior", "val-noisy": f"SD misaligned {NOISE_XY_M:g} m / {NOISE_YAW_DEG:g}°"}
     for key, title in ((k, titles[k]) for k in titles if all(k in r for r in rows)):
-        out.append(f"**Validation, {title}: mean ± standard deviation over seeds (mIoU %)**\n")
+        out.append(f"**Validation, {title}: mean ± standard deviation over seeds (mIoU %, vector mAP %)**\n")
         out.append("| variant | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n")
         for v in variants:
-            cells = [_mean_sd(list(_seed_scores(rows, v, key, b).values())) for b in labels]
+            cells = [_mean_sd(list(_seed_scores(rows, v, key, score).values())) for _, score in columns]
             out.append(f"| {v} | " + " | ".join(cells) + " |\n")
         out.append(
             f"\n**Paired difference to `{BASELINE}` ({title}; points, mean [95 % interval]; "
@@ -339,8 +395,8 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
             if v == BASELINE:
                 continue
             cells = []
-            for b in labels:
-                base, mine = _seed_scores(rows, BASELINE, key, b), _seed_scores(rows, v, key, b)
+            for _, score in columns:
+                base, mine = _seed_scores(rows, BASELINE, key, score), _seed_scores(rows, v, key, score)
                 seeds = [s for s in mine if s in base and np.isfinite(mine[s]) and np.isfinite(base[s])]
                 if not seeds:
                     cells.append("–")
@@ -355,7 +411,9 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
         f"{range_text()} m @{RES:g} m, BEV = observed (**simulated** perception, 30 m range), configs/cpu-small.toml, "
         f"{args.steps} steps × batch {args.batch_size} per run, seeds {', '.join(map(str, args.seeds))} (every variant "
         f"the same seeds); bands by |x| ahead/behind; interval: Student's t over the {len(args.seeds)} seeds' "
-        f"paired differences. Training {seconds:.0f} s in all.\n"
+        f"paired differences; vector mAP: the post-processed heads (pmapnet.vectorize, default parameters) "
+        f"against the HD map's polylines cut to the patch, MapTR's protocol and P-MapNet's (sdprior "
+        f"eval-vectors; mean over classes and the 0.5/1.0/1.5 m thresholds). Training {seconds:.0f} s in all.\n"
     )
     return "".join(out)
 
