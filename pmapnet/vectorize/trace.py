@@ -137,7 +137,8 @@ def trace(
     d = points[mst.col] - points[mst.row]
     tree = coo_matrix((np.hypot(d[:, 0], d[:, 1]), (mst.row, mst.col)), shape=(n, n)).tocsr()
     n_pieces, piece = connected_components(tree, directed=False)
-    seeds = np.unique(piece, return_index=True)[1]
+    seeds = np.full(n_pieces, n, np.int64)  # each piece's first node (np.unique's return_index, unsorted)
+    np.minimum.at(seeds, piece, np.arange(n))
     dist = dijkstra(tree, directed=False, indices=seeds, min_only=True)
     start = _farthest(dist, piece, n_pieces)
     dist = dijkstra(tree, directed=False, indices=start, min_only=True)
