@@ -76,13 +76,20 @@ def chamfer_pairs(
     gives them (the square root of the summed squared differences; the root is taken of the minima only,
     the same since it is monotonic); and for each pred point the index of its nearest GT point (P, 100)."""
     out = np.empty(len(pi))
-    nearest = np.empty((len(pi), pred_pts.shape[1]), dtype=np.int64)
+    n, m = pred_pts.shape[1], gt_pts.shape[1]
+    nearest = np.empty((len(pi), n), dtype=np.int64)
+    # x and y planes apart, and two reused buffers: the squared distances in place, no temporaries
+    px, py = np.ascontiguousarray(pred_pts[..., 0]), np.ascontiguousarray(pred_pts[..., 1])
+    gx, gy = np.ascontiguousarray(gt_pts[..., 0]), np.ascontiguousarray(gt_pts[..., 1])
+    buf, tmp = np.empty((_CHUNK, n, m)), np.empty((_CHUNK, n, m))
     for s in range(0, len(pi), _CHUNK):
-        a, b = pred_pts[pi[s : s + _CHUNK]], gt_pts[gj[s : s + _CHUNK]]
-        dx = a[:, :, None, 0] - b[:, None, :, 0]
-        dy = a[:, :, None, 1] - b[:, None, :, 1]
-        d2 = dx * dx
-        d2 += dy * dy
+        a, b = pi[s : s + _CHUNK], gj[s : s + _CHUNK]
+        d2, dy = buf[: len(a)], tmp[: len(a)]
+        np.subtract(px[a][:, :, None], gx[b][:, None, :], out=d2)
+        np.multiply(d2, d2, out=d2)
+        np.subtract(py[a][:, :, None], gy[b][:, None, :], out=dy)
+        np.multiply(dy, dy, out=dy)
+        d2 += dy
         k = d2.argmin(axis=2)
         nearest[s : s + _CHUNK] = k
         ab = np.sqrt(np.take_along_axis(d2, k[:, :, None], axis=2)[:, :, 0]).mean(axis=1)
@@ -102,20 +109,22 @@ def _surely_meet(pred_pts: np.ndarray, gt_pts: np.ndarray, nearest: np.ndarray) 
     nearest GT point: that point is in both buffers (its own line's, and the GT segment's flat-capped
     rectangle), so the buffers meet. False means "not shown" (the buffers are then intersected)."""
     n = gt_pts.shape[1]
-    rows = np.arange(len(pred_pts))[:, None]
     hit = np.zeros(len(pred_pts), dtype=bool)
-    for start in (nearest - 1, nearest):
-        k = np.clip(start, 0, n - 2)
+    todo = np.arange(len(pred_pts))
+    for shift in (0, -1):  # the segment after the nearest point, then (where not shown yet) the one before
+        k = np.clip(nearest[todo] + shift, 0, n - 2)
+        rows = todo[:, None]
         p0, p1 = gt_pts[rows, k], gt_pts[rows, k + 1]
         seg = p1 - p0
         length2 = (seg**2).sum(axis=-1)
-        rel = pred_pts - p0
+        rel = pred_pts[todo] - p0
         with np.errstate(invalid="ignore", divide="ignore"):
             t = (rel * seg).sum(axis=-1) / length2
             perp = np.abs(rel[..., 0] * seg[..., 1] - rel[..., 1] * seg[..., 0]) / np.sqrt(length2)
         # margins keep the test on the safe side of GEOS' rounding of the buffer outline
         inside = (length2 > 1e-12) & (t > 1e-9) & (t < 1 - 1e-9) & (perp < BUFFER_M - 1e-6)
-        hit |= inside.any(axis=1)
+        hit[todo] = inside.any(axis=1)
+        todo = todo[~hit[todo]]
     return hit
 
 
@@ -149,7 +158,11 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     gap = np.maximum(np.maximum(lo_p[pi] - hi_g[gj], lo_g[gj] - hi_p[pi]), 0.0)
     near = np.hypot(gap[:, 0], gap[:, 1]) <= max_threshold
     pi, gj = pi[near], gj[near]
-    bound = (_bbox_bound(pts_p[pi], lo_g[gj], hi_g[gj]) + _bbox_bound(pts_g[gj], lo_p[pi], hi_p[pi])) / 2
+    # the bound is the mean of two non-negative halves: one above twice the threshold settles the pair alone
+    half = _bbox_bound(pts_p[pi], lo_g[gj], hi_g[gj])
+    keep = half <= 2 * max_threshold
+    pi, gj, half = pi[keep], gj[keep], half[keep]
+    bound = (half + _bbox_bound(pts_g[gj], lo_p[pi], hi_p[pi])) / 2
     pi, gj = pi[bound <= max_threshold], gj[bound <= max_threshold]
     cd, nearest = chamfer_pairs(pts_p, pts_g, pi, gj)
     close = cd <= max_threshold
@@ -162,8 +175,17 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     pi, gj, cd, nearest = pi[order], gj[order], cd[order], nearest[order]
     # the test needs each pred point inside its own buffer: not so for a zero-length line (empty buffer)
     pred_len = np.hypot(*np.diff(pts_p, axis=1).transpose(2, 0, 1)).sum(axis=1)
-    meets = _surely_meet(pts_p[pi], pts_g[gj], nearest) & (pred_len[pi] > 1e-9)
-    unknown = np.flatnonzero(~meets)
+    first = np.ones(len(pi), dtype=bool)
+    first[1:] = pi[1:] != pi[:-1]
+    # the cheap test on each prediction's first candidate; where it shows nothing, on the other candidates
+    lead = np.flatnonzero(first)
+    meets = np.zeros(len(pi), dtype=bool)
+    meets[lead] = _surely_meet(pts_p[pi[lead]], pts_g[gj[lead]], nearest[lead]) & (pred_len[pi[lead]] > 1e-9)
+    settled = np.zeros(n, dtype=bool)
+    settled[pi[meets]] = True  # its first candidate is its best: the later ones cannot change that
+    later = np.flatnonzero(~first & ~settled[pi])
+    meets[later] = _surely_meet(pts_p[pi[later]], pts_g[gj[later]], nearest[later]) & (pred_len[pi[later]] > 1e-9)
+    unknown = np.flatnonzero(~meets & ~settled[pi])
     if len(unknown):
         buf_p = _buffers(pts_p[pi[unknown]])
         buf_g = _buffers(pts_g[gj[unknown]])
