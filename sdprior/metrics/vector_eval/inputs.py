@@ -206,18 +206,22 @@ def interpolate(lines: Lines, distances: np.ndarray, owner: np.ndarray) -> np.nd
     last = lines.starts + lines.counts - 1
     own = np.ones(len(seg_len), dtype=bool)
     own[last[last < len(seg_len)]] = False
-    seg_len = np.where(own, seg_len, 0.0)
-    cum = np.concatenate(([0.0], np.cumsum(seg_len)))  # global arc length at each vertex
+    # a trailing 0: the length of the "segment" at the very last point (a one-point line), as any foreign one
+    seg_len = np.append(np.where(own, seg_len, 0.0), 0.0)
+    cum = np.concatenate(([0.0], np.cumsum(seg_len[:-1])))  # global arc length at each vertex
     start_arc = cum[lines.starts]
     local_cum = cum - np.repeat(start_arc, lines.counts)  # arc length from the own line's start
+    # per vertex: the step to the line's next vertex (none from its last)
+    nxt = np.minimum(np.arange(1, len(coords) + 1), np.repeat(last, lines.counts))
+    step = coords[nxt] - coords
     target = start_arc[owner] + np.clip(distances, 0.0, None)
     # the segment a distance falls in: the last vertex of the line at or before it (not the line's last one)
     vertex = np.searchsorted(cum, target, side="right") - 1
-    vertex = np.clip(vertex, lines.starts[owner], np.maximum(last[owner] - 1, lines.starts[owner]))
+    top = np.maximum(last - 1, lines.starts)
+    vertex = np.clip(vertex, lines.starts[owner], top[owner])
     base = local_cum[vertex]
-    length = seg_len[np.minimum(vertex, len(seg_len) - 1)] if len(seg_len) else np.zeros(len(vertex))
+    length = seg_len[vertex]
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.where(length > 0, (distances - base) / np.where(length > 0, length, 1.0), 0.0)
     frac = np.clip(frac, 0.0, 1.0)
-    nxt = np.minimum(vertex + 1, last[owner])
-    return coords[vertex] + frac[:, None] * (coords[nxt] - coords[vertex])
+    return coords[vertex] + frac[:, None] * step[vertex]
