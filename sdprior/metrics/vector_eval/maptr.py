@@ -46,8 +46,20 @@ def resample_fixed(lines: Lines, n: int = NUM_POINTS) -> np.ndarray:
         return np.zeros((0, n, 2))
     lengths = lines.lengths()
     distances = np.linspace(0.0, lengths, n, axis=-1)  # row k: np.linspace(0, L_k, n), bit for bit
-    owner = np.repeat(np.arange(len(lines)), n)
-    return interpolate(lines, distances.reshape(-1), owner).reshape(len(lines), n, 2)
+    out = np.empty((len(lines), n, 2))
+    # a line of one segment (most dividers): interpolate's own arithmetic for it, without its segment search
+    one = lines.counts == 2
+    if one.any():
+        p0 = lines.coords[lines.starts[one]]
+        step = lines.coords[lines.starts[one] + 1] - p0
+        seg = np.hypot(step[:, 0], step[:, 1])[:, None]
+        frac = np.where(seg > 0, distances[one] / np.where(seg > 0, seg, 1.0), 0.0)
+        out[one] = p0[:, None, :] + np.clip(frac, 0.0, 1.0)[..., None] * step[:, None, :]
+    rest = np.flatnonzero(~one)
+    if len(rest):
+        owner = np.repeat(rest, n)
+        out[rest] = interpolate(lines, distances[rest].reshape(-1), owner).reshape(len(rest), n, 2)
+    return out
 
 
 def _pairs(pred_frame: np.ndarray, gt_frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
