@@ -179,17 +179,33 @@ def clip_parts(lines: Lines, box: tuple[float, float, float, float]) -> tuple[Li
     inside[owner[zero + 1 <= ends[owner]]] = False  # a repeated point
     inside[inside] = ~shapely.is_closed(geoms[inside])
     inside[inside] = shapely.is_simple(geoms[inside])
-    cut = geoms.copy()
-    cut[~inside] = shapely.intersection(geoms[~inside], area)
-    non_empty = ~shapely.is_empty(cut)
+    own = np.flatnonzero(inside)
+    rows = np.flatnonzero(~inside)
+    cut = shapely.intersection(geoms[rows], area)
+    non_empty = np.ones(len(lines), dtype=bool)
+    non_empty[rows] = ~shapely.is_empty(cut)
     parts, owner = shapely.get_parts(cut, return_index=True)
     parts, inner = shapely.get_parts(parts, return_index=True)  # a collection of lines and points
-    owner = owner[inner]
+    owner = rows[owner[inner]]
     keep = np.isin(shapely.get_type_id(parts), _LINE_TYPES) & ~shapely.is_empty(parts)
     parts, owner = parts[keep], owner[keep]
-    out = lines_from_geoms(parts, lines.frame[owner], lines.label[owner], lines.score[owner], lines.row[owner])
+    out = lines.select(own)
+    if len(parts):  # the parts of the cut lines put in line order among the others (parts of a line in order)
+        cut_parts = lines_from_geoms(
+            parts, lines.frame[owner], lines.label[owner], lines.score[owner], lines.row[owner]
+        )
+        out = _concat(out, cut_parts).select(np.argsort(np.concatenate((own, owner)), kind="stable"))
     two = out.counts >= 2
     return (out if two.all() else out.select(two)), non_empty
+
+
+def _concat(a: Lines, b: Lines) -> Lines:
+    """The lines of ``a``, then those of ``b``."""
+    return Lines(
+        np.concatenate((a.coords, b.coords)),
+        np.concatenate((a.starts, b.starts + len(a.coords))),
+        *(np.concatenate((getattr(a, f), getattr(b, f))) for f in ("counts", "frame", "label", "score", "row")),
+    )
 
 
 def interpolate(lines: Lines, distances: np.ndarray, owner: np.ndarray) -> np.ndarray:
