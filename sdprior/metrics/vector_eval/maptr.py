@@ -109,11 +109,12 @@ def chamfer_pairs(
     return out, nearest
 
 
-def _bbox_bound(pts: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Mean distance of each line's points to the other line's bounding box: a lower bound of the mean
-    nearest-point distance (every point of the other line is inside its box)."""
-    d = np.maximum(np.maximum(lo[:, None, :] - pts, pts - hi[:, None, :]), 0.0)
-    return np.hypot(d[..., 0], d[..., 1]).mean(axis=1)
+def _bbox_bound(x: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Mean distance of each line's points (x, y: (P, n)) to the other line's bounding box (lo, hi: (P, 2)): a
+    lower bound of the mean nearest-point distance (every point of the other line is inside its box)."""
+    dx = np.maximum(np.maximum(lo[:, :1] - x, x - hi[:, :1]), 0.0)
+    dy = np.maximum(np.maximum(lo[:, 1:] - y, y - hi[:, 1:]), 0.0)
+    return np.hypot(dx, dy).mean(axis=1)
 
 
 def _surely_meet(pred_pts: np.ndarray, gt_pts: np.ndarray, nearest: np.ndarray) -> np.ndarray:
@@ -171,10 +172,13 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     near = np.hypot(gap[:, 0], gap[:, 1]) <= max_threshold
     pi, gj = pi[near], gj[near]
     # the bound is the mean of two non-negative halves: one above twice the threshold settles the pair alone
-    half = _bbox_bound(pts_p[pi], lo_g[gj], hi_g[gj])
+    # x and y planes apart (contiguous rows for the bound's element-wise steps)
+    xp, yp = np.ascontiguousarray(pts_p[..., 0]), np.ascontiguousarray(pts_p[..., 1])
+    xg, yg = np.ascontiguousarray(pts_g[..., 0]), np.ascontiguousarray(pts_g[..., 1])
+    half = _bbox_bound(xp[pi], yp[pi], lo_g[gj], hi_g[gj])
     keep = half <= 2 * max_threshold
     pi, gj, half = pi[keep], gj[keep], half[keep]
-    bound = (half + _bbox_bound(pts_g[gj], lo_p[pi], hi_p[pi])) / 2
+    bound = (half + _bbox_bound(xg[gj], yg[gj], lo_p[pi], hi_p[pi])) / 2
     pi, gj = pi[bound <= max_threshold], gj[bound <= max_threshold]
     cd, nearest = chamfer_pairs(pts_p, pts_g, pi, gj)
     close = cd <= max_threshold
