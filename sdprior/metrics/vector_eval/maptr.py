@@ -148,6 +148,38 @@ def _buffers(points: np.ndarray) -> np.ndarray:
     return np.asarray(buffers, dtype=object)
 
 
+def _lazy_chamfer(
+    pts_p: np.ndarray,
+    pts_g: np.ndarray,
+    pi: np.ndarray,
+    gj: np.ndarray,
+    bound: np.ndarray,
+    pred_len: np.ndarray,
+    max_threshold: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Chamfer distances of the pairs (pi, gj) with lower bounds ``bound``, where they can matter: first each
+    prediction's pair of the smallest bound; where that one's distance is within ``max_threshold`` and the
+    cheap test shows its buffers meet, it beats every pair whose bound exceeds its distance (by far more than
+    rounding), whose distance is left +inf. Returns the distances, nearest GT points (as
+    :func:`chamfer_pairs`), and which pairs had the cheap test and what it showed."""
+    cd = np.full(len(pi), np.inf)
+    nearest = np.zeros((len(pi), pts_p.shape[1]), dtype=np.int64)
+    order = np.lexsort((gj, bound, pi))
+    head = order[np.concatenate(([True], pi[order][1:] != pi[order][:-1]))]
+    cd[head], nearest[head] = chamfer_pairs(pts_p, pts_g, pi[head], gj[head])
+    tested = np.zeros(len(pi), dtype=bool)
+    shown = np.zeros(len(pi), dtype=bool)
+    near = head[cd[head] <= max_threshold]
+    tested[near] = True
+    shown[near] = _surely_meet(pts_p[pi[near]], pts_g[gj[near]], nearest[near]) & (pred_len[pi[near]] > 1e-9)
+    limit = np.full(len(pred_len), np.inf)
+    limit[pi[shown]] = cd[shown]
+    rest = np.flatnonzero(bound <= limit[pi] + 1e-9)
+    rest = rest[~np.isin(rest, head)]
+    cd[rest], nearest[rest] = chamfer_pairs(pts_p, pts_g, pi[rest], gj[rest])
+    return cd, nearest, tested, shown
+
+
 def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, np.ndarray]:
     """Per prediction: the score of its best GT of the same frame and that GT's index, where they can
     matter (steps 4-6): exact for a prediction whose best score is >= -``max_threshold``; otherwise
@@ -156,7 +188,9 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     Best = arg-max score, the first GT (in GT order) on ties, as ``np.argmax`` gives it. The buffers and
     Chamfer distances are computed only where they can change that (same results, less work): a pair
     whose boxes of 100 points lie farther apart than ``max_threshold`` has a Chamfer distance above it,
-    and a pair with a Chamfer distance above it cannot make a TP whether its buffers meet or not."""
+    and a pair with a Chamfer distance above it cannot make a TP whether its buffers meet or not; nor can a
+    pair whose lower bound exceeds the distance of a pair of the same prediction whose buffers meet
+    (:func:`_lazy_chamfer`)."""
     n = len(pred)
     best = np.full(n, NO_OVERLAP)
     arg = np.full(n, -1, dtype=np.int64)
@@ -179,27 +213,31 @@ def best_gt(pred: Lines, gt: Lines, max_threshold: float) -> tuple[np.ndarray, n
     keep = half <= 2 * max_threshold
     pi, gj, half = pi[keep], gj[keep], half[keep]
     bound = (half + _bbox_bound(xg[gj], yg[gj], lo_p[pi], hi_p[pi])) / 2
-    pi, gj = pi[bound <= max_threshold], gj[bound <= max_threshold]
-    cd, nearest = chamfer_pairs(pts_p, pts_g, pi, gj)
+    keep = bound <= max_threshold
+    pi, gj, bound = pi[keep], gj[keep], bound[keep]
+    if not len(pi):
+        return best, arg
+    # the test needs each pred point inside its own buffer: not so for a zero-length line (empty buffer)
+    pred_len = np.hypot(*np.diff(pts_p, axis=1).transpose(2, 0, 1)).sum(axis=1)
+    cd, nearest, tested, shown = _lazy_chamfer(pts_p, pts_g, pi, gj, bound, pred_len, max_threshold)
     close = cd <= max_threshold
-    pi, gj, cd, nearest = pi[close], gj[close], cd[close], nearest[close]
+    pi, gj, cd, nearest, tested, shown = pi[close], gj[close], cd[close], nearest[close], tested[close], shown[close]
     if not len(pi):
         return best, arg
     # candidates of each prediction by descending score (lowest GT index on ties): its best is the first
     # whose buffers meet, so the buffers are intersected only where the cheap test cannot show it
     order = np.lexsort((gj, cd, pi))
-    pi, gj, cd, nearest = pi[order], gj[order], cd[order], nearest[order]
-    # the test needs each pred point inside its own buffer: not so for a zero-length line (empty buffer)
-    pred_len = np.hypot(*np.diff(pts_p, axis=1).transpose(2, 0, 1)).sum(axis=1)
+    pi, gj, cd, nearest, tested, shown = pi[order], gj[order], cd[order], nearest[order], tested[order], shown[order]
     first = np.ones(len(pi), dtype=bool)
     first[1:] = pi[1:] != pi[:-1]
     # the cheap test on each prediction's first candidate; where it shows nothing, on the other candidates
-    lead = np.flatnonzero(first)
-    meets = np.zeros(len(pi), dtype=bool)
+    # (on each pair at most once: some were tested when their distances were computed)
+    meets = shown.copy()
+    lead = np.flatnonzero(first & ~tested)
     meets[lead] = _surely_meet(pts_p[pi[lead]], pts_g[gj[lead]], nearest[lead]) & (pred_len[pi[lead]] > 1e-9)
     settled = np.zeros(n, dtype=bool)
-    settled[pi[meets]] = True  # its first candidate is its best: the later ones cannot change that
-    later = np.flatnonzero(~first & ~settled[pi])
+    settled[pi[first & meets]] = True  # its first candidate is its best: the later ones cannot change that
+    later = np.flatnonzero(~first & ~tested & ~settled[pi])
     meets[later] = _surely_meet(pts_p[pi[later]], pts_g[gj[later]], nearest[later]) & (pred_len[pi[later]] > 1e-9)
     unknown = np.flatnonzero(~meets & ~settled[pi])
     if len(unknown):
