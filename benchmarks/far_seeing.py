@@ -295,7 +295,7 @@ def picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples: in
     sep = np.full((6, tiles_rows[0].shape[1], 3), 255, np.uint8)
     image = np.concatenate([r for row in tiles_rows for r in (row, sep)][:-1], axis=0)
     path = work / "far_seeing.png"
-    cv2.imwrite(str(path), image[..., ::-1] if image.shape[-1] == 3 else image)
+    cv2.imwrite(str(path), image)  # render_sample draws BGR, as OpenCV writes it
     return path
 
 
@@ -386,25 +386,19 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
         for v in variants:
             cells = [_mean_sd(list(_seed_scores(rows, v, key, score).values())) for _, score in columns]
             out.append(f"| {v} | " + " | ".join(cells) + " |\n")
-        out.append(
-            f"\n**Paired difference to `{BASELINE}` ({title}; points, mean [95 % interval]; "
-            "better/worse only when the interval excludes 0)**\n"
-        )
-        out.append("| variant | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n")
-        for v in variants:
-            if v == BASELINE:
-                continue
-            cells = []
-            for _, score in columns:
-                base, mine = _seed_scores(rows, BASELINE, key, score), _seed_scores(rows, v, key, score)
-                seeds = [s for s in mine if s in base and np.isfinite(mine[s]) and np.isfinite(base[s])]
-                if not seeds:
-                    cells.append("–")
-                    continue
-                mean, lo, hi = paired_interval([mine[s] - base[s] for s in seeds])
-                cells.append(f"{100 * mean:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] {verdict(lo, hi)}")
-            out.append(f"| {v} | " + " | ".join(cells) + " |\n")
-        out.append("\n")
+        comparisons = [(v, BASELINE) for v in variants if v != BASELINE]
+        heading = f"Paired difference to `{BASELINE}`"
+        out.append(_paired_table(rows, key, title, heading, comparisons, columns))
+        if {ATTRIBUTES_ON, ATTRIBUTES_OFF} <= set(variants):
+            heading = f"What the OSM attributes buy: `{ATTRIBUTES_ON}` minus `{ATTRIBUTES_OFF}`, paired"
+            out.append(_paired_table(rows, key, title, heading, [(ATTRIBUTES_ON, ATTRIBUTES_OFF)], columns))
+    pairs = len(variants) - 1 + int({ATTRIBUTES_ON, ATTRIBUTES_OFF} <= set(variants))
+    intervals = pairs * len(columns)
+    out.append(
+        f"Many intervals ({intervals} per validation cache): at 95 % each, about {0.05 * intervals:.1f} of them "
+        "would exclude 0 by chance alone if no variant differed from another, so a lone 'better'/'worse' "
+        "is weak evidence.\n\n"
+    )
     seconds = sum(r["train_s"] for r in rows)
     out.append(
         f"Pittsburgh AV2 log, {n_train} training / {n_val} validation patches (spatially disjoint halves), "
@@ -416,6 +410,39 @@ def table(rows: list[dict], args: argparse.Namespace, n_train: int, n_val: int) 
         f"eval-vectors; mean over classes and the 0.5/1.0/1.5 m thresholds). Training {seconds:.0f} s in all.\n"
     )
     return "".join(out)
+
+
+#: the pair of variants whose paired difference is what the OSM attributes buy
+ATTRIBUTES_ON, ATTRIBUTES_OFF = "cross-attn tokens", "tokens, no attributes"
+
+
+def _paired_table(
+    rows: list[dict],
+    key: str,
+    title: str,
+    heading: str,
+    comparisons: Sequence[tuple[str, str]],
+    columns: Sequence[tuple[str, Score]],
+) -> str:
+    """One table of paired differences (variant minus reference, same seeds, same patches) with their 95 %
+    intervals over the seeds, one row per (variant, reference) of ``comparisons``."""
+    names = [name for name, _ in columns]
+    out = [
+        f"\n**{heading} ({title}; points, mean [95 % interval]; better/worse only when the interval excludes 0)**\n",
+        "| variant | " + " | ".join(names) + " |\n|---|" + "---|" * len(names) + "\n",
+    ]
+    for variant, reference in comparisons:
+        cells = []
+        for _, score in columns:
+            base, mine = _seed_scores(rows, reference, key, score), _seed_scores(rows, variant, key, score)
+            seeds = [s for s in mine if s in base and np.isfinite(mine[s]) and np.isfinite(base[s])]
+            if not seeds:
+                cells.append("–")
+                continue
+            mean, lo, hi = paired_interval([mine[s] - base[s] for s in seeds])
+            cells.append(f"{100 * mean:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}] {verdict(lo, hi)}")
+        out.append(f"| {variant} | " + " | ".join(cells) + " |\n")
+    return "".join(out) + "\n"
 
 
 # -- HD prior (--hd-prior) ------------------------------------------------------------------------------
@@ -589,7 +616,7 @@ def hd_picture(work: Path, caches: dict[str, Path], rows: list[dict], n_samples:
     sep = np.full((6, lines[0].shape[1], 3), 255, np.uint8)
     image = np.concatenate([r for row in lines for r in (row, sep)][:-1], axis=0)
     path = work / "far_seeing_hd.png"
-    cv2.imwrite(str(path), image[..., ::-1])
+    cv2.imwrite(str(path), image)  # render_sample draws BGR, as OpenCV writes it
     return path
 
 
