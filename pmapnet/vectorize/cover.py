@@ -61,7 +61,7 @@ def extend_ends(
     ends stay inside the patch."""
     h, w = label.shape
     out = [np.asarray(line, np.float64).copy() for line in lines]
-    tips, dirs, owner, which, inners = [], [], [], [], []
+    open_lines: list[int] = []
     for k, line in enumerate(out):
         if len(line) < 2 or line[0].tolist() == line[-1].tolist():  # a ring (np.array_equal, faster on two points)
             continue
@@ -76,20 +76,28 @@ def extend_ends(
             moved = np.ones(len(line), bool)  # consecutive repeats dropped
             np.any(line[1:] != line[:-1], axis=1, out=moved[1:])
             out[k] = line = line[moved]
-        back = min(END_PX, (len(line) - 1) // 2) or 1
-        for end, inner in ((0, back), (len(line) - 1, len(line) - 1 - back)):
-            d = line[end] - line[inner]
-            norm = float(np.hypot(*d))
-            if norm > 0:
-                tips.append(line[end])
-                inners.append(line[inner])
-                dirs.append(d / norm)
-                owner.append(k)
-                which.append(end)
-    if not tips:
+        open_lines.append(k)
+    if not open_lines:
         return out
-    tip, unit, own = np.array(tips), np.array(dirs), np.asarray(channels)[owner]
-    own_id = np.asarray(line_ids)[owner]
+    # both ends of every open line at once (end 0, then its last point): the tip and the point ``back``
+    # pixels inside it, on the lines' points stacked
+    count = np.array([len(out[k]) for k in open_lines])
+    first = np.r_[0, np.cumsum(count)[:-1]]
+    back = np.maximum(np.minimum(END_PX, (count - 1) // 2), 1)
+    at_end = np.column_stack([np.zeros_like(count), count - 1]).ravel()  # index in its line
+    at_inner = np.column_stack([back, count - 1 - back]).ravel()
+    stacked = np.concatenate([out[k] for k in open_lines])
+    ends, inner_all = stacked[np.repeat(first, 2) + at_end], stacked[np.repeat(first, 2) + at_inner]
+    d = ends - inner_all
+    span = np.hypot(d[:, 0], d[:, 1])
+    has_dir = span > 0
+    if not has_dir.any():
+        return out
+    tip, inner_xy = ends[has_dir], inner_all[has_dir]
+    unit = d[has_dir] / span[has_dir][:, None]
+    owner = np.repeat(open_lines, 2)[has_dir].tolist()
+    which = at_end[has_dir].tolist()
+    own, own_id = np.asarray(channels)[owner], np.asarray(line_ids)[owner]
     steps = np.arange(0.0, MAX_COVER_PX + STEP_PX, STEP_PX)
     xy = tip[:, None, :] + steps[None, :, None] * unit[:, None, :]  # (n, s, 2)
     seen = _sample(label, xy)
@@ -115,7 +123,6 @@ def extend_ends(
     # P-MapNet's and sdprior's rasters draw them), the line's own end: the last own pixel less the line's
     # half width (its distance transform at the end's inner point, less the pixel it counts itself);
     # thinning leaves some ends there already and eats into others (Zhang-Suen is not symmetric)
-    inner_xy = np.array(inners)
     at_row = np.clip(np.round(inner_xy[:, 1]).astype(np.int64), 0, h - 1).tolist()
     at_col = np.clip(np.round(inner_xy[:, 0]).astype(np.int64), 0, w - 1).tolist()
     half = np.array([float(half_width[k][r, c]) for k, r, c in zip(owner, at_row, at_col)]) - 1.0
