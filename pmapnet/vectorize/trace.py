@@ -82,6 +82,21 @@ def _links(
     return i[ok], j[ok], length[ok], cost[ok]
 
 
+def _csr(i: np.ndarray, j: np.ndarray, value: np.ndarray, n: int) -> Any:
+    """The (n, n) CSR matrix of ``value`` at the distinct (i, j), columns sorted in each row: what
+    ``coo_matrix(...).tocsr()`` gives, built directly (scipy's conversion and duplicate check cost more
+    than the sort on a few thousand links)."""
+    from scipy.sparse import csr_matrix
+
+    # lexicographic order by two stable sorts; 16-bit keys get numpy's radix sort (~8x faster than int64)
+    small = n < 2**15
+    order = np.argsort(j.astype(np.int16) if small else j, kind="stable")
+    by_row = i[order]
+    order = order[np.argsort(by_row.astype(np.int16) if small else by_row, kind="stable")]
+    indptr = np.r_[0, np.cumsum(np.bincount(i, minlength=n))].astype(np.int32)
+    return csr_matrix((value[order], j[order].astype(np.int32), indptr), shape=(n, n))
+
+
 def _farthest(dist: np.ndarray, piece: np.ndarray, n_pieces: int) -> np.ndarray:
     """Per piece, the node of largest finite ``dist`` (-1 where none is finite; ties: the last node).
     Per-piece maxima by ``np.maximum.at`` (a sort by piece and distance is ~3x slower)."""
@@ -123,7 +138,7 @@ def trace(
     """Polylines (pixel coordinates) of centre-line pixels ``points`` (n, 2) (column, row) of instances
     ``instance`` (n,), with the direction head's orientation ``theta`` (n,) radians and confidence
     ``conf`` (n,) there (see the module docstring)."""
-    from scipy.sparse import coo_matrix
+    from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
     n = points.shape[0]
@@ -131,11 +146,12 @@ def trace(
     if n < 2:
         return none
     i, j, _, cost = _links(points, instance, theta, conf, cfg)
-    graph = coo_matrix((cost, (i, j)), shape=(n, n)).tocsr()  # i < j: each link once
-    graph.sort_indices()  # (a no-op after tocsr's duplicate check) for _has's binary search
-    mst = minimum_spanning_tree(graph).tocoo()
-    d = points[mst.col] - points[mst.row]
-    tree = coo_matrix((np.hypot(d[:, 0], d[:, 1]), (mst.row, mst.col)), shape=(n, n)).tocsr()
+    graph = _csr(i, j, cost, n)  # i < j: each link once
+    mst = minimum_spanning_tree(graph)
+    # the tree's links with their lengths, on the MST's own (sorted) structure: what a COO round trip gives
+    row = np.repeat(np.arange(n), np.diff(mst.indptr))
+    d = points[mst.indices] - points[row]
+    tree = csr_matrix((np.hypot(d[:, 0], d[:, 1]), mst.indices, mst.indptr), shape=(n, n))
     n_pieces, piece = connected_components(tree, directed=False)
     seeds = np.full(n_pieces, n, np.int64)  # each piece's first node (np.unique's return_index, unsorted)
     np.minimum.at(seeds, piece, np.arange(n))
