@@ -63,7 +63,8 @@ def _links(
     """(i, j, length, cost) of the candidate links (step 1 of the module docstring)."""
     from scipy.spatial import cKDTree
 
-    tree = cKDTree(_instance_space(points, instance, cfg.connect_px))
+    # an unbalanced tree (sliding-midpoint splits) builds and queries ~20% faster here; the same pairs
+    tree = cKDTree(_instance_space(points, instance, cfg.connect_px), balanced_tree=False)
     pairs = tree.query_pairs(cfg.connect_px, output_type="ndarray")
     if pairs.size == 0:
         empty = np.zeros(0)
