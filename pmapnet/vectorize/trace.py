@@ -116,12 +116,12 @@ def _paths(tree: Any, source_dist: np.ndarray, tips: np.ndarray, piece: np.ndarr
     """For each tip (at most one per piece), the tree path from it to the nearest source node (the sources
     are those of ``source_dist``, the distances to them), as node indices from the tip on. Vectorised: in a
     tree the path's nodes are exactly those whose distances to both ends add up to the tip's distance,
-    and they are in the order of their distance from the tip."""
+    and they are in the order of their distance from the tip. ``tree``: CSR, each link stored both ways."""
     from scipy.sparse.csgraph import dijkstra
 
     if tips.size == 0:
         return []
-    tip_dist = dijkstra(tree, directed=False, indices=tips, min_only=True)
+    tip_dist = dijkstra(tree, directed=True, indices=tips, min_only=True)
     length = np.full(int(piece.max()) + 1, np.nan)
     length[piece[tips]] = source_dist[tips]
     total = length[piece]
@@ -139,7 +139,6 @@ def trace(
     """Polylines (pixel coordinates) of centre-line pixels ``points`` (n, 2) (column, row) of instances
     ``instance`` (n,), with the direction head's orientation ``theta`` (n,) radians and confidence
     ``conf`` (n,) there (see the module docstring)."""
-    from scipy.sparse import csr_matrix
     from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
 
     n = points.shape[0]
@@ -149,16 +148,18 @@ def trace(
     i, j, _, cost = _links(points, instance, theta, conf, cfg)
     graph = _csr(i, j, cost, n)  # i < j: each link once
     mst = minimum_spanning_tree(graph)
-    # the tree's links with their lengths, on the MST's own (sorted) structure: what a COO round trip gives
+    # the tree's links with their lengths, stored both ways: the shortest-path sweeps then run on it as a
+    # directed graph (scipy transposes an undirected one at every call)
     row = np.repeat(np.arange(n), np.diff(mst.indptr))
     d = points[mst.indices] - points[row]
-    tree = csr_matrix((np.hypot(d[:, 0], d[:, 1]), mst.indices, mst.indptr), shape=(n, n))
+    length = np.hypot(d[:, 0], d[:, 1])
+    tree = _csr(np.r_[row, mst.indices], np.r_[mst.indices, row], np.r_[length, length], n)
     n_pieces, piece = connected_components(tree, directed=False)
     seeds = np.full(n_pieces, n, np.int64)  # each piece's first node (np.unique's return_index, unsorted)
     np.minimum.at(seeds, piece, np.arange(n))
-    dist = dijkstra(tree, directed=False, indices=seeds, min_only=True)
+    dist = dijkstra(tree, directed=True, indices=seeds, min_only=True)
     start = _farthest(dist, piece, n_pieces)
-    dist = dijkstra(tree, directed=False, indices=start, min_only=True)
+    dist = dijkstra(tree, directed=True, indices=start, min_only=True)
     end = _farthest(dist, piece, n_pieces)
     kept = dist[end] >= max(cfg.min_length_px, 1e-9)  # a lone pixel is no line
     lines: list[np.ndarray] = []
@@ -177,7 +178,7 @@ def trace(
     n_main = len(lines)
     if cfg.branch_min_px > 0 and lines:
         for _ in range(MAX_BRANCH_ROUNDS):
-            dist = dijkstra(tree, directed=False, indices=np.flatnonzero(on_line), min_only=True)
+            dist = dijkstra(tree, directed=True, indices=np.flatnonzero(on_line), min_only=True)
             tip = _farthest(np.where(node_piece >= 0, dist, np.inf), piece, n_pieces)
             tip = tip[tip >= 0]
             tip = tip[dist[tip] >= cfg.branch_min_px]
