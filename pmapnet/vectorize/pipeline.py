@@ -60,7 +60,7 @@ def vectorize_heads(
     if not traced.lines:
         return []
     piece_scores = _piece_scores(instances.ids, probs, points, ids, traced.node_piece)
-    lengths = np.array([np.hypot(*np.diff(line, axis=0).T).sum() for line in traced.lines])
+    lengths = _lengths(traced.lines)
     pieces = _extended(traced.lines, traced.instance, traced.branch, instances, label, parted)
     lines, line_ids, scores = join_pieces(
         pieces,
@@ -82,6 +82,18 @@ def vectorize_heads(
         xy = (lines[k] + 0.5) * res - np.array([x0, y0])
         out.append(VectorElement(cls, xy, float(np.clip(scores[k], 0.0, 1.0))))
     return out
+
+
+def _lengths(lines: list[np.ndarray]) -> np.ndarray:
+    """(L,) the length (pixels) of each polyline: its segment lengths summed, the segments of all lines
+    computed at once on the stacked points (one numpy call per line is most of the time)."""
+    if not lines:
+        return np.zeros(0)
+    stacked = np.concatenate(lines)
+    step = stacked[1:] - stacked[:-1]
+    segment = np.hypot(step[:, 0], step[:, 1])  # the k-th line's: segment[start : start + len - 1]
+    ends = np.cumsum([len(line) for line in lines]).tolist()
+    return np.array([segment[end - len(line) : end - 1].sum() for line, end in zip(lines, ends)])
 
 
 #: a line whose every point lies this close to one patch edge (pixels, from the outermost pixel centres)

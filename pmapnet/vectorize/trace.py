@@ -321,7 +321,8 @@ def _closed(line: np.ndarray, join_px: float, on_border: Any, bridgeable: Any, m
     if len(line) < 3 or line[0].tolist() == line[-1].tolist():  # a ring already (np.array_equal, faster)
         return line
     closing = float(np.hypot(*(line[0] - line[-1])))
-    if closing > 0.5 * float(np.hypot(*np.diff(line, axis=0).T).sum()) or on_border(line, 0) or on_border(line, -1):
+    step = line[1:] - line[:-1]  # np.diff's overhead is most of the time on a few dozen points
+    if closing > 0.5 * float(np.hypot(step[:, 0], step[:, 1]).sum()) or on_border(line, 0) or on_border(line, -1):
         return line
     meets = closing <= join_px and members > 1
     if not meets and bridgeable is not None:
