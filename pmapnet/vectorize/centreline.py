@@ -67,7 +67,9 @@ def orientation(direction: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tu
     (column, row), which is the ego frame's (x, y), CCW; modulo pi is what matters), confidence in [0, 1]
     (1 - the soft-max probability of the head's background channel 0). ``direction``: (1 + K, H, W)
     logits, channel k + 1 the heading class k centred on k·360/K degrees."""
-    logits = direction[:, rows, cols].astype(np.float32)  # (1 + K, n)
+    # direction[:, rows, cols] as a gather of flat indices (numpy's 2-index fancy indexing is ~3x slower)
+    flat = np.asarray(direction).reshape(direction.shape[0], -1)
+    logits = np.take(flat, rows * direction.shape[2] + cols, axis=1).astype(np.float32, copy=False)  # (1 + K, n)
     e = np.exp(logits - logits.max(axis=0, keepdims=True))
     p = e / e.sum(axis=0, keepdims=True)
     k = direction.shape[0] - 1
