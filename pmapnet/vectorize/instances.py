@@ -73,13 +73,14 @@ def class_mask(label: np.ndarray, channel: int, cfg: VectorizeConfig) -> np.ndar
     if cfg.min_area_px > 0 and mask.any():
         # the areas by a bincount: OpenCV's labelling with statistics is ~5x slower than without
         n, labels = cv2.connectedComponents(mask, connectivity=8, ltype=cv2.CV_32S)
-        area = np.bincount(labels.ravel(), minlength=n)
+        on = mask > 0
+        area = np.bincount(labels[on], minlength=n)  # over the mask's pixels only: the background's is unused
         others = ((label > 0) & (label != channel)).astype(np.uint8)
         near_others = cv2.dilate(others, np.ones((3, 3), np.uint8)) > 0
-        touching = np.bincount(labels[near_others & (mask > 0)], minlength=n) > 0
+        touching = np.bincount(labels[near_others & on], minlength=n) > 0
         keep = (area > cfg.min_area_px) | touching
         if keep[1:].all():  # nothing removed (the usual case): no look-up of every pixel's component
-            return mask > 0
+            return on
         keep[0] = False
         return keep[labels]
     return mask.astype(bool)
