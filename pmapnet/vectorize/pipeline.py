@@ -252,13 +252,14 @@ def _piece_scores(
         mass = np.zeros(rows.size)
         weight = np.zeros(rows.size)
         node = node_ids[on]
+        split_weight = is_split.astype(np.float32)  # looked up as float32 (np.take): no bool plane to convert
         for c in range(ids.shape[0]):
             # windowed sums over the pixels of the class's split instances (where two of them touch, a
             # window near both counts both: a few pixels of a line's width)
             here = ids[c][rows, cols] == node
             if not here.any():
                 continue
-            member = is_split[ids[c]].astype(np.float32)
+            member = np.take(split_weight, ids[c])
             prob = probs[c + 1] * member
             for into, plane in ((mass, prob), (weight, member)):
                 summed = cv2.boxFilter(plane, -1, (5, 5), normalize=False, borderType=cv2.BORDER_CONSTANT)
