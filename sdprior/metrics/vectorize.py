@@ -82,16 +82,18 @@ def thin(mask: ArrayOrTensor) -> np.ndarray:
     r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
     img = np.zeros((r1 - r0 + 2, c1 - c0 + 2), np.uint8)  # crop with a 1-px empty margin
     img[1:-1, 1:-1] = m[r0:r1, c0:c1] != 0
-    while True:
-        changed = False
-        for table in (_ZS_FIRST, _ZS_SECOND):
-            delete = cv2.LUT(_codes(img), table)
-            np.bitwise_and(delete, img, out=delete)
-            if cv2.countNonZero(delete):
-                img ^= delete
-                changed = True
-        if not changed:
-            break
+    # the two sub-iterations alternate until two in a row delete nothing: the image is then a fixed point
+    # of both (the same as stopping after a whole iteration without change, one sub-iteration sooner at times)
+    idle, step = 0, 0
+    while idle < 2:
+        delete = cv2.LUT(_codes(img), _ZS_SECOND if step % 2 else _ZS_FIRST)
+        np.bitwise_and(delete, img, out=delete)
+        if cv2.countNonZero(delete):
+            img ^= delete
+            idle = 0
+        else:
+            idle += 1
+        step += 1
     out[r0:r1, c0:c1] = img[1:-1, 1:-1].astype(bool)
     return out
 
