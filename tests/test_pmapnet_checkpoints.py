@@ -206,7 +206,9 @@ def test_a_resume_recovers_the_links_of_its_last_row(caches, tmp_path):
 def test_early_stopping_stops_at_the_right_validation_and_a_resume_says_it_finished(reference, caches, tmp_path):
     whole, _ = reference
     rows = read_metrics(whole)
-    patience, delta = 2, 0.02
+    # a min_delta larger than any change of a tiny run's loss: the stop falls at the patience-th validation
+    # whatever the trajectory (the rule's resets are pinned on known values by test_the_watch_of_known_metrics)
+    patience, delta = 2, 1.0
     expected = None  # an independent replay of the rule on the uninterrupted run's rows
     reference_value, stale = None, 0
     for k, row in enumerate(rows):
