@@ -177,6 +177,10 @@ def test_pretrain_eval_scores_the_reconstruction_of_masked_gt(pretrain_run, cach
     assert "MAE reconstruction of masked GT" in stdout and "masked area" in stdout and "masked input" in stdout
 
 
+#: the relative rounding of a value written with 6 significant digits (metrics.csv): half a unit in the 6th
+CSV_REL = 5e-6
+
+
 def test_runs_trained_by_the_cli_load_and_match_their_validation(sd_run, caches, tmp_path, capsys):
     """pretrain-mae, then train --refine --freeze-sd --init-sd SD_RUN: S is exactly the SD run; eval's numbers
     are the runs' own last validation (metrics.csv)."""
@@ -197,15 +201,18 @@ def test_runs_trained_by_the_cli_load_and_match_their_validation(sd_run, caches,
     sd_only = eval_json(capsys, sd_run, caches.val, "--fps-runs", 0, "--no-ap")
     assert refined["S"] == sd_only
     last = read_metrics(tmp_path / "ref")[-1]
-    assert float(last["val_miou"]) == pytest.approx(refined["S+H"]["miou"])
-    assert float(last["val_miou_S"]) == pytest.approx(refined["S"]["miou"])
+    six_digits = {"rel": CSV_REL}  # metrics.csv keeps 6 significant digits
+    assert float(last["val_miou"]) == pytest.approx(refined["S+H"]["miou"], **six_digits)
+    assert float(last["val_miou_S"]) == pytest.approx(refined["S"]["miou"], **six_digits)
     pre = eval_json(capsys, tmp_path / "pre", caches.val, "--fps-runs", 0, "--no-ap")
     last = read_metrics(tmp_path / "pre")[-1]
     assert pre["kind"] == "mae-pretrain" and pre["mask"]["mode"] == "random"
-    assert float(last["val_miou"]) == pytest.approx(pre["miou"])
-    assert float(last["val_input_miou"]) == pytest.approx(pre["input"]["miou"])
+    assert float(last["val_miou"]) == pytest.approx(pre["miou"], **six_digits)
+    assert float(last["val_input_miou"]) == pytest.approx(pre["input"]["miou"], **six_digits)
     masked = pre["masked_area"]["miou"]
-    assert float(last["val_masked_miou"]) == pytest.approx(float("nan") if masked is None else masked, nan_ok=True)
+    assert float(last["val_masked_miou"]) == pytest.approx(
+        float("nan") if masked is None else masked, nan_ok=True, **six_digits
+    )
 
 
 # -- predict -------------------------------------------------------------------------------------------
