@@ -17,12 +17,16 @@ One core: OpenCV runs single-threaded (``cv2.setNumThreads(1)``), as numpy does 
 checks that both give the same result dict digit for digit on every chunk, and prints the speed-up.
 
 Usage: .venv/bin/python benchmarks/vector_eval.py [--stride 10] [--min-elements 0] [--elements 30] [--chunk 100]
-       [--seed 0] [--repeats 3] [--protocols maptr,pmapnet,pmapnet-fixed] [--reference]
+       [--seed 0] [--repeats 3] [--protocols maptr,pmapnet,pmapnet-fixed] [--reference] [--workers 1]
+
+--workers N passes evaluate_vectors(workers=N) (worker processes; their start, ~1 s, counts in the wall time,
+so give them big chunks, e.g. --stride 1 --chunk 2000): samples/s are then wall-clock figures only.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -135,6 +139,9 @@ def main() -> None:
     parser.add_argument("--protocols", default="maptr,pmapnet,pmapnet-fixed")
     parser.add_argument("--repeats", type=int, default=1, help="runs over the chunks (the median is over all)")
     parser.add_argument("--reference", action="store_true", help="compare the P-MapNet protocols with the old code")
+    parser.add_argument(
+        "--workers", type=int, default=1, help="evaluate_vectors(workers=N): worker processes (wall time counts)"
+    )
     args = parser.parse_args()
 
     import cv2
@@ -151,7 +158,7 @@ def main() -> None:
     )
     pairs = list(zip(chunks(pred, ids, args.chunk), chunks(gt, ids, args.chunk)))
     for protocol in args.protocols.split(","):
-        runs = {"current": evaluate_vectors}
+        runs = {"current": functools.partial(evaluate_vectors, workers=args.workers)}
         if args.reference and protocol != "maptr":
             runs["reference"] = _reference(protocol)
         stats: dict[str, dict[str, list[float]]] = {name: {"rates": [], "wall": [], "cpu": []} for name in runs}
@@ -176,9 +183,11 @@ def main() -> None:
             median = statistics.median(st["rates"])
             total = len(ids) * args.repeats
             label = protocol if name == "current" else "  (reference)"
+            # the workers' CPU time is not this process's: with workers, per CPU second means nothing
+            per_cpu = f"; {total / sum(st['cpu']):.1f} per CPU second" if args.workers == 1 or name != "current" else ""
             print(
                 f"{label:14} {median:7.1f} samples/s median of {len(st['rates'])} chunks "
-                f"({total / sum(st['wall']):.1f} overall; {total / sum(st['cpu']):.1f} per CPU second), "
+                f"({total / sum(st['wall']):.1f} overall{per_cpu}), "
                 f"{median / TARGET:.2f}x the {TARGET:.0f}/s target"
                 + (f"; mAP of the chunks {min(maps):.3f}-{max(maps):.3f}" if name == "current" else "")
             )

@@ -49,10 +49,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="M",
         help="metres per pixel of the P-MapNet protocols' canvas (default X/400: 0.15 at 60x30, 0.3 at 120x60)",
     )
+    parser.add_argument(
+        "--workers",
+        type=_workers,
+        default=1,
+        metavar="N",
+        help="score in N processes, one core each (the same result; default 1)",
+    )
     parser.add_argument("--json", action="store_true", help="print the result as a JSON object")
     parser.add_argument(
         "--quiet", action="store_true", help="no progress bar (there is none either when stderr is not a terminal)"
     )
+
+
+def _workers(text: str) -> int:
+    """``--workers``: a whole number >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1; got {text!r}")
+    return value
 
 
 def _pct(value: float | None) -> str:
@@ -91,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
 
     gt = read_vectors(args.gt, "gt")
     pred = read_vectors(args.pred, "pred")
-    result = evaluate_vectors(pred, gt, args.protocol, args.range_m, args.res, progress=False if args.quiet else None)
+    progress = False if args.quiet else None
+    result = evaluate_vectors(pred, gt, args.protocol, args.range_m, args.res, progress=progress, workers=args.workers)
     print(json.dumps(result, indent=2) if args.json else format_table(result))
     return 0

@@ -86,6 +86,7 @@ def evaluate_vectors(
     resolution: float | None = None,
     *,
     progress: bool | None = False,
+    workers: int = 1,
 ) -> dict[str, Any]:
     """Vector AP of ``pred`` against ``gt`` (GeoDataFrames of the vector schema) under ``protocol``.
 
@@ -94,7 +95,12 @@ def evaluate_vectors(
     ids missing from GT are an :class:`~sdprior.errors.InputFileError`, GT samples without PRED rows have
     no prediction (a :class:`VectorEvalWarning` when PRED's own sample list is shorter). ``progress``:
     a tqdm bar on stderr over the frames of the P-MapNet protocols (None: when stderr is a terminal).
+    ``workers``: score in that many forked processes (P-MapNet's protocols: chunks of frames; MapTR's:
+    its three classes), with the same result as one (:mod:`.parallel`; one process where fork is not
+    available).
     """
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"workers must be a whole number >= 1; got {workers!r}")
     if protocol not in PROTOCOLS:
         raise ConfigError(f"protocol: unknown {protocol!r}; use one of {', '.join(PROTOCOLS)}")
     try:
@@ -113,13 +119,13 @@ def evaluate_vectors(
     if protocol == "maptr":
         if resolution is not None:
             raise ConfigError("resolution: the maptr protocol has no raster; give a resolution to pmapnet only")
-        maptr_ap, mean, counts = evaluate_maptr(data, patch, THRESHOLDS_M)
+        maptr_ap, mean, counts = evaluate_maptr(data, patch, THRESHOLDS_M, workers)
         ap = {name: dict(values) for name, values in maptr_ap.items()}
         extra: dict[str, Any] = {}
     else:
         res = default_resolution(patch) if resolution is None else positive_float("resolution", resolution)
         opts = FAITHFUL if protocol == "pmapnet" else FIXED
-        ap, mean, counts = evaluate_pmapnet(data, patch, res, THRESHOLDS_M, opts, progress=progress)
+        ap, mean, counts = evaluate_pmapnet(data, patch, res, THRESHOLDS_M, opts, progress=progress, workers=workers)
         extra = {"resolution": res, "thickness_px": opts.thickness_px, "iou_gate": opts.iou_gate}
     result.update(
         {

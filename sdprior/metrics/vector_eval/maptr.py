@@ -295,25 +295,36 @@ def voc_area_ap(scores: np.ndarray, tp: np.ndarray, num_gts: int) -> float:
 
 
 def evaluate_maptr(
-    data: EvalInputs, range_m: tuple[float, float], thresholds: Sequence[float]
+    data: EvalInputs, range_m: tuple[float, float], thresholds: Sequence[float], workers: int = 1
 ) -> tuple[dict[str, dict[str, float]], float, dict[str, dict[str, int]]]:
-    """AP per class and threshold, mAP and the instance counts, under MapTR's protocol."""
+    """AP per class and threshold, mAP and the instance counts, under MapTR's protocol; ``workers``: the
+    classes scored in that many processes (:mod:`.parallel`; the same result)."""
+    from .parallel import map_pieces
+
     hx, hy = 0.5 * range_m[0], 0.5 * range_m[1]
     gt_parts, _ = clip_parts(data.gt, (-hx, -hy, hx, hy))
     ap: dict[str, dict[str, float]] = {}
     counts: dict[str, dict[str, int]] = {}
     table = np.zeros((len(thresholds), len(CLASSES)), dtype=np.float32)
-    for c, name in enumerate(CLASSES):
-        pred = data.pred.select(data.pred.label == c)
-        gt = gt_parts.select(gt_parts.label == c)
-        best, arg = best_gt(pred, gt, float(max(thresholds)))
-        # dataset order: frames in GT's sample order, rows in file order within a frame
-        order = np.lexsort((pred.row, pred.frame))
+    classes = list(range(len(CLASSES)))
+    for c, (values, n_pred, n_gt) in zip(
+        classes, map_pieces(_class_ap, (data, gt_parts, tuple(thresholds)), classes, workers)
+    ):
+        name = CLASSES[c]
         ap[name] = {}
         for t, threshold in enumerate(thresholds):
-            tp = tp_flags(pred, best, arg, threshold)
-            value = voc_area_ap(pred.score[order], tp[order], len(gt))
-            table[t, c] = value
-            ap[name][f"{float(threshold)}"] = value
-        counts[name] = {"pred": len(pred), "gt": len(gt)}
+            table[t, c] = values[t]
+            ap[name][f"{float(threshold)}"] = values[t]
+        counts[name] = {"pred": n_pred, "gt": n_gt}
     return ap, float(table.mean(axis=0).mean()), counts
+
+
+def _class_ap(data: EvalInputs, gt_parts: Lines, thresholds: tuple[float, ...], c: int) -> tuple[list[float], int, int]:
+    """Class ``c``'s AP at each threshold over the whole dataset, and its predicted and GT instance counts."""
+    pred = data.pred.select(data.pred.label == c)
+    gt = gt_parts.select(gt_parts.label == c)
+    best, arg = best_gt(pred, gt, float(max(thresholds)))
+    # dataset order: frames in GT's sample order, rows in file order within a frame
+    order = np.lexsort((pred.row, pred.frame))
+    values = [voc_area_ap(pred.score[order], tp_flags(pred, best, arg, t)[order], len(gt)) for t in thresholds]
+    return values, len(pred), len(gt)

@@ -282,9 +282,11 @@ def evaluate_pmapnet(
     thresholds: Sequence[float],
     opts: PMapNetOptions = FAITHFUL,
     progress: bool | None = False,
+    workers: int = 1,
 ) -> tuple[dict[str, dict[str, float | None]], float | None, dict[str, dict[str, int]]]:
     """AP per class and threshold (None: a class with no instance in any frame), mAP (mean of the
-    non-None APs) and instance counts, under P-MapNet's protocol variant ``opts``."""
+    non-None APs) and instance counts, under P-MapNet's protocol variant ``opts``; ``workers``: chunks
+    of frames scored in that many processes (:mod:`.parallel`; the same result)."""
     shape = canvas_shape(range_m, resolution)
     if opts.overwrite and (shape[0] > IOU_CANVAS[0] or shape[1] > IOU_CANVAS[1]):
         warnings.warn(
@@ -318,27 +320,21 @@ def evaluate_pmapnet(
     pred_boxes, gt_boxes = part_boxes(pred_pix, pred_parts), part_boxes(gt_pix, gt_parts)
     from tqdm import tqdm
 
+    from .parallel import map_pieces
+
+    chunk = _Chunk(
+        pred_pix, pred_parts, pred_boxes, p_order, p_bounds, gt_pix, gt_parts, gt_boxes, g_order, g_bounds,
+        cut_order, c_bounds, data.pred, n_frames, shape, resolution, max_thr, tuple(thresholds), opts,
+    )  # fmt: skip
     bar = tqdm(total=n_frames, desc=opts.name, unit=" samples", disable=None if progress is None else not progress)
-    for f0 in range(0, n_frames, CHUNK_FRAMES):
-        f1 = min(f0 + CHUNK_FRAMES, n_frames)
-        p_idx = p_order[p_bounds[f0] : p_bounds[f1]]
-        g_idx = g_order[g_bounds[f0] : g_bounds[f1]]
-        cut = cut_order[c_bounds[f0] : c_bounds[f1]]
-        pred_t = _draw(pred_pix, pred_parts, pred_boxes, p_idx, f0, f1, shape, opts, data.pred, cut, c_bounds)
-        gt_t = _draw(gt_pix, gt_parts, gt_boxes, g_idx, f0, f1, shape, opts, None, cut[:0], c_bounds)
-        n_groups = (f1 - f0) * n_cls
-        num_pred = np.bincount(pred_t.group, minlength=n_groups).reshape(-1, n_cls)
-        num_gt = np.bincount(gt_t.group, minlength=n_groups)
-        pairs = pair_distances(pred_t, gt_t, n_groups, resolution, max_thr, shape)
-        ap = chunk_ap(pred_t, num_gt, pairs, thresholds, opts).reshape(f1 - f0, n_cls, len(thresholds))
-        num_gt = num_gt.reshape(-1, n_cls)
-        inst_counts[:, 0] += num_pred.sum(axis=0)
-        inst_counts[:, 1] += num_gt.sum(axis=0)
-        scored = (num_pred > 0) | (num_gt > 0)  # a frame and class with neither is skipped
-        count += scored.sum(axis=0)[:, None].astype(np.float32)
+    starts = list(range(0, n_frames, CHUNK_FRAMES))
+    for ap, num_pred, num_gt, scored in map_pieces(_score_chunk, (chunk,), starts, workers):
+        inst_counts[:, 0] += num_pred
+        inst_counts[:, 1] += num_gt
+        count += scored[:, None].astype(np.float32)
         # float32 sums frame by frame, in frame order (a frame not scored adds an exact 0)
         sums = np.cumsum(np.concatenate((sums[None], ap), axis=0), axis=0, dtype=np.float32)[-1]
-        bar.update(f1 - f0)
+        bar.update(len(ap))
     bar.close()
     with np.errstate(invalid="ignore", divide="ignore"):
         ap_table = sums / count
@@ -352,6 +348,52 @@ def evaluate_pmapnet(
     mean = float(finite.astype(np.float64).mean()) if finite.size else None
     counts = {name: {"pred": int(inst_counts[c, 0]), "gt": int(inst_counts[c, 1])} for c, name in enumerate(CLASSES)}
     return ap_out, mean, counts
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    """What scoring a chunk of frames reads (:func:`_score_chunk`): both sides' parts in pixels with their
+    boxes, drawing order and frame bounds, PRED's cut rows, the canvas and the protocol."""
+
+    pred_pix: np.ndarray
+    pred_parts: Lines
+    pred_boxes: np.ndarray
+    p_order: np.ndarray
+    p_bounds: np.ndarray
+    gt_pix: np.ndarray
+    gt_parts: Lines
+    gt_boxes: np.ndarray
+    g_order: np.ndarray
+    g_bounds: np.ndarray
+    cut_order: np.ndarray
+    c_bounds: np.ndarray
+    pred_rows: Lines
+    n_frames: int
+    shape: tuple[int, int]
+    resolution: float
+    max_threshold: float
+    thresholds: tuple[float, ...]
+    opts: PMapNetOptions
+
+
+def _score_chunk(c: _Chunk, f0: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The frames ``f0 .. f0 + CHUNK_FRAMES - 1``: AP per frame, class and threshold (float32), and per
+    class the predicted and GT instances and the frames scored (those where either side has one)."""
+    f1 = min(f0 + CHUNK_FRAMES, c.n_frames)
+    n_cls = len(CLASSES)
+    p_idx = c.p_order[c.p_bounds[f0] : c.p_bounds[f1]]
+    g_idx = c.g_order[c.g_bounds[f0] : c.g_bounds[f1]]
+    cut = c.cut_order[c.c_bounds[f0] : c.c_bounds[f1]]
+    pred_t = _draw(c.pred_pix, c.pred_parts, c.pred_boxes, p_idx, f0, f1, c.shape, c.opts, c.pred_rows, cut, c.c_bounds)
+    gt_t = _draw(c.gt_pix, c.gt_parts, c.gt_boxes, g_idx, f0, f1, c.shape, c.opts, None, cut[:0], c.c_bounds)
+    n_groups = (f1 - f0) * n_cls
+    num_pred = np.bincount(pred_t.group, minlength=n_groups).reshape(-1, n_cls)
+    num_gt = np.bincount(gt_t.group, minlength=n_groups)
+    pairs = pair_distances(pred_t, gt_t, n_groups, c.resolution, c.max_threshold, c.shape)
+    ap = chunk_ap(pred_t, num_gt, pairs, c.thresholds, c.opts).reshape(f1 - f0, n_cls, len(c.thresholds))
+    num_gt = num_gt.reshape(-1, n_cls)
+    scored = (num_pred > 0) | (num_gt > 0)  # a frame and class with neither is skipped
+    return ap, num_pred.sum(axis=0), num_gt.sum(axis=0), scored.sum(axis=0)
 
 
 def _draw(
