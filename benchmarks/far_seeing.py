@@ -237,6 +237,7 @@ def _evaluate_once(run_dir: Path, key: str, cache: Path) -> dict:
     saved = run_dir / f"eval-{key}.json"
     if saved.exists():
         return json.loads(saved.read_text())
+    from sdprior.atomicio import write_json_atomic
     from sdprior.cache import CacheDataset
     from sdprior.metrics.vector_eval import evaluate_vectors
     from sdprior.vectors import cache_gt_vectors, read_vectors
@@ -248,9 +249,7 @@ def _evaluate_once(run_dir: Path, key: str, cache: Path) -> dict:
     result["vector_pmapnet"] = evaluate_vectors(
         read_vectors(vectors, "pred"), cache_gt_vectors(val, val.grid), protocol="pmapnet", range_m=RANGE
     )
-    tmp = saved.with_suffix(".tmp")
-    tmp.write_text(json.dumps(result, indent=2))
-    tmp.replace(saved)
+    write_json_atomic(saved, result)
     return result
 
 
