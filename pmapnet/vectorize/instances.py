@@ -159,7 +159,9 @@ def dbscan(points: np.ndarray, weight: np.ndarray, eps: float, min_samples: int)
     from scipy.spatial import cKDTree
 
     m = points.shape[0]
-    # an unbalanced tree (sliding-midpoint splits) builds and queries ~20% faster here; the same pairs
+    # an unbalanced tree (sliding-midpoint splits) builds and queries ~20% faster here; the same pairs (their
+    # order may differ: the masses below sum whole pixel counts, exact in any order, except in
+    # capped_dbscan's fractional weights, where a mass may move in its last bit)
     pairs = cKDTree(points, balanced_tree=False).query_pairs(eps, output_type="ndarray")
     i = np.concatenate([pairs[:, 0], pairs[:, 1]])
     j = np.concatenate([pairs[:, 1], pairs[:, 0]])
